@@ -1,0 +1,186 @@
+"""Observations and ground truth in the estimate contract's file forms.
+
+An observation .npz holds ``points`` (M, 3) float, camera frame, metres; ``labels`` (M,) int, index
+into ``link_names``; ``link_names`` (L,) str, URDF link names; optional ``init_root_pose`` (4, 4), a
+guess of camera_T_<URDF root link>. Ground truth sits beside it as ``<stem>.gt.json``.
+"""
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import zipfile
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from artpose.errors import ObservationError, OutputError
+from artpose.geometry import is_rigid
+
+__all__ = ["Observation", "GroundTruth", "load_observation", "atomic_write_bytes", "atomic_write_text",
+           "ground_truth_path"]
+
+
+@dataclass
+class Observation:
+    """A partial point cloud with per-point link labels (camera frame, metres)."""
+
+    points: np.ndarray
+    labels: np.ndarray
+    link_names: list[str]
+    init_root_pose: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        points = np.asarray(self.points)
+        labels = np.asarray(self.labels)
+        if points.ndim != 2 or points.shape[1] != 3:
+            raise ObservationError(f"points: expected shape (M, 3), got {points.shape}")
+        if not np.issubdtype(points.dtype, np.number) or np.issubdtype(points.dtype, np.complexfloating):
+            raise ObservationError(f"points: expected a real float array, got dtype {points.dtype}")
+        if len(points) == 0:
+            raise ObservationError("points: expected at least one point, the cloud is empty")
+        if not np.all(np.isfinite(points)):
+            raise ObservationError(f"points: expected finite coordinates, found {int((~np.isfinite(points)).any(1).sum())} NaN/inf points")
+        if labels.shape != (len(points),):
+            raise ObservationError(f"labels: expected shape ({len(points)},) matching points, got {labels.shape}")
+        if labels.size and not np.issubdtype(labels.dtype, np.integer):
+            raise ObservationError(f"labels: expected integers, got dtype {labels.dtype}")
+        names = [str(n) for n in self.link_names]
+        if len(set(names)) != len(names):
+            raise ObservationError(f"link_names: expected unique names, got duplicates in {names}")
+        if labels.size and (labels.min() < 0 or labels.max() >= len(names)):
+            raise ObservationError(
+                f"labels: expected values in [0, {len(names)}) indexing link_names, got range [{labels.min()}, {labels.max()}]"
+            )
+        if self.init_root_pose is not None:
+            pose = np.asarray(self.init_root_pose, dtype=float)
+            if pose.shape != (4, 4) or not is_rigid(pose, tol=1e-4):
+                raise ObservationError("init_root_pose: expected a finite rigid 4x4 transform")
+            self.init_root_pose = pose
+        self.points = points.astype(np.float64, copy=False)
+        self.labels = labels.astype(np.int64, copy=False)
+        self.link_names = names
+
+    def points_of_link(self, link: str) -> np.ndarray:
+        if link not in self.link_names:
+            return np.zeros((0, 3))
+        return self.points[self.labels == self.link_names.index(link)]
+
+    def check_against(self, model_link_names: list[str]) -> None:
+        """Raise when the observation names links the model lacks."""
+        unknown = sorted(set(self.link_names) - set(model_link_names))
+        if unknown:
+            raise ObservationError(f"link_names: expected links of the model {model_link_names}, got unknown {unknown}")
+
+    def save(self, path: str | Path) -> None:
+        """Write the .npz atomically (temporary file, then rename)."""
+        arrays: dict[str, Any] = {
+            "points": self.points.astype(np.float32),
+            "labels": self.labels.astype(np.int32),
+            "link_names": np.array(self.link_names, dtype=str),
+        }
+        if self.init_root_pose is not None:
+            arrays["init_root_pose"] = self.init_root_pose
+        import io
+
+        buffer = io.BytesIO()
+        np.savez_compressed(buffer, **arrays)
+        atomic_write_bytes(path, buffer.getvalue())
+
+    def __repr__(self) -> str:
+        return f"Observation(points={len(self.points)}, links={self.link_names}, init={'yes' if self.init_root_pose is not None else 'no'})"
+
+
+def load_observation(path: str | Path) -> Observation:
+    """Read an observation .npz, raising ObservationError on anything the contract does not allow."""
+    path = Path(path)
+    if not path.is_file():
+        raise ObservationError(f"{path}: expected an observation .npz file, found nothing")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            missing = [k for k in ("points", "labels", "link_names") if k not in data.files]
+            if missing:
+                raise ObservationError(f"{path}: expected keys points, labels, link_names; missing {missing}")
+            points, labels, names = data["points"], data["labels"], data["link_names"]
+            init = data["init_root_pose"] if "init_root_pose" in data.files else None
+    except ObservationError:
+        raise
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError, KeyError) as exc:
+        raise ObservationError(f"{path}: expected a readable .npz archive ({type(exc).__name__}: {exc})") from None
+    if names.ndim != 1 or not (np.issubdtype(names.dtype, np.str_) or np.issubdtype(names.dtype, np.bytes_)):
+        raise ObservationError(f"{path}: link_names: expected a 1-D array of strings, got {names.dtype} {names.shape}")
+    names = [n.decode() if isinstance(n, bytes) else str(n) for n in names.tolist()]
+    try:
+        return Observation(points, labels, names, init)
+    except ObservationError as exc:
+        raise ObservationError(f"{path}: {exc}") from None
+
+
+@dataclass
+class GroundTruth:
+    """The true state of one observation: camera_T_link for every link and every joint's state."""
+
+    camera_T_link: dict[str, np.ndarray]
+    joints: dict[str, float]
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "camera_T_link": {k: np.asarray(v).tolist() for k, v in self.camera_T_link.items()},
+            "joints": {k: float(v) for k, v in self.joints.items()},
+            "meta": self.meta,
+        }
+
+    @staticmethod
+    def from_json(data: Mapping[str, Any]) -> "GroundTruth":
+        return GroundTruth(
+            {k: np.asarray(v, dtype=float) for k, v in data["camera_T_link"].items()},
+            {k: float(v) for k, v in data["joints"].items()},
+            dict(data.get("meta", {})),
+        )
+
+    def save(self, path: str | Path) -> None:
+        atomic_write_text(path, json.dumps(self.to_json(), indent=1, sort_keys=True))
+
+    @staticmethod
+    def load(path: str | Path) -> "GroundTruth":
+        try:
+            return GroundTruth.from_json(json.loads(Path(path).read_text()))
+        except (OSError, ValueError, KeyError) as exc:
+            raise ObservationError(f"{path}: expected a ground-truth JSON ({exc})") from None
+
+
+def ground_truth_path(observation_path: str | Path) -> Path:
+    """Where the ground truth of ``case.npz`` lives: ``case.gt.json`` beside it."""
+    p = Path(observation_path)
+    return p.with_name(p.stem + ".gt.json")
+
+
+def atomic_write_bytes(path: str | Path, data: bytes) -> None:
+    """Write a file whole or not at all: a temporary file in the same folder, then rename."""
+    path = Path(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    except OSError as exc:
+        raise OutputError(f"{path}: expected a writable location ({exc.strerror})") from None
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+
+
+def atomic_write_text(path: str | Path, text: str) -> None:
+    atomic_write_bytes(path, text.encode("utf-8"))

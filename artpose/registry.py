@@ -1,0 +1,78 @@
+"""Methods found by name.
+
+A method is a factory returning an object with ``estimate(model, observation) -> Estimate``
+(see :mod:`artpose.pipeline`). Packages register theirs through the ``artpose.methods`` entry-point
+group (a callable taking no arguments that calls :func:`register_method`), or by calling
+:func:`register_method` on import. The library never imports those packages by name.
+"""
+from __future__ import annotations
+
+import difflib
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass
+from importlib.metadata import entry_points
+from typing import Any
+
+from artpose.errors import MethodNotFoundError
+
+__all__ = ["MethodSpec", "register_method", "get_method", "method_spec", "list_methods", "load_plugins"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class MethodSpec:
+    """A registered method: ``factory(**options)`` builds it; ``global_mode`` says whether it can
+    work without an initial root pose; ``family`` groups rows in reports (e.g. 'icp', 'learned')."""
+
+    name: str
+    factory: Callable[..., Any]
+    description: str
+    global_mode: bool = False
+    family: str = ""
+
+    def __repr__(self) -> str:
+        return f"MethodSpec({self.name!r}, global_mode={self.global_mode})"
+
+
+_METHODS: dict[str, MethodSpec] = {}
+_PLUGINS_LOADED = False
+
+
+def register_method(name: str, factory: Callable[..., Any], description: str, *,
+                    global_mode: bool = False, family: str = "") -> None:
+    """Add (or replace) a method under ``name``."""
+    _METHODS[name] = MethodSpec(name, factory, description, global_mode, family)
+
+
+def load_plugins() -> None:
+    """Call every ``artpose.methods`` entry point once."""
+    global _PLUGINS_LOADED
+    if _PLUGINS_LOADED:
+        return
+    _PLUGINS_LOADED = True
+    for ep in sorted(entry_points(group="artpose.methods"), key=lambda e: e.name):
+        try:
+            ep.load()()
+        except ImportError as exc:  # an optional package missing must not hide the others
+            log.warning("methods from %s not available: %s", ep.value, exc)
+
+
+def list_methods() -> list[MethodSpec]:
+    load_plugins()
+    return [_METHODS[k] for k in sorted(_METHODS)]
+
+
+def method_spec(name: str) -> MethodSpec:
+    load_plugins()
+    if name not in _METHODS:
+        close = difflib.get_close_matches(name, list(_METHODS), n=3, cutoff=0.4)
+        hint = f"; did you mean {', '.join(close)}?" if close else f"; registered: {', '.join(sorted(_METHODS))}"
+        raise MethodNotFoundError(f"method {name!r}: expected a registered method name{hint}")
+    return _METHODS[name]
+
+
+def get_method(name: str, **options: Any) -> Any:
+    """Build the method registered under ``name``."""
+    return method_spec(name).factory(**options)
