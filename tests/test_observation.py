@@ -1,0 +1,90 @@
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from artpose.errors import ObservationError
+from artpose.observation import GroundTruth, Observation, ground_truth_path, load_observation
+
+
+def make_obs(**over):
+    rng = np.random.default_rng(0)
+    kw = dict(points=rng.normal(size=(10, 3)), labels=np.arange(10) % 2, link_names=["base", "link_0"])
+    kw.update(over)
+    return Observation(**kw)
+
+
+def test_round_trip(tmp_path):
+    pose = np.eye(4)
+    pose[:3, 3] = [0.1, 0.2, 0.3]
+    obs = make_obs(init_root_pose=pose)
+    obs.save(tmp_path / "a.npz")
+    back = load_observation(tmp_path / "a.npz")
+    np.testing.assert_allclose(back.points, obs.points, atol=1e-6)
+    np.testing.assert_array_equal(back.labels, obs.labels)
+    assert back.link_names == obs.link_names
+    np.testing.assert_allclose(back.init_root_pose, pose)
+    assert not list(tmp_path.glob(".*tmp")), "temporary files left behind"
+
+
+def test_same_content_same_bytes(tmp_path):
+    make_obs().save(tmp_path / "a.npz")
+    make_obs().save(tmp_path / "b.npz")
+    assert (tmp_path / "a.npz").read_bytes() == (tmp_path / "b.npz").read_bytes()
+
+
+@pytest.mark.parametrize(
+    "over, match",
+    [
+        (dict(points=np.zeros((0, 3)), labels=np.zeros(0, int)), "empty"),
+        (dict(points=np.full((10, 3), np.nan)), "finite"),
+        (dict(points=np.zeros((10, 2))), r"\(M, 3\)"),
+        (dict(labels=np.arange(10) % 2 + 5), "indexing link_names"),
+        (dict(labels=np.full(10, -1)), "indexing link_names"),
+        (dict(labels=np.zeros(9, int)), "matching points"),
+        (dict(labels=np.zeros(10)), "integers"),
+        (dict(link_names=["a", "a"]), "unique"),
+        (dict(init_root_pose=np.ones((4, 4))), "rigid"),
+        (dict(init_root_pose=np.full((4, 4), np.nan)), "rigid"),
+        (dict(points=np.array([["a", "b", "c"]] * 10)), "float"),
+    ],
+)
+def test_bad_observations(over, match):
+    with pytest.raises(ObservationError, match=match):
+        make_obs(**over)
+
+
+def test_bad_files(tmp_path):
+    with pytest.raises(ObservationError, match="found nothing"):
+        load_observation(tmp_path / "missing.npz")
+    (tmp_path / "trunc.npz").write_bytes(b"PK\x03\x04garbage")
+    with pytest.raises(ObservationError, match="readable"):
+        load_observation(tmp_path / "trunc.npz")
+    np.savez(tmp_path / "nokeys.npz", points=np.zeros((3, 3)))
+    with pytest.raises(ObservationError, match="missing"):
+        load_observation(tmp_path / "nokeys.npz")
+    np.savez(tmp_path / "names.npz", points=np.zeros((3, 3)), labels=np.zeros(3, int), link_names=np.zeros(2))
+    with pytest.raises(ObservationError, match="strings"):
+        load_observation(tmp_path / "names.npz")
+    good = tmp_path / "good.npz"
+    make_obs().save(good)
+    data = good.read_bytes()
+    (tmp_path / "cut.npz").write_bytes(data[: len(data) // 2])
+    with pytest.raises(ObservationError):
+        load_observation(tmp_path / "cut.npz")
+
+
+def test_unknown_link_names():
+    obs = make_obs(link_names=["base", "ghost"])
+    with pytest.raises(ObservationError, match="ghost"):
+        obs.check_against(["base", "link_0"])
+
+
+def test_ground_truth_round_trip(tmp_path):
+    gt = GroundTruth({"base": np.eye(4)}, {"joint_0": 0.5}, {"category": "oven"})
+    path = ground_truth_path(tmp_path / "case.npz")
+    assert path.name == "case.gt.json"
+    gt.save(path)
+    back = GroundTruth.load(path)
+    np.testing.assert_allclose(back.camera_T_link["base"], np.eye(4))
+    assert back.joints == {"joint_0": 0.5} and back.meta["category"] == "oven"
