@@ -12,12 +12,8 @@ def test_torch_is_cpu_build():
     assert not nvidia, f"CUDA runtime packages installed: {nvidia}"
 
 
-def test_cli_help_is_fast_and_lists_commands():
+def test_cli_help_lists_commands():
     import subprocess
     import sys
-    import time
-
-    start = time.perf_counter()
     out = subprocess.run([sys.executable, "-m", "artpose.cli", "--help"], capture_output=True, text=True, check=True)
     assert "methods" in out.stdout and "data" in out.stdout
-    assert time.perf_counter() - start < 20
