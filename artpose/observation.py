@@ -21,7 +21,7 @@ from artpose.errors import ObservationError, OutputError
 from artpose.geometry import is_rigid
 
 __all__ = ["Observation", "GroundTruth", "load_observation", "atomic_write_bytes", "atomic_write_text",
-           "ground_truth_path"]
+           "ground_truth_path", "npz_bytes"]
 
 
 @dataclass
@@ -87,14 +87,27 @@ class Observation:
         }
         if self.init_root_pose is not None:
             arrays["init_root_pose"] = self.init_root_pose
-        import io
-
-        buffer = io.BytesIO()
-        np.savez_compressed(buffer, **arrays)
-        atomic_write_bytes(path, buffer.getvalue())
+        atomic_write_bytes(path, npz_bytes(arrays))
 
     def __repr__(self) -> str:
         return f"Observation(points={len(self.points)}, links={self.link_names}, init={'yes' if self.init_root_pose is not None else 'no'})"
+
+
+def npz_bytes(arrays: Mapping[str, np.ndarray]) -> bytes:
+    """The bytes of a compressed .npz of ``arrays`` that depend on the arrays only: unlike
+    ``np.savez_compressed`` (which stamps each member with the current time) every zip member gets
+    a fixed timestamp, so the same arrays always give the same file."""
+    import io
+
+    buffer = io.BytesIO()
+    with zipfile.ZipFile(buffer, mode="w", compression=zipfile.ZIP_DEFLATED) as archive:
+        for key, value in arrays.items():
+            member = zipfile.ZipInfo(f"{key}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+            member.compress_type = zipfile.ZIP_DEFLATED
+            member.external_attr = 0o600 << 16
+            with archive.open(member, "w", force_zip64=True) as f:
+                np.lib.format.write_array(f, np.asanyarray(value), allow_pickle=False)
+    return buffer.getvalue()
 
 
 def load_observation(path: str | Path) -> Observation:
