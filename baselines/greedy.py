@@ -1,0 +1,97 @@
+"""The greedy chamfer-descent agent: the registration MDP (:mod:`artpose.actions`) played greedily.
+
+Each step scores all 12 primitive moves at the current magnitude with one batched chamfer query
+and takes the best one if it lowers the chamfer distance; when none does it takes ``stop``, which
+refines to the next finer magnitude; stop at the finest magnitude ends the registration. No other
+optimiser is involved: the result is exactly a trajectory of the MDP's actions.
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from artpose.actions import (
+    CHAMFER_MODES, STOP, ChamferScorer, MagnitudeSchedule, RegistrationState, apply_action, candidate_poses,
+    subsample,
+)
+from artpose.errors import ConfigError
+from artpose.registration import RegistrationResult, check_clouds
+from baselines._common import SourceCache, make_result, resolve_scale
+
+__all__ = ["GreedyAgent"]
+
+
+class GreedyAgent:
+    """Local registrar (``needs_init = True``) descending the chamfer distance over the MDP's moves.
+
+    schedule: coarse-to-fine step magnitudes (default :class:`MagnitudeSchedule`), scaled by ``scale``
+        (object diagonal, metres; default the source's bounding-box diagonal).
+    max_steps: action budget; running out gives ``converged=False``.
+    chamfer_mode: ``target-to-source`` (default; minimal at the true pose for partial targets) or ``two-sided``.
+    num_points: target points scored per candidate (seeded subsample); the cost of a step is
+        12 x num_points nearest-neighbour queries.
+    max_source_points: source points in the KD-tree (a denser source makes the chamfer smoother).
+    seed: seeds the subsampling, so the same inputs give the same pose.
+    inlier_frac: inlier threshold of the reported fitness / RMSE, as a fraction of ``scale``.
+    """
+
+    needs_init = True
+
+    def __init__(self, schedule: MagnitudeSchedule | None = None, max_steps: int = 400,
+                 chamfer_mode: str = "target-to-source", num_points: int = 256, max_source_points: int = 4096,
+                 scale: float | None = None, seed: int = 0, inlier_frac: float = 0.02, name: str = "greedy"):
+        if chamfer_mode not in CHAMFER_MODES:
+            raise ConfigError(f"chamfer_mode: expected one of {CHAMFER_MODES}, got {chamfer_mode!r}")
+        if max_steps < 1 or num_points < 3 or max_source_points < 3:
+            raise ConfigError("GreedyAgent: expected max_steps >= 1, num_points >= 3 and max_source_points >= 3, "
+                              f"got {max_steps}, {num_points}, {max_source_points}")
+        self.schedule = schedule or MagnitudeSchedule()
+        self.max_steps = int(max_steps)
+        self.chamfer_mode = chamfer_mode
+        self.num_points = int(num_points)
+        self.max_source_points = int(max_source_points)
+        self.scale = scale
+        self.seed = int(seed)
+        self.inlier_frac = float(inlier_frac)
+        self.name = name
+        self._sources = SourceCache(self._prepare_source)
+
+    def _prepare_source(self, source: np.ndarray) -> np.ndarray:
+        return subsample(source, self.max_source_points, np.random.default_rng(self.seed))
+
+    def register(self, source: np.ndarray, target: np.ndarray,
+                 init: np.ndarray | None = None) -> RegistrationResult:
+        start = time.perf_counter()
+        source, target, init = check_clouds(source, target, min_points=3, init=init, needs_init=True)
+        steps = self.schedule.scaled(resolve_scale(source, self.scale))
+        source_s = self._sources.get(source)
+        target_s = subsample(target, self.num_points, np.random.default_rng(self.seed + 1))
+        scorer = ChamferScorer(source_s, target_s, self.chamfer_mode)
+        pivot_source = source.mean(axis=0)
+
+        state = RegistrationState(init, level=0, step=0)
+        current = scorer(init)
+        trajectory, actions, chamfers = [init], [], [current]
+        while not state.done and state.step < self.max_steps:
+            # one batched chamfer for the 12 moves; the best one that lowers the chamfer wins
+            scores = scorer(candidate_poses(state.target_T_source, state.level, steps, pivot_source))
+            best = int(np.argmin(scores))
+            action = best if scores[best] < current else STOP  # stop = refine the magnitude
+            state = apply_action(state, action, steps, pivot_source)
+            if action != STOP:
+                current = float(scores[best])
+                trajectory.append(state.target_T_source)
+                chamfers.append(current)
+            actions.append(action)
+
+        converged = state.done
+        message = "" if converged else f"step budget of {self.max_steps} actions spent at level {state.level}"
+        return make_result(scorer.source_tree, target, state.target_T_source, self.inlier_frac * steps.diagonal,
+                           start, converged=converged, iterations=state.step, trajectory=trajectory,
+                           message=message, extras={"actions": actions, "chamfer_per_move_m": chamfers,
+                                                    "final_level": state.level})
+
+    def __repr__(self) -> str:
+        return (f"GreedyAgent(levels={self.schedule.num_levels}, max_steps={self.max_steps}, "
+                f"chamfer_mode={self.chamfer_mode!r}, num_points={self.num_points})")

@@ -1,0 +1,95 @@
+"""The greedy chamfer-descent agent: recovery on a synthetic partial cloud, MDP consistency, bad input."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from artpose.actions import STOP, MagnitudeSchedule, RegistrationState, apply_action
+from artpose.errors import ArtposeError
+from artpose.geometry import perturb_pose, rotation_error_deg, transform_points
+from artpose.mdp import demo_pair
+from artpose.registration import Registrar
+from baselines.greedy import GreedyAgent
+
+
+@pytest.fixture(scope="module")
+def pair():
+    return demo_pair(seed=2, num_source=1024, num_target=512)
+
+
+def perturbed(pair, seed):
+    return perturb_pose(pair.true_target_T_source, np.random.default_rng(seed), np.radians(30), 0.05 * pair.diagonal)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_recovers_30_degree_perturbation_of_partial_cloud(pair, seed):
+    init = perturbed(pair, seed)
+    assert rotation_error_deg(init, pair.true_target_T_source) > 5.0
+    result = GreedyAgent(num_points=128).register(pair.source, pair.target, init)
+    assert result.converged and result.message == ""
+    assert rotation_error_deg(result.target_T_source, pair.true_target_T_source) < 2.0
+    centre = pair.source.mean(axis=0)
+    err = np.linalg.norm(transform_points(result.target_T_source, centre[None])
+                         - transform_points(pair.true_target_T_source, centre[None]))
+    assert err < 0.03 * pair.diagonal
+
+
+def test_trajectory_is_an_mdp_rollout_with_falling_chamfer(pair):
+    agent = GreedyAgent(num_points=64)
+    init = perturbed(pair, 3)
+    result = agent.register(pair.source, pair.target, init)
+    assert isinstance(agent, Registrar) and agent.needs_init
+    chamfers = result.extras["chamfer_per_move_m"]
+    assert np.all(np.diff(chamfers) < 0)
+    actions = result.extras["actions"]
+    assert actions[-1] == STOP and result.iterations == len(actions)
+    assert actions.count(STOP) == agent.schedule.num_levels
+    # replaying the actions through the core gives the same pose
+    steps = agent.schedule.scaled(np.linalg.norm(pair.source.max(0) - pair.source.min(0)))
+    state = RegistrationState(init)
+    for action in actions:
+        state = apply_action(state, action, steps, pair.source.mean(axis=0))
+    assert state.done
+    np.testing.assert_allclose(state.target_T_source, result.target_T_source, atol=1e-12)
+    assert len(result.trajectory) == len(actions) - actions.count(STOP) + 1
+
+
+def test_same_inputs_same_pose_and_budget_flag(pair):
+    init = perturbed(pair, 4)
+    a = GreedyAgent(num_points=64).register(pair.source, pair.target, init)
+    b = GreedyAgent(num_points=64).register(pair.source, pair.target, init)
+    np.testing.assert_array_equal(a.target_T_source, b.target_T_source)
+    short = GreedyAgent(num_points=64, max_steps=3).register(pair.source, pair.target, init)
+    assert not short.converged and "budget" in short.message and short.iterations == 3
+
+
+def test_two_sided_mode_and_custom_schedule_run(pair):
+    schedule = MagnitudeSchedule(rotation_deg=(8.0, 2.0, 0.5), translation_frac=(0.02, 0.005, 0.001))
+    init = perturbed(pair, 5)
+    result = GreedyAgent(schedule=schedule, chamfer_mode="two-sided", num_points=64).register(
+        pair.source, pair.target, init)
+    assert result.extras["actions"].count(STOP) <= 3
+    assert rotation_error_deg(result.target_T_source, pair.true_target_T_source) < rotation_error_deg(
+        init, pair.true_target_T_source)
+
+
+def test_bad_inputs_raise(pair):
+    agent = GreedyAgent(num_points=32)
+    init = pair.true_target_T_source
+    nan_target = pair.target.copy()
+    nan_target[0] = np.nan
+    cases = [
+        (np.zeros((0, 3)), pair.target, init, "source"),
+        (pair.source, nan_target, init, "finite"),
+        (pair.source, pair.target[:2], init, "at least"),
+        (pair.source, pair.target, None, "init"),
+        (pair.source, pair.target, np.diag([2.0, 1.0, 1.0, 1.0]), "rigid"),
+        (pair.source[:, :2], pair.target, init, "shape"),
+    ]
+    for source, target, pose, match in cases:
+        with pytest.raises(ArtposeError, match=match):
+            agent.register(source, target, pose)
+    with pytest.raises(ArtposeError, match="chamfer_mode"):
+        GreedyAgent(chamfer_mode="nope")
+    with pytest.raises(ArtposeError, match="scale"):
+        GreedyAgent(scale=-1.0).register(pair.source, pair.target, init)

@@ -1,0 +1,165 @@
+"""The registration MDP: gymnasium compliance, seeding, reward of Eq. 2, expert, batched chamfer."""
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+from artpose.errors import ArtposeError
+from artpose.geometry import chamfer_distance, perturb_pose, rotation_error_deg, transform_points
+from artpose.mdp import (
+    ENV_ID, NUM_ACTIONS, STOP, ChamferScorer, Expert, MagnitudeSchedule, RegistrationEnv, RegistrationState,
+    action_delta, apply_action, candidate_poses, demo_pair, pose_distance, step_reward,
+)
+
+
+@pytest.fixture(scope="module")
+def pair():
+    return demo_pair(seed=1, num_source=512, num_target=256)
+
+
+def small_env(pair, **kw):
+    kw.setdefault("num_points", 64)
+    return RegistrationEnv(pair.source, pair.target, pair.true_target_T_source, **kw)
+
+
+def test_check_env_passes(pair):
+    check_env(small_env(pair), skip_render_check=True)
+
+
+def test_gymnasium_make_after_import():
+    env = gym.make(ENV_ID, num_points=32, max_steps=10)
+    obs, info = env.reset(seed=0)
+    assert obs["source"].shape == (32, 3) and obs["target"].shape == (32, 3)
+    assert env.observation_space.contains(obs)
+    assert info["rotation_error_deg"] <= 30.0 + 1e-9
+
+
+def test_same_seed_same_episode_different_seed_differs(pair):
+    runs = []
+    for seed in (7, 7, 8):
+        env = small_env(pair)
+        obs, _ = env.reset(seed=seed)
+        trace = [obs["source"].copy()]
+        for action in (0, 7, 3, STOP, 10):
+            obs, reward, *_ = env.step(action)
+            trace += [obs["source"].copy(), np.float32(reward)]
+        runs.append(trace)
+    assert all(np.array_equal(a, b) for a, b in zip(runs[0], runs[1]))
+    assert not np.array_equal(runs[0][0], runs[2][0])
+
+
+@pytest.mark.parametrize("eta", [0.5, 0.2])
+def test_reward_sign_follows_chamfer(pair, eta):
+    env = small_env(pair, eta=eta)
+    env.reset(seed=3)
+    for _ in range(6):
+        before = env.chamfer
+        cands = env.candidate_chamfers()
+        for action in (int(np.argmin(cands)), int(np.argmax(cands))):
+            probe = small_env(pair, eta=eta)
+            probe.reset(seed=3)
+            probe.state, probe.chamfer = env.state, before
+            _, reward, *_ = probe.step(action)
+            expected = eta if cands[action] < before else -eta
+            assert reward == pytest.approx(expected)
+        env.step(int(np.argmin(cands)))
+    _, reward, *_ = env.step(STOP)
+    assert reward == pytest.approx(-eta)
+    assert step_reward(0, 1.0, 0.5, eta) == eta and step_reward(0, 0.5, 1.0, eta) == -eta
+    assert step_reward(0, 0.5, 0.5, eta) == -eta
+
+
+def test_stop_refines_then_terminates_and_budget_truncates(pair):
+    schedule = MagnitudeSchedule(rotation_deg=(4.0, 1.0), translation_frac=(0.01, 0.002))
+    env = small_env(pair, schedule=schedule, max_steps=5)
+    obs, _ = env.reset(seed=0)
+    assert obs["level"] == 0
+    obs, _, terminated, truncated, info = env.step(STOP)
+    assert obs["level"] == 1 and info["level"] == 1 and not terminated
+    _, _, terminated, truncated, _ = env.step(STOP)
+    assert terminated and not truncated
+    env.reset(seed=0)
+    flags = [env.step(0)[3] for _ in range(5)]
+    assert flags == [False] * 4 + [True]
+
+
+def test_candidates_match_action_delta(pair):
+    steps = MagnitudeSchedule().scaled(pair.diagonal)
+    pivot = pair.source.mean(axis=0)
+    pose = perturb_pose(pair.true_target_T_source, np.random.default_rng(0), 0.5, 0.05)
+    cands = candidate_poses(pose, 2, steps, pivot)
+    centre = transform_points(pose, pivot[None])[0]
+    for action in range(12):
+        np.testing.assert_allclose(cands[action], action_delta(action, 2, steps, centre) @ pose, atol=1e-12)
+    # rotations keep the moved centroid fixed; translations move it by the step length
+    moved = transform_points(cands, pivot[None])[:, 0]
+    np.testing.assert_allclose(moved[:6], np.broadcast_to(centre, (6, 3)), atol=1e-12)
+    np.testing.assert_allclose(np.linalg.norm(moved[6:] - centre, axis=1), steps.translation_m[2], rtol=1e-9)
+    np.testing.assert_allclose(rotation_error_deg(cands[:6], pose), MagnitudeSchedule().rotation_deg[2], rtol=1e-6)
+
+
+@pytest.mark.parametrize("mode", ["target-to-source", "two-sided"])
+def test_batched_chamfer_equals_per_candidate(pair, mode):
+    steps = MagnitudeSchedule().scaled(pair.diagonal)
+    pose = perturb_pose(pair.true_target_T_source, np.random.default_rng(1), 0.3, 0.03)
+    cands = candidate_poses(pose, 0, steps, pair.source.mean(axis=0))
+    scores = ChamferScorer(pair.source, pair.target, mode)(cands)
+    expected = [chamfer_distance(transform_points(c, pair.source), pair.target, mode) for c in cands]
+    np.testing.assert_allclose(scores, expected, rtol=1e-10)
+
+
+def test_expert_action_reduces_pose_error(pair):
+    steps = MagnitudeSchedule().scaled(pair.diagonal)
+    expert = Expert(pair.true_target_T_source, pair.source, steps)
+    rng = np.random.default_rng(4)
+    for _ in range(10):
+        pose = perturb_pose(pair.true_target_T_source, rng, np.radians(30), 0.05 * pair.diagonal)
+        state = RegistrationState(pose, level=int(rng.integers(3)))
+        action = expert.action(state)
+        assert action != STOP
+        after = apply_action(state, action, steps, expert.pivot_source)
+        truth = pair.true_target_T_source
+        assert pose_distance(after.target_T_source, truth, expert.points) < pose_distance(pose, truth, expert.points)
+        costs = expert.costs(state)
+        assert costs.shape == (NUM_ACTIONS,) and int(np.argmin(costs)) == action
+    # at the truth no move gets closer: the expert refines
+    assert expert.action(RegistrationState(pair.true_target_T_source.copy())) == STOP
+    assert expert.labels(RegistrationState(pair.true_target_T_source.copy())) == (6, 6)
+
+
+def test_expert_rollout_closes_30_degrees(pair):
+    env = small_env(pair, max_steps=300)
+    _, info = env.reset(seed=11, options={"init_target_T_source": perturb_pose(
+        pair.true_target_T_source, np.random.default_rng(5), np.radians(30), 0.05 * pair.diagonal)})
+    start = info["rotation_error_deg"]
+    terminated = truncated = False
+    while not (terminated or truncated):
+        _, _, terminated, truncated, info = env.step(env.expert_action())
+    assert terminated and start > 10.0
+    assert info["rotation_error_deg"] < 1.0
+    assert info["translation_error_m"] < 0.005 * pair.diagonal
+
+
+def test_bad_inputs_raise(pair):
+    nan_source = pair.source.copy()
+    nan_source[3, 1] = np.nan
+    with pytest.raises(ArtposeError, match="finite"):
+        RegistrationEnv(nan_source, pair.target, pair.true_target_T_source)
+    with pytest.raises(ArtposeError, match="points"):
+        RegistrationEnv(np.zeros((0, 3)), pair.target, pair.true_target_T_source)
+    sheared = pair.true_target_T_source.copy()
+    sheared[0, 1] += 0.3
+    with pytest.raises(ArtposeError, match="rigid"):
+        RegistrationEnv(pair.source, pair.target, sheared)
+    with pytest.raises(ArtposeError, match="together"):
+        RegistrationEnv(pair.source, pair.target)
+    with pytest.raises(ArtposeError, match="chamfer_mode"):
+        small_env(pair, chamfer_mode="one-sided")
+    with pytest.raises(ArtposeError):
+        MagnitudeSchedule(rotation_deg=(1.0, 0.5), translation_frac=(0.01,))
+    env = small_env(pair)
+    env.reset(seed=0)
+    with pytest.raises(ArtposeError, match="action"):
+        env.step(13)
