@@ -1,0 +1,87 @@
+"""Report plots (matplotlib, Agg): error CDFs per method and accuracy against time."""
+from __future__ import annotations
+
+import io
+from collections import defaultdict
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from artpose.observation import atomic_write_bytes
+
+__all__ = ["plot_error_cdfs", "plot_accuracy_vs_time"]
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig, path: Path) -> Path:
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png")
+    _pyplot().close(fig)
+    atomic_write_bytes(path, buffer.getvalue())
+    return path
+
+
+def plot_error_cdfs(records: Sequence[Mapping[str, Any]], protocol: str, path: str | Path) -> Path:
+    """CDFs of every part's rotation error (degrees) and translation error (fraction of the
+    diagonal), one line per method; failed cases count as errors beyond the axis."""
+    plt = _pyplot()
+    series: dict[str, dict[str, list[float]]] = defaultdict(lambda: {"rot": [], "trans": [], "failed": 0})
+    for rec in records:
+        if rec["protocol"] != protocol:
+            continue
+        cell = series[rec["method"]]
+        if rec["status"] != "ok":
+            cell["failed"] += 1
+            continue
+        cell["rot"].extend(p["rot_err_deg"] for p in rec["parts"])
+        cell["trans"].extend(p["trans_err_frac"] for p in rec["parts"])
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), dpi=90)
+    for method in sorted(series):
+        cell = series[method]
+        for ax, key in zip(axes, ("rot", "trans")):
+            values = np.sort(np.asarray(cell[key], dtype=float))
+            total = len(values) + cell["failed"]
+            if total == 0:
+                continue
+            ax.step(values, np.arange(1, len(values) + 1) / total, where="post", label=method)
+    axes[0].set(xlabel="per-part rotation error (deg)", ylabel="fraction of parts", xscale="log",
+                title=f"rotation error CDF — {protocol}")
+    axes[1].set(xlabel="per-part translation error (fraction of diagonal)", xscale="log",
+                title=f"translation error CDF — {protocol}")
+    for ax in axes:
+        ax.axvline(5.0 if ax is axes[0] else 0.05, color="0.6", ls=":")
+        ax.grid(alpha=0.3)
+    axes[1].legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    return _save(fig, Path(path))
+
+
+def plot_accuracy_vs_time(summary: Mapping[str, Any], path: str | Path, category: str = "all",
+                          success_key: str = "success_5deg_5cm") -> Path:
+    """Per method and protocol: mean time per object against the 5 deg / 5 cm success rate."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(6.5, 4.5), dpi=90)
+    markers = {"refine": "o", "global": "^"}
+    for protocol, cats in summary.items():
+        for method, cell in sorted(cats.get(category, {}).items()):
+            t = cell["time_s"]["mean"]
+            if t is None:
+                continue
+            rate = cell["success_rate"].get(success_key, 0.0)
+            ax.scatter([t], [rate], marker=markers.get(protocol, "s"))
+            ax.annotate(f"{method} ({protocol})", (t, rate), fontsize=6, xytext=(3, 3), textcoords="offset points")
+    ax.set(xlabel="mean time per object (s)", ylabel=f"root-part {success_key.replace('success_', '')} success",
+           xscale="log", ylim=(-0.03, 1.03), title="accuracy against time")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    return _save(fig, Path(path))

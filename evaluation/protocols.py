@@ -1,0 +1,78 @@
+"""Evaluation protocols: what a method is given besides the points.
+
+- ``refine``: an initial root pose perturbed from the truth, a random rotation up to
+  ``max_angle_deg`` and a translation up to ``max_translation_frac`` of the object diagonal; joint
+  states start unknown. The perturbation of a case derives from (seed, case id) only, never from
+  worker order, so the same seed gives the same initial poses.
+- ``global``: no initial pose; only methods registered with ``global_mode`` can run.
+"""
+from __future__ import annotations
+
+import hashlib
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+
+from artpose.errors import ConfigError
+from artpose.geometry import perturb_pose
+from artpose.observation import Observation
+
+__all__ = ["Protocol", "PROTOCOLS", "case_rng", "parse_protocols"]
+
+PROTOCOLS = ("refine", "global")
+
+
+def case_rng(seed: int, case_id: str) -> np.random.Generator:
+    """A generator fixed by (seed, case id): a stable hash, not Python's salted ``hash``."""
+    digest = hashlib.sha256(case_id.encode("utf-8")).digest()
+    return np.random.default_rng(np.random.SeedSequence([int(seed), *np.frombuffer(digest[:16], dtype=np.uint32)]))
+
+
+@dataclass(frozen=True)
+class Protocol:
+    """One protocol with its settings (degrees and fraction of the diagonal, as reported)."""
+
+    name: str = "refine"
+    max_angle_deg: float = 30.0
+    max_translation_frac: float = 0.05
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.name not in PROTOCOLS:
+            raise ConfigError(f"protocol {self.name!r}: expected one of {', '.join(PROTOCOLS)}")
+        if not (0.0 <= self.max_angle_deg <= 180.0) or not (0.0 <= self.max_translation_frac):
+            raise ConfigError("protocol: expected max_angle_deg in [0, 180] and max_translation_frac >= 0, got "
+                              f"{self.max_angle_deg}, {self.max_translation_frac}")
+
+    @property
+    def needs_global_mode(self) -> bool:
+        return self.name == "global"
+
+    def initial_root_pose(self, case_id: str, camera_T_root: np.ndarray, diagonal_m: float) -> np.ndarray | None:
+        """The init given to the method for this case (None under ``global``)."""
+        if self.name == "global":
+            return None
+        rng = case_rng(self.seed, case_id)
+        return perturb_pose(np.asarray(camera_T_root, dtype=float), rng, np.radians(self.max_angle_deg),
+                            self.max_translation_frac * diagonal_m)
+
+    def prepare(self, case_id: str, observation: Observation, camera_T_root: np.ndarray,
+                diagonal_m: float) -> Observation:
+        """The observation a method sees under this protocol (a copy; points unchanged)."""
+        init = self.initial_root_pose(case_id, camera_T_root, diagonal_m)
+        return Observation(observation.points, observation.labels, list(observation.link_names), init)
+
+    def to_json(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def parse_protocols(text: str) -> list[str]:
+    """``refine``, ``global`` or ``both`` -> list of protocol names."""
+    if text == "both":
+        return list(PROTOCOLS)
+    names = [t.strip() for t in text.split(",") if t.strip()]
+    bad = [n for n in names if n not in PROTOCOLS]
+    if bad or not names:
+        raise ConfigError(f"--protocol {text!r}: expected refine, global, both or a comma list of them")
+    return names

@@ -1,0 +1,167 @@
+"""Accuracy regression: committed baseline figures per method, protocol and category, and the check
+of a fresh run against them with stated tolerances.
+
+A baseline file (``evaluation/baselines/<name>.json``) holds, per (protocol, category, method), the
+mean rotation error (degrees) and translation error (fraction of the diagonal) of every part index,
+the mean state error of every joint, the 5 deg / 5 cm success rate and the failure count. A fresh
+figure regresses when it is worse than the baseline by more than the tolerance:
+
+- rotation error: more than ``max(rot_abs_deg, rel * baseline)`` higher (default 0.5 deg, 25 %);
+- translation error: more than ``max(trans_abs_frac, rel * baseline)`` higher (0.5 % of the diagonal, 25 %);
+- joint error: more than ``max(joint_abs_deg | joint_abs_m, rel * baseline)`` higher (0.5 deg | 5 mm, 25 %);
+- success rate: more than ``success_drop`` lower (0.10);
+- failures: any more failed cases than the baseline.
+
+Cells of the baseline missing from the run are listed, not failed (a run may cover a subset).
+"""
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from artpose.errors import ConfigError, DataError
+from artpose.observation import atomic_write_text
+
+from evaluation.stats import ALL_CATEGORIES
+
+__all__ = ["Tolerances", "RegressionRow", "RegressionResult", "make_baseline", "load_baseline", "compare",
+           "check_run", "BASELINE_DIR"]
+
+BASELINE_DIR = Path(__file__).resolve().parent / "baselines"
+
+
+@dataclass(frozen=True)
+class Tolerances:
+    rel: float = 0.25
+    rot_abs_deg: float = 0.5
+    trans_abs_frac: float = 0.005
+    joint_abs_deg: float = 0.5
+    joint_abs_m: float = 0.005
+    success_drop: float = 0.10
+
+
+@dataclass
+class RegressionRow:
+    """One compared figure: ``allowed`` is the largest acceptable value (smallest, for success)."""
+
+    protocol: str
+    category: str
+    method: str
+    quantity: str
+    baseline: float
+    current: float
+    allowed: float
+    regressed: bool
+
+
+@dataclass
+class RegressionResult:
+    rows: list[RegressionRow]
+    missing: list[str] = field(default_factory=list)
+
+    @property
+    def regressions(self) -> list[RegressionRow]:
+        return [r for r in self.rows if r.regressed]
+
+    @property
+    def ok(self) -> bool:
+        return not self.regressions
+
+    def format(self, only_regressions: bool = False) -> str:
+        rows = self.regressions if only_regressions else self.rows
+        lines = [f"{'protocol':<8} {'category':<16} {'method':<24} {'quantity':<22} {'baseline':>9} "
+                 f"{'current':>9} {'allowed':>9}  verdict"]
+        for r in rows:
+            lines.append(f"{r.protocol:<8} {r.category:<16} {r.method:<24} {r.quantity:<22} {r.baseline:>9.4f} "
+                         f"{r.current:>9.4f} {r.allowed:>9.4f}  {'REGRESSED' if r.regressed else 'ok'}")
+        lines.append(f"{len(self.rows)} figures compared, {len(self.regressions)} regressed"
+                     + (f", {len(self.missing)} baseline cells not in the run" if self.missing else ""))
+        return "\n".join(lines)
+
+
+def _cell_figures(cell: Mapping[str, Any]) -> dict[str, Any]:
+    return {
+        "n_cases": cell["n_cases"],
+        "n_failed": cell["n_failed"],
+        "rot_err_deg_mean": [p["rot_err_deg"]["mean"] for p in cell["parts"]],
+        "trans_err_frac_mean": [p["trans_err_frac"]["mean"] for p in cell["parts"]],
+        "joint_err_mean": [j[f"joint_err_{j['unit']}"]["mean"] for j in cell["joints"]],
+        "joint_units": [j["unit"] for j in cell["joints"]],
+        "success_5deg_5cm": cell["success_rate"].get("success_5deg_5cm", 0.0),
+    }
+
+
+def make_baseline(summary: Mapping[str, Any], description: str = "", command: str = "",
+                  tolerances: Tolerances = Tolerances()) -> dict[str, Any]:
+    """Baseline figures from a run's summary (``summary.json['summary']``)."""
+    figures = {protocol: {category: {method: _cell_figures(cell) for method, cell in sorted(methods.items())}
+                          for category, methods in sorted(cats.items()) if category != ALL_CATEGORIES}
+               for protocol, cats in sorted(summary.items())}
+    return {"version": 1, "description": description, "command": command, "tolerances": asdict(tolerances),
+            "figures": figures}
+
+
+def load_baseline(path: str | Path) -> dict[str, Any]:
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise DataError(f"{path}: expected a regression baseline JSON ({exc})") from None
+    if data.get("version") != 1 or "figures" not in data:
+        raise DataError(f"{path}: expected a version-1 baseline with 'figures'")
+    return data
+
+
+def save_baseline(path: str | Path, baseline: Mapping[str, Any]) -> None:
+    atomic_write_text(path, json.dumps(baseline, indent=1, sort_keys=True) + "\n")
+
+
+def _higher(row: tuple, base: float | None, cur: float | None, abs_tol: float, rel: float) -> RegressionRow | None:
+    if base is None or cur is None:
+        return None
+    allowed = base + max(abs_tol, rel * base)
+    return RegressionRow(*row, float(base), float(cur), float(allowed), bool(cur > allowed))
+
+
+def compare(summary: Mapping[str, Any], baseline: Mapping[str, Any], tolerances: Tolerances | None = None) -> RegressionResult:
+    """Compare a run's summary against baseline figures (tolerances from the file unless given)."""
+    tol = tolerances or Tolerances(**baseline.get("tolerances", {}))
+    rows: list[RegressionRow] = []
+    missing: list[str] = []
+    for protocol, cats in baseline["figures"].items():
+        for category, methods in cats.items():
+            for method, base in methods.items():
+                cell = summary.get(protocol, {}).get(category, {}).get(method)
+                if cell is None:
+                    missing.append(f"{protocol}/{category}/{method}")
+                    continue
+                cur = _cell_figures(cell)
+                key = (protocol, category, method)
+                for i, (b, c) in enumerate(zip(base["rot_err_deg_mean"], cur["rot_err_deg_mean"])):
+                    rows.append(_higher((*key, f"rot_err_deg[{i}]"), b, c, tol.rot_abs_deg, tol.rel))
+                for i, (b, c) in enumerate(zip(base["trans_err_frac_mean"], cur["trans_err_frac_mean"])):
+                    rows.append(_higher((*key, f"trans_err_frac[{i}]"), b, c, tol.trans_abs_frac, tol.rel))
+                for i, (b, c, unit) in enumerate(zip(base["joint_err_mean"], cur["joint_err_mean"], base["joint_units"])):
+                    abs_tol = tol.joint_abs_deg if unit == "deg" else tol.joint_abs_m
+                    rows.append(_higher((*key, f"joint_err_{unit}[{i}]"), b, c, abs_tol, tol.rel))
+                b, c = base["success_5deg_5cm"], cur["success_5deg_5cm"]
+                rows.append(RegressionRow(*key, "success_5deg_5cm", b, c, b - tol.success_drop, c < b - tol.success_drop))
+                b, c = base["n_failed"], cur["n_failed"]
+                rows.append(RegressionRow(*key, "n_failed", b, c, b, c > b))
+    rows = [r for r in rows if r is not None]
+    if not rows:
+        raise ConfigError(f"regress: the run shares no (protocol, category, method) with the baseline; "
+                          f"baseline cells: {', '.join(missing[:8])}{' ...' if len(missing) > 8 else ''}")
+    return RegressionResult(rows, missing)
+
+
+def check_run(run_dir: str | Path, baseline_path: str | Path, tolerances: Tolerances | None = None) -> RegressionResult:
+    """Compare ``RUN_DIR/summary.json`` (written by the evaluator's report) against a baseline file."""
+    summary_path = Path(run_dir) / "summary.json"
+    if not summary_path.is_file():
+        raise DataError(f"{run_dir}: expected a run folder with summary.json (run 'artpose evaluate' first)")
+    summary = json.loads(summary_path.read_text())["summary"]
+    return compare(summary, load_baseline(baseline_path), tolerances)

@@ -1,0 +1,88 @@
+"""Shared by the evaluation tests: tiny synthetic cases on the quirks fixture model and tiny test
+methods registered under names starting with ``test-``."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from artpose.geometry import make_pose, random_rotation, transform_points
+from artpose.model import ArticulatedObject
+from artpose.observation import GroundTruth, Observation
+from artpose.pipeline import Estimate
+from artpose.registry import register_method
+
+
+@dataclass(frozen=True)
+class SimpleCase:
+    id: str
+    split: str
+    category: str
+    instance: str
+    model_path: Path
+    observation_path: Path
+    ground_truth_path: Path
+
+
+def make_cases(model: ArticulatedObject, model_path: Path, out_dir: Path, n: int = 3, seed: int = 0,
+               points: int = 200, category: str = "quirks") -> list[SimpleCase]:
+    """n observations of ``model``: surface samples at a random joint state and a random camera pose."""
+    rng = np.random.default_rng(seed)
+    cases = []
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for i in range(n):
+        q = model.sample_configuration(rng)
+        camera_T_base = make_pose(random_rotation(rng, np.pi), rng.uniform(-0.2, 0.2, 3) + [0, 0, 2.0])
+        base_pts, part_idx = model.sample_surface(points, seed=seed + i, q=q)
+        link_names = list(model.link_names)
+        labels = np.array([link_names.index(model.parts[p].frame_link) for p in part_idx])
+        obs = Observation(transform_points(camera_T_base, base_pts), labels, link_names)
+        base_T = model.forward_kinematics(q)
+        truth = GroundTruth({n_: camera_T_base @ T for n_, T in base_T.items()}, model.joint_dict(q),
+                            {"category": category, "instance": model.name, "view": i})
+        case_id = f"{category}_{i:03d}"
+        obs.save(out_dir / f"{case_id}.npz")
+        truth.save(out_dir / f"{case_id}.gt.json")
+        cases.append(SimpleCase(case_id, "test", category, model.name, model_path, out_dir / f"{case_id}.npz",
+                                out_dir / f"{case_id}.gt.json"))
+    return cases
+
+
+class InitMethod:
+    """Returns the initial root pose and zero joint states: its errors are the protocol's perturbation."""
+
+    name = "test-init"
+
+    def estimate(self, model, observation):
+        if observation.init_root_pose is None:
+            from artpose.errors import RegistrationError
+
+            raise RegistrationError("test-init: expected an initial root pose")
+        base_T = model.forward_kinematics(None)
+        return Estimate(self.name, {n: observation.init_root_pose @ T for n, T in base_T.items()},
+                        model.joint_dict(model.zero_configuration()))
+
+
+class RaisingMethod:
+    name = "test-raise"
+
+    def estimate(self, model, observation):
+        raise ValueError("test-raise always fails")
+
+
+class CentroidMethod:
+    """Global: identity rotation at the observed centroid (bad, but deterministic)."""
+
+    name = "test-centroid"
+
+    def estimate(self, model, observation):
+        root = make_pose(None, observation.points.mean(0))
+        base_T = model.forward_kinematics(None)
+        return Estimate(self.name, {n: root @ T for n, T in base_T.items()}, model.joint_dict(model.zero_configuration()))
+
+
+def register_test_methods() -> None:
+    register_method("test-init", InitMethod, "returns the init (tests)")
+    register_method("test-raise", RaisingMethod, "always raises (tests)")
+    register_method("test-centroid", CentroidMethod, "centroid, identity rotation (tests)", global_mode=True)
