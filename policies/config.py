@@ -1,0 +1,171 @@
+"""Hyper-parameters of ReAPER: one dataclass, every field documented, and named presets.
+
+Point coordinates fed to the network are normalised: centred on the target centroid and divided by
+the object's scale (model part bounding-box diagonal), so one network serves 0.15 m eyeglasses and
+1 m cabinets alike. Radii below are in those normalised units.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, fields, replace
+from typing import Any
+
+from artpose.errors import ConfigError
+
+__all__ = ["ReaperConfig", "PRESETS", "get_config", "config_from_dict"]
+
+
+@dataclass(frozen=True)
+class ReaperConfig:
+    # ---- network
+    encoder: str = "pointnet2"
+    """'pointnet2' (set abstraction: FPS, ball query, grouping, shared MLP, max-pool) or 'pointnet'."""
+    num_points: int = 256
+    """points per cloud (source and target) given to the encoder; clouds are resampled to this."""
+    sa_npoints: tuple[int, ...] = (64, 16)
+    """centroids chosen by farthest point sampling in each set-abstraction level."""
+    sa_radius: tuple[float, ...] = (0.15, 0.35)
+    """ball-query radius of each level (normalised units: fraction of the object diagonal)."""
+    sa_nsample: tuple[int, ...] = (16, 16)
+    """neighbours grouped per centroid in each level."""
+    sa_mlps: tuple[tuple[int, ...], ...] = ((32, 32, 64), (64, 64, 128))
+    """shared-MLP widths of each level."""
+    global_mlp: tuple[int, ...] = (128, 256)
+    """MLP of the final global set abstraction (or of the plain PointNet); its last width is the
+    embedding size (the paper: 2048)."""
+    head_hidden: int = 256
+    """hidden width of the state MLP shared by the rotation, translation and value heads."""
+    num_levels: int = 8
+    """number of coarse-to-fine step-magnitude levels of the MDP (artpose.actions.MagnitudeSchedule;
+    the level is part of the state)."""
+    # ---- episodes
+    max_steps: int = 40
+    """step budget of one episode (a step applies one rotation and one translation primitive)."""
+    init_max_angle_deg: float = 30.0
+    """initial rotation error of training episodes: uniform in [0, this] degrees."""
+    init_max_translation: float = 0.05
+    """initial translation error of training episodes: uniform in [0, this] x object diagonal."""
+    # ---- imitation (paper 3.1, Eq. 1)
+    imitation_steps: int = 3000
+    """gradient steps of imitation learning."""
+    batch_size: int = 32
+    """minibatch size (the paper: 32)."""
+    lr: float = 1e-3
+    """Adam learning rate of imitation learning."""
+    lambda_r: float = 0.3
+    """weight of the rotation cross-entropy in Eq. 1."""
+    lambda_t: float = 0.7
+    """weight of the translation cross-entropy in Eq. 1."""
+    dagger_beta_decay: float = 0.5
+    """DAgger mixing: beta (probability the expert acts during data collection) is multiplied by
+    this after each round; beta starts at 1 (pure expert)."""
+    dagger_rounds: int = 6
+    """data-collection rounds spread evenly over the imitation steps."""
+    episodes_per_round: int = 64
+    """episodes rolled out (and expert-labelled at every visited state) per DAgger round."""
+    buffer_size: int = 40000
+    """most recent labelled states kept for imitation minibatches."""
+    # ---- reinforcement learning (paper 3.2, Eq. 2), PPO
+    rl_steps: int = 20
+    """PPO iterations (each: rollout of rl_episodes episodes, then rl_epochs passes)."""
+    rl_episodes: int = 16
+    """episodes per PPO rollout."""
+    rl_epochs: int = 3
+    """optimisation passes over each rollout."""
+    rl_lr: float = 1e-4
+    """Adam learning rate of PPO."""
+    eta: float = 0.5
+    """reward magnitude of Eq. 2."""
+    gamma: float = 0.95
+    """discount factor."""
+    gae_lambda: float = 0.9
+    """GAE parameter."""
+    clip: float = 0.2
+    """PPO ratio clipping."""
+    value_coef: float = 0.5
+    """weight of the value loss."""
+    entropy_coef: float = 0.005
+    """weight of the entropy bonus."""
+    bc_coef: float = 0.5
+    """weight of an Eq.-1 imitation term kept in the PPO loss so fine-tuning does not forget the
+    expert (0 disables it)."""
+    # ---- bookkeeping
+    seed: int = 0
+    """seed of every random generator in training."""
+    checkpoint_every: int = 500
+    """imitation steps (or 10 x PPO iterations) between resumable checkpoints."""
+    num_train_cases: int = 0
+    """train cases used (0 = all of the split)."""
+    exclude_categories: tuple[str, ...] = ()
+    """categories left out of training (for the held-out-category experiment)."""
+
+    def __post_init__(self) -> None:
+        if self.encoder not in ("pointnet2", "pointnet"):
+            raise ConfigError(f"encoder: expected 'pointnet2' or 'pointnet', got {self.encoder!r}")
+        n = len(self.sa_npoints)
+        if not (len(self.sa_radius) == len(self.sa_nsample) == len(self.sa_mlps) == n):
+            raise ConfigError("sa_npoints, sa_radius, sa_nsample, sa_mlps: expected one entry per level, "
+                              f"got lengths {n}, {len(self.sa_radius)}, {len(self.sa_nsample)}, {len(self.sa_mlps)}")
+        if any(a >= self.num_points for a in self.sa_npoints[:1]) or list(self.sa_npoints) != sorted(self.sa_npoints, reverse=True):
+            raise ConfigError(f"sa_npoints: expected decreasing counts below num_points={self.num_points}, got {self.sa_npoints}")
+        if self.num_points < 8 or self.max_steps < 1 or self.batch_size < 1:
+            raise ConfigError("num_points >= 8, max_steps >= 1 and batch_size >= 1 expected")
+
+    @property
+    def feature_dim(self) -> int:
+        return self.global_mlp[-1]
+
+    def architecture(self) -> dict[str, Any]:
+        """The fields that decide the shapes of the network's weights."""
+        keys = ("encoder", "sa_npoints", "sa_radius", "sa_nsample", "sa_mlps",
+                "global_mlp", "head_hidden", "num_levels")
+        return {k: _plain(getattr(self, k)) for k in keys}
+
+    def to_dict(self) -> dict[str, Any]:
+        return {k: _plain(v) for k, v in asdict(self).items()}
+
+
+def _plain(value: Any) -> Any:
+    if isinstance(value, (tuple, list)):
+        return [_plain(v) for v in value]
+    return value
+
+
+def _tuplify(value: Any) -> Any:
+    if isinstance(value, list):
+        return tuple(_tuplify(v) for v in value)
+    return value
+
+
+def config_from_dict(data: dict[str, Any]) -> ReaperConfig:
+    """A config from ``to_dict`` output; unknown keys raise ConfigError."""
+    names = {f.name for f in fields(ReaperConfig)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ConfigError(f"config: unknown fields {unknown}; expected a subset of {sorted(names)}")
+    return ReaperConfig(**{k: _tuplify(v) for k, v in data.items()})
+
+
+PRESETS: dict[str, ReaperConfig] = {
+    # small network that runs fast on a CPU: the shipped checkpoint
+    "default": ReaperConfig(),
+    # plain PointNet encoder (ablation)
+    "pointnet": ReaperConfig(encoder="pointnet"),
+    # the paper's width: 2048-d final layer (exists as config; not trained here)
+    "paper": ReaperConfig(num_points=1024, sa_npoints=(512, 128), sa_radius=(0.1, 0.25), sa_nsample=(32, 64),
+                          sa_mlps=((64, 64, 128), (128, 128, 256)), global_mlp=(256, 512, 2048), head_hidden=512),
+    # seconds-long runs for tests and smoke checks
+    "tiny": ReaperConfig(num_points=64, sa_npoints=(16, 4), sa_nsample=(8, 4), sa_mlps=((8, 16), (16, 32)),
+                         global_mlp=(32,), head_hidden=32, max_steps=8, imitation_steps=20, dagger_rounds=2,
+                         episodes_per_round=4, rl_steps=2, rl_episodes=2, rl_epochs=1, checkpoint_every=10),
+}
+
+
+def get_config(preset: str = "default", **overrides: Any) -> ReaperConfig:
+    """A preset with some fields replaced; unknown presets or fields raise ConfigError."""
+    if preset not in PRESETS:
+        raise ConfigError(f"preset {preset!r}: expected one of {sorted(PRESETS)}")
+    names = {f.name for f in fields(ReaperConfig)}
+    unknown = sorted(set(overrides) - names)
+    if unknown:
+        raise ConfigError(f"config overrides: unknown fields {unknown}")
+    return replace(PRESETS[preset], **{k: v for k, v in overrides.items() if v is not None})

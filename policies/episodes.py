@@ -1,0 +1,239 @@
+"""Registration problems and batched episodes of the policy in the MDP core (:mod:`artpose.actions`).
+
+A *problem* is one root-part registration: model points in the part frame, observed points in the
+camera frame, and (for training) the true target_T_source. An episode starts from an initial pose
+and, at every step, applies the rotation primitive and the translation primitive the policy chose
+(both "none" = the MDP's stop, which refines the magnitude level and, at the finest level, ends the
+episode). Episodes run in batches: one network call per step for all of them, with the source's
+sampling/grouping indices and the target's embedding computed once per episode.
+
+The expert (training only) knows the true pose: for each head it labels the primitive whose
+candidate pose is nearest the truth (``pose_distance``, mean point displacement), or "none" when
+no primitive of that kind gets closer.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from artpose.actions import (STOP, ChamferScorer, MagnitudeSchedule, RegistrationState, StepSizes, apply_action,
+                             candidate_poses, pose_distance, subsample)
+from artpose.geometry import bounding_box_diagonal
+from policies.heads import NONE
+from policies.model import ReaperPolicy
+
+__all__ = ["Problem", "EpisodeContext", "make_context", "expert_labels", "StepRecord", "EpisodeResult",
+           "run_episodes", "step_state", "problems_from_split", "perturbed_inits", "pose_errors"]
+
+
+@dataclass
+class Problem:
+    """One root-part registration. ``diagonal`` (metres, the source's bounding-box diagonal) scales
+    the network's inputs and the step sizes; ``object_diagonal`` (metres, the whole object's) scales
+    training perturbations and reported translation errors, as the refine protocol does."""
+
+    source: np.ndarray
+    target: np.ndarray
+    target_T_source: np.ndarray | None = None
+    diagonal: float = 0.0
+    object_diagonal: float = 0.0
+    name: str = ""
+    category: str = ""
+
+    def __post_init__(self) -> None:
+        if not self.diagonal:
+            self.diagonal = max(bounding_box_diagonal(self.source), 1e-6)
+        if not self.object_diagonal:
+            self.object_diagonal = self.diagonal
+
+
+@dataclass
+class EpisodeContext:
+    """Per-episode fixed inputs: the network's point subsets (source in its frame, target
+    normalised), the step sizes, the rotation pivot and the scorer."""
+
+    problem: Problem
+    steps: StepSizes
+    pivot_source: np.ndarray
+    net_source: np.ndarray
+    net_target: np.ndarray
+    centre: np.ndarray
+    scorer: ChamferScorer | None = None
+
+
+def make_context(problem: Problem, num_points: int, rng: np.random.Generator,
+                 schedule: MagnitudeSchedule = MagnitudeSchedule(), with_scorer: bool = False,
+                 scorer_points: int = 512) -> EpisodeContext:
+    source = subsample(problem.source, num_points, rng, replace_if_short=True)
+    target = subsample(problem.target, num_points, rng, replace_if_short=True)
+    centre = problem.target.mean(axis=0)
+    net_target = ((target - centre) / problem.diagonal).astype(np.float32)
+    scorer = None
+    if with_scorer:
+        scorer = ChamferScorer(subsample(problem.source, scorer_points, rng), subsample(problem.target, scorer_points, rng))
+    return EpisodeContext(problem, schedule.scaled(problem.diagonal), problem.source.mean(axis=0), source, net_target,
+                          centre, scorer)
+
+
+def expert_labels(ctx: EpisodeContext, state: RegistrationState) -> tuple[int, int]:
+    """(rotation label, translation label) of the expert at ``state`` (head indices, NONE = 6)."""
+    true = ctx.problem.target_T_source
+    pts = ctx.net_source
+    candidates = candidate_poses(state.target_T_source, state.level, ctx.steps, ctx.pivot_source)
+    dist = pose_distance(candidates, true, pts)
+    here = pose_distance(state.target_T_source, true, pts)
+    rot = int(np.argmin(dist[:6]))
+    trans = int(np.argmin(dist[6:]))
+    return (rot if dist[rot] < here else NONE), (trans if dist[6 + trans] < here else NONE)
+
+
+def step_state(ctx: EpisodeContext, state: RegistrationState, rotation: int, translation: int) -> RegistrationState:
+    """Apply one policy step (rotation primitive, then translation primitive; both none = stop)."""
+    if rotation == NONE and translation == NONE:
+        return apply_action(state, STOP, ctx.steps, ctx.pivot_source)
+    if rotation != NONE:
+        state = apply_action(state, int(rotation), ctx.steps, ctx.pivot_source)
+    if translation != NONE:
+        state = apply_action(state, 6 + int(translation), ctx.steps, ctx.pivot_source)
+    return state
+
+
+@dataclass
+class StepRecord:
+    """One visited state of one episode (what imitation and PPO train on)."""
+
+    episode: int
+    pose: np.ndarray
+    level: int
+    action: tuple[int, int]
+    label: tuple[int, int] | None = None
+    log_prob: float = 0.0
+    value: float = 0.0
+    reward: float = 0.0
+    done: bool = False
+
+
+@dataclass
+class EpisodeResult:
+    final: list[RegistrationState]
+    steps_taken: list[int]
+    records: list[StepRecord] = field(default_factory=list)
+    trajectories: list[list[np.ndarray]] | None = None
+
+
+def _moved(ctx: EpisodeContext, pose: np.ndarray) -> np.ndarray:
+    return ((ctx.net_source @ pose[:3, :3].T + pose[:3, 3] - ctx.centre) / ctx.problem.diagonal).astype(np.float32)
+
+
+@torch.inference_mode()
+def run_episodes(policy: ReaperPolicy, contexts: list[EpisodeContext], inits: list[np.ndarray], max_steps: int,
+                 mode: str = "greedy", beta: float = 0.0, rng: np.random.Generator | None = None,
+                 record: bool = False, label: bool = False, eta: float = 0.5,
+                 keep_trajectories: bool = False) -> EpisodeResult:
+    """Run one episode per context in lock-step batches.
+
+    mode ``greedy``: argmax of each head; ``sample``: sample both heads (PPO rollouts).
+    With ``beta`` > 0 the expert acts instead of the policy with that probability (DAgger mixing).
+    ``label`` adds the expert's labels to the records; rewards (Eq. 2, ``eta``) need scorers.
+    """
+    rng = rng or np.random.default_rng(0)
+    n = len(contexts)
+    states = [RegistrationState(np.asarray(p, dtype=float).copy()) for p in inits]
+    taken = [0] * n
+    records: list[StepRecord] = []
+    trajectories = [[s.target_T_source] for s in states] if keep_trajectories else None
+    target = torch.from_numpy(np.stack([c.net_target for c in contexts]))
+    target_features, _ = policy.encode(target)
+    source0 = torch.from_numpy(np.stack([_moved(c, s.target_T_source) for c, s in zip(contexts, states)]))
+    _, source_idx = policy.encode(source0)
+    chamfer = [c.scorer(s.target_T_source) if c.scorer is not None else 0.0 for c, s in zip(contexts, states)]
+    for _ in range(max_steps):
+        active = [i for i in range(n) if not states[i].done]
+        if not active:
+            break
+        sel = torch.as_tensor(active)
+        source = torch.from_numpy(np.stack([_moved(contexts[i], states[i].target_T_source) for i in active]))
+        idx = [(a[sel], b[sel]) for a, b in source_idx]
+        feats, _ = policy.encode(source, idx if idx else None)
+        levels = torch.as_tensor([states[i].level for i in active])
+        out = policy.heads_from_features(feats, target_features[sel], levels)
+        if mode == "sample":
+            dist_r = torch.distributions.Categorical(logits=out.rotation_logits)
+            dist_t = torch.distributions.Categorical(logits=out.translation_logits)
+            act_r, act_t = dist_r.sample(), dist_t.sample()
+            logp = (dist_r.log_prob(act_r) + dist_t.log_prob(act_t)).numpy()
+        else:
+            act_r, act_t = out.rotation_logits.argmax(-1), out.translation_logits.argmax(-1)
+            logp = np.zeros(len(active))
+        act_r, act_t, values = act_r.numpy(), act_t.numpy(), out.value.numpy()
+        for j, i in enumerate(active):
+            ctx, state = contexts[i], states[i]
+            labels = expert_labels(ctx, state) if (label or beta > 0) else None
+            action = (int(act_r[j]), int(act_t[j]))
+            if beta > 0 and rng.random() < beta:
+                action = labels
+            new_state = step_state(ctx, state, *action)
+            reward = 0.0
+            if ctx.scorer is not None:
+                if action == (NONE, NONE):
+                    reward = -eta
+                else:
+                    cd = ctx.scorer(new_state.target_T_source)
+                    reward = eta if cd <= chamfer[i] else -eta
+                    chamfer[i] = cd
+            taken[i] += 1
+            if record:
+                records.append(StepRecord(i, state.target_T_source, state.level, action, labels, float(logp[j]),
+                                          float(values[j]), reward, new_state.done))
+            states[i] = new_state
+            if trajectories is not None and action != (NONE, NONE):
+                trajectories[i].append(new_state.target_T_source)
+    return EpisodeResult(states, taken, records, trajectories)
+
+
+def problems_from_split(split_dir, split: str = "train", categories=None, exclude_categories=(),
+                        num_source: int = 1024, min_target: int = 32, limit: int = 0) -> list[Problem]:
+    """Root-part problems of a benchmark split (artpose.data): source sampled on the root part's
+    mesh (seeded by the case's position), target = the observed points labelled with root links."""
+    from artpose.data import load_split
+
+    problems = []
+    for index, case in enumerate(load_split(split_dir, split=split, categories=categories)):
+        if case.category in exclude_categories:
+            continue
+        model = case.load_model()
+        observation = case.load_observation()
+        truth = case.load_ground_truth()
+        root = model.root_part
+        source = root.mesh.sample(num_source, np.random.default_rng(index))
+        labels = [observation.link_names.index(n) for n in root.links if n in observation.link_names]
+        target = observation.points[np.isin(observation.labels, labels)]
+        if len(source) == 0 or len(target) < min_target:
+            continue
+        problems.append(Problem(source, target, np.asarray(truth.camera_T_link[root.frame_link], dtype=float),
+                                object_diagonal=model.diagonal, name=case.id, category=case.category))
+        if limit and len(problems) >= limit:
+            break
+    return problems
+
+
+def perturbed_inits(problems: list[Problem], rng: np.random.Generator, max_angle_deg: float,
+                    max_translation_frac: float) -> list[np.ndarray]:
+    """Initial poses like the refine protocol's: the truth turned by <= max_angle and shifted by
+    <= max_translation_frac x object diagonal."""
+    from artpose.geometry import perturb_pose
+
+    return [perturb_pose(p.target_T_source, rng, np.radians(max_angle_deg), max_translation_frac * p.object_diagonal)
+            for p in problems]
+
+
+def pose_errors(problems: list[Problem], poses: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Rotation errors (degrees) and translation errors (fraction of the object diagonal)."""
+    from artpose.geometry import rotation_error_deg
+
+    rot = np.array([float(rotation_error_deg(p.target_T_source, q)) for p, q in zip(problems, poses)])
+    trans = np.array([np.linalg.norm(p.target_T_source[:3, 3] - q[:3, 3]) / p.object_diagonal
+                      for p, q in zip(problems, poses)])
+    return rot, trans

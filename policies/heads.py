@@ -1,0 +1,64 @@
+"""Heads of Eq. 1: a rotation head and a translation head over the MDP's 12 motion primitives, and
+a value head for RL.
+
+Each step applies one rotation primitive and one translation primitive, as in the paper's
+trajectory S = {(R_i, t_i)}. The rotation head chooses among the 6 rotation actions (MDP actions
+0-5) or "none"; the translation head among the 6 translations (MDP actions 6-11) or "none". Both
+"none" together is the MDP's stop (action 12).
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+__all__ = ["NONE", "NUM_HEAD_ACTIONS", "STOP_ACTION", "to_mdp_actions", "from_mdp_action",
+           "PolicyHeads", "imitation_loss"]
+
+NUM_HEAD_ACTIONS = 7
+"""classes per head: 6 primitives + none."""
+NONE = 6
+"""head index meaning 'no primitive of this kind this step'."""
+STOP_ACTION = 12
+
+
+def to_mdp_actions(rotation: int, translation: int) -> list[int]:
+    """MDP actions (0-12) of one policy step: [rotation?, translation?], or [12] (stop) when both are none."""
+    actions = []
+    if rotation != NONE:
+        actions.append(int(rotation))
+    if translation != NONE:
+        actions.append(6 + int(translation))
+    return actions or [STOP_ACTION]
+
+
+def from_mdp_action(action: int) -> tuple[int, int]:
+    """(rotation head index, translation head index) of a single MDP action."""
+    if 0 <= action < 6:
+        return int(action), NONE
+    if 6 <= action < 12:
+        return NONE, int(action) - 6
+    return NONE, NONE
+
+
+class PolicyHeads(nn.Module):
+    """state (B, S) -> rotation logits (B, 7), translation logits (B, 7), value (B,)."""
+
+    def __init__(self, state_dim: int, hidden: int):
+        super().__init__()
+        self.trunk = nn.Sequential(nn.Linear(state_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU())
+        self.rotation = nn.Linear(hidden, NUM_HEAD_ACTIONS)
+        self.translation = nn.Linear(hidden, NUM_HEAD_ACTIONS)
+        self.value = nn.Sequential(nn.Linear(state_dim, hidden), nn.ReLU(), nn.Linear(hidden, 1))
+
+    def forward(self, state: torch.Tensor):
+        h = self.trunk(state)
+        return self.rotation(h), self.translation(h), self.value(state).squeeze(-1)
+
+
+def imitation_loss(rotation_logits: torch.Tensor, translation_logits: torch.Tensor,
+                   rotation_labels: torch.Tensor, translation_labels: torch.Tensor,
+                   lambda_r: float = 0.3, lambda_t: float = 0.7) -> torch.Tensor:
+    """Eq. 1: lambda_r * CE(rotation) + lambda_t * CE(translation), averaged over the batch."""
+    return (lambda_r * F.cross_entropy(rotation_logits, rotation_labels)
+            + lambda_t * F.cross_entropy(translation_logits, translation_labels))

@@ -1,0 +1,96 @@
+"""Imitation learning (paper 3.1), DAgger-style.
+
+Each round rolls out episodes in the MDP core where the expert acts with probability ``beta`` and
+the student (argmax of its heads) otherwise; every visited state is labelled by the expert, so
+later rounds teach the student to recover from its own mistakes. ``beta`` starts at 1 (pure expert
+trajectories) and decays by ``dagger_beta_decay`` per round. Between rounds the policy is trained
+on minibatches of the labelled states with Eq. 1 (Adam, batch 32, lambda_r 0.3, lambda_t 0.7).
+"""
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from policies.config import ReaperConfig
+from policies.episodes import EpisodeContext, Problem, make_context, perturbed_inits, run_episodes
+from policies.heads import imitation_loss
+from policies.model import ReaperPolicy
+
+__all__ = ["LabelledStates", "batch_inputs", "collect_round", "imitation_step"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class LabelledStates:
+    """Expert-labelled states (a ring buffer): context id, pose, level, rotation/translation labels."""
+
+    capacity: int
+    contexts: list[EpisodeContext] = field(default_factory=list)
+    rows: list[tuple[int, np.ndarray, int, int, int]] = field(default_factory=list)
+
+    def add_episodes(self, contexts: list[EpisodeContext], records) -> None:
+        offset = len(self.contexts)
+        self.contexts.extend(contexts)
+        for r in records:
+            self.rows.append((offset + r.episode, r.pose, r.level, r.label[0], r.label[1]))
+        if len(self.rows) > self.capacity:
+            self.rows = self.rows[-self.capacity:]
+            used = {row[0] for row in self.rows}
+            keep = min(used)
+            # contexts before the oldest used one are no longer referenced; drop them, shift ids
+            self.contexts = self.contexts[keep:]
+            self.rows = [(c - keep, p, lv, a, b) for c, p, lv, a, b in self.rows]
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def sample(self, batch_size: int, rng: np.random.Generator):
+        picks = rng.integers(len(self.rows), size=batch_size)
+        rows = [self.rows[i] for i in picks]
+        contexts = [self.contexts[r[0]] for r in rows]
+        source, target, level = batch_inputs(contexts, [r[1] for r in rows], [r[2] for r in rows])
+        labels_r = torch.as_tensor([r[3] for r in rows])
+        labels_t = torch.as_tensor([r[4] for r in rows])
+        return source, target, level, labels_r, labels_t
+
+
+def batch_inputs(contexts: list[EpisodeContext], poses: list[np.ndarray], levels: list[int]):
+    """Network inputs (source (B,N,3), target (B,N,3), level (B,)) of states given by context + pose."""
+    source = np.stack([((c.net_source @ p[:3, :3].T + p[:3, 3] - c.centre) / c.problem.diagonal)
+                       for c, p in zip(contexts, poses)]).astype(np.float32)
+    target = np.stack([c.net_target for c in contexts])
+    return torch.from_numpy(source), torch.from_numpy(target), torch.as_tensor(levels)
+
+
+def collect_round(policy: ReaperPolicy, problems: list[Problem], config: ReaperConfig, beta: float,
+                  rng: np.random.Generator, num_episodes: int):
+    """Roll out ``num_episodes`` DAgger episodes on random problems; returns (contexts, records)."""
+    picks = rng.integers(len(problems), size=num_episodes)
+    chosen = [problems[i] for i in picks]
+    contexts = [make_context(p, config.num_points, rng) for p in chosen]
+    inits = perturbed_inits(chosen, rng, config.init_max_angle_deg, config.init_max_translation)
+    policy.eval()
+    result = run_episodes(policy, contexts, inits, config.max_steps, beta=beta, rng=rng, record=True, label=True)
+    return contexts, result.records
+
+
+def imitation_step(policy: ReaperPolicy, optimizer: torch.optim.Optimizer, buffer: LabelledStates,
+                   config: ReaperConfig, rng: np.random.Generator) -> dict[str, float]:
+    """One Adam step of Eq. 1 on a minibatch; returns namespaced scalars."""
+    policy.train()
+    source, target, level, labels_r, labels_t = buffer.sample(config.batch_size, rng)
+    out = policy(source, target, level)
+    loss = imitation_loss(out.rotation_logits, out.translation_logits, labels_r, labels_t,
+                          config.lambda_r, config.lambda_t)
+    optimizer.zero_grad()
+    loss.backward()
+    optimizer.step()
+    with torch.no_grad():
+        acc_r = (out.rotation_logits.argmax(-1) == labels_r).float().mean().item()
+        acc_t = (out.translation_logits.argmax(-1) == labels_t).float().mean().item()
+    return {"imitation/loss": float(loss.item()), "imitation/acc_rotation": acc_r, "imitation/acc_translation": acc_t}

@@ -1,0 +1,37 @@
+"""Registers the learned methods: ``reaper`` (= ``reaper+gtsam``), ``reaper+gtsam``, ``reaper+energy``.
+
+Entry point ``artpose.methods`` -> :func:`register`. Factories import lazily, so listing methods
+does not load torch. Options: ``checkpoint``, ``max_steps``, ``num_points``, ``seed`` go to the
+:class:`~policies.registrar.ReaperRegistrar`; the rest to the child solver.
+"""
+from __future__ import annotations
+
+from functools import partial
+from typing import Any
+
+__all__ = ["register", "make_reaper"]
+
+_REGISTRAR_OPTIONS = ("checkpoint", "max_steps", "num_points", "seed", "threads", "scale")
+
+
+def make_reaper(solver: str = "gtsam", name: str | None = None, **options: Any):
+    """An Estimator of the ReAPER root registrar and a child solver ('gtsam' or 'energy')."""
+    from artpose.kinematics import EnergySolver, GtsamJointSolver
+    from artpose.pipeline import Estimator
+    from policies.registrar import ReaperRegistrar
+
+    registrar = ReaperRegistrar(**{k: options.pop(k) for k in _REGISTRAR_OPTIONS if k in options})
+    child = GtsamJointSolver(**options) if solver == "gtsam" else EnergySolver(**options)
+    return Estimator(registrar, child, name or f"reaper+{solver}")
+
+
+def register() -> None:
+    from artpose.registry import register_method
+
+    register_method("reaper", partial(make_reaper, "gtsam", "reaper"),
+                    "ReAPER: learned PointNet++ policy in the 12-action MDP (root), GTSAM joint solve (children)",
+                    family="learned")
+    register_method("reaper+gtsam", partial(make_reaper, "gtsam"),
+                    "ReAPER policy (root) + GTSAM factor graph over root pose and joint states", family="learned")
+    register_method("reaper+energy", partial(make_reaper, "energy"),
+                    "ReAPER policy (root) + the paper's per-child chamfer energy (Eq. 3)", family="learned")

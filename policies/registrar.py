@@ -1,0 +1,82 @@
+"""ReaperRegistrar: the learned policy as a root-part :class:`~artpose.registration.Registrar`.
+
+It acts in the MDP core (:mod:`artpose.actions`) with the same actions and magnitudes as the
+environment and the greedy agent: each step the network picks one rotation and one translation
+primitive (or none); both none is stop = refine, and stop at the finest level ends the episode.
+No chamfer is scored per step; the final pose's chamfer / fitness are computed once for the result.
+"""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from artpose.actions import MagnitudeSchedule
+from artpose.errors import ConfigError
+from artpose.geometry import NearestNeighbours, bounding_box_diagonal
+from artpose.registration import RegistrationResult, alignment_scores, check_clouds
+from policies.checkpoint import load_policy
+from policies.episodes import Problem, make_context, run_episodes
+
+__all__ = ["ReaperRegistrar"]
+
+
+class ReaperRegistrar:
+    """Local registrar (``needs_init = True``) driven by a trained ReAPER policy.
+
+    checkpoint: a checkpoint path (default: the shipped ``policies/checkpoints/reaper-default.pt``).
+    max_steps: policy-step budget (each step = up to one rotation and one translation primitive);
+        default the checkpoint's training budget. Running out gives ``converged=False``.
+    num_points: points per cloud given to the network (default the checkpoint's).
+    scale: object size in metres for input normalisation and step sizes (default: the source's
+        bounding-box diagonal, as in training).
+    seed: seeds the point subsampling, so the same inputs give the same pose.
+    threads: torch threads during ``register`` (1 is fastest for this small network).
+    inlier_frac: inlier threshold of the reported fitness / RMSE, as a fraction of ``scale``.
+    """
+
+    needs_init = True
+
+    def __init__(self, checkpoint: str | Path | None = None, max_steps: int | None = None,
+                 num_points: int | None = None, scale: float | None = None, seed: int = 0, threads: int = 1,
+                 inlier_frac: float = 0.02, name: str = "reaper"):
+        loaded = load_policy(checkpoint)
+        self.policy, self.config = loaded.policy, loaded.config
+        self.checkpoint = checkpoint
+        self.max_steps = int(max_steps or self.config.max_steps)
+        self.num_points = int(num_points or self.config.num_points)
+        if self.max_steps < 1 or self.num_points <= max(self.config.sa_npoints):
+            raise ConfigError(f"ReaperRegistrar: expected max_steps >= 1 and num_points > {max(self.config.sa_npoints)}, "
+                              f"got {self.max_steps}, {self.num_points}")
+        self.scale, self.seed, self.threads = scale, int(seed), int(threads)
+        self.inlier_frac = float(inlier_frac)
+        self.schedule = MagnitudeSchedule()
+        self.name = name
+
+    def register(self, source: np.ndarray, target: np.ndarray,
+                 init: np.ndarray | None = None) -> RegistrationResult:
+        start = time.perf_counter()
+        source, target, init = check_clouds(source, target, min_points=3, init=init, needs_init=True)
+        diagonal = float(self.scale) if self.scale else max(bounding_box_diagonal(source), 1e-9)
+        problem = Problem(source, target, None, diagonal=diagonal)
+        ctx = make_context(problem, self.num_points, np.random.default_rng(self.seed), self.schedule)
+        threads = torch.get_num_threads()
+        torch.set_num_threads(self.threads)
+        try:
+            episode = run_episodes(self.policy, [ctx], [init], self.max_steps, keep_trajectories=True)
+        finally:
+            torch.set_num_threads(threads)
+        final = episode.final[0]
+        pose = final.target_T_source
+        chamfer, rmse, fitness = alignment_scores(NearestNeighbours(ctx.net_source), target, pose,
+                                                  self.inlier_frac * diagonal)
+        message = "" if final.done else f"step budget of {self.max_steps} policy steps spent at level {final.level}"
+        return RegistrationResult(pose, final.done, episode.steps_taken[0], chamfer, rmse, fitness,
+                                  time.perf_counter() - start, episode.trajectories[0], message,
+                                  {"final_level": final.level, "mdp_actions": final.step})
+
+    def __repr__(self) -> str:
+        return (f"ReaperRegistrar(encoder={self.config.encoder!r}, max_steps={self.max_steps}, "
+                f"num_points={self.num_points}, checkpoint={str(self.checkpoint or 'default')!r})")

@@ -1,0 +1,187 @@
+"""``artpose train``: imitation (DAgger) then PPO, with resumable checkpoints and curves.
+
+Reads like the algorithm: load the train split's root-part problems; imitation rounds (collect
+with the expert mixed in, then Eq.-1 minibatches); PPO iterations; evaluate on the val split after
+each round / every few iterations; write DIR/checkpoint.pt (resumable: optimizer and phase),
+DIR/policy.pt (weights only, the shippable file), DIR/curves.csv and DIR/curves.png.
+"""
+from __future__ import annotations
+
+import csv
+import io
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from artpose.errors import DataError
+from artpose.observation import atomic_write_bytes, atomic_write_text
+from policies.checkpoint import load_checkpoint, save_checkpoint
+from policies.config import ReaperConfig
+from policies.episodes import Problem, make_context, perturbed_inits, pose_errors, problems_from_split, run_episodes
+from policies.imitation import LabelledStates, collect_round, imitation_step
+from policies.model import ReaperPolicy
+from policies.rl import ppo_iteration
+
+__all__ = ["TrainResult", "train", "evaluate_policy", "export_policy"]
+
+log = logging.getLogger(__name__)
+
+Progress = Callable[[str, int, int, dict], None]
+
+
+@dataclass
+class TrainResult:
+    checkpoint: Path
+    policy: Path
+    curves_csv: Path
+    curves_png: Path
+    metrics: dict[str, float]
+
+
+def evaluate_policy(policy: ReaperPolicy, problems: list[Problem], config: ReaperConfig, seed: int = 12345,
+                    max_steps: int | None = None) -> dict[str, float]:
+    """Mean / median root errors of greedy episodes from refine-protocol inits (fixed by ``seed``)."""
+    rng = np.random.default_rng(seed)
+    contexts = [make_context(p, config.num_points, rng) for p in problems]
+    inits = perturbed_inits(problems, rng, config.init_max_angle_deg, config.init_max_translation)
+    result = run_episodes(policy.eval(), contexts, inits, max_steps or config.max_steps)
+    rot, trans = pose_errors(problems, [s.target_T_source for s in result.final])
+    return {"eval/rot_mean_deg": float(rot.mean()), "eval/rot_median_deg": float(np.median(rot)),
+            "eval/trans_mean_frac": float(trans.mean()), "eval/steps_mean": float(np.mean(result.steps_taken))}
+
+
+def export_policy(checkpoint: str | Path, out: str | Path) -> Path:
+    """A weights-only copy (no optimizer state) of a checkpoint: the file that ships."""
+    ckpt = load_checkpoint(checkpoint)
+    return save_checkpoint(out, ckpt.policy, step=ckpt.step, phase=ckpt.phase, meta=ckpt.meta)
+
+
+def _write_curves(rows: list[dict], csv_path: Path, png_path: Path) -> None:
+    keys = sorted({k for r in rows for k in r}, key=lambda k: (k not in ("phase", "step"), k))
+    buffer = io.StringIO()
+    writer = csv.DictWriter(buffer, fieldnames=keys)
+    writer.writeheader()
+    writer.writerows(rows)
+    atomic_write_text(csv_path, buffer.getvalue())
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    panels = [("imitation/loss", "imitation loss (Eq. 1)"), ("rl/episode_return", "PPO episode return (Eq. 2)"),
+              ("eval/rot_mean_deg", "val rotation error (deg)"), ("eval/trans_mean_frac", "val translation error (x diag)")]
+    fig, axes = plt.subplots(1, 4, figsize=(16, 3.5))
+    for ax, (key, title) in zip(axes, panels):
+        pts = [(r["step"], r[key]) for r in rows if key in r]
+        if pts:
+            ax.plot(*zip(*pts), marker="." if len(pts) < 50 else None)
+        ax.set_title(title)
+        ax.set_xlabel("step (imitation) / imitation_steps + iteration (PPO)")
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    out = io.BytesIO()
+    fig.savefig(out, format="png", dpi=80)
+    plt.close(fig)
+    atomic_write_bytes(png_path, out.getvalue())
+
+
+def train(config: ReaperConfig, data_dir: str | Path, out_dir: str | Path, resume: bool = False,
+          progress: Progress | None = None, meta: dict | None = None,
+          problems: list[Problem] | None = None, val_problems: list[Problem] | None = None) -> TrainResult:
+    """Train a policy with ``config`` on ``data_dir``'s train split; outputs under ``out_dir``."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    ckpt_path, policy_path = out_dir / "checkpoint.pt", out_dir / "policy.pt"
+    csv_path, png_path = out_dir / "curves.csv", out_dir / "curves.png"
+    progress = progress or (lambda phase, step, total, stats: None)
+    started = time.perf_counter()
+
+    # 1. data: root-part problems of the train split, a few val problems for the curves
+    if problems is None:
+        problems = problems_from_split(data_dir, "train", exclude_categories=config.exclude_categories,
+                                       limit=config.num_train_cases)
+    if not problems:
+        raise DataError(f"{data_dir}: expected train cases with observed root parts, found none")
+    if val_problems is None:
+        val_problems = problems_from_split(data_dir, "val", exclude_categories=config.exclude_categories, limit=48)
+    val_problems = val_problems or problems[:16]
+    log.info("training on %d problems, evaluating on %d", len(problems), len(val_problems))
+
+    # 2. model, optimiser, resume
+    torch.manual_seed(config.seed)
+    policy = ReaperPolicy(config)
+    optimizer = torch.optim.Adam(policy.parameters(), lr=config.lr)
+    step, phase, rows, elapsed_before = 0, "imitation", [], 0.0
+    if resume and ckpt_path.is_file():
+        ckpt = load_checkpoint(ckpt_path, expect=config)
+        policy, step, phase = ckpt.policy, ckpt.step, ckpt.phase
+        optimizer = torch.optim.Adam(policy.parameters(), lr=config.lr if phase == "imitation" else config.rl_lr)
+        if ckpt.optimizer:
+            optimizer.load_state_dict(ckpt.optimizer)
+        rows = list(ckpt.extra.get("curves", []))
+        elapsed_before = float(ckpt.meta.get("train_time_s", 0.0))
+        log.info("resumed at %s step %d", phase, step)
+    meta = dict(meta or {})
+
+    def save(path: Path, with_optimizer: bool = True) -> None:
+        meta.update({"train_time_s": elapsed_before + time.perf_counter() - started, "train_cases": len(problems),
+                     "categories": sorted({p.category for p in problems})})
+        save_checkpoint(path, policy, step=step, phase=phase, optimizer=optimizer if with_optimizer else None,
+                        meta=meta, extra={"curves": rows} if with_optimizer else None)
+
+    # 3. imitation: DAgger rounds, Eq. 1 minibatches
+    total = config.imitation_steps
+    per_round = max(1, math.ceil(total / max(1, config.dagger_rounds)))
+    buffer = LabelledStates(config.buffer_size)
+    while phase == "imitation" and step < total:
+        round_index = step // per_round
+        rng = np.random.default_rng([config.seed, 1, round_index, step])
+        beta = config.dagger_beta_decay ** round_index
+        # after a resume the buffer is empty: collect the current round again
+        for _ in range(2 if len(buffer) == 0 and round_index > 0 else 1):
+            contexts, records = collect_round(policy, problems, config, beta, rng, config.episodes_per_round)
+            buffer.add_episodes(contexts, records)
+        round_end = min(total, (round_index + 1) * per_round)
+        while step < round_end:
+            stats = imitation_step(policy, optimizer, buffer, config, rng)
+            step += 1
+            if step % 10 == 0 or step == round_end:
+                rows.append({"phase": "imitation", "step": step, "imitation/beta": beta, **stats})
+            progress("imitation", step, total, stats)
+            if step % config.checkpoint_every == 0:
+                save(ckpt_path)
+        evaluation = evaluate_policy(policy, val_problems, config)
+        rows.append({"phase": "imitation", "step": step, **evaluation})
+        log.info("imitation step %d: %s", step, evaluation)
+        save(ckpt_path)
+    if phase == "imitation":
+        phase, step = "rl", 0
+        optimizer = torch.optim.Adam(policy.parameters(), lr=config.rl_lr)
+
+    # 4. PPO from the imitation policy, reward of Eq. 2
+    while step < config.rl_steps:
+        rng = np.random.default_rng([config.seed, 2, step])
+        stats = ppo_iteration(policy, optimizer, problems, config, rng)
+        step += 1
+        row = {"phase": "rl", "step": total + step, **stats}
+        if step % 5 == 0 or step == config.rl_steps:
+            row.update(evaluate_policy(policy, val_problems, config))
+        rows.append(row)
+        progress("rl", step, config.rl_steps, stats)
+        if step % max(1, config.checkpoint_every // 10) == 0:
+            save(ckpt_path)
+
+    # 5. outputs
+    final = evaluate_policy(policy, val_problems, config)
+    rows.append({"phase": "final", "step": total + config.rl_steps, **final})
+    meta["val_metrics"] = final
+    save(ckpt_path)
+    save(policy_path, with_optimizer=False)
+    _write_curves(rows, csv_path, png_path)
+    return TrainResult(ckpt_path, policy_path, csv_path, png_path, final)

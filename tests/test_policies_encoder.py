@@ -1,0 +1,81 @@
+"""PointNet++ pieces on tiny inputs: FPS, ball query, shapes, invariances."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from policies.config import get_config
+from policies.encoder import PointNet2Encoder, PointNetEncoder, ball_query, farthest_point_sample, gather_points
+from policies.model import ReaperPolicy
+
+
+def test_fps_picks_the_extremes_of_a_line_first():
+    xyz = torch.tensor([[[0.0, 0, 0], [1, 0, 0], [2, 0, 0], [3, 0, 0], [10, 0, 0]]])
+    idx = farthest_point_sample(xyz, 3)[0].tolist()
+    # farthest from the centroid (x=3.2) is x=10, then x=0, then the one nearest the middle of 0..10
+    assert idx[:2] == [4, 0]
+    assert idx[2] == 3
+
+
+def test_fps_returns_distinct_points_batched():
+    xyz = torch.randn(3, 50, 3, generator=torch.Generator().manual_seed(0))
+    idx = farthest_point_sample(xyz, 20)
+    assert idx.shape == (3, 20)
+    for row in idx:
+        assert len(set(row.tolist())) == 20
+
+
+def test_ball_query_finds_neighbours_within_radius_and_pads_with_the_first():
+    xyz = torch.tensor([[[0.0, 0, 0], [0.1, 0, 0], [0.5, 0, 0], [0.15, 0, 0]]])
+    centres = xyz[:, :1]
+    idx = ball_query(xyz, centres, radius=0.2, nsample=4)[0, 0].tolist()
+    assert idx == [0, 1, 3, 0]  # in index order, 0.5 is outside, padded by the first member
+    idx = ball_query(xyz, centres, radius=1.0, nsample=2)[0, 0].tolist()
+    assert idx == [0, 1]
+
+
+def test_gather_points_matches_indexing():
+    pts = torch.arange(24.0).reshape(2, 4, 3)
+    idx = torch.tensor([[3, 0], [1, 1]])
+    out = gather_points(pts, idx)
+    assert torch.equal(out[0, 0], pts[0, 3]) and torch.equal(out[1, 1], pts[1, 1])
+
+
+@pytest.mark.parametrize("preset", ["tiny", "default", "pointnet"])
+def test_policy_output_shapes(preset):
+    cfg = get_config(preset)
+    policy = ReaperPolicy(cfg)
+    n = cfg.num_points
+    out = policy(torch.randn(2, n, 3), torch.randn(2, n, 3), torch.tensor([0, 3]))
+    assert out.rotation_logits.shape == (2, 7) and out.translation_logits.shape == (2, 7)
+    assert out.value.shape == (2,)
+    assert policy.encoder.out_dim == cfg.feature_dim
+
+
+def test_paper_preset_has_a_2048_d_final_layer():
+    assert get_config("paper").feature_dim == 2048
+
+
+def test_plain_pointnet_is_permutation_invariant():
+    torch.manual_seed(0)
+    enc = PointNetEncoder([8, 16], [32])
+    xyz = torch.randn(1, 40, 3)
+    perm = xyz[:, torch.randperm(40)]
+    assert torch.allclose(enc(xyz)[0], enc(perm)[0], atol=1e-6)
+    assert not torch.allclose(enc(xyz)[0], enc(xyz * 2)[0])  # and not constant
+
+
+def test_pointnet2_cached_indices_reproduce_a_rigidly_moved_cloud():
+    torch.manual_seed(0)
+    enc = PointNet2Encoder([16, 4], [0.3, 0.6], [8, 4], [[8, 16], [16, 32]], [32])
+    xyz = torch.randn(1, 64, 3) * 0.3
+    rot = torch.tensor(np.linalg.qr(np.random.default_rng(1).normal(size=(3, 3)))[0], dtype=torch.float32)
+    moved = xyz @ rot.T + 0.1
+    _, idx_moved = enc(moved)
+    _, idx = enc(xyz)
+    for (a, b), (c, d) in zip(idx, idx_moved):
+        assert torch.equal(a, c) and torch.equal(b, d)
+    fresh, _ = enc(moved)
+    cached, _ = enc(moved, idx)
+    assert torch.allclose(fresh, cached)

@@ -1,0 +1,136 @@
+"""Eq. 1, a few-second imitation run, checkpoints, and the registrar."""
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from artpose.errors import CheckpointError, ConfigError
+from artpose.geometry import is_rigid, rotation_error_deg
+from artpose.mdp import demo_pair
+from policies.checkpoint import CHECKPOINT_VERSION, load_checkpoint, save_checkpoint
+from policies.config import get_config
+from policies.episodes import Problem, expert_labels, make_context, perturbed_inits, run_episodes
+from policies.heads import NONE, imitation_loss, to_mdp_actions
+from policies.imitation import LabelledStates, collect_round, imitation_step
+from policies.model import ReaperPolicy
+
+
+@pytest.fixture(scope="module")
+def problems():
+    out = []
+    for seed in range(3):
+        d = demo_pair(seed, num_source=512, num_target=256)
+        out.append(Problem(d.source, d.target, d.true_target_T_source, object_diagonal=d.diagonal, name=d.id))
+    return out
+
+
+def test_eq1_loss_weights_rotation_03_translation_07():
+    logits_r = torch.tensor([[2.0, 0, 0, 0, 0, 0, 0]])
+    logits_t = torch.tensor([[0.0, 1, 0, 0, 0, 0, 0]])
+    lr = torch.nn.functional.cross_entropy(logits_r, torch.tensor([3]))
+    lt = torch.nn.functional.cross_entropy(logits_t, torch.tensor([5]))
+    got = imitation_loss(logits_r, logits_t, torch.tensor([3]), torch.tensor([5]))
+    assert torch.isclose(got, 0.3 * lr + 0.7 * lt)
+    assert not torch.isclose(got, 0.5 * lr + 0.5 * lt)
+
+
+def test_head_actions_map_to_mdp_actions():
+    assert to_mdp_actions(2, 4) == [2, 10]
+    assert to_mdp_actions(NONE, 0) == [6]
+    assert to_mdp_actions(NONE, NONE) == [12]
+
+
+def test_expert_labels_point_towards_the_truth(problems):
+    p = problems[0]
+    ctx = make_context(p, 64, np.random.default_rng(0))
+    from artpose.actions import RegistrationState
+
+    shifted = p.target_T_source.copy()
+    shifted[0, 3] -= 0.1 * p.diagonal  # too far along -x: the fix is +x (translation index 0)
+    assert expert_labels(ctx, RegistrationState(shifted))[1] == 0
+    assert expert_labels(ctx, RegistrationState(p.target_T_source.copy())) == (NONE, NONE)
+
+
+def test_expert_episodes_reach_the_truth(problems):
+    cfg = get_config("tiny", max_steps=60)
+    rng = np.random.default_rng(0)
+    ctxs = [make_context(p, 64, rng) for p in problems]
+    inits = perturbed_inits(problems, rng, 30.0, 0.05)
+    result = run_episodes(ReaperPolicy(cfg), ctxs, inits, 60, beta=1.0, rng=rng)
+    errors = [rotation_error_deg(p.target_T_source, s.target_T_source) for p, s in zip(problems, result.final)]
+    assert max(errors) < 1.0
+
+
+def test_a_few_seconds_of_imitation_lower_the_loss(problems):
+    torch.manual_seed(0)
+    cfg = get_config("tiny", lr=3e-3)
+    policy = ReaperPolicy(cfg)
+    rng = np.random.default_rng(0)
+    buffer = LabelledStates(10000)
+    buffer.add_episodes(*collect_round(policy, problems, cfg, 1.0, rng, 8))
+    optimizer = torch.optim.Adam(policy.parameters(), lr=cfg.lr)
+    eval_rng = np.random.default_rng(5)
+    batch = buffer.sample(128, eval_rng)
+
+    def loss_now():
+        with torch.no_grad():
+            out = policy(*batch[:3])
+            return imitation_loss(out.rotation_logits, out.translation_logits, batch[3], batch[4]).item()
+
+    before = loss_now()
+    for _ in range(60):
+        imitation_step(policy, optimizer, buffer, cfg, rng)
+    assert loss_now() < 0.8 * before
+
+
+def test_checkpoint_round_trip_and_wrong_version_or_architecture(tmp_path):
+    cfg = get_config("tiny")
+    policy = ReaperPolicy(cfg)
+    path = save_checkpoint(tmp_path / "a.pt", policy, step=7)
+    ckpt = load_checkpoint(path, expect=cfg)
+    assert ckpt.step == 7 and ckpt.config == cfg
+    for k, v in policy.state_dict().items():
+        assert torch.equal(v, ckpt.policy.state_dict()[k])
+    with pytest.raises(CheckpointError, match="architecture"):
+        load_checkpoint(path, expect=replace(cfg, head_hidden=64))
+    payload = torch.load(path, weights_only=True)
+    payload["version"] = CHECKPOINT_VERSION + 1
+    torch.save(payload, tmp_path / "b.pt")
+    with pytest.raises(CheckpointError, match="version"):
+        load_checkpoint(tmp_path / "b.pt")
+    payload["version"] = CHECKPOINT_VERSION
+    payload["state_dict"] = ReaperPolicy(replace(cfg, global_mlp=(16,))).state_dict()
+    torch.save(payload, tmp_path / "c.pt")
+    with pytest.raises(CheckpointError, match="weights"):
+        load_checkpoint(tmp_path / "c.pt")
+    (tmp_path / "d.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError):
+        load_checkpoint(tmp_path / "d.pt")
+
+
+def test_config_rejects_bad_values():
+    with pytest.raises(ConfigError):
+        get_config("tiny", encoder="transformer")
+    with pytest.raises(ConfigError):
+        get_config("nope")
+
+
+def test_registrar_returns_a_rigid_pose(tmp_path, problems):
+    from artpose.errors import RegistrationError
+    from policies.registrar import ReaperRegistrar
+
+    path = save_checkpoint(tmp_path / "tiny.pt", ReaperPolicy(get_config("tiny")))
+    registrar = ReaperRegistrar(checkpoint=path, max_steps=5)
+    p = problems[0]
+    init = perturbed_inits([p], np.random.default_rng(0), 10.0, 0.02)[0]
+    result = registrar.register(p.source, p.target, init)
+    assert is_rigid(result.target_T_source, 1e-6)
+    assert result.iterations <= 5 and result.time_s > 0
+    assert result.converged or "budget" in result.message
+    again = registrar.register(p.source, p.target, init)
+    assert np.array_equal(again.target_T_source, result.target_T_source)
+    with pytest.raises(RegistrationError):
+        registrar.register(p.source, p.target, None)
