@@ -36,6 +36,151 @@ def methods_cmd() -> None:
         typer.echo(f"{spec.name:<28} [{mode}] {spec.description}")
 
 
+# ---- evaluation (evaluation.evaluator, evaluation.report, evaluation.regression, evaluation.show)
+def _eval_methods(text: Optional[str]) -> Optional[list[str]]:
+    return [m.strip() for m in text.split(",") if m.strip()] if text else None
+
+
+def _eval_progress(desc: str):
+    """tqdm callbacks (on_start, on_record) for the evaluator, and the bar to close."""
+    from tqdm import tqdm
+
+    bar = tqdm(desc=desc, unit="case", leave=False)
+
+    def on_start(total: int) -> None:
+        bar.reset(total=total)
+
+    def on_record(record: dict) -> None:
+        bar.set_postfix_str(f"{record['method']} {record['case']}", refresh=False)
+        bar.update(1)
+
+    return on_start, on_record, bar
+
+
+def _eval_threads() -> None:
+    # one numerical thread per worker process: set before numpy & co. are loaded
+    import os
+
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
+
+
+@app.command("evaluate")
+def evaluate_cmd(
+    split_dir: Path = typer.Argument(..., help="A benchmark folder (manifest.json), e.g. data/builtin."),
+    methods: str = typer.Option(..., "--methods", help="Comma-separated method names (`artpose methods`)."),
+    protocol: str = typer.Option("refine", "--protocol", help="refine, global or both."),
+    name: Optional[str] = typer.Option(None, "--name", help="Run name: writes runs/NAME (default: the split folder's name)."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Run folder (overrides --name)."),
+    split: str = typer.Option("test", "--split", help="train, val or test."),
+    categories: Optional[str] = typer.Option(None, "--categories", help="Comma-separated categories (default all)."),
+    per_category: Optional[int] = typer.Option(None, "--per-category", help="At most N cases per category."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the refine protocol's perturbations."),
+    max_angle_deg: float = typer.Option(30.0, "--max-angle-deg", help="Refine: largest initial rotation error (deg)."),
+    max_trans_frac: float = typer.Option(0.05, "--max-trans-frac", help="Refine: largest initial translation error (fraction of the diagonal)."),
+    workers: Optional[int] = typer.Option(None, "--workers", help="Worker processes (default: number of cores)."),
+    backend: str = typer.Option("process", "--backend", help="process, serial or dask."),
+    scheduler: Optional[str] = typer.Option(None, "--scheduler", help="dask: scheduler address (default: a local cluster)."),
+    worst: int = typer.Option(2, "--worst", help="Pictures of the N worst cases per method and protocol (0: none)."),
+) -> None:
+    """Run methods over a split under a protocol; write runs/NAME (results.jsonl, table.md/.csv, summary.json, plots)."""
+    _eval_threads()
+    from evaluation.benchmark import evaluate_split
+    from evaluation.protocols import parse_protocols
+
+    out_dir = out or Path("runs") / (name or Path(split_dir).resolve().name)
+    on_start, on_record, bar = _eval_progress("evaluate")
+    try:
+        run, report = evaluate_split(split_dir, _eval_methods(methods) or [], out_dir, protocols=parse_protocols(protocol),
+                                     split=split, categories=_eval_methods(categories), per_category=per_category,
+                                     worst_k=worst, seed=seed, max_angle_deg=max_angle_deg,
+                                     max_translation_frac=max_trans_frac, workers=workers, backend=backend,
+                                     scheduler=scheduler, on_start=on_start, on_record=on_record)
+    finally:
+        bar.close()
+    for table in report.tables.values():
+        typer.echo(table)
+    typer.echo(f"{out_dir}: {len(run.records)} results ({run.n_new} new) in {run.wall_s:.1f} s; report {out_dir / 'report.md'}")
+
+
+@app.command("benchmark")
+def benchmark_cmd(
+    preset: str = typer.Option("default", "--preset", help="default (a few cases per category, ~5 min on 2 cores) or full."),
+    methods: Optional[str] = typer.Option(None, "--methods", help="Comma-separated methods (default: every registered one)."),
+    protocol: str = typer.Option("both", "--protocol", help="refine, global or both."),
+    data: Path = typer.Option(Path("data/builtin"), "--data", help="Benchmark folder; made with defaults when missing."),
+    out: Path = typer.Option(Path("runs/benchmark"), "--out", help="Run folder (resumed when it holds a run)."),
+    workers: Optional[int] = typer.Option(None, "--workers", help="Worker processes (default: number of cores)."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the refine protocol's perturbations."),
+) -> None:
+    """The built-in benchmark (Table 1 analog): make data/builtin if missing, run every method, print the table."""
+    _eval_threads()
+    from tqdm import tqdm
+
+    from evaluation.benchmark import run_benchmark
+    from evaluation.protocols import parse_protocols
+
+    data_bar = tqdm(desc="data make", unit="case", leave=False)
+
+    def data_progress(done: int, total: int, case_id: str) -> None:
+        data_bar.total = total
+        data_bar.update(done - data_bar.n)
+
+    on_start, on_record, bar = _eval_progress("benchmark")
+    try:
+        run, report = run_benchmark(preset=preset, methods=_eval_methods(methods), protocols=parse_protocols(protocol),
+                                    data_dir=data, out_dir=out, workers=workers, seed=seed,
+                                    on_data_progress=data_progress, on_start=on_start, on_record=on_record)
+    finally:
+        data_bar.close()
+        bar.close()
+    for name, table in report.tables.items():
+        typer.echo(f"## {name}\n\n{table}")
+    typer.echo(f"{out}: {len(run.records)} results ({run.n_new} new) in {run.wall_s:.1f} s; report {out / 'report.md'}")
+
+
+@app.command("show")
+def show_cmd(
+    model: Path = typer.Argument(..., help="A .urdf file or PartNet-Mobility folder."),
+    observation: Path = typer.Argument(..., help="The observation .npz."),
+    estimate: Optional[Path] = typer.Argument(None, help="An estimate OUT.json (default: the ground truth beside OBS, else its init pose)."),
+    out: Optional[Path] = typer.Option(None, "--out", help="PNG to write (default: OBS stem + .png in the current folder)."),
+) -> None:
+    """Picture of one estimate: observed points and the posed model, a colour per part, two viewpoints."""
+    from artpose.observation import load_observation
+    from artpose.urdf import load_model
+    from evaluation.show import load_estimate_json, render_estimate
+
+    est = load_estimate_json(estimate) if estimate is not None else None
+    path = render_estimate(load_model(model), load_observation(observation), out or Path(f"{observation.stem}.png"),
+                           est, title=observation.stem, observation_path=observation)
+    typer.echo(str(path))
+
+
+@app.command("regress")
+def regress_cmd(
+    run_dir: Path = typer.Argument(..., help="A run folder written by `artpose evaluate` / `artpose benchmark`."),
+    baseline: Optional[Path] = typer.Option(None, "--baseline", help="Baseline JSON (default: evaluation/baselines/benchmark.json)."),
+    update: bool = typer.Option(False, "--update", help="Write the run's figures as the baseline instead of checking."),
+    show_all: bool = typer.Option(False, "--all", help="Print every compared figure, not only regressions."),
+) -> None:
+    """Compare a run against committed baseline figures; exit 1 when a figure regressed beyond its tolerance."""
+    import json
+
+    from evaluation.regression import BASELINE_DIR, check_run, make_baseline, save_baseline
+
+    path = baseline or BASELINE_DIR / "benchmark.json"
+    if update:
+        summary = json.loads((run_dir / "summary.json").read_text())["summary"]
+        save_baseline(path, make_baseline(summary, description=f"from {run_dir}", command=" ".join(sys.argv)))
+        typer.echo(f"wrote baseline {path}")
+        return
+    result = check_run(run_dir, path)
+    typer.echo(result.format(only_regressions=not show_all))
+    if not result.ok:
+        raise typer.Exit(1)
+
+
 # ---------------------------------------------------------------- entry point
 def main() -> None:
     from artpose.errors import ArtposeError
