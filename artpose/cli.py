@@ -36,6 +36,59 @@ def methods_cmd() -> None:
         typer.echo(f"{spec.name:<28} [{mode}] {spec.description}")
 
 
+# ---- data (artpose.data, artpose.render)
+@data_app.command("make")
+def data_make_cmd(
+    out: Path = typer.Option(..., "--out", help="Folder to write the benchmark into (resumed when unfinished)."),
+    categories: Optional[list[str]] = typer.Option(None, "--categories", help="Categories (repeat or comma-separate); default all."),
+    instances: int = typer.Option(8, "--instances", help="Instances per category (split train/val/test by instance)."),
+    views: int = typer.Option(3, "--views", help="Views per instance, each at its own joint state."),
+    seed: int = typer.Option(0, "--seed", help="Seed: the same seed writes the same bytes."),
+    max_points: int = typer.Option(2048, "--max-points", help="Points per observation at most."),
+) -> None:
+    """Generate a benchmark split folder: models, observations, ground truth and a manifest."""
+    from tqdm import tqdm
+
+    from artpose.data import make_split
+
+    names = [c.strip() for text in categories for c in text.split(",") if c.strip()] if categories else None
+    bars: list[tqdm] = []  # made on the first case, so a refused run prints no bar
+
+    def progress(done: int, total: int, case_id: str) -> None:
+        if not bars:
+            bars.append(tqdm(total=total, desc="data make", unit="case", leave=False))
+        bars[0].update(done - bars[0].n)
+
+    try:
+        manifest = make_split(out, names, instances, views, seed, max_points=max_points, progress=progress)
+    finally:
+        for bar in bars:
+            bar.close()
+    splits = {s: sum(c["split"] == s for c in manifest["cases"]) for s in ("train", "val", "test")}
+    typer.echo(f"{out}: {len(manifest['cases'])} cases ({', '.join(f'{k} {v}' for k, v in splits.items())}) "
+               f"of {len(manifest['config']['categories'])} categories")
+
+
+@data_app.command("show")
+def data_show_cmd(
+    directory: Path = typer.Argument(..., help="A benchmark folder made by `artpose data make`."),
+    split: str = typer.Option("test", "--split", help="train, val, test or all."),
+    case: Optional[str] = typer.Option(None, "--case", help="Case id to preview (default: the split's first)."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Preview PNG (default: DIR/preview.png)."),
+) -> None:
+    """Summarise a split (categories, parts, points per part, occlusion) and write a PNG preview."""
+    from artpose.data import format_summary, load_split, summarise_split, write_preview
+    from artpose.errors import DataError
+
+    which = None if split == "all" else split
+    typer.echo(format_summary(summarise_split(directory, which)))
+    cases = load_split(directory, which)
+    chosen = next((c for c in cases if c.id == case), None) if case else cases[0]
+    if chosen is None:
+        raise DataError(f"--case {case!r}: expected a case id of split {split!r}, e.g. {cases[0].id!r}")
+    typer.echo(f"preview of {chosen.id}: {write_preview(chosen, out or Path(directory) / 'preview.png')}")
+
+
 # ---- evaluation (evaluation.evaluator, evaluation.report, evaluation.regression, evaluation.show)
 def _eval_methods(text: Optional[str]) -> Optional[list[str]]:
     return [m.strip() for m in text.split(",") if m.strip()] if text else None
