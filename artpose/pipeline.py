@@ -7,7 +7,9 @@ A method (see :mod:`artpose.registry`) is any object with
 from __future__ import annotations
 
 import json
+import logging
 import time
+import weakref
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
@@ -17,7 +19,9 @@ import numpy as np
 from artpose.model import ArticulatedObject
 from artpose.observation import Observation, atomic_write_text, load_observation
 
-__all__ = ["Estimate", "Method", "estimate"]
+__all__ = ["Estimate", "Method", "Estimator", "estimate"]
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -103,3 +107,98 @@ def estimate(model: ArticulatedObject | str | Path, observation: Observation | s
     if isinstance(method, str):
         result.method = method
     return result
+
+
+# ---------------------------------------------------------------- Estimator (root registrar + child solver)
+class Estimator:
+    """A root :class:`~artpose.registration.Registrar` followed by a child solver
+    (:class:`~artpose.kinematics.ChildSolver`).
+
+    The root part's model samples (``root_points`` of them, cached per model object) are registered
+    to the observed root points, starting from ``observation.init_root_pose``. A local registrar
+    without an init raises an ArtposeError naming the global methods. When the root is seen by
+    fewer than ``min_root_points`` points (a laptop seen from its screen side), the registrar is
+    skipped: the init (or, in global mode, a registration of the whole object) is handed on and the
+    joint solve fixes the root from the children. The child solver then gives the root pose (refined
+    or kept) and every joint state.
+    """
+
+    def __init__(self, root_registrar: Any, child_solver: Any, name: str = "", root_points: int = 1024,
+                 min_root_points: int = 10, seed: int = 0):
+        self.root_registrar = root_registrar
+        self.child_solver = child_solver
+        self.name = name or f"{getattr(root_registrar, 'name', 'root')}+{getattr(child_solver, 'name', 'children')}"
+        self.root_points = root_points
+        self.min_root_points = min_root_points
+        self.seed = seed
+        self._sources: "weakref.WeakKeyDictionary[ArticulatedObject, np.ndarray]" = weakref.WeakKeyDictionary()
+
+    def _source(self, model: ArticulatedObject) -> np.ndarray:
+        """Root-part surface samples in the root frame (seeded, cached on the model object); the
+        whole object at its prior configuration when the root part has no geometry."""
+        if model not in self._sources:
+            rng = np.random.default_rng(self.seed)
+            points = model.root_part.mesh.sample(self.root_points, rng)
+            self._sources[model] = points
+        return self._sources[model]
+
+    def _whole_source(self, model: ArticulatedObject) -> np.ndarray:
+        from artpose.kinematics.gtsam_solver import initial_states
+
+        return model.sample_surface(self.root_points, self.seed, initial_states(model, None))[0]
+
+    def _root_pose(self, model: ArticulatedObject, observation: Observation) -> tuple[np.ndarray, dict[str, Any]]:
+        from artpose.errors import RegistrationError
+        from artpose.kinematics.samples import observed_by_part
+
+        init = observation.init_root_pose
+        needs_init = bool(getattr(self.root_registrar, "needs_init", True))
+        if init is None and needs_init:
+            from artpose.registry import list_methods
+
+            global_names = [s.name for s in list_methods() if s.global_mode]
+            raise RegistrationError(
+                f"method {self.name!r} refines an initial root pose, and the observation has no init_root_pose; "
+                f"give one, or use a global method ({', '.join(global_names) or 'none registered'})")
+        root_observed = observed_by_part(model, observation)[0]
+        source = self._source(model)
+        info: dict[str, Any] = {"root_observed_points": int(len(root_observed))}
+        if len(root_observed) < self.min_root_points or len(source) == 0:
+            if init is not None:
+                info["root"] = "kept the init: too few root points to register"
+                return init, info
+            # global mode with an unseen root: place the whole object, the joint solve does the rest
+            source, target = self._whole_source(model), observation.points
+            info["root"] = "registered the whole object: too few root points"
+        else:
+            target = root_observed
+        try:
+            result = self.root_registrar.register(source, target, init)
+        except RegistrationError as exc:
+            if init is None:
+                raise
+            log.warning("%s: root registration failed (%s); keeping the init", self.name, exc)
+            info["root"] = f"kept the init: {exc}"
+            return init, info
+        info.update(root_converged=bool(result.converged), root_iterations=int(result.iterations),
+                    root_chamfer_m=float(result.chamfer_m), root_time_s=float(result.time_s),
+                    root_message=result.message)
+        return result.target_T_source, info
+
+    def estimate(self, model: ArticulatedObject, observation: Observation) -> Estimate:
+        start = time.perf_counter()
+        observation.check_against(model.link_names)
+        # 1. the root part: registrar from the init (or globally)
+        camera_T_root, info = self._root_pose(model, observation)
+        # 2. the children (and the root refined) through the kinematics
+        solution = self.child_solver.solve(model, observation, camera_T_root, None)
+        # 3. every link's pose from the root pose and the joint states
+        base_T_link = model.forward_kinematics(solution.q)
+        camera_T_link = {name: solution.camera_T_root @ base_T_link[name] for name in model.link_names}
+        info["kinematics"] = solution.extras
+        info["kinematics_cost_m"] = float(solution.cost)
+        return Estimate(self.name, camera_T_link, model.joint_dict(solution.q), time.perf_counter() - start,
+                        list(solution.unobserved_parts), info)
+
+    def __repr__(self) -> str:
+        return f"Estimator({self.name!r}, {self.root_registrar!r}, {self.child_solver!r})"

@@ -1,0 +1,97 @@
+"""The paper's child-part energy (Eq. 3): the root fixed, each child's joint state on its own.
+
+For child k, E_k(theta) = mean over the moved model points of their distance to the observed part
+plus mean over the observed points of their distance to the moved model (two-sided chamfer). Children
+are solved parents first, each from a coarse scan of its whole range (vectorised over the candidate
+states) followed by a bounded scalar search between the best grid point's neighbours. A part without
+observed points keeps its prior state; a geometry-less helper part is scored on its subtree.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import minimize_scalar
+
+from artpose.geometry import NearestNeighbours
+from artpose.kinematics import KinematicSolution
+from artpose.kinematics.gtsam_solver import initial_states, unobserved_parts
+from artpose.kinematics.samples import observed_by_part, part_samples, subsample
+from artpose.kinematics.scan import scan_joint
+from artpose.kinematics.tree import KinematicTree
+from artpose.model import ArticulatedObject
+from artpose.observation import Observation
+
+__all__ = ["EnergySolver"]
+
+
+@dataclass
+class EnergySolver:
+    """Per-child two-sided chamfer energy (paper Eq. 3), root pose kept as given.
+
+    model_points: model samples per part in the energy (the paper's P_k).
+    max_points_per_part: observed points per part used (evenly strided subsample).
+    scan_states: grid size of the coarse scan; xatol: tolerance of the bounded search (radians
+        or metres, as a fraction of the range width).
+    """
+
+    model_points: int = 600
+    max_points_per_part: int = 400
+    scan_states: int = 36
+    xatol: float = 1e-4
+    seed: int = 0
+    name: str = "energy"
+
+    def solve(self, model: ArticulatedObject, observation: Observation, camera_T_root_init: np.ndarray,
+              q_init: np.ndarray | None = None) -> KinematicSolution:
+        start = time.perf_counter()
+        camera_T_root = np.asarray(camera_T_root_init, dtype=float)
+        tree = KinematicTree(model)
+        samples = part_samples(model, 1500, self.seed)
+        model_points = [subsample(p, self.model_points) for p in samples.points]
+        observed = [subsample(o, self.max_points_per_part) for o in observed_by_part(model, observation)]
+        has_geometry = [samples.has_geometry(p) for p in range(len(model.parts))]
+        observed_trees = {p: NearestNeighbours(o) for p, o in enumerate(observed) if len(o)}
+        q = initial_states(model, q_init)
+        evaluations, energies = 0, {}
+        for p in range(1, len(model.parts)):
+            own = has_geometry[p] and len(observed[p])
+            scored = [p] if own else [s for s in tree.subtree(p) if has_geometry[s] and len(observed[s])]
+            if not scored:
+                continue  # nothing sees it: the prior state stays
+            joint = model.joints[model.parts[p].joint]
+            j = model.joint_index[joint.name]
+            states, costs = scan_joint(model, p, camera_T_root, q, model_points, samples.trees, observed,
+                                       scored, self.scan_states, np.inf, two_sided=True,
+                                       observed_trees=observed_trees)
+            evaluations += len(states)
+            best = int(np.argmin(costs))
+            step = states[1] - states[0] if len(states) > 1 else 0.0
+            lo, hi = states[best] - step, states[best] + step
+            if joint.bounded:
+                lo, hi = max(lo, joint.range[0]), min(hi, joint.range[1])
+
+            def energy(theta: float) -> float:
+                return float(scan_joint(model, p, camera_T_root, q, model_points, samples.trees, observed,
+                                        scored, 1, np.inf, two_sided=True, observed_trees=observed_trees,
+                                        candidates=np.array([theta]))[1][0])
+
+            value, cost = states[best], costs[best]
+            if hi > lo:
+                result = minimize_scalar(energy, bounds=(lo, hi), method="bounded",
+                                         options={"xatol": self.xatol * max(step, 1e-9)})
+                evaluations += int(result.nfev)
+                if result.fun <= cost:
+                    value, cost = float(result.x), float(result.fun)
+            if joint.is_angular and not joint.bounded:
+                value = (value + np.pi) % (2 * np.pi) - np.pi
+            q[j] = value
+            energies[model.parts[p].frame_link] = float(cost)
+        total = float(np.mean(list(energies.values()))) if energies else float("nan")
+        return KinematicSolution(
+            camera_T_root=camera_T_root, q=q,
+            unobserved_parts=unobserved_parts(model, observed, has_geometry),
+            cost=total,
+            extras={"energies_m": energies, "evaluations": evaluations, "time_s": time.perf_counter() - start},
+        )

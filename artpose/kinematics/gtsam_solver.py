@@ -1,0 +1,356 @@
+"""The joint solve: root pose and every joint state in one GTSAM factor graph.
+
+Variables: ``camera_T_root`` (Pose3, key 0) and one scalar per movable joint (key 1 + j). Each part
+with observed points gives one vectorised CustomFactor (its stacked point residuals through forward
+kinematics, analytic jacobians). Around the Levenberg-Marquardt solves runs an ICP-style loop:
+associate each observed point with its nearest model point at the current estimate, weight points
+with a Geman-McClure kernel whose scale follows the residuals (a robust kernel on a stacked factor
+would act on the whole part), solve, clamp to the joint limits, repeat.
+
+Before that, the start is chosen: the root is often the part seen least, and a box-shaped body
+looks the same turned half round, so the given root pose, the observation's init and their
+180-degree flips about the root's principal axes are each completed by a coarse scan of every joint
+and the one the whole object explains best is kept.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+from functools import partial
+
+import gtsam
+import numpy as np
+
+from artpose.geometry import axis_angle_matrix, invert_pose, make_pose, matrix_to_rotvec
+from artpose.kinematics import KinematicSolution
+from artpose.kinematics.samples import observed_by_part, part_samples, subsample
+from artpose.kinematics.scan import prior_state, scan_joint, whole_object_cost
+from artpose.kinematics.tree import KinematicTree
+from artpose.model import ArticulatedObject, JointType
+from artpose.observation import Observation
+
+__all__ = ["GtsamJointSolver", "part_residual", "initial_states", "unobserved_parts"]
+
+log = logging.getLogger(__name__)
+
+ROOT_KEY = 0
+
+
+def _joint_key(j: int) -> int:
+    return 1 + j
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross products of (N, 3) arrays (or one (3,) with (N, 3)); faster than np.cross."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+
+
+def part_residual(tree: KinematicTree, part: int, camera_T_root: np.ndarray, q: np.ndarray,
+                  x_part: np.ndarray, normals_part: np.ndarray, y_camera: np.ndarray, scale: np.ndarray,
+                  plane: bool, jacobians: list | None = None) -> np.ndarray:
+    """Stacked residual of one part's correspondences (model x_part <-> observed y_camera), each
+    row multiplied by ``scale`` (N,) (sqrt weight / sigma). Point-to-plane: n(q)^T (T(q) x - y), one
+    row per point, n the model normal moved with the part; point-to-point: T(q) x - y, three rows.
+    Fills ``jacobians`` [d/d root (R, 6), d/d each chain joint (R, 1)...] when given (root perturbed
+    on the right, tangent order rotation then translation, as gtsam.Pose3)."""
+    if not plane:
+        y, j_root, j_q = tree.point_jacobians(part, camera_T_root, q, x_part)
+        r = (scale[:, None] * (y - y_camera)).reshape(-1)
+        if jacobians is not None:
+            jacobians[0] = (scale[:, None, None] * j_root).reshape(-1, 6)
+            for c in range(j_q.shape[2]):
+                jacobians[1 + c] = (scale[:, None] * j_q[:, :, c]).reshape(-1, 1)
+        return r
+    camera_T_part, camera_T_joint = tree.poses(camera_T_root, q)
+    rotation = camera_T_part[part][:3, :3]
+    y = x_part @ rotation.T + camera_T_part[part][:3, 3]
+    n = normals_part @ rotation.T
+    d = y - y_camera
+    r = scale * np.einsum("ni,ni->n", n, d)
+    if jacobians is None:
+        return r
+    # d r = dn . d + n . dy; root (right perturbation): dy = -[u]x R w + R v with u = y - t_root,
+    # dn = -[n]x R w, so dr/dw = (n x (d - u)) R and dr/dv = n R
+    rot_root = camera_T_root[:3, :3]
+    u = y - camera_T_root[:3, 3]
+    jr = np.empty((len(y), 6))
+    jr[:, :3] = _cross(n, d - u) @ rot_root
+    jr[:, 3:] = n @ rot_root
+    jacobians[0] = scale[:, None] * jr
+    for c, p in enumerate(tree.chain[part]):
+        pj = tree.part_joint[p]
+        axis = camera_T_joint[p][:3, :3] @ pj.axis
+        if pj.angular:  # dy = a x (y - o) dq, dn = a x n dq
+            jq = np.einsum("ni,ni->n", n, _cross(axis, y - camera_T_joint[p][:3, 3])) \
+                + np.einsum("ni,ni->n", d, _cross(axis, n))
+        else:  # dy = a dq
+            jq = n @ axis
+        jacobians[1 + c] = (scale * jq)[:, None]
+    return r
+
+
+def _part_error(tree, part, joints, x_part, normals_part, y_camera, scale, plane, this, values, jacobians):
+    keys = this.keys()
+    camera_T_root = values.atPose3(keys[0]).matrix()
+    q = np.zeros(tree.num_joints)
+    for key, j in zip(keys[1:], joints):
+        q[j] = values.atDouble(key)
+    return part_residual(tree, part, camera_T_root, q, x_part, normals_part, y_camera, scale, plane, jacobians)
+
+
+def _limit_error(lower, upper, sigma, this, values, jacobians):
+    """Zero inside [lower, upper], linear outside: a soft barrier at the joint limits."""
+    q = values.atDouble(this.keys()[0])
+    outside = q - min(max(q, lower), upper)
+    if jacobians is not None:
+        jacobians[0] = np.array([[1.0 / sigma if outside != 0.0 else 0.0]])
+    return np.array([outside / sigma])
+
+
+def associate(tree, normals: np.ndarray, points_part: np.ndarray, camera_in_part: np.ndarray,
+              k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest model point of each observed point (both in the part frame), preferring among the
+    k nearest the first whose surface faces the camera: a back face cannot be seen, and matching
+    to it holds a thin plate (a door, a screen) one thickness off. Falls back to the nearest."""
+    if k <= 1:
+        return tree.query(points_part)
+    k = min(k, len(tree.points))
+    dist, idx = tree.tree.query(points_part, k=k)
+    facing = np.einsum("mki,mki->mk", normals[idx], camera_in_part - tree.points[idx]) > 0
+    facing[:, -1] |= ~facing.any(axis=1)  # none facing: any will do
+    first = np.argmax(facing, axis=1)
+    rows = np.arange(len(points_part))
+    has = facing[rows, first] & np.take_along_axis(facing, first[:, None], 1)[:, 0]
+    first = np.where(facing.any(axis=1) & has, first, 0)
+    return dist[rows, first], idx[rows, first]
+
+
+def unobserved_parts(model: ArticulatedObject, observed: list[np.ndarray], has_geometry: list[bool]) -> list[str]:
+    """Frame links of the parts that no observed point constrains: a part with geometry but no
+    points, or a geometry-less helper part whose whole subtree is unseen."""
+    tree = KinematicTree(model)
+    out = []
+    for p, part in enumerate(model.parts):
+        if len(observed[p]):
+            continue
+        if has_geometry[p] or not any(len(observed[s]) for s in tree.subtree(p)):
+            out.append(part.frame_link)
+    return out
+
+
+def initial_states(model: ArticulatedObject, q_init: np.ndarray | None) -> np.ndarray:
+    """q_init (clipped to the limits) or every joint's prior state."""
+    if q_init is not None:
+        q = np.asarray(model.configuration(q_init), dtype=float).copy()
+        return np.array([j.clip(v) for j, v in zip(model.movable_joints, q)], dtype=float)
+    return np.array([prior_state(j) for j in model.movable_joints], dtype=float)
+
+
+def _wrap(model: ArticulatedObject, q: np.ndarray) -> np.ndarray:
+    out = q.copy()
+    for j, joint in enumerate(model.movable_joints):
+        if joint.bounded:
+            out[j] = float(joint.clip(out[j]))
+        elif joint.is_angular:
+            out[j] = (out[j] + np.pi) % (2 * np.pi) - np.pi
+    return out
+
+
+@dataclass
+class GtsamJointSolver:
+    """Joint solve of the root pose and all joint states (see the module docstring).
+
+    residual: "point-to-plane" (model normals) or "point-to-point".
+    model_points: surface samples per part (the association targets).
+    max_points_per_part: observed points per part used in the solve (evenly strided subsample).
+    max_outer: association / weighting / LM rounds; lm_iterations: LM iterations per round.
+    scan_states: grid size of the coarse scan of each joint's range.
+    few_points: a part (with its subtree) seen by fewer points gets a prior at its scanned state.
+    flip_candidates: also try the root turned half round about its principal axes.
+    refine_root: False keeps the root pose fixed (only the joints move).
+    """
+
+    residual: str = "point-to-plane"
+    model_points: int = 1500
+    max_points_per_part: int = 400
+    max_outer: int = 8
+    lm_iterations: int = 5
+    scan_states: int = 24
+    scan_points: int = 128
+    few_points: int = 15
+    kernel_scale: float = 3.0
+    association_k: int = 6
+    flip_candidates: bool = True
+    refine_root: bool = True
+    seed: int = 0
+    name: str = "gtsam"
+
+    def __post_init__(self) -> None:
+        from artpose.errors import ConfigError
+
+        if self.residual not in ("point-to-plane", "point-to-point"):
+            raise ConfigError(f"residual: expected 'point-to-plane' or 'point-to-point', got {self.residual!r}")
+
+    # ---------------------------------------------------------------- start selection
+    def _root_candidates(self, model, samples, observed, camera_T_root_init, observation, truncate):
+        bases = [np.asarray(camera_T_root_init, dtype=float)]
+        if observation.init_root_pose is not None:
+            other = observation.init_root_pose
+            if not np.allclose(other, bases[0], atol=1e-9):
+                bases.append(other)
+        if not self.flip_candidates or not samples.has_geometry(0):
+            return bases
+        points = samples.points[0]
+        centre = points.mean(axis=0)
+        _, _, axes = np.linalg.svd(points - centre, full_matrices=False)
+        flips = []
+        for axis in axes:
+            flip = make_pose(axis_angle_matrix(axis, np.pi), centre - axis_angle_matrix(axis, np.pi) @ centre)
+            flips.append(flip)
+        candidates = []
+        for base in bases:
+            candidates.append(base)
+            candidates.extend(base @ f for f in flips)
+        # keep the flips that fit the observed root about as well as the given poses do
+        root_obs = subsample(observed[0], self.scan_points)
+        if len(root_obs) < self.few_points:
+            return candidates
+        fits = []
+        for c in candidates:
+            in_root = root_obs @ invert_pose(c)[:3, :3].T + invert_pose(c)[:3, 3]
+            fits.append(float(np.minimum(samples.trees[0].query(in_root)[0], truncate).mean()))
+        best_base = min(fits[i * 4] for i in range(len(bases)))
+        return [c for c, f in zip(candidates, fits) if f <= 1.5 * best_base + 0.01 * model.diagonal]
+
+    def _scan_all(self, model, tree, samples, observed_scan, camera_T_root, q, truncate):
+        """Every joint set by a coarse scan, parents before children (each scored on its subtree)."""
+        q = q.copy()
+        for p in range(1, len(model.parts)):
+            scored = [s for s in tree.subtree(p) if samples.has_geometry(s) and len(observed_scan[s])]
+            if not scored:
+                continue
+            states, costs = scan_joint(model, p, camera_T_root, q, samples.points, samples.trees,
+                                       observed_scan, scored, self.scan_states, truncate)
+            q[tree.part_joint[p].joint_index] = states[int(np.argmin(costs))]
+        return q
+
+    # ---------------------------------------------------------------- solve
+    def solve(self, model: ArticulatedObject, observation: Observation, camera_T_root_init: np.ndarray,
+              q_init: np.ndarray | None = None) -> KinematicSolution:
+        start = time.perf_counter()
+        tree = KinematicTree(model)
+        samples = part_samples(model, self.model_points, self.seed)
+        observed = observed_by_part(model, observation)
+        has_geometry = [samples.has_geometry(p) for p in range(len(model.parts))]
+        unobserved = unobserved_parts(model, observed, has_geometry)
+        diagonal = model.diagonal
+        truncate = 0.1 * diagonal
+        q0 = initial_states(model, q_init)
+        observed_scan = [subsample(o, self.scan_points) for o in observed]
+
+        # 1. the start: root candidates completed by joint scans, the best whole-object fit wins
+        candidates = self._root_candidates(model, samples, observed, camera_T_root_init, observation, truncate) \
+            if self.refine_root else [np.asarray(camera_T_root_init, dtype=float)]
+        scored = []
+        for c in candidates:
+            qc = self._scan_all(model, tree, samples, observed_scan, c, q0, truncate) if q_init is None else q0
+            scored.append((whole_object_cost(model, c, qc, samples.trees, observed_scan, truncate), c, qc))
+        best = min(range(len(scored)), key=lambda i: scored[i][0])
+        _, camera_T_root, q = scored[best]
+
+        # 2. ICP-style rounds of association, robust weights and LM
+        used = [subsample(o, self.max_points_per_part) if has_geometry[p] else o[:0] for p, o in enumerate(observed)]
+        subtree_points = [sum(len(used[s]) for s in tree.subtree(p)) for p in range(len(model.parts))]
+        q_prior = q.copy()
+        sigma_floor = 0.002 * diagonal
+        point_sigma = 0.005 * diagonal
+        rounds, cost = 0, float("inf")
+        for rounds in range(1, self.max_outer + 1):
+            camera_T_part, _ = tree.poses(camera_T_root, q)
+            matches, all_dist = [], []
+            for p in range(len(model.parts)):
+                if not len(used[p]):
+                    continue
+                part_T_camera = invert_pose(camera_T_part[p])
+                in_part = used[p] @ part_T_camera[:3, :3].T + part_T_camera[:3, 3]
+                dist, idx = associate(samples.trees[p], samples.normals[p], in_part, part_T_camera[:3, 3],
+                                      self.association_k)
+                matches.append((p, idx, dist))
+                all_dist.append(dist)
+            if not matches:
+                break
+            all_dist = np.concatenate(all_dist)
+            sigma = max(self.kernel_scale * float(np.median(all_dist)), sigma_floor)
+            cost = float(np.minimum(all_dist, truncate).mean())
+            graph, values = self._graph(model, tree, samples, used, matches, sigma, point_sigma,
+                                        camera_T_root, q, q_prior, subtree_points, diagonal)
+            params = gtsam.LevenbergMarquardtParams()
+            params.setMaxIterations(self.lm_iterations)
+            params.setRelativeErrorTol(1e-6)
+            try:
+                result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+            except RuntimeError as exc:  # an indeterminant system: keep the last good estimate
+                log.warning("joint solve: LM failed (%s); keeping the previous estimate", exc)
+                break
+            new_root = result.atPose3(ROOT_KEY).matrix() if self.refine_root else camera_T_root
+            new_q = q.copy()
+            for j in range(model.num_joints):
+                if result.exists(_joint_key(j)):
+                    new_q[j] = result.atDouble(_joint_key(j))
+            new_q = _wrap(model, new_q)
+            step_rot = float(np.linalg.norm(matrix_to_rotvec(camera_T_root[:3, :3].T @ new_root[:3, :3])))
+            step_trans = float(np.linalg.norm(new_root[:3, 3] - camera_T_root[:3, 3]))
+            step_q = float(np.max(np.abs(new_q - q))) if len(q) else 0.0
+            camera_T_root, q = new_root, new_q
+            if step_rot < 5e-4 and step_trans < 1e-4 * diagonal and step_q < 5e-4:
+                break
+        final = whole_object_cost(model, camera_T_root, q, samples.trees, used, truncate)
+        return KinematicSolution(
+            camera_T_root=camera_T_root, q=q, unobserved_parts=unobserved,
+            cost=final if np.isfinite(final) else cost,
+            extras={"rounds": rounds, "root_candidates": len(candidates), "chosen_candidate": best,
+                    "candidate_costs_m": [s[0] for s in scored], "time_s": time.perf_counter() - start},
+        )
+
+    def _graph(self, model, tree, samples, used, matches, sigma, point_sigma, camera_T_root, q, q_prior,
+               subtree_points, diagonal):
+        graph = gtsam.NonlinearFactorGraph()
+        values = gtsam.Values()
+        values.insert(ROOT_KEY, gtsam.Pose3(camera_T_root))
+        plane = self.residual == "point-to-plane"
+        for p, idx, dist in matches:
+            weight = (sigma**2 / (sigma**2 + dist**2)) ** 2  # Geman-McClure IRLS weight
+            scale = np.sqrt(weight) / point_sigma
+            joints = tree.chain_joints(p)
+            keys = [ROOT_KEY] + [_joint_key(j) for j in joints]
+            rows = len(idx) if plane else 3 * len(idx)
+            error = partial(_part_error, tree, p, joints, samples.points[p][idx], samples.normals[p][idx],
+                            used[p], scale, plane)
+            graph.add(gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(rows), keys, error))
+        # a weak root prior keeps the system well posed when the points are few or flat
+        root_sigmas = np.array([1.0, 1.0, 1.0, diagonal, diagonal, diagonal])
+        if not self.refine_root:
+            root_sigmas *= 1e-6
+        graph.add(gtsam.PriorFactorPose3(ROOT_KEY, gtsam.Pose3(camera_T_root),
+                                         gtsam.noiseModel.Diagonal.Sigmas(root_sigmas)))
+        for j, joint in enumerate(model.movable_joints):
+            key = _joint_key(j)
+            values.insert(key, float(q[j]))
+            lo, hi = joint.range
+            width = max(hi - lo, 1e-6)
+            part = model.part_of_joint[joint.name]
+            few = subtree_points[part] < self.few_points
+            # weak prior everywhere (well-posed), a firm one at the scanned state for barely seen parts
+            prior_sigma = 0.1 * width if few else 10.0 * width
+            graph.add(gtsam.PriorFactorDouble(key, float(q_prior[j] if few else q[j]),
+                                              gtsam.noiseModel.Isotropic.Sigma(1, prior_sigma)))
+            if joint.bounded:
+                limit_sigma = 0.05 if joint.is_angular else 0.01 * diagonal
+                # soft: a stiff barrier is invisible to LM's linear model inside the range and makes
+                # it reject every step that crosses a limit; the states are clamped after each solve
+                graph.add(gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(1), [key],
+                                             partial(_limit_error, lo, hi, limit_sigma)))
+        return graph, values
