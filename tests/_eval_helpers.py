@@ -86,3 +86,29 @@ def register_test_methods() -> None:
     register_method("test-init", InitMethod, "returns the init (tests)")
     register_method("test-raise", RaisingMethod, "always raises (tests)")
     register_method("test-centroid", CentroidMethod, "centroid, identity rotation (tests)", global_mode=True)
+
+
+_TINY_SPLITS: dict[str, Path] = {}
+
+
+def tiny_split(tmp_path_factory, categories=("oven", "dishwasher")) -> Path:
+    """A benchmark folder of 2 categories x 1 instance x 2 views (256 points), made once per session."""
+    from artpose.data import make_split
+
+    key = f"{tmp_path_factory.getbasetemp()}:{','.join(categories)}"
+    if key not in _TINY_SPLITS:
+        out = tmp_path_factory.mktemp("tiny_split")
+        make_split(out, list(categories), instances=1, views=2, seed=0, max_points=256)
+        _TINY_SPLITS[key] = out
+    return _TINY_SPLITS[key]
+
+
+def strip_times(records):
+    """Records without their time fields (what must be identical between equal runs)."""
+    out = []
+    for rec in records:
+        rec = {k: v for k, v in rec.items() if k not in ("time_s", "eval_time_s")}
+        if "estimate" in rec:
+            rec["estimate"] = {k: v for k, v in rec["estimate"].items() if k != "time_s"}
+        out.append(rec)
+    return out

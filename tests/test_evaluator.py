@@ -1,0 +1,100 @@
+"""The evaluator: records, failures, determinism across backends, resume, the run lock."""
+from __future__ import annotations
+
+import json
+import os
+
+import pytest
+
+from _eval_helpers import make_cases, register_test_methods, strip_times
+from artpose.errors import ConfigError, MethodNotFoundError, OutputError
+from evaluation.evaluator import RESULTS_FILE, RunLock, evaluate, read_records
+
+
+@pytest.fixture(scope="module")
+def cases(quirks_model, quirks_dir, tmp_path_factory):
+    register_test_methods()
+    return make_cases(quirks_model, quirks_dir, tmp_path_factory.mktemp("cases"), n=3, points=150)
+
+
+def test_records_score_the_method_and_failures_are_recorded(cases, tmp_path):
+    run = evaluate(cases, ["test-init", "test-raise"], tmp_path / "run", workers=1)
+    assert len(run.records) == 6 and run.n_new == 6
+    ok = [r for r in run.records if r["method"] == "test-init"]
+    assert all(r["status"] == "ok" for r in ok)
+    for rec in ok:  # the init method's root error is exactly the protocol's perturbation
+        assert rec["parts"][0]["rot_err_deg"] == pytest.approx(rec["init_rot_err_deg"], abs=1e-6)
+        assert 0.0 < rec["init_rot_err_deg"] <= 30.0
+        assert rec["time_s"] >= 0.0 and rec["eval_time_s"] >= rec["time_s"]
+        assert set(rec["estimate"]["camera_T_link"]) == {"base", "link_0", "link_1_helper", "link_1", "link_2"}
+    failed = [r for r in run.records if r["method"] == "test-raise"]
+    assert all(r["status"] == "failed" and "test-raise always fails" in r["error"] for r in failed)
+    lines = (tmp_path / "run" / RESULTS_FILE).read_text().splitlines()
+    assert len(lines) == 6 and all(json.loads(line)["case"] for line in lines)
+
+
+def test_same_seed_same_results_whatever_the_backend(cases, tmp_path):
+    serial = evaluate(cases, ["test-init", "test-centroid"], tmp_path / "a", workers=1, seed=3)
+    pooled = evaluate(cases, ["test-init", "test-centroid"], tmp_path / "b", workers=2, backend="process", seed=3)
+    assert strip_times(serial.records) == strip_times(pooled.records)
+    other = evaluate(cases, ["test-init"], tmp_path / "c", workers=1, seed=4)
+    assert other.records[0]["init_rot_err_deg"] != serial.records[-1]["init_rot_err_deg"]
+
+
+def test_dask_backend_on_a_loopback_cluster(cases, tmp_path):
+    distributed = pytest.importorskip("distributed")
+    # threads in this process over loopback TCP: nothing leaves the machine
+    with distributed.LocalCluster(n_workers=1, processes=False, protocol="tcp", host="127.0.0.1",
+                                  dashboard_address=None) as cluster, \
+            distributed.Client(cluster) as client:
+        run = evaluate(cases, ["test-init"], tmp_path / "d", backend="dask", client=client, seed=3)
+    serial = evaluate(cases, ["test-init"], tmp_path / "s", workers=1, seed=3)
+    assert strip_times(run.records) == strip_times(serial.records)
+
+
+def test_interrupted_run_resumes_and_loses_nothing(cases, tmp_path):
+    full = evaluate(cases, ["test-init", "test-centroid"], tmp_path / "full", workers=1)
+    out = tmp_path / "resumed"
+    out.mkdir()
+    lines = (tmp_path / "full" / RESULTS_FILE).read_text().splitlines(keepends=True)
+    # a stop after two records, in the middle of writing the third
+    (out / RESULTS_FILE).write_text(lines[0] + lines[3] + lines[1][: len(lines[1]) // 2])
+    (out / "run.json").write_text((tmp_path / "full" / "run.json").read_text())
+    resumed = evaluate(cases, ["test-init", "test-centroid"], out, workers=1)
+    assert resumed.n_new == 4
+    assert strip_times(resumed.records) == strip_times(full.records)
+    again = evaluate(cases, ["test-init", "test-centroid"], out, workers=1)
+    assert again.n_new == 0 and len(read_records(out / RESULTS_FILE)) == 6
+
+
+def test_resume_refuses_other_settings(cases, tmp_path):
+    evaluate(cases[:1], ["test-init"], tmp_path / "r", workers=1, seed=0)
+    with pytest.raises(ConfigError, match="seed"):
+        evaluate(cases[:1], ["test-init"], tmp_path / "r", workers=1, seed=1)
+
+
+def test_lock_refuses_a_second_writer_and_takes_over_a_stale_one(cases, tmp_path):
+    out = tmp_path / "locked"
+    out.mkdir()
+    (out / ".lock").write_text(str(os.getppid()))  # a live process
+    with pytest.raises(OutputError, match="holds"):
+        evaluate(cases[:1], ["test-init"], out, workers=1)
+    child = os.fork()
+    if child == 0:
+        os._exit(0)
+    os.waitpid(child, 0)
+    (out / ".lock").write_text(str(child))  # a process that is gone
+    run = evaluate(cases[:1], ["test-init"], out, workers=1)
+    assert run.n_new == 1 and not (out / ".lock").exists()
+    with RunLock(out):
+        assert (out / ".lock").read_text() == str(os.getpid())
+
+
+def test_unknown_methods_and_empty_global_runs_are_refused(cases, tmp_path):
+    with pytest.raises(MethodNotFoundError):
+        evaluate(cases, ["no-such-method"], tmp_path / "x", workers=1)
+    with pytest.raises(ConfigError, match="nothing to run"):
+        evaluate(cases, ["test-init"], tmp_path / "y", protocols=["global"], workers=1)
+    run = evaluate(cases, ["test-init", "test-centroid"], tmp_path / "z", protocols=["global"], workers=1)
+    assert {r["method"] for r in run.records} == {"test-centroid"} and run.skipped == ["test-init/global"]
+    assert all("init_rot_err_deg" not in r for r in run.records)

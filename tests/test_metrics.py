@@ -1,0 +1,149 @@
+"""Metrics, statistics and protocols: known errors in, the same numbers out."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from artpose.geometry import axis_angle_matrix, make_pose, rotation_error_deg
+from artpose.observation import GroundTruth
+from evaluation.metrics import MetricsError, ModelReference, score_estimate, success_key, wrap_angle
+from evaluation.protocols import Protocol, case_rng, parse_protocols
+from evaluation.stats import Statistics, summarize_records
+
+
+@pytest.fixture(scope="module")
+def setup(quirks_model):
+    model = quirks_model
+    q = np.array([0.7, 0.004, 1.0])
+    camera_T_base = make_pose(axis_angle_matrix(np.array([0.0, 0.6, 0.8]), 0.9), np.array([0.1, -0.2, 2.0]))
+    truth = GroundTruth({n: camera_T_base @ T for n, T in model.forward_kinematics(q).items()}, model.joint_dict(q))
+    return model, ModelReference(model), truth, q
+
+
+def _moved_root(reference, truth, link, delta_part):
+    est = dict(truth.camera_T_link)
+    est[link] = truth.camera_T_link[link] @ delta_part
+    return est
+
+
+def test_perfect_estimate_has_zero_errors_and_succeeds(setup):
+    model, ref, truth, q = setup
+    metrics = score_estimate(ref, truth.camera_T_link, truth.joints, truth)
+    assert [p.index for p in metrics.parts] == [0, 1, 3]  # part 2 is a helper link without geometry
+    for p in metrics.parts:
+        assert p.rot_err_deg < 1e-5 and p.trans_err_m < 1e-9 and p.add_m < 1e-9
+    assert all(metrics.success.values())
+    assert len(metrics.joints) == 3  # the helper part's joint still counts
+    assert all(j.value < 1e-9 for j in metrics.joints)
+
+
+def test_rotation_about_the_part_centre_gives_rotation_error_only(setup):
+    model, ref, truth, q = setup
+    centre = ref.centre[0]
+    rot = make_pose(axis_angle_matrix(np.array([1.0, 0.0, 0.0]), np.radians(10.0)))
+    delta = make_pose(None, centre) @ rot @ make_pose(None, -centre)
+    metrics = score_estimate(ref, _moved_root(ref, truth, "base", delta), truth.joints, truth)
+    root = metrics.parts[0]
+    assert root.rot_err_deg == pytest.approx(10.0, abs=1e-6)
+    assert root.trans_err_m == pytest.approx(0.0, abs=1e-9)
+    assert root.add_m > 0.0
+    assert not root.success[success_key(5.0, 0.05)]
+    assert metrics.parts[1].rot_err_deg < 1e-5  # other parts untouched
+
+
+def test_translation_error_in_metres_and_diagonal_fraction(setup):
+    model, ref, truth, q = setup
+    delta = make_pose(None, np.array([0.0, 0.03, 0.0]))
+    metrics = score_estimate(ref, _moved_root(ref, truth, "link_0", delta), truth.joints, truth)
+    part = metrics.parts[1]
+    assert part.trans_err_m == pytest.approx(0.03, abs=1e-9)
+    assert part.trans_err_frac == pytest.approx(0.03 / model.diagonal)
+    assert part.add_m == pytest.approx(0.03, abs=1e-9)
+    assert part.success[success_key(5.0, 0.05)] and not part.success[success_key(2.0, 0.02)]
+    assert metrics.success[success_key(5.0, 0.05)] and not metrics.success[success_key(2.0, 0.02)]
+
+
+def test_joint_errors_wrap_angles_and_use_metres_for_prismatic(setup):
+    model, ref, truth, q = setup
+    joints = dict(truth.joints)
+    joints["joint_2"] = truth.joints["joint_2"] + 2 * np.pi - 0.1  # continuous: 0.1 rad away
+    joints["joint_1"] = truth.joints["joint_1"] + 0.002
+    metrics = score_estimate(ref, truth.camera_T_link, joints, truth)
+    by_name = {j.name: j for j in metrics.joints}
+    assert by_name["joint_2"].joint_err_deg == pytest.approx(np.degrees(0.1))
+    assert by_name["joint_1"].joint_err_m == pytest.approx(0.002) and by_name["joint_1"].joint_err_deg is None
+    assert by_name["joint_0"].joint_err_deg == pytest.approx(0.0)
+    assert float(wrap_angle(np.pi + 0.5)) == pytest.approx(-np.pi + 0.5)
+
+
+def test_missing_link_or_joint_raises(setup):
+    model, ref, truth, q = setup
+    est = {k: v for k, v in truth.camera_T_link.items() if k != "link_0"}
+    with pytest.raises(MetricsError, match="link_0"):
+        score_estimate(ref, est, truth.joints, truth)
+    with pytest.raises(MetricsError, match="joint_1"):
+        score_estimate(ref, truth.camera_T_link, {"joint_0": 0.0, "joint_2": 0.0}, truth)
+
+
+def test_truth_with_root_only_is_completed_by_kinematics(setup):
+    model, ref, truth, q = setup
+    partial = GroundTruth({"base": truth.camera_T_link["base"]}, truth.joints)
+    metrics = score_estimate(ref, truth.camera_T_link, truth.joints, partial)
+    assert max(p.rot_err_deg for p in metrics.parts) < 1e-5
+    assert max(p.trans_err_m for p in metrics.parts) < 1e-9
+
+
+def test_statistics_of_known_values():
+    st = Statistics.of([1.0, 2.0, 3.0, 4.0, None, float("nan")])
+    assert st.n == 4 and st.mean == pytest.approx(2.5) and st.median == pytest.approx(2.5)
+    assert st.min == 1.0 and st.max == 4.0 and st.p90 == pytest.approx(3.7)
+    empty = Statistics.of([])
+    assert empty.n == 0 and empty.to_json()["mean"] is None
+
+
+def _rec(method, case, status="ok", rot=(1.0, 2.0), ok=True, category="oven"):
+    parts = [{"index": i, "frame_link": f"l{i}", "rot_err_deg": r, "trans_err_m": 0.01, "trans_err_frac": 0.01,
+              "add_m": 0.01, "success": {"success_5deg_5cm": ok}} for i, r in enumerate(rot)]
+    return {"method": method, "protocol": "refine", "case": case, "category": category, "status": status,
+            "time_s": 0.5 if status == "ok" else None, "parts": parts if status == "ok" else [],
+            "joints": [{"index": 0, "joint_err_deg": 3.0}] if status == "ok" else [],
+            "success": {"success_5deg_5cm": ok} if status == "ok" else {}}
+
+
+def test_summary_counts_failures_against_success_and_keeps_part_columns():
+    records = [_rec("a", "c1", rot=(1.0, 3.0)), _rec("a", "c2", rot=(3.0, 5.0), ok=False), _rec("a", "c3", status="failed")]
+    cell = summarize_records(records)["refine"]["oven"]["a"]
+    assert cell["n_cases"] == 3 and cell["n_failed"] == 1
+    assert [p["index"] for p in cell["parts"]] == [0, 1]
+    assert cell["parts"][0]["rot_err_deg"]["mean"] == pytest.approx(2.0)
+    assert cell["parts"][1]["rot_err_deg"]["mean"] == pytest.approx(4.0)
+    assert cell["success_rate"]["success_5deg_5cm"] == pytest.approx(1 / 3)
+    assert cell["joints"][0]["unit"] == "deg"
+    pooled = summarize_records(records)["refine"]["all"]["a"]
+    assert [p["index"] for p in pooled["parts"]] == [0]
+
+
+def test_refine_perturbation_depends_on_seed_and_case_only():
+    truth = make_pose(axis_angle_matrix(np.array([0.0, 0.0, 1.0]), 0.3), np.array([0.0, 0.0, 2.0]))
+    proto = Protocol("refine", 30.0, 0.05, seed=7)
+    a = proto.initial_root_pose("oven_000_v00", truth, 1.0)
+    assert np.array_equal(a, Protocol("refine", 30.0, 0.05, seed=7).initial_root_pose("oven_000_v00", truth, 1.0))
+    assert not np.allclose(a, proto.initial_root_pose("oven_000_v01", truth, 1.0))
+    assert not np.allclose(a, Protocol("refine", 30.0, 0.05, seed=8).initial_root_pose("oven_000_v00", truth, 1.0))
+    errs = [Protocol("refine", 30.0, 0.05, seed=s).initial_root_pose("c", truth, 2.0) for s in range(40)]
+    rot = [float(rotation_error_deg(e, truth)) for e in errs]
+    trans = [float(np.linalg.norm(e[:3, 3] - truth[:3, 3])) for e in errs]
+    assert max(rot) <= 30.0 + 1e-9 and max(rot) > 15.0
+    assert max(trans) <= 0.1 + 1e-12 and max(trans) > 0.05
+    assert Protocol("global").initial_root_pose("c", truth, 1.0) is None
+    assert case_rng(0, "x").random() == case_rng(0, "x").random()
+
+
+def test_protocol_names_are_checked():
+    from artpose.errors import ConfigError
+
+    assert parse_protocols("both") == ["refine", "global"]
+    with pytest.raises(ConfigError):
+        parse_protocols("refine,sideways")
+    with pytest.raises(ConfigError):
+        Protocol("sideways")
