@@ -36,6 +36,44 @@ def methods_cmd() -> None:
         typer.echo(f"{spec.name:<28} [{mode}] {spec.description}")
 
 
+# ---- estimate (artpose.pipeline)
+@app.command("estimate")
+def estimate_cmd(
+    model: Path = typer.Argument(..., help="A .urdf file or a PartNet-Mobility folder (its mobility.urdf)."),
+    observations: list[Path] = typer.Argument(..., help="Observation .npz files (points, labels, link_names, optional init_root_pose)."),
+    method: str = typer.Option("icp+gtsam", "--method", "-m", help="A registered method (`artpose methods`)."),
+    output: Optional[Path] = typer.Option(None, "--output", "-o", help="OUT.json for one observation."),
+    output_dir: Optional[Path] = typer.Option(None, "--output-dir", help="Write DIR/<obs stem>.json per observation."),
+) -> None:
+    """Estimate every link's pose and every joint state; JSON to OUT.json, DIR/, or stdout (one
+    indented object for one observation, one compact line per observation for several)."""
+    import json
+
+    from tqdm import tqdm
+
+    from artpose.pipeline import estimate_files
+
+    bars: list[tqdm] = []  # made after the first observation, so a refused run prints no bar
+
+    def progress(done: int, total: int) -> None:
+        if total > 1 and not bars:
+            bars.append(tqdm(total=total, desc="estimate", unit="obs", leave=False))
+        if bars:
+            bars[0].update(done - bars[0].n)
+
+    try:
+        results = estimate_files(model, observations, method, output, output_dir, progress=progress)
+    finally:
+        for bar in bars:
+            bar.close()
+    if output is None and output_dir is None:
+        for _, result in results:
+            typer.echo(json.dumps(result.to_json(), indent=1 if len(results) == 1 else None))
+    else:
+        for path, result in results:
+            typer.echo(f"{path}: {result.method} {result.time_s * 1000:.1f} ms", err=True)
+
+
 # ---- data (artpose.data, artpose.render)
 @data_app.command("make")
 def data_make_cmd(
@@ -232,6 +270,52 @@ def regress_cmd(
     typer.echo(result.format(only_regressions=not show_all))
     if not result.ok:
         raise typer.Exit(1)
+
+
+# ---- train (policies.training)
+@app.command("train")
+def train_cmd(
+    config: str = typer.Option("default", "--config", help="Preset of policies.config.PRESETS (default, pointnet, paper, tiny)."),
+    out: Path = typer.Option(Path("runs/reaper"), "--out", help="Output folder: checkpoint.pt, policy.pt, curves.csv/png."),
+    data: Path = typer.Option(Path("data/builtin"), "--data", help="Benchmark split folder (its train and val splits)."),
+    seed: Optional[int] = typer.Option(None, "--seed", help="Seed of every generator (default: the preset's)."),
+    imitation_steps: Optional[int] = typer.Option(None, "--imitation-steps", help="Imitation gradient steps."),
+    rl_steps: Optional[int] = typer.Option(None, "--rl-steps", help="PPO iterations."),
+    exclude_category: Optional[list[str]] = typer.Option(None, "--exclude-category", help="Leave a category out (repeatable)."),
+    resume: bool = typer.Option(False, "--resume", help="Continue from OUT/checkpoint.pt."),
+    export: Optional[Path] = typer.Option(None, "--export", help="Also write the weights-only policy here."),
+) -> None:
+    """Train the ReAPER policy: DAgger imitation (Eq. 1), then PPO (Eq. 2)."""
+    import shutil
+
+    from tqdm import tqdm
+
+    from policies.config import get_config
+    from policies.training import train
+
+    cfg = get_config(config, seed=seed, imitation_steps=imitation_steps, rl_steps=rl_steps,
+                     exclude_categories=tuple(exclude_category) if exclude_category else None)
+    bars: dict[str, tqdm] = {}
+
+    def progress(phase: str, step: int, total: int, stats: dict) -> None:
+        bar = bars.get(phase)
+        if bar is None:
+            bar = bars[phase] = tqdm(total=total, desc=phase, initial=step - 1, dynamic_ncols=True)
+        bar.update(step - bar.n)
+        key = "imitation/loss" if phase == "imitation" else "rl/episode_return"
+        if key in stats:
+            bar.set_postfix({key.split("/")[1]: f"{stats[key]:.3f}"}, refresh=False)
+
+    command = " ".join(["artpose", *sys.argv[1:]])
+    result = train(cfg, data, out, resume=resume, progress=progress,
+                   meta={"command": command, "preset": config, "data": str(data)})
+    for bar in bars.values():
+        bar.close()
+    if export is not None:
+        export.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(result.policy, export)
+    typer.echo(f"checkpoint {result.checkpoint}; curves {result.curves_csv}, {result.curves_png}")
+    typer.echo(" ".join(f"{k}={v:.4g}" for k, v in result.metrics.items()))
 
 
 # ---------------------------------------------------------------- entry point

@@ -202,3 +202,45 @@ class Estimator:
 
     def __repr__(self) -> str:
         return f"Estimator({self.name!r}, {self.root_registrar!r}, {self.child_solver!r})"
+
+
+# ---------------------------------------------------------------- files in, files out (the `artpose estimate` contract)
+def estimate_files(model_path: str | Path, observation_paths: list[str | Path], method: str = "icp+gtsam",
+                   output: str | Path | None = None, output_dir: str | Path | None = None,
+                   progress: Any = None, **options: Any) -> list[tuple[Path, Estimate]]:
+    """Load the model once, estimate every observation with ``method`` and write the contract's
+    OUT.json: to ``output`` (one observation only), or ``output_dir/<obs stem>.json`` per
+    observation, or nowhere (the caller prints). ``time_s`` counts the estimation alone.
+    ``progress(done, total)`` is called after each observation."""
+    from artpose.errors import ConfigError
+    from artpose.registry import get_method
+    from artpose.urdf import load_model
+
+    paths = [Path(p) for p in observation_paths]
+    if not paths:
+        raise ConfigError("observations: expected at least one OBS.npz")
+    if output is not None and output_dir is not None:
+        raise ConfigError("--output and --output-dir: expected one of them, got both")
+    if output is not None and len(paths) > 1:
+        raise ConfigError(f"--output: expected one observation, got {len(paths)}; use --output-dir DIR for several")
+    targets: list[Path | None] = [Path(output) if output is not None else None] * len(paths)
+    if output_dir is not None:
+        targets = [Path(output_dir) / f"{p.stem}.json" for p in paths]
+        if len(set(targets)) != len(targets):
+            raise ConfigError("--output-dir: expected observations with distinct file names, some share a stem")
+    model = load_model(model_path)
+    runner = get_method(method, **options)
+    out = []
+    for done, (path, target) in enumerate(zip(paths, targets), start=1):
+        observation = load_observation(path)
+        observation.check_against(model.link_names)
+        start = time.perf_counter()
+        result = runner.estimate(model, observation)
+        result.time_s = time.perf_counter() - start
+        result.method = method
+        if target is not None:
+            result.save(target)
+        out.append((path, result))
+        if progress is not None:
+            progress(done, len(paths))
+    return out
