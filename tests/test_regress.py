@@ -1,0 +1,94 @@
+"""Accuracy regression: the tolerance rules, and the committed check of a real method on a small split."""
+from __future__ import annotations
+
+import copy
+import json
+from pathlib import Path
+
+import pytest
+
+from _eval_helpers import register_test_methods, tiny_split
+from artpose.errors import ConfigError
+from evaluation.benchmark import evaluate_split
+from evaluation.regression import BASELINE_DIR, Tolerances, check_run, compare, make_baseline
+
+SMALL_BASELINE = BASELINE_DIR / "test-small.json"
+SMALL_METHOD = "icp+gtsam"
+
+
+def _summary(rot0=2.0, trans0=0.01, joint=3.0, success=0.8, failed=0):
+    stat = lambda v: {"mean": v}  # noqa: E731
+    cell = {"n_cases": 5, "n_failed": failed,
+            "parts": [{"index": 0, "rot_err_deg": stat(rot0), "trans_err_frac": stat(trans0)},
+                      {"index": 1, "rot_err_deg": stat(4.0), "trans_err_frac": stat(0.02)}],
+            "joints": [{"index": 0, "unit": "deg", "joint_err_deg": stat(joint)}],
+            "success_rate": {"success_5deg_5cm": success}}
+    return {"refine": {"oven": {"m": cell}, "all": {"m": cell}}}
+
+
+def test_identical_figures_pass_and_worse_ones_regress():
+    base = make_baseline(_summary())
+    assert "all" not in base["figures"]["refine"]
+    assert compare(_summary(), base).ok
+    # 2.0 deg may rise by max(0.5 deg, 25 %) = 0.5 deg
+    assert compare(_summary(rot0=2.49), base).ok
+    worse = compare(_summary(rot0=2.51), base)
+    assert [r.quantity for r in worse.regressions] == ["rot_err_deg[0]"]
+    assert "REGRESSED" in worse.format(only_regressions=True)
+    assert not compare(_summary(trans0=0.016), base).ok      # 0.01 + max(0.005, 0.0025)
+    assert not compare(_summary(joint=3.8), base).ok         # 3.0 + max(0.5, 0.75)
+    assert compare(_summary(joint=3.7), base).ok
+    assert not compare(_summary(success=0.65), base).ok      # may drop 0.10
+    assert not compare(_summary(failed=1), base).ok
+    assert compare(_summary(rot0=1.0, success=1.0), base).ok  # better is fine
+    assert compare(_summary(rot0=2.6), base, Tolerances(rel=0.5)).ok
+
+
+def test_cells_missing_from_the_run_are_listed_and_no_overlap_is_an_error():
+    base = make_baseline(_summary())
+    other = copy.deepcopy(base)
+    other["figures"]["refine"]["laptop"] = other["figures"]["refine"]["oven"]
+    result = compare(_summary(), other)
+    assert result.ok and result.missing == ["refine/laptop/m"]
+    with pytest.raises(ConfigError):
+        compare({"global": {}}, base)
+
+
+def test_a_degraded_run_fails_the_check(tmp_path_factory, tmp_path):
+    register_test_methods()
+    split = tiny_split(tmp_path_factory)
+    evaluate_split(split, ["test-init"], tmp_path / "good", workers=1, max_angle_deg=5.0, pictures=False)
+    summary = json.loads((tmp_path / "good" / "summary.json").read_text())["summary"]
+    (tmp_path / "base.json").write_text(json.dumps(make_baseline(summary)))
+    assert check_run(tmp_path / "good", tmp_path / "base.json").ok
+    evaluate_split(split, ["test-init"], tmp_path / "bad", workers=1, max_angle_deg=30.0, pictures=False)
+    result = check_run(tmp_path / "bad", tmp_path / "base.json")
+    assert not result.ok and any(r.quantity == "rot_err_deg[0]" for r in result.regressions)
+
+
+def test_real_method_on_the_small_split_matches_its_committed_baseline(tmp_path_factory, tmp_path):
+    """The committed figures of icp+gtsam on the tiny split (regenerate with
+    `python tests/test_regress.py` after an intended change)."""
+    split = tiny_split(tmp_path_factory)
+    evaluate_split(split, [SMALL_METHOD], tmp_path / "run", workers=1, pictures=False)
+    result = check_run(tmp_path / "run", SMALL_BASELINE)
+    assert result.ok, result.format(only_regressions=True)
+    assert len(result.rows) >= 10 and not result.missing
+
+
+if __name__ == "__main__":  # regenerate the committed small baseline
+    import sys
+    import tempfile
+
+    from artpose.data import make_split
+    from evaluation.regression import save_baseline
+
+    with tempfile.TemporaryDirectory() as tmp:
+        split = Path(tmp) / "split"
+        make_split(split, ["oven", "dishwasher"], instances=1, views=2, seed=0, max_points=256)
+        evaluate_split(split, [SMALL_METHOD], Path(tmp) / "run", workers=1, pictures=False)
+        summary = json.loads((Path(tmp) / "run" / "summary.json").read_text())["summary"]
+        save_baseline(SMALL_BASELINE, make_baseline(summary, description="icp+gtsam on the tiny test split "
+                                                    "(oven, dishwasher; 1 instance x 2 views, 256 points, seed 0)",
+                                                    command="python tests/test_regress.py"))
+        print(f"wrote {SMALL_BASELINE}", file=sys.stderr)

@@ -1,0 +1,75 @@
+"""Reports: tables agree with the records, plots and worst-case pictures are real PNGs."""
+from __future__ import annotations
+
+import csv
+import io
+import json
+
+import numpy as np
+import pytest
+
+from _eval_helpers import make_cases, register_test_methods
+from evaluation.evaluator import evaluate
+from evaluation.report import category_order, format_table, worst_records, write_report
+
+PNG = b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.fixture(scope="module")
+def run(quirks_model, quirks_dir, tmp_path_factory):
+    register_test_methods()
+    cases = make_cases(quirks_model, quirks_dir, tmp_path_factory.mktemp("cases"), n=3, points=150)
+    out = tmp_path_factory.mktemp("run")
+    result = evaluate(cases, ["test-init", "test-centroid", "test-raise"], out, protocols=["refine", "global"], workers=1)
+    return out, result, write_report(out, result.records, worst_k=1)
+
+
+def test_table_means_match_the_records(run):
+    out, result, report = run
+    init = [r for r in result.records if r["method"] == "test-init"]
+    mean_root = np.mean([r["parts"][0]["rot_err_deg"] for r in init])
+    row = next(line for line in report.tables["refine"].splitlines() if "| test-init |" in line)
+    assert row.split("|")[3].strip().startswith(f"{mean_root:.1f}°")
+    raise_row = next(line for line in report.tables["refine"].splitlines() if "| test-raise |" in line)
+    assert "3 (3 failed)" in raise_row
+    assert "test-init" not in report.tables["global"]  # no global mode
+    text = (out / "table.md").read_text()
+    assert "Protocol: refine" in text and "Protocol: global" in text and "30.0°" in text
+
+
+def test_summary_and_csv_hold_statistics(run):
+    out, result, report = run
+    summary = json.loads((out / "summary.json").read_text())
+    cell = summary["summary"]["refine"]["quirks"]["test-init"]
+    assert cell["n_cases"] == 3 and set(cell["parts"][0]["rot_err_deg"]) >= {"mean", "median", "p90", "p95"}
+    assert len(summary["failures"]) == 3 and "always fails" in summary["failures"][0]["error"]
+    rows = list(csv.DictReader(io.StringIO((out / "table.csv").read_text())))
+    root_rot = [r for r in rows if r["method"] == "test-init" and r["quantity"] == "rot_err_deg"
+                and r["index"] == "0" and r["category"] == "quirks" and r["protocol"] == "refine"]
+    assert len(root_rot) == 1
+    assert float(root_rot[0]["mean"]) == pytest.approx(cell["parts"][0]["rot_err_deg"]["mean"], rel=1e-5)
+
+
+def test_plots_and_worst_pictures_are_pngs_linked_from_the_report(run):
+    out, result, report = run
+    for name in ("cdf_refine.png", "cdf_global.png", "accuracy_vs_time.png"):
+        assert (out / name).read_bytes()[:8] == PNG
+    worst = worst_records(result.records, 1)
+    assert set(worst) == {("refine", "test-init"), ("refine", "test-centroid"), ("global", "test-centroid")}
+    worst_init = worst[("refine", "test-init")][0]
+    assert worst_init["parts"][0]["rot_err_deg"] == max(r["parts"][0]["rot_err_deg"] for r in result.records
+                                                        if r["method"] == "test-init")
+    md = (out / "report.md").read_text()
+    pictures = sorted((out / "worst").glob("*.png"))
+    assert len(pictures) == 3
+    for picture in pictures:
+        assert picture.read_bytes()[:8] == PNG and f"worst/{picture.name}" in md
+    assert "## Failures (3)" in md
+
+
+def test_category_order_follows_the_paper_then_all():
+    assert category_order(["zzz", "all", "oven", "eyeglasses"]) == ["eyeglasses", "oven", "zzz", "all"]
+
+
+def test_table_of_an_empty_protocol_has_only_a_header():
+    assert format_table({}, "refine").count("\n") == 2
