@@ -10,9 +10,9 @@ from artpose.shapes.writer import JointSpec, ObjectSpec, PartSpec
 
 
 def build(rng: np.random.Generator) -> ObjectSpec:
-    lens_w, squash = rng.uniform(0.045, 0.056), rng.uniform(0.6, 0.85)
-    rim, rim_d, bridge = rng.uniform(0.002, 0.0035), rng.uniform(0.003, 0.005), rng.uniform(0.014, 0.022)
-    end_w, end_len = rng.uniform(0.004, 0.008), rng.uniform(0.008, 0.014)
+    lens_w, squash = rng.uniform(0.048, 0.056), rng.uniform(0.6, 0.85)
+    rim, rim_d, bridge = rng.uniform(0.002, 0.0035), rng.uniform(0.003, 0.005), rng.uniform(0.016, 0.022)
+    end_w, end_len = rng.uniform(0.005, 0.009), rng.uniform(0.008, 0.014)
     temple_len, temple_h, temple_w = rng.uniform(0.12, 0.15), rng.uniform(0.003, 0.006), rng.uniform(0.0015, 0.003)
     bend_len, bend = rng.uniform(0.025, 0.04), np.radians(rng.uniform(20.0, 40.0))
     lens_h = lens_w * squash
