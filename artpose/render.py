@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import asdict, dataclass, field
+from functools import lru_cache
 from typing import Any
 
 import numpy as np
@@ -53,15 +54,20 @@ class Camera:
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
 
     def pixel_directions(self) -> np.ndarray:
-        """(H, W, 3) camera-frame ray directions with z = 1, so a hit at ray length t has depth t."""
-        if not hasattr(self, "_directions"):
-            u, v = np.meshgrid(np.arange(self.width) + 0.5, np.arange(self.height) + 0.5)
-            directions = np.stack([(u - self.cx) / self.fx, (v - self.cy) / self.fy, np.ones_like(u)], -1)
-            object.__setattr__(self, "_directions", directions.astype(np.float32))
-        return self._directions
+        """(H, W, 3) camera-frame ray directions with z = 1, so a hit at ray length t has depth t
+        (computed once per intrinsics; read-only)."""
+        return _pixel_directions(self.width, self.height, self.fx, self.fy, self.cx, self.cy)
 
     def to_json(self) -> dict[str, float]:
         return asdict(self)
+
+
+@lru_cache(maxsize=8)
+def _pixel_directions(width: int, height: int, fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
+    u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
+    directions = np.stack([(u - cx) / fx, (v - cy) / fy, np.ones_like(u)], -1).astype(np.float32)
+    directions.flags.writeable = False
+    return directions
 
 
 @dataclass(frozen=True)
@@ -70,20 +76,22 @@ class RenderNoise:
     object's diagonal (so metric and unit-size objects get the same relative noise);
     ``outlier_fraction``: share of the output points replaced by points uniform in the object's
     bounding box grown by ``outlier_margin`` (fraction of the diagonal on each side), labelled like
-    their nearest surface point; ``label_flip_near_boundary``: probability that a point whose
-    ``boundary_k`` nearest neighbours include another part takes that part's link label."""
+    their nearest surface point; ``label_flip_near_boundary``: probability that a point near a part
+    boundary takes the other part's link label, where near means that a pixel within
+    ``boundary_radius_px`` pixels (Chebyshev distance) shows another part, as a 2D segmentation
+    network would blur the boundary."""
 
     depth_sigma_diag: float = 0.0
     outlier_fraction: float = 0.0
     outlier_margin: float = 0.1
     label_flip_near_boundary: float = 0.0
-    boundary_k: int = 8
+    boundary_radius_px: int = 2
 
     def __post_init__(self) -> None:
         if self.depth_sigma_diag < 0 or not 0 <= self.outlier_fraction < 1 or self.outlier_margin < 0:
             raise ConfigError(f"noise: expected depth_sigma_diag >= 0, 0 <= outlier_fraction < 1, got {self}")
-        if not 0 <= self.label_flip_near_boundary <= 1 or self.boundary_k < 1:
-            raise ConfigError(f"noise: expected 0 <= label_flip_near_boundary <= 1 and boundary_k >= 1, got {self}")
+        if not 0 <= self.label_flip_near_boundary <= 1 or self.boundary_radius_px < 1:
+            raise ConfigError(f"noise: expected 0 <= label_flip_near_boundary <= 1 and boundary_radius_px >= 1, got {self}")
 
     @staticmethod
     def none() -> "RenderNoise":
@@ -260,22 +268,39 @@ class RenderedObservation:
     hits: Hits | None = field(default=None, repr=False)
 
 
-def _flip_boundary_labels(points: np.ndarray, link_index: np.ndarray, part_of_point: np.ndarray,
+@lru_cache(maxsize=8)
+def _window_offsets(radius: int) -> np.ndarray:
+    """(K, 2) pixel offsets (dv, du) within ``radius`` (Chebyshev), nearest first, (0, 0) left out."""
+    offsets = np.array([(dv, du) for dv in range(-radius, radius + 1) for du in range(-radius, radius + 1)
+                        if (dv, du) != (0, 0)])
+    return offsets[np.argsort(np.hypot(offsets[:, 0], offsets[:, 1]), kind="stable")]
+
+
+def _flip_boundary_labels(hits: Hits, keep: np.ndarray, part_of_link: np.ndarray, camera: Camera,
                           noise: RenderNoise, rng: np.random.Generator) -> np.ndarray:
-    """Labels where points near another part (among their k nearest neighbours) take, with
-    probability p, the link label of the nearest such neighbour."""
-    k = min(noise.boundary_k + 1, len(points))
-    if noise.label_flip_near_boundary <= 0 or k < 2:
-        return link_index
-    _, neighbours = cKDTree(points).query(points, k=k)
-    neighbours = neighbours[:, 1:]
-    other = part_of_point[neighbours] != part_of_point[:, None]  # (N, k-1)
-    near_boundary = other.any(axis=1)
-    flip = near_boundary & (rng.random(len(points)) < noise.label_flip_near_boundary)
-    first_other = neighbours[np.arange(len(points)), np.argmax(other, axis=1)]
-    labels = link_index.copy()
-    labels[flip] = link_index[first_other[flip]]
-    return labels
+    """Link labels of the kept hits where, with probability p, a point with another part's pixel
+    nearby takes the link label of the nearest such pixel."""
+    links = hits.link_index[keep]
+    hit_parts = part_of_link[hits.link_index]
+    if noise.label_flip_near_boundary <= 0 or hit_parts.min() == hit_parts.max():
+        return links
+    r = noise.boundary_radius_px
+    # padded images of the part and link hit at every pixel (-1: nothing)
+    part_image = np.full((camera.height + 2 * r, camera.width + 2 * r), -1, dtype=np.int64)
+    link_image = part_image.copy()
+    rows, cols = np.divmod(hits.pixel_index, camera.width)
+    part_image[rows + r, cols + r] = hit_parts
+    link_image[rows + r, cols + r] = hits.link_index
+    offsets = _window_offsets(r)
+    nv = rows[keep, None] + r + offsets[None, :, 0]  # (N, K)
+    nu = cols[keep, None] + r + offsets[None, :, 1]
+    neighbour_part = part_image[nv, nu]
+    other = (neighbour_part >= 0) & (neighbour_part != part_of_link[links][:, None])
+    flip = other.any(axis=1) & (rng.random(len(links)) < noise.label_flip_near_boundary)
+    nearest = np.argmax(other, axis=1)
+    out = links.copy()
+    out[flip] = link_image[nv[flip, nearest[flip]], nu[flip, nearest[flip]]]
+    return out
 
 
 def render(
@@ -325,13 +350,13 @@ def render(
         points = points * (1.0 + depth_noise / points[:, 2])[:, None]
 
     part_of_link = np.array([model.part_of_link[n] for n in model.link_names])
-    labels = _flip_boundary_labels(points, true_links, part_of_link[true_links], noise, rng)
+    labels = _flip_boundary_labels(hits, keep, part_of_link, camera, noise, rng)
 
     if n_outliers > 0:
         margin = noise.outlier_margin * scene.diagonal
         lo, hi = scene.bbox_min_base - margin, scene.bbox_max_base + margin
         outliers_camera = transform_points(camera_T_base, rng.uniform(lo, hi, size=(n_outliers, 3)))
-        nearest = cKDTree(points).query(outliers_camera)[1]
+        nearest = cKDTree(points, balanced_tree=False, compact_nodes=False).query(outliers_camera)[1]
         points = np.concatenate([points, outliers_camera])
         labels = np.concatenate([labels, labels[nearest]])
 

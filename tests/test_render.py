@@ -144,10 +144,20 @@ def test_flipped_labels_sit_at_the_boundary_between_touching_parts():
     wrong = clean.observation.labels != noisy.observation.labels
     assert wrong.sum() == noisy.ground_truth.meta["labels_flipped"] > 10
     assert clean.ground_truth.meta["labels_flipped"] == 0
-    points_base = transform_points(invert_pose(noisy.ground_truth.camera_T_link["base"]), noisy.observation.points)
-    # every wrong label lies in a thin band around the contact plane x = 0.5, none mid-face
-    assert np.all(np.abs(points_base[wrong, 0] - 0.5) < 0.1)
+    # every wrong label sits within 2 pixels of a pixel that shows the other part, none mid-face
+    camera = Camera()
+    hits = clean.hits
+    uv_hits = np.stack(np.divmod(hits.pixel_index, camera.width), axis=1)
+    p = noisy.observation.points[wrong]
+    uv_wrong = np.stack([camera.fy * p[:, 1] / p[:, 2] + camera.cy - 0.5, camera.fx * p[:, 0] / p[:, 2] + camera.cx - 0.5], 1)
+    true_wrong = clean.observation.labels[wrong]
+    for uv, true_link in zip(uv_wrong, true_wrong):
+        other_part = uv_hits[hits.link_index != true_link]
+        assert np.abs(other_part - uv).max(axis=1).min() <= 2.0 + 1e-3
     assert wrong.sum() < 0.2 * len(wrong)
+    # the contact plane x = 0.5 is one of those boundaries
+    points_base = transform_points(invert_pose(noisy.ground_truth.camera_T_link["base"]), noisy.observation.points)
+    assert np.sum(np.abs(points_base[wrong, 0] - 0.5) < 0.05) > 5
 
 
 def test_sample_viewpoint_looks_at_the_centre_from_the_ranges():
