@@ -1,0 +1,76 @@
+"""Smoke runs of the evaluation commands: evaluate, benchmark, show, regress (tiny budgets)."""
+from __future__ import annotations
+
+import json
+
+import pytest
+from typer.testing import CliRunner
+
+from _eval_helpers import register_test_methods, tiny_split
+from artpose.cli import app
+
+
+@pytest.fixture(scope="module")
+def split(tmp_path_factory):
+    register_test_methods()
+    return tiny_split(tmp_path_factory)
+
+
+def _ok(result):
+    assert result.exit_code == 0, (result.output, result.exception)
+    return result.output
+
+
+def test_evaluate_writes_the_run_folder_and_prints_the_table(split, tmp_path):
+    out = tmp_path / "run"
+    text = _ok(CliRunner().invoke(app, ["evaluate", str(split), "--methods", "test-init,test-centroid",
+                                        "--protocol", "both", "--out", str(out), "--workers", "1", "--worst", "1"]))
+    assert "| oven | test-init |" in text and "test-centroid" in text
+    for name in ("results.jsonl", "table.md", "table.csv", "summary.json", "report.md", "cdf_refine.png",
+                 "cdf_global.png", "accuracy_vs_time.png"):
+        assert (out / name).is_file(), name
+    assert len((out / "results.jsonl").read_text().splitlines()) == 4 * 2 + 4  # refine x2 methods + global x1
+    again = _ok(CliRunner().invoke(app, ["evaluate", str(split), "--methods", "test-init", "--out", str(out),
+                                         "--workers", "1", "--worst", "0"]))
+    assert "(0 new)" in again
+
+
+def test_evaluate_reports_bad_input_as_one_error_line(split, tmp_path):
+    result = CliRunner().invoke(app, ["evaluate", str(tmp_path / "nowhere"), "--methods", "test-init"])
+    from artpose.errors import DataError
+
+    assert isinstance(result.exception, DataError)  # main() turns it into one line and exit code 2
+
+
+def test_regress_exits_1_on_a_regression(split, tmp_path):
+    good, bad, base = tmp_path / "good", tmp_path / "bad", tmp_path / "base.json"
+    common = ["--methods", "test-init", "--workers", "1", "--worst", "0"]
+    _ok(CliRunner().invoke(app, ["evaluate", str(split), *common, "--out", str(good), "--max-angle-deg", "3"]))
+    _ok(CliRunner().invoke(app, ["regress", str(good), "--baseline", str(base), "--update"]))
+    assert json.loads(base.read_text())["figures"]["refine"]["oven"]["test-init"]["n_cases"] == 2
+    assert "0 regressed" in _ok(CliRunner().invoke(app, ["regress", str(good), "--baseline", str(base)]))
+    _ok(CliRunner().invoke(app, ["evaluate", str(split), *common, "--out", str(bad), "--max-angle-deg", "40"]))
+    result = CliRunner().invoke(app, ["regress", str(bad), "--baseline", str(base)])
+    assert result.exit_code == 1 and "REGRESSED" in result.output
+
+
+def test_show_draws_an_estimate_and_the_truth(split, tmp_path):
+    from artpose.data import load_split
+
+    case = load_split(split)[0]
+    truth = case.load_ground_truth()
+    est = tmp_path / "est.json"
+    est.write_text(json.dumps({"method": "x", "camera_T_link": {k: v.tolist() for k, v in truth.camera_T_link.items()},
+                               "joints": truth.joints, "time_s": 0.0}))
+    text = _ok(CliRunner().invoke(app, ["show", str(case.model_path), str(case.observation_path), str(est),
+                                        "--out", str(tmp_path / "a.png")]))
+    assert (tmp_path / "a.png").read_bytes()[:4] == b"\x89PNG" and "a.png" in text
+    _ok(CliRunner().invoke(app, ["show", str(case.model_path), str(case.observation_path), "--out", str(tmp_path / "b.png")]))
+    assert (tmp_path / "b.png").is_file()
+
+
+def test_benchmark_runs_on_an_existing_split_with_chosen_methods(split, tmp_path):
+    text = _ok(CliRunner().invoke(app, ["benchmark", "--data", str(split), "--methods", "test-init,test-centroid",
+                                        "--out", str(tmp_path / "bench"), "--workers", "1"]))
+    assert "## refine" in text and "## global" in text
+    assert "Preset default" in (tmp_path / "bench" / "table.md").read_text()
