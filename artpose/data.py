@@ -28,7 +28,7 @@ from artpose.model import ArticulatedObject
 from artpose.observation import GroundTruth, Observation, atomic_write_text, load_observation
 from artpose.render import Camera, RaycastScene, RenderNoise, render, sample_viewpoint
 
-__all__ = ["SPLITS", "MANIFEST_VERSION", "Case", "split_counts", "make_split", "load_manifest", "load_split",
+__all__ = ["SPLITS", "MANIFEST", "MANIFEST_VERSION", "Case", "split_counts", "make_split", "load_manifest", "load_split",
            "summarise_split", "format_summary", "write_preview"]
 
 log = logging.getLogger(__name__)
