@@ -318,6 +318,26 @@ def train_cmd(
     typer.echo(" ".join(f"{k}={v:.4g}" for k, v in result.metrics.items()))
 
 
+# ---- shapes (artpose.shapes)
+shapes_app = typer.Typer(no_args_is_help=True, help="Procedural articulated objects as PartNet-Mobility folders.")
+app.add_typer(shapes_app, name="shapes")
+
+
+@shapes_app.command("make")
+def shapes_make_cmd(
+    category: str = typer.Argument(..., help="eyeglasses, oven, washing_machine, laptop, drawer, dishwasher or scissors."),
+    out: Path = typer.Option(..., "--out", help="Folder to write (mobility.urdf, textured_objs/, semantics.txt, meta.json)."),
+    seed: int = typer.Option(0, "--seed", help="Instance seed: the same seed writes the same bytes."),
+) -> None:
+    """Write one procedural instance and summarise it as read back by the URDF reader."""
+    from artpose.shapes import make_instance
+    from artpose.urdf import load_model
+
+    model = load_model(make_instance(category, seed, out))
+    joints = ", ".join(f"{j.name} {j.type.value} [{j.range[0]:.3g}, {j.range[1]:.3g}]" for j in model.movable_joints)
+    typer.echo(f"{out}: {category} seed {seed}, {len(model.parts)} parts, diagonal {model.diagonal:.3f} m; {joints}")
+
+
 # ---------------------------------------------------------------- entry point
 def main() -> None:
     from artpose.errors import ArtposeError

@@ -238,3 +238,16 @@ def test_build_spec_is_the_written_object(instances):
     ours = np.concatenate([m.vertices for _, m in spec.body.visuals])
     body = model.part_mesh_in_base()[0].vertices
     np.testing.assert_allclose(np.sort(ours, axis=0), np.sort(body, axis=0), atol=2e-6)
+
+
+def test_cli_shapes_make(tmp_path):
+    from typer.testing import CliRunner
+
+    from artpose.cli import app
+
+    result = CliRunner().invoke(app, ["shapes", "make", "laptop", "--seed", "3", "--out", str(tmp_path / "lap")])
+    assert result.exit_code == 0, result.output
+    assert "2 parts" in result.output and "joint_0 revolute" in result.output
+    assert folder_bytes(tmp_path / "lap") == folder_bytes(make_instance("laptop", 3, tmp_path / "again"))
+    bad = CliRunner().invoke(app, ["shapes", "make", "bicycle", "--out", str(tmp_path / "x")])
+    assert isinstance(bad.exception, ConfigError)
