@@ -27,14 +27,33 @@ DEFAULT_DATA = Path("data/builtin")
 
 @dataclass(frozen=True)
 class Preset:
-    """``cases_per_category`` None = all test cases; ``worst_k`` pictures per method and protocol."""
+    """``cases_per_category`` None = all test cases; ``worst_k`` pictures per method and protocol;
+    ``exclude``: registered methods left out (with the reason, stated in the report)."""
 
     name: str
     cases_per_category: int | None
     worst_k: int
+    exclude: tuple[tuple[str, str], ...] = ()
 
 
-PRESETS = {"default": Preset("default", 2, 1), "full": Preset("full", None, 2)}
+PRESETS = {
+    "default": Preset("default", 3, 1, (("keypoint", "about 30 s per case on 2 cores, alone over the 5-minute budget"),)),
+    "full": Preset("full", None, 2),
+}
+
+
+def distinct_methods(specs: Sequence[Any]) -> tuple[list[str], list[str]]:
+    """Registered names minus aliases, i.e. names whose description says ``(= other registered name)``;
+    returns (names, aliases)."""
+    import re
+
+    names = {s.name for s in specs}
+    aliases = []
+    for spec in specs:
+        target = re.search(r"\(= ([^)\s]+)\)", spec.description or "")
+        if target and target.group(1) in names and target.group(1) != spec.name:
+            aliases.append(spec.name)
+    return [s.name for s in specs if s.name not in aliases], aliases
 
 
 def subsample(cases: Sequence[Any], per_category: int | None) -> list[Any]:
@@ -95,11 +114,20 @@ def run_benchmark(*, preset: str = "default", methods: Sequence[str] | None = No
     if not (data_dir / MANIFEST).is_file():
         log.info("making the built-in benchmark at %s", data_dir)
         make_split(data_dir, **({"progress": on_data_progress} if on_data_progress else {}))
-    names = list(methods) if methods else [spec.name for spec in list_methods()]
-    if not names:
-        raise ConfigError("benchmark: no methods are registered (are baselines/ and policies/ installed?)")
     per_cat = chosen.cases_per_category
     notes = [f"Preset {chosen.name}: " + ("every test case." if per_cat is None else
                                           f"{per_cat} test cases per category (round-robin over instances).")]
+    if methods:
+        names = list(methods)
+    else:
+        names, aliases = distinct_methods(list_methods())
+        if aliases:
+            notes.append(f"Aliases not run twice: {', '.join(aliases)}.")
+        for name, why in chosen.exclude:
+            if name in names:
+                names.remove(name)
+                notes.append(f"Left out of this preset: {name} ({why}); `--preset full` or `--methods {name}` runs it.")
+    if not names:
+        raise ConfigError("benchmark: no methods are registered (are baselines/ and policies/ installed?)")
     return evaluate_split(data_dir, names, out_dir, protocols=protocols, per_category=per_cat,
                           worst_k=chosen.worst_k, notes=notes, **evaluate_options)

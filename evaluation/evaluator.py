@@ -341,11 +341,12 @@ def evaluate(cases: Iterable[Any], methods: Sequence[str], out_dir: str | Path, 
              protocols: Sequence[str] = ("refine",), seed: int = 0, max_angle_deg: float = 30.0,
              max_translation_frac: float = 0.05, workers: int | None = None, backend: str = "process",
              client: Any = None, scheduler: str | None = None, split_dir: str | None = None,
-             method_options: Mapping[str, Any] | None = None,
+             method_options: Mapping[str, Any] | None = None, fresh: bool = False, retry_failed: bool = False,
              on_start: Callable[[int], None] | None = None,
              on_record: Callable[[dict], None] | None = None) -> EvaluationRun:
     """Run ``methods`` over ``cases`` (artpose.data Case objects or anything with the same fields)
-    under ``protocols`` into ``out_dir``; resumes what the folder already holds."""
+    under ``protocols`` into ``out_dir``; resumes what the folder already holds (``fresh``: start
+    over; ``retry_failed``: run the failed cases again)."""
     if backend not in _BACKENDS:
         raise ConfigError(f"--backend {backend!r}: expected one of {', '.join(BACKENDS)}")
     if not methods:
@@ -365,10 +366,16 @@ def evaluate(cases: Iterable[Any], methods: Sequence[str], out_dir: str | Path, 
         raise OutputError(f"{out_dir}: expected a folder that can be created ({exc.strerror})") from None
     start = time.perf_counter()
     with RunLock(out_dir):
+        results = out_dir / RESULTS_FILE
+        if fresh:
+            results.unlink(missing_ok=True)
+            (out_dir / RUN_FILE).unlink(missing_ok=True)
         _check_run_config(out_dir, {"version": 1, "seed": seed, "max_angle_deg": max_angle_deg,
                                     "max_translation_frac": max_translation_frac, "split_dir": split_dir})
-        results = out_dir / RESULTS_FILE
         done = {_record_key(r): r for r in read_records(results, repair=True)}
+        if retry_failed and any(r["status"] != "ok" for r in done.values()):
+            done = {k: r for k, r in done.items() if r["status"] == "ok"}
+            atomic_write_text(results, "".join(json.dumps(r, sort_keys=True) + "\n" for r in done.values()))
         todo = [t for t in tasks if t.key not in done]
         log.info("%d tasks, %d already in %s, %d to run on %s x%d", len(tasks), len(tasks) - len(todo),
                  results, len(todo), backend, workers)

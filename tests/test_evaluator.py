@@ -98,3 +98,30 @@ def test_unknown_methods_and_empty_global_runs_are_refused(cases, tmp_path):
     run = evaluate(cases, ["test-init", "test-centroid"], tmp_path / "z", protocols=["global"], workers=1)
     assert {r["method"] for r in run.records} == {"test-centroid"} and run.skipped == ["test-init/global"]
     assert all("init_rot_err_deg" not in r for r in run.records)
+
+
+def test_fresh_starts_over_and_retry_failed_reruns_failures(cases, tmp_path):
+    out = tmp_path / "f"
+    first = evaluate(cases, ["test-init", "test-raise"], out, workers=1)
+    assert first.n_new == 6
+    retried = evaluate(cases, ["test-init", "test-raise"], out, workers=1, retry_failed=True)
+    assert retried.n_new == 3 and len(retried.records) == 6  # the three failures ran again, nothing doubled
+    fresh = evaluate(cases, ["test-init"], out, workers=1, fresh=True, seed=5)
+    assert fresh.n_new == 3 and len(fresh.records) == 3
+
+
+def test_subsample_spreads_over_instances_and_aliases_are_found():
+    from artpose.registry import MethodSpec
+    from evaluation.benchmark import distinct_methods, subsample
+
+    class C:
+        def __init__(self, i, cat, inst):
+            self.id, self.category, self.instance = f"{cat}_{inst}_{i}", cat, inst
+
+    cases = [C(i, cat, inst) for cat in ("a", "b") for inst in ("x", "y") for i in range(3)]
+    picked = subsample(cases, 3)
+    assert [c.id for c in picked] == ["a_x_0", "a_y_0", "a_x_1", "b_x_0", "b_y_0", "b_x_1"]
+    assert subsample(cases, None) == cases
+    specs = [MethodSpec("icp", None, "ICP (= icp+gtsam)"), MethodSpec("icp+gtsam", None, "ICP"),
+             MethodSpec("odd", None, "(= not-registered)")]
+    assert distinct_methods(specs) == (["icp+gtsam", "odd"], ["icp"])

@@ -1,0 +1,99 @@
+"""What the evaluator adds to the methods' own time (target: < 5 %).
+
+Run:  OMP_NUM_THREADS=1 nice python benchmarks/bench_evaluator.py [--split-dir data/builtin]
+      [--methods icp+gtsam,greedy+gtsam] [--per-category 2] [--workers 1]
+or, timed by pytest-benchmark (a tiny split it makes itself):
+      OMP_NUM_THREADS=1 nice python -m pytest benchmarks/bench_evaluator.py -o python_files=bench_*.py --benchmark-enable
+
+Overhead = (evaluator wall time - sum of the estimates' time_s) / sum of time_s, over a fresh run
+with the in-process backend (workers 1), so nothing runs in parallel and the difference is the
+evaluator: loading observations and ground truth, the protocol, scoring, writing and fsyncing
+results.jsonl, the final sort (the report is written afterwards and is not part of the run). The
+per-record in-worker share (``eval_time_s - time_s``) is printed too; for the process backend
+it is the part that matters. First-use costs (loading a model, building a method) count as overhead.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from evaluation.benchmark import subsample  # noqa: E402
+from evaluation.evaluator import evaluate  # noqa: E402
+
+
+def measure_overhead(cases, methods, out_dir: Path, workers: int = 1) -> dict:
+    """Run ``methods`` over ``cases`` into a fresh ``out_dir``; return the overhead figures.
+    Method plugins are imported first: imports are not evaluation work."""
+    from artpose.registry import load_plugins
+
+    load_plugins()
+    run = evaluate(cases, methods, out_dir, workers=workers, backend="process")
+    ok = [r for r in run.records if r["status"] == "ok"]
+    method_s = float(sum(r["time_s"] for r in ok))
+    in_worker = float(sum(r["eval_time_s"] - r["time_s"] for r in ok))
+    return {
+        "cases": len(cases), "methods": list(methods), "records": len(run.records), "failed": len(run.records) - len(ok),
+        "workers": workers, "wall_s": run.wall_s, "method_s": method_s,
+        "overhead_frac": (run.wall_s * workers - method_s) / method_s if workers == 1 else None,
+        "in_worker_overhead_frac": in_worker / method_s,
+        "per_record_overhead_ms": 1000 * np.median([r["eval_time_s"] - r["time_s"] for r in ok]),
+    }
+
+
+def _tiny_split(root: Path) -> Path:
+    from artpose.data import make_split
+
+    make_split(root, ["oven", "laptop"], instances=1, views=2, seed=0)
+    return root
+
+
+# --------------------------------------------------------------------------- pytest-benchmark
+def test_evaluator_overhead(benchmark, tmp_path):
+    from artpose.data import load_split
+
+    cases = load_split(_tiny_split(tmp_path / "split"))
+    counter = iter(range(1000))
+    figures = benchmark.pedantic(lambda: measure_overhead(cases, ["icp+gtsam"], tmp_path / f"run{next(counter)}"),
+                                 rounds=3, iterations=1)
+    benchmark.extra_info.update({k: v for k, v in figures.items() if k != "methods"})
+
+
+def test_scoring_one_estimate(benchmark, tmp_path):
+    from artpose.data import load_split
+    from evaluation.metrics import ModelReference, score_estimate
+
+    case = load_split(_tiny_split(tmp_path / "split"))[0]
+    model, truth, obs = case.load_model(), case.load_ground_truth(), case.load_observation()
+    reference = ModelReference(model)
+    benchmark(score_estimate, reference, truth.camera_T_link, truth.joints, truth, obs)
+
+
+# --------------------------------------------------------------------------- script
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--split-dir", type=Path, default=Path("data/builtin"))
+    parser.add_argument("--methods", default="icp+gtsam,greedy+gtsam")
+    parser.add_argument("--per-category", type=int, default=2)
+    parser.add_argument("--workers", type=int, default=1)
+    parser.add_argument("--json", type=Path)
+    args = parser.parse_args()
+    from artpose.data import load_split
+
+    cases = subsample(load_split(args.split_dir), args.per_category)
+    with tempfile.TemporaryDirectory() as tmp:
+        figures = measure_overhead(cases, args.methods.split(","), Path(tmp) / "run", args.workers)
+    for key, value in figures.items():
+        print(f"{key:<26} {value:.4f}" if isinstance(value, float) else f"{key:<26} {value}")
+    if args.json:
+        args.json.write_text(json.dumps(figures, indent=1))
+
+
+if __name__ == "__main__":
+    main()
