@@ -173,6 +173,8 @@ def evaluate_cmd(
     backend: str = typer.Option("process", "--backend", help="process, serial or dask."),
     scheduler: Optional[str] = typer.Option(None, "--scheduler", help="dask: scheduler address (default: a local cluster)."),
     worst: int = typer.Option(2, "--worst", help="Pictures of the N worst cases per method and protocol (0: none)."),
+    fresh: bool = typer.Option(False, "--fresh", help="Start over instead of resuming the run folder."),
+    retry_failed: bool = typer.Option(False, "--retry-failed", help="When resuming, run failed cases again."),
 ) -> None:
     """Run methods over a split under a protocol; write runs/NAME (results.jsonl, table.md/.csv, summary.json, plots)."""
     _eval_threads()
@@ -186,7 +188,8 @@ def evaluate_cmd(
                                      split=split, categories=_eval_methods(categories), per_category=per_category,
                                      worst_k=worst, seed=seed, max_angle_deg=max_angle_deg,
                                      max_translation_frac=max_trans_frac, workers=workers, backend=backend,
-                                     scheduler=scheduler, on_start=on_start, on_record=on_record)
+                                     scheduler=scheduler, fresh=fresh, retry_failed=retry_failed,
+                                     on_start=on_start, on_record=on_record)
     finally:
         bar.close()
     for table in report.tables.values():
@@ -203,6 +206,8 @@ def benchmark_cmd(
     out: Path = typer.Option(Path("runs/benchmark"), "--out", help="Run folder (resumed when it holds a run)."),
     workers: Optional[int] = typer.Option(None, "--workers", help="Worker processes (default: number of cores)."),
     seed: int = typer.Option(0, "--seed", help="Seed of the refine protocol's perturbations."),
+    fresh: bool = typer.Option(False, "--fresh", help="Start over instead of resuming the run folder."),
+    retry_failed: bool = typer.Option(False, "--retry-failed", help="When resuming, run failed cases again."),
 ) -> None:
     """The built-in benchmark (Table 1 analog): make data/builtin if missing, run every method, print the table."""
     _eval_threads()
@@ -220,7 +225,8 @@ def benchmark_cmd(
     on_start, on_record, bar = _eval_progress("benchmark")
     try:
         run, report = run_benchmark(preset=preset, methods=_eval_methods(methods), protocols=parse_protocols(protocol),
-                                    data_dir=data, out_dir=out, workers=workers, seed=seed,
+                                    data_dir=data, out_dir=out, workers=workers, seed=seed, fresh=fresh,
+                                    retry_failed=retry_failed,
                                     on_data_progress=data_progress, on_start=on_start, on_record=on_record)
     finally:
         data_bar.close()
