@@ -225,6 +225,7 @@ def test_diagonal_and_meshes_in_base(toy):
     meshes = toy.part_mesh_in_base(toy.configuration({"j_wheel": np.pi / 2}))
     wheel = meshes[toy.part_of_link["wheel"]]
     np.testing.assert_allclose(wheel.vertices.mean(axis=0), [-0.5, 0.0, 0.0], atol=1e-12)
-    merged = Mesh.concatenate([box_mesh([1, 1, 1]), Mesh.empty(), box_mesh([1, 1, 1]).transformed(make_pose(None, [3, 0, 0]))])
+    shifted = box_mesh([1, 1, 1]).transformed(make_pose(None, [3, 0, 0]))
+    merged = Mesh.concatenate([box_mesh([1, 1, 1]), Mesh.empty(), shifted])
     assert merged.faces.max() == 15 and len(merged.faces) == 24
     assert merged.triangle_areas.sum() == pytest.approx(48.0)

@@ -166,7 +166,8 @@ def test_doors_swing_outwards_about_the_right_edge(instances):
     _, washer = instances["washing_machine"]  # vertical hinge: the door keeps its height, swings out
     closed, = moving_part_vertices(washer, [0.0])
     opened, = moving_part_vertices(washer, [np.pi / 2])
-    np.testing.assert_allclose([opened[:, 2].min(), opened[:, 2].max()], [closed[:, 2].min(), closed[:, 2].max()], atol=1e-9)
+    np.testing.assert_allclose([opened[:, 2].min(), opened[:, 2].max()], [closed[:, 2].min(), closed[:, 2].max()],
+                               atol=1e-9)
     assert opened[:, 0].max() > closed[:, 0].max() + 0.8 * np.ptp(closed[:, 1])
     _, drawer = instances["drawer"]  # drawers slide straight out along the front
     travel = drawer.joint_ranges()[:, 1]
@@ -181,7 +182,8 @@ def test_small_objects_articulate_plausibly(instances):
     assert np.ptp(screen[:, 2]) > 0.9 * np.ptp(base[:, 0]) and screen[:, 0].max() < base[:, 0].min() + 0.01
     _, glasses = instances["eyeglasses"]  # folding brings the temples' ends inwards, past the middle
     fold = glasses.joint_ranges()[:, 1]
-    for side, (worn, folded) in zip((1, -1), zip(moving_part_vertices(glasses, 0 * fold), moving_part_vertices(glasses, fold))):
+    worn_folded = zip(moving_part_vertices(glasses, 0 * fold), moving_part_vertices(glasses, fold))
+    for side, (worn, folded) in zip((1, -1), worn_folded):
         assert np.all(side * worn[:, 1] > 0) and (side * folded[:, 1]).min() < 0
     _, scissors = instances["scissors"]  # opening spreads the blade tips and the finger loops
     closed_tip = scissors.part_mesh_in_base([0.0])[1].vertices[:, 1]
@@ -195,7 +197,8 @@ def first_hit(model, q, origin, direction):
 
     scene = o3d.t.geometry.RaycastingScene()
     for mesh in model.part_mesh_in_base(q):
-        scene.add_triangles(o3d.core.Tensor(mesh.vertices.astype(np.float32)), o3d.core.Tensor(mesh.faces.astype(np.uint32)))
+        scene.add_triangles(o3d.core.Tensor(mesh.vertices.astype(np.float32)),
+                            o3d.core.Tensor(mesh.faces.astype(np.uint32)))
     answer = scene.cast_rays(o3d.core.Tensor(np.array([[*origin, *direction]], dtype=np.float32)))
     t = float(answer["t_hit"].numpy()[0])
     if not np.isfinite(t):

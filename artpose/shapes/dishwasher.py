@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from artpose.shapes.primitives import bar, box, cylinder, merge, open_box
+from artpose.shapes.primitives import box, cylinder, grip_bar, merge, open_box
 from artpose.shapes.writer import JointSpec, ObjectSpec, PartSpec
 
 
@@ -35,14 +35,12 @@ def build(rng: np.random.Generator) -> ObjectSpec:
     grip_z, grip_half = z1 - strip_h - rng.uniform(0.03, 0.06), rng.uniform(0.2, 0.35) * width
     if rng.random() < 0.5:
         reach = rng.uniform(0.025, 0.04)
-        grip = merge(
-            cylinder([x1 + door_t + reach, 0.0, grip_z], rng.uniform(0.008, 0.012), 2 * grip_half, "y"),
-            *[bar([x1 + door_t - 0.002, s * grip_half * 0.9, grip_z], [x1 + door_t + reach, s * grip_half * 0.9, grip_z],
-                  0.012, 0.012) for s in (-1, 1)])
+        grip = grip_bar(x1 + door_t, grip_z, grip_half, reach, rng.uniform(0.008, 0.012))
     else:
         grip = box([x1 + door_t, -grip_half, grip_z - 0.025], [x1 + door_t + 0.012, grip_half, grip_z])
     upper = np.radians(rng.uniform(80.0, 90.0))
     hinge = JointSpec("revolute", (x1 + door_t, 0.0, tub_lo), (0.0, 1.0, 0.0), 0.0, upper)
-    door = PartSpec("door", [("door-panel", panel), ("door-controls", merge(strip, buttons)), ("door-handle", grip)], hinge)
+    door = PartSpec("door", [("door-panel", panel), ("door-controls", merge(strip, buttons)), ("door-handle", grip)],
+                    hinge)
     dims = {"width": width, "height": height, "depth": depth, "wall": wall, "door_thickness": door_t}
     return ObjectSpec("dishwasher", body, [door], dims, {"zero_state": "door closed"})

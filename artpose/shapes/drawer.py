@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from artpose.shapes.primitives import bar, box, cylinder, merge, open_box
+from artpose.shapes.primitives import box, cylinder, grip_bar, merge, open_box
 from artpose.shapes.writer import JointSpec, ObjectSpec, PartSpec
 
 LABELS = ("drawer_top", "drawer_middle", "drawer_bottom")
@@ -41,9 +41,7 @@ def build(rng: np.random.Generator) -> ObjectSpec:
                         [x1 - front_t, y1 - wall - 2 * gap, hi - rng.uniform(0.015, 0.03)], 0.01, "+z")
         zm = 0.5 * (lo + hi)
         if bar_handles:
-            handle = merge(cylinder([x1 + reach, 0.0, zm], 0.007, 2 * handle_half, "y", sections=16),
-                           *[bar([x1 - 0.002, s * handle_half * 0.85, zm], [x1 + reach, s * handle_half * 0.85, zm],
-                                 0.01, 0.01) for s in (-1, 1)])
+            handle = grip_bar(x1, zm, handle_half, reach, 0.007, standoff=0.01, inset=0.85, sections=16)
         else:
             handle = cylinder([x1 + reach / 2, 0.0, zm], 0.015, reach, "x", sections=16)
         slide = JointSpec("prismatic", (x1, 0.0, zm), (1.0, 0.0, 0.0), 0.0, travel)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from artpose.shapes.primitives import bar, box, cylinder, merge, open_box
+from artpose.shapes.primitives import box, cylinder, grip_bar, merge, open_box
 from artpose.shapes.writer import JointSpec, ObjectSpec, PartSpec
 
 
@@ -36,10 +36,7 @@ def build(rng: np.random.Generator) -> ObjectSpec:
     grip_half = rng.uniform(0.3, 0.42) * width
     if rng.random() < 0.6:
         radius, reach = rng.uniform(0.008, 0.014), rng.uniform(0.03, 0.05)
-        grip = merge(
-            cylinder([x1 + door_t + reach, 0.0, grip_z], radius, 2 * grip_half, "y"),
-            *[bar([x1 + door_t - 0.002, s * grip_half * 0.9, grip_z], [x1 + door_t + reach, s * grip_half * 0.9, grip_z],
-                  0.012, 0.012) for s in (-1, 1)])
+        grip = grip_bar(x1 + door_t, grip_z, grip_half, reach, radius)
     else:
         grip = box([x1 + door_t, -grip_half, grip_z - 0.02], [x1 + door_t + 0.015, grip_half, grip_z + 0.005])
     upper = np.radians(rng.uniform(80.0, 90.0))

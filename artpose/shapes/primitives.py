@@ -14,7 +14,8 @@ from trimesh.creation import extrude_triangulation
 from artpose.geometry import make_pose
 from artpose.model import Mesh
 
-__all__ = ["box", "bar", "cylinder", "ring", "prism", "plate_with_hole", "open_box", "merge", "along"]
+__all__ = ["box", "bar", "cylinder", "ring", "prism", "plate_with_hole", "open_box", "grip_bar", "merge",
+           "along"]
 
 _AXES = {"x": np.array([[0.0, 0, 1], [0, 1, 0], [-1, 0, 0]]),  # local z -> x
          "y": np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]]),  # local z -> y
@@ -130,3 +131,12 @@ def open_box(lo, hi, wall: float, open_side: str) -> Mesh:
                 s_hi[axis] = lo[axis] + wall
             slabs.append(box(s_lo, s_hi))
     return merge(*slabs)
+
+
+def grip_bar(front_x: float, z: float, half_length: float, reach: float, radius: float,
+             standoff: float = 0.012, inset: float = 0.9, sections: int = 24) -> Mesh:
+    """A handle: a round bar along y, ``reach`` in front of the face at ``front_x``, held by two
+    square standoffs at ``inset`` of its ``half_length``."""
+    posts = [bar([front_x - 0.002, s * half_length * inset, z], [front_x + reach, s * half_length * inset, z],
+                 standoff, standoff) for s in (-1, 1)]
+    return merge(cylinder([front_x + reach, 0.0, z], radius, 2 * half_length, "y", sections=sections), *posts)
