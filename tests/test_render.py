@@ -4,6 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import trimesh
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from artpose.errors import ConfigError, ObservationError
 from artpose.geometry import invert_pose, make_pose, transform_points
@@ -202,3 +204,19 @@ def test_quirks_model_renders_with_labels_of_geometric_links(quirks_model):
     seen = {obs.link_names[i] for i in np.unique(obs.labels)}
     assert seen <= {n for n in quirks_model.link_names if not quirks_model.links[n].mesh.is_empty}
     assert len(obs.points) == 2048
+
+
+@settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(seed=st.integers(0, 2**31 - 1))
+def test_any_view_gives_points_on_their_links_surfaces(two_boxes, seed):
+    rng = np.random.default_rng(seed)
+    q = two_boxes.sample_configuration(rng)
+    scene = RaycastScene(two_boxes, q)
+    camera_T_base, _ = sample_viewpoint(rng, scene.centre_base, scene.diagonal, elevation_range=(-80.0, 80.0))
+    rendered = render(two_boxes, q, camera_T_base, rng=rng, scene=scene, max_points=300)
+    obs, gt = rendered.observation, rendered.ground_truth
+    names = np.array(obs.link_names)[obs.labels]
+    for link, half, centre in (("base", BASE_HALF, (0, 0, 0)), ("child", CHILD_HALF, (1.0, 0, 0))):
+        points_link = transform_points(invert_pose(gt.camera_T_link[link]), obs.points[names == link])
+        assert np.all(_box_residual(points_link, half, centre) < 1e-4)
+    assert len(obs.points) == min(300, sum(gt.meta["visible_pixels"].values()))
