@@ -156,14 +156,27 @@ def write_instance(spec: ObjectSpec, seed: int, out_dir: str | Path) -> Path:
         (staging / "semantics.txt").write_text(semantics)
         (staging / "meta.json").write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
         os.chmod(staging, 0o755)
-        if out_dir.exists():
-            old = Path(tempfile.mkdtemp(dir=out_dir.parent, prefix=f".{out_dir.name}.", suffix=".old"))
-            os.replace(out_dir, old / "previous")
-            os.replace(staging, out_dir)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(staging, out_dir)
+        _move_into_place(staging, out_dir)
     except OSError as exc:
         shutil.rmtree(staging, ignore_errors=True)
         raise OutputError(f"{out_dir}: could not write the object folder ({exc.strerror})") from None
     return out_dir
+
+
+def _move_into_place(staging: Path, out_dir: Path, attempts: int = 50) -> None:
+    """Rename ``staging`` to ``out_dir``; whatever is there (an older copy, possibly being replaced
+    by another process at the same time) is moved aside first and removed afterwards."""
+    for attempt in range(attempts):
+        try:
+            os.replace(staging, out_dir)  # succeeds when out_dir is missing or an empty folder
+            return
+        except OSError:
+            if attempt == attempts - 1 or not (out_dir.exists() or out_dir.is_symlink()):
+                raise
+        old = Path(tempfile.mkdtemp(dir=out_dir.parent, prefix=f".{out_dir.name}.", suffix=".old"))
+        try:
+            os.replace(out_dir, old / "previous")
+        except FileNotFoundError:  # another writer moved it first
+            pass
+        finally:
+            shutil.rmtree(old, ignore_errors=True)
