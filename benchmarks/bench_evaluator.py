@@ -30,7 +30,8 @@ from evaluation.evaluator import evaluate  # noqa: E402
 
 def measure_overhead(cases, methods, out_dir: Path, workers: int = 1) -> dict:
     """Run ``methods`` over ``cases`` into a fresh ``out_dir``; return the overhead figures.
-    Method plugins are imported first: imports are not evaluation work."""
+    Method plugins and the model reader are imported first: imports are not evaluation work."""
+    import artpose.urdf  # noqa: F401  (the model reader's imports: trimesh takes ~1 s once per process)
     from artpose.registry import load_plugins
 
     load_plugins()

@@ -227,15 +227,24 @@ def _check_run_config(out_dir: Path, config: dict[str, Any]) -> None:
 
 
 class _Appender:
-    def __init__(self, path: Path):
+    """Appends one JSON line per record: flushed at once (a killed run loses nothing), fsynced at
+    most every ``sync_s`` seconds and on close (a power cut loses at most that much)."""
+
+    def __init__(self, path: Path, sync_s: float = 1.0):
         self.file = open(path, "a", encoding="utf-8")
+        self.sync_s = sync_s
+        self.last_sync = time.monotonic()
 
     def write(self, record: Mapping[str, Any]) -> None:
         self.file.write(json.dumps(record, sort_keys=True) + "\n")
         self.file.flush()
-        os.fsync(self.file.fileno())
+        if time.monotonic() - self.last_sync >= self.sync_s:
+            os.fsync(self.file.fileno())
+            self.last_sync = time.monotonic()
 
     def close(self) -> None:
+        self.file.flush()
+        os.fsync(self.file.fileno())
         self.file.close()
 
 
