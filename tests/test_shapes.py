@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from artpose.errors import ConfigError
+from artpose.errors import ConfigError, OutputError
 from artpose.geometry import directed_distances
 from artpose.shapes import CATEGORIES, build_spec, make_instance
 from artpose.urdf import load_model, read_mesh
@@ -77,6 +77,13 @@ def test_rewriting_a_folder_replaces_it_whole(tmp_path):
     make_instance("scissors", 2, out)
     assert folder_bytes(out) == folder_bytes(make_instance("scissors", 2, tmp_path / "fresh"))
     assert sorted(p.name for p in tmp_path.iterdir()) == ["fresh", "obj"]  # no staging folders left
+    (tmp_path / "empty").mkdir()
+    assert (make_instance("oven", 0, tmp_path / "empty") / "mobility.urdf").is_file()
+    (tmp_path / "user").mkdir()
+    (tmp_path / "user" / "notes.txt").write_text("keep me")
+    with pytest.raises(OutputError, match="holds other files"):
+        make_instance("oven", 0, tmp_path / "user")
+    assert (tmp_path / "user" / "notes.txt").read_text() == "keep me"
 
 
 @pytest.mark.parametrize("category", CATEGORIES)

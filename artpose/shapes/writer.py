@@ -134,9 +134,13 @@ def write_instance(spec: ObjectSpec, seed: int, out_dir: str | Path) -> Path:
     """Write ``spec`` as a PartNet-Mobility folder at ``out_dir`` and return that path.
 
     The folder is assembled beside ``out_dir`` and renamed into place, so readers never see half an
-    object; an existing folder at ``out_dir`` is replaced.
+    object. An existing ``out_dir`` is replaced only when it is empty or an earlier instance written
+    here (its meta.json names this generator); anything else raises OutputError.
     """
     out_dir = Path(out_dir)
+    if out_dir.exists() and not _replaceable(out_dir):
+        raise OutputError(f"{out_dir}: expected a missing or empty folder, or an instance written by "
+                          "artpose.shapes, to replace; it holds other files")
     name = f"{spec.category}_{seed}"
     urdf, objs, semantics = _render(spec, name)
     meta = {"model_cat": spec.category, "seed": int(seed), "generator": "artpose.shapes",
@@ -161,6 +165,17 @@ def write_instance(spec: ObjectSpec, seed: int, out_dir: str | Path) -> Path:
         shutil.rmtree(staging, ignore_errors=True)
         raise OutputError(f"{out_dir}: could not write the object folder ({exc.strerror})") from None
     return out_dir
+
+
+def _replaceable(out_dir: Path) -> bool:
+    if not out_dir.is_dir():
+        return False
+    if not any(out_dir.iterdir()):
+        return True
+    try:
+        return json.loads((out_dir / "meta.json").read_text()).get("generator") == "artpose.shapes"
+    except (OSError, ValueError, AttributeError):
+        return False
 
 
 def _move_into_place(staging: Path, out_dir: Path, attempts: int = 50) -> None:
