@@ -74,6 +74,17 @@ def test_quirks_root_rpy_and_a_posed_configuration(quirks_model):
     np.testing.assert_allclose(knob_centre, [0.0, 0.34, 0.2], atol=1e-12)
 
 
+def test_obj_in_the_wild_quads_groups_negative_indices_missing_texture(tmp_path):
+    (tmp_path / "present.mtl").write_text("newmtl wood\nmap_Kd images/missing.png\n")
+    (tmp_path / "part.obj").write_text(
+        "mtllib present.mtl\no part\ng one\nusemtl wood\n"
+        "v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nv 0 0 1\nvt 0 0\nvt 1 0\nvt 1 1\nvt 0 1\nvn 0 0 1\n"
+        "f 1/1/1 2/2/1 3/3/1 4/4/1\ng two\nf -5/1 -4/2 -1/3\n")
+    mesh = read_mesh(tmp_path / "part.obj")
+    assert len(mesh.faces) == 3  # the quad split in two, plus one triangle by negative indices
+    assert mesh.triangle_areas.sum() == pytest.approx(1.5)
+
+
 def test_resolve_paths(tmp_path, quirks_dir):
     assert resolve_urdf_path(quirks_dir) == quirks_dir / "mobility.urdf"
     assert resolve_urdf_path(quirks_dir / "mobility.urdf") == quirks_dir / "mobility.urdf"
