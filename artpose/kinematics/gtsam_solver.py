@@ -25,7 +25,8 @@ import numpy as np
 from artpose.geometry import axis_angle_matrix, invert_pose, make_pose, matrix_to_rotvec
 from artpose.kinematics import KinematicSolution
 from artpose.kinematics.samples import observed_by_part, part_samples, subsample
-from artpose.kinematics.scan import prior_state, scan_joint, whole_object_cost
+from artpose.kinematics.scan import (FreeSpace, feasible_state, free_space_scan, joint_candidates, prior_state,
+                                     refine_scan, scan_joint, whole_object_cost)
 from artpose.kinematics.tree import KinematicTree
 from artpose.model import ArticulatedObject, JointType
 from artpose.observation import Observation
@@ -167,8 +168,15 @@ class GtsamJointSolver:
     model_points: surface samples per part (the association targets).
     max_points_per_part: observed points per part used in the solve (evenly strided subsample).
     max_outer: association / weighting / LM rounds; lm_iterations: LM iterations per round.
-    scan_states: grid size of the coarse scan of each joint's range.
+    scan_states: grid size of the coarse scan of each joint's range (then refined around its
+        best local minima); scan_points: observed points per part in the scans; scan_truncate:
+        distances cut there (fraction of the diagonal) in the scan costs.
     few_points: a part (with its subtree) seen by fewer points gets a prior at its scanned state.
+    barely_seen: a part (with its subtree) seen by fewer points is scanned with free space too.
+    kernel_scale: the robust kernel's scale, in medians of the point distances.
+    association_k: candidates per point for the camera-facing association (1: plain nearest).
+    relabel_margin: a point joins another part whose model is closer by this fraction of the
+        diagonal (0: labels kept as given).
     flip_candidates: also try the root turned half round about its principal axes.
     refine_root: False keeps the root pose fixed (only the joints move).
     """
@@ -180,9 +188,12 @@ class GtsamJointSolver:
     lm_iterations: int = 5
     scan_states: int = 24
     scan_points: int = 128
+    scan_truncate: float = 0.03
     few_points: int = 15
+    barely_seen: int = 30
     kernel_scale: float = 3.0
     association_k: int = 6
+    relabel_margin: float = 0.01
     flip_candidates: bool = True
     refine_root: bool = True
     seed: int = 0
@@ -225,16 +236,43 @@ class GtsamJointSolver:
         best_base = min(fits[i * 4] for i in range(len(bases)))
         return [c for c, f in zip(candidates, fits) if f <= 1.5 * best_base + 0.01 * model.diagonal]
 
-    def _scan_all(self, model, tree, samples, observed_scan, camera_T_root, q, truncate):
-        """Every joint set by a coarse scan, parents before children (each scored on its subtree)."""
+    def _scan_all(self, model, tree, samples, observed_scan, camera_T_root, q, truncate, fine=True,
+                  free_space: FreeSpace | None = None):
+        """Every joint set by a scan, parents before children, each scored on its subtree's points;
+        ``fine``: refined around the best minima; with ``free_space``, a part (with its subtree)
+        seen by fewer than ``barely_seen`` points is also kept out of where it would have hidden
+        observed points -- the only evidence there is for a part nothing sees."""
         q = q.copy()
         for p in range(1, len(model.parts)):
-            scored = [s for s in tree.subtree(p) if samples.has_geometry(s) and len(observed_scan[s])]
+            joint = model.joints[model.parts[p].joint]
+            j = tree.part_joint[p].joint_index
+            subtree = [s for s in tree.subtree(p) if samples.has_geometry(s)]
+            scored = [s for s in subtree if len(observed_scan[s])]
+            seen = sum(len(observed_scan[s]) for s in scored)
+            if free_space is not None and seen < self.barely_seen and subtree:
+                states = joint_candidates(joint, 2 * self.scan_states)
+                models = [subsample(samples.points[s], 300) for s in range(len(model.parts))]
+                normals = [subsample(samples.normals[s], 300) for s in range(len(model.parts))]
+                violations = free_space_scan(model, p, camera_T_root, q, states, models, normals, subtree, free_space)
+                if not scored:
+                    q[j] = feasible_state(states, violations)
+                    continue
+                costs = scan_joint(model, p, camera_T_root, q, samples.points, samples.trees, observed_scan,
+                                   scored, 0, truncate, candidates=states)[1]
+                q[j] = states[int(np.argmin(costs / truncate + violations))]
+                continue
             if not scored:
                 continue
             states, costs = scan_joint(model, p, camera_T_root, q, samples.points, samples.trees,
                                        observed_scan, scored, self.scan_states, truncate)
-            q[tree.part_joint[p].joint_index] = states[int(np.argmin(costs))]
+            if fine:
+                def cost_of(candidates, p=p, scored=scored):
+                    return scan_joint(model, p, camera_T_root, q, samples.points, samples.trees, observed_scan,
+                                      scored, 0, truncate, candidates=candidates)[1]
+
+                q[j] = refine_scan(joint, states, costs, cost_of)[0]
+            else:
+                q[j] = states[int(np.argmin(costs))]
         return q
 
     # ---------------------------------------------------------------- solve
@@ -254,12 +292,18 @@ class GtsamJointSolver:
         # 1. the start: root candidates completed by joint scans, the best whole-object fit wins
         candidates = self._root_candidates(model, samples, observed, camera_T_root_init, observation, truncate) \
             if self.refine_root else [np.asarray(camera_T_root_init, dtype=float)]
+        scan_truncate = self.scan_truncate * diagonal
         scored = []
         for c in candidates:
-            qc = self._scan_all(model, tree, samples, observed_scan, c, q0, truncate) if q_init is None else q0
-            scored.append((whole_object_cost(model, c, qc, samples.trees, observed_scan, truncate), c, qc))
+            qc = q0 if q_init is not None else \
+                self._scan_all(model, tree, samples, observed_scan, c, q0, scan_truncate, fine=False)
+            scored.append((whole_object_cost(model, c, qc, samples.trees, observed_scan, scan_truncate), c, qc))
         best = min(range(len(scored)), key=lambda i: scored[i][0])
         _, camera_T_root, q = scored[best]
+        if q_init is None:  # the winner's joints scanned coarse to fine, unseen parts kept out of sight
+            free_space = FreeSpace(subsample(observation.points, 1024), 0.02 * diagonal)
+            q = self._scan_all(model, tree, samples, observed_scan, camera_T_root, q0, scan_truncate, fine=True,
+                               free_space=free_space)
 
         # 2. ICP-style rounds of association, robust weights and LM
         used = [subsample(o, self.max_points_per_part) if has_geometry[p] else o[:0] for p, o in enumerate(observed)]
@@ -270,12 +314,13 @@ class GtsamJointSolver:
         rounds, cost = 0, float("inf")
         for rounds in range(1, self.max_outer + 1):
             camera_T_part, _ = tree.poses(camera_T_root, q)
+            groups = self._relabel(samples, used, camera_T_part, diagonal) if self.relabel_margin > 0 else used
             matches, all_dist = [], []
             for p in range(len(model.parts)):
-                if not len(used[p]):
+                if not len(groups[p]):
                     continue
                 part_T_camera = invert_pose(camera_T_part[p])
-                in_part = used[p] @ part_T_camera[:3, :3].T + part_T_camera[:3, 3]
+                in_part = groups[p] @ part_T_camera[:3, :3].T + part_T_camera[:3, 3]
                 dist, idx = associate(samples.trees[p], samples.normals[p], in_part, part_T_camera[:3, 3],
                                       self.association_k)
                 matches.append((p, idx, dist))
@@ -283,23 +328,17 @@ class GtsamJointSolver:
             if not matches:
                 break
             all_dist = np.concatenate(all_dist)
-            sigma = max(self.kernel_scale * float(np.median(all_dist)), sigma_floor)
+            # each part its own kernel scale: a part still far off must not be taken for outliers
+            # of the parts that already fit
+            sigma = {p: max(self.kernel_scale * float(np.median(dist)), sigma_floor) for p, _, dist in matches}
             cost = float(np.minimum(all_dist, truncate).mean())
-            graph, values = self._graph(model, tree, samples, used, matches, sigma, point_sigma,
+            graph, values = self._graph(model, tree, samples, groups, matches, sigma, point_sigma,
                                         camera_T_root, q, q_prior, subtree_points, diagonal)
-            params = gtsam.LevenbergMarquardtParams()
-            params.setMaxIterations(self.lm_iterations)
-            params.setRelativeErrorTol(1e-6)
             try:
-                result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+                new_root, new_q = self._optimize(model, graph, values, camera_T_root, q)
             except RuntimeError as exc:  # an indeterminant system: keep the last good estimate
                 log.warning("joint solve: LM failed (%s); keeping the previous estimate", exc)
                 break
-            new_root = result.atPose3(ROOT_KEY).matrix() if self.refine_root else camera_T_root
-            new_q = q.copy()
-            for j in range(model.num_joints):
-                if result.exists(_joint_key(j)):
-                    new_q[j] = result.atDouble(_joint_key(j))
             new_q = _wrap(model, new_q)
             step_rot = float(np.linalg.norm(matrix_to_rotvec(camera_T_root[:3, :3].T @ new_root[:3, :3])))
             step_trans = float(np.linalg.norm(new_root[:3, 3] - camera_T_root[:3, 3]))
@@ -315,6 +354,60 @@ class GtsamJointSolver:
                     "candidate_costs_m": [s[0] for s in scored], "time_s": time.perf_counter() - start},
         )
 
+    def _lm(self, graph, values):
+        params = gtsam.LevenbergMarquardtParams()
+        params.setMaxIterations(self.lm_iterations)
+        params.setRelativeErrorTol(1e-6)
+        return gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+
+    def _optimize(self, model, graph, values, camera_T_root, q):
+        """One LM solve; joints that leave their range are pinned at the limit they crossed and the
+        solve is repeated (an active set), so the root does not absorb a clamped joint's motion."""
+        result = self._lm(graph, values)
+        new_q = np.array([result.atDouble(_joint_key(j)) for j in range(model.num_joints)])
+        crossed = {}
+        for j, joint in enumerate(model.movable_joints):
+            if joint.bounded:
+                lo, hi = joint.range
+                if new_q[j] < lo or new_q[j] > hi:
+                    crossed[j] = lo if new_q[j] < lo else hi
+        if crossed:
+            for j, bound in crossed.items():
+                width = max(np.ptp(model.movable_joints[j].range), 1e-6)
+                graph.add(gtsam.PriorFactorDouble(_joint_key(j), float(bound),
+                                                  gtsam.noiseModel.Isotropic.Sigma(1, 1e-4 * width)))
+            start = gtsam.Values(values)
+            for j, bound in crossed.items():
+                start.update(_joint_key(j), float(bound))
+            result = self._lm(graph, start)
+            new_q = np.array([result.atDouble(_joint_key(j)) for j in range(model.num_joints)])
+        new_root = result.atPose3(ROOT_KEY).matrix() if self.refine_root else camera_T_root
+        return new_root, new_q
+
+    @staticmethod
+    def _relabel_margin_points(samples, used, camera_T_part):
+        """(points (N, 3), given part (N,), distance to every part's model (P, N))."""
+        points = np.concatenate([u for u in used if len(u)])
+        given = np.concatenate([np.full(len(u), p) for p, u in enumerate(used) if len(u)])
+        dist = np.full((len(used), len(points)), np.inf)
+        for r, tree in enumerate(samples.trees):
+            if tree is None:
+                continue
+            part_T_camera = invert_pose(camera_T_part[r])
+            dist[r] = tree.query(points @ part_T_camera[:3, :3].T + part_T_camera[:3, 3])[0]
+        return points, given, dist
+
+    def _relabel(self, samples, used, camera_T_part, diagonal):
+        """Observed points regrouped by part: a point goes to another part when that part's model
+        at the current estimate is closer than its own by ``relabel_margin`` (fraction of the
+        diagonal) -- a segmentation blurs part boundaries, and a wrong label pulls a part away."""
+        if sum(len(u) > 0 for u in used) < 1 or len(used) < 2:
+            return used
+        points, given, dist = self._relabel_margin_points(samples, used, camera_T_part)
+        margin = np.where(np.arange(len(used))[:, None] == given[None], 0.0, self.relabel_margin * diagonal)
+        chosen = np.argmin(dist + margin, axis=0)
+        return [points[chosen == p] for p in range(len(used))]
+
     def _graph(self, model, tree, samples, used, matches, sigma, point_sigma, camera_T_root, q, q_prior,
                subtree_points, diagonal):
         graph = gtsam.NonlinearFactorGraph()
@@ -322,7 +415,7 @@ class GtsamJointSolver:
         values.insert(ROOT_KEY, gtsam.Pose3(camera_T_root))
         plane = self.residual == "point-to-plane"
         for p, idx, dist in matches:
-            weight = (sigma**2 / (sigma**2 + dist**2)) ** 2  # Geman-McClure IRLS weight
+            weight = (sigma[p]**2 / (sigma[p]**2 + dist**2)) ** 2  # Geman-McClure IRLS weight
             scale = np.sqrt(weight) / point_sigma
             joints = tree.chain_joints(p)
             keys = [ROOT_KEY] + [_joint_key(j) for j in joints]

@@ -11,7 +11,8 @@ import numpy as np
 from artpose.geometry import NearestNeighbours, invert_pose, transform_points
 from artpose.model import ArticulatedObject, Joint, JointType
 
-__all__ = ["joint_candidates", "prior_state", "scan_joint", "whole_object_cost"]
+__all__ = ["joint_candidates", "prior_state", "scan_joint", "refine_scan", "whole_object_cost", "FreeSpace",
+           "free_space_scan", "feasible_state"]
 
 
 def joint_candidates(joint: Joint, count: int) -> np.ndarray:
@@ -70,6 +71,31 @@ def scan_joint(model: ArticulatedObject, part: int, camera_T_root: np.ndarray, q
     return states, costs
 
 
+def refine_scan(joint: Joint, states: np.ndarray, costs: np.ndarray, cost_of, minima: int = 3,
+                substeps: int = 8) -> tuple[float, float]:
+    """Coarse to fine: around each of the ``minima`` lowest local minima of a coarse scan, a finer
+    grid of ``substeps`` states per coarse step (one step either side), all scored with one call
+    of ``cost_of(states) -> costs``. Returns (best state, its cost). A narrow basin -- a wide door
+    whose far edge moves a centimetre per degree -- is then not missed between grid points."""
+    if len(states) < 2:
+        return float(states[0]), float(costs[0])
+    step = float(states[1] - states[0])
+    circular = not joint.bounded and joint.is_angular
+    left = np.roll(costs, 1) if circular else np.concatenate([[np.inf], costs[:-1]])
+    right = np.roll(costs, -1) if circular else np.concatenate([costs[1:], [np.inf]])
+    local = np.flatnonzero((costs <= left) & (costs <= right))
+    local = local[np.argsort(costs[local])][:minima]
+    offsets = np.linspace(-step, step, 2 * substeps + 1)
+    fine = (states[local][:, None] + offsets[None]).reshape(-1)
+    if joint.bounded:
+        fine = np.clip(fine, *joint.range)
+    fine_costs = cost_of(fine)
+    best = int(np.argmin(fine_costs))
+    if fine_costs[best] < costs.min():
+        return float(fine[best]), float(fine_costs[best])
+    return float(states[int(np.argmin(costs))]), float(costs.min())
+
+
 def whole_object_cost(model: ArticulatedObject, camera_T_root: np.ndarray, q: np.ndarray,
                       model_trees: list[NearestNeighbours | None], observed: list[np.ndarray],
                       truncate: float) -> float:
@@ -84,3 +110,52 @@ def whole_object_cost(model: ArticulatedObject, camera_T_root: np.ndarray, q: np
         total += float(np.minimum(model_trees[p].query(in_part)[0], truncate).sum())
         count += len(observed[p])
     return total / count
+
+
+class FreeSpace:
+    """What the camera saw along each ray: observed points as unit directions (a KD-tree) and
+    ranges. A model point in front of an observed point on its ray would have hidden it, so a
+    joint state that puts a part there is ruled out; it tells where an unseen part cannot be."""
+
+    def __init__(self, points_camera: np.ndarray, margin: float):
+        ranges = np.linalg.norm(points_camera, axis=1)
+        self.directions = points_camera / np.maximum(ranges, 1e-12)[:, None]
+        self.ranges = ranges
+        self.tree = NearestNeighbours(self.directions)
+        spacing = self.tree.tree.query(self.directions, k=2)[0][:, 1] if len(points_camera) > 1 else np.ones(1)
+        self.radius = 2.0 * float(np.median(spacing))
+        self.margin = margin
+
+    def violations(self, points_camera: np.ndarray, normals_camera: np.ndarray) -> np.ndarray:
+        """Fraction (...,) of the camera-facing points (..., N, 3) that lie in front of an observed
+        point on their ray (by more than ``margin``)."""
+        ranges = np.linalg.norm(points_camera, axis=-1)
+        directions = points_camera / np.maximum(ranges, 1e-12)[..., None]
+        facing = np.einsum("...ni,...ni->...n", normals_camera, directions) < 0
+        dist, idx = self.tree.tree.query(directions.reshape(-1, 3), distance_upper_bound=self.radius)
+        hit = np.isfinite(dist).reshape(ranges.shape)
+        idx = np.minimum(idx, len(self.ranges) - 1).reshape(ranges.shape)
+        in_front = hit & facing & (ranges < self.ranges[idx] - self.margin)
+        return in_front.sum(axis=-1) / np.maximum(facing.sum(axis=-1), 1)
+
+
+def free_space_scan(model: ArticulatedObject, part: int, camera_T_root: np.ndarray, q: np.ndarray,
+                    states: np.ndarray, model_points: list[np.ndarray], model_normals: list[np.ndarray],
+                    parts: list[int], free_space: FreeSpace) -> np.ndarray:
+    """Free-space violations (K,) of K states of the joint moving ``part``, over ``parts``' models."""
+    joint = model.joints[model.parts[part].joint]
+    configurations = np.repeat(np.asarray(q, dtype=float)[None], len(states), axis=0)
+    configurations[:, model.joint_index[joint.name]] = states
+    camera_T_part = _camera_T_parts(model, camera_T_root, configurations, parts)
+    moved = np.concatenate([transform_points(camera_T_part[:, s], model_points[p]) for s, p in enumerate(parts)], axis=1)
+    normals = np.concatenate([np.einsum("kij,nj->kni", camera_T_part[:, s, :3, :3], model_normals[p])
+                              for s, p in enumerate(parts)], axis=1)
+    return free_space.violations(moved, normals)
+
+
+def feasible_state(states: np.ndarray, violations: np.ndarray, tolerance: float = 0.02) -> float:
+    """The state a part nothing (or little) sees most likely has: among the states whose
+    violations are within ``tolerance`` of the least, the one nearest their midpoint."""
+    ok = np.flatnonzero(violations <= violations.min() + tolerance)
+    mid = 0.5 * (states[ok].min() + states[ok].max())
+    return float(states[ok][np.argmin(np.abs(states[ok] - mid))])
