@@ -301,7 +301,7 @@ class GtsamJointSolver:
         best = min(range(len(scored)), key=lambda i: scored[i][0])
         _, camera_T_root, q = scored[best]
         if q_init is None:  # the winner's joints scanned coarse to fine, unseen parts kept out of sight
-            free_space = FreeSpace(subsample(observation.points, 1024), 0.02 * diagonal)
+            free_space = FreeSpace(observation.points, 0.02 * diagonal)
             q = self._scan_all(model, tree, samples, observed_scan, camera_T_root, q0, scan_truncate, fine=True,
                                free_space=free_space)
 

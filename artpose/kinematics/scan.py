@@ -114,8 +114,10 @@ def whole_object_cost(model: ArticulatedObject, camera_T_root: np.ndarray, q: np
 
 class FreeSpace:
     """What the camera saw along each ray: observed points as unit directions (a KD-tree) and
-    ranges. A model point in front of an observed point on its ray would have hidden it, so a
-    joint state that puts a part there is ruled out; it tells where an unseen part cannot be."""
+    ranges. A model point facing the camera in front of an observed point on its ray would have
+    hidden it, and one on a ray where nothing was observed would have been seen against the
+    background (the object is assumed inside the view), so a joint state that puts a part there
+    is ruled out; it tells where an unseen part cannot be."""
 
     def __init__(self, points_camera: np.ndarray, margin: float):
         ranges = np.linalg.norm(points_camera, axis=1)
@@ -135,8 +137,9 @@ class FreeSpace:
         dist, idx = self.tree.tree.query(directions.reshape(-1, 3), distance_upper_bound=self.radius)
         hit = np.isfinite(dist).reshape(ranges.shape)
         idx = np.minimum(idx, len(self.ranges) - 1).reshape(ranges.shape)
-        in_front = hit & facing & (ranges < self.ranges[idx] - self.margin)
-        return in_front.sum(axis=-1) / np.maximum(facing.sum(axis=-1), 1)
+        # seen against the background (nothing observed on the ray), or hiding an observed point
+        seen = facing & (~hit | (ranges < self.ranges[idx] - self.margin))
+        return seen.sum(axis=-1) / np.maximum(facing.sum(axis=-1), 1)
 
 
 def free_space_scan(model: ArticulatedObject, part: int, camera_T_root: np.ndarray, q: np.ndarray,
