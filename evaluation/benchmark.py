@@ -89,11 +89,10 @@ def evaluate_split(split_dir: str | Path, methods: Sequence[str], out_dir: str |
         raise ConfigError(f"{split_dir}: split {split!r} holds no cases for categories {categories}")
     run = evaluate(cases, methods, out_dir, protocols=protocols, split_dir=str(Path(split_dir).resolve()),
                    **evaluate_options)
-    notes = list(notes)
-    if run.skipped:
-        notes.append(f"Not run (no global mode): {', '.join(run.skipped)}.")
+    skipped = {"global": [f"Not run (no global mode): {', '.join(s.split('/')[0] for s in run.skipped)}."]} \
+        if run.skipped else {}
     report = write_report(out_dir, run.records, worst_k=worst_k, pictures=pictures, methods_order=list(methods),
-                          notes=notes)
+                          notes=notes, protocol_notes=skipped)
     return run, report
 
 

@@ -89,12 +89,20 @@ def _model_and_reference(path: str):
 
 
 def _runner(name: str, options: tuple) -> Any:
+    """The method built once per worker; a method that cannot be built fails every case at once
+    with the same error instead of trying again each time."""
     key = (name, options)
     if key not in _RUNNERS:
         from artpose.registry import get_method
 
-        _RUNNERS[key] = get_method(name, **dict(options))
-    return _RUNNERS[key]
+        try:
+            _RUNNERS[key] = get_method(name, **dict(options))
+        except Exception as exc:  # noqa: BLE001 - re-raised below, for this case and the next ones
+            _RUNNERS[key] = exc
+    runner = _RUNNERS[key]
+    if isinstance(runner, Exception):
+        raise runner
+    return runner
 
 
 def run_task(task: CaseTask) -> dict[str, Any]:

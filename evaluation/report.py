@@ -151,7 +151,7 @@ class Report:
 
 def write_report(out_dir: str | Path, records: Sequence[Mapping[str, Any]], *, worst_k: int = 2,
                  pictures: bool = True, plots: bool = True, methods_order: Sequence[str] | None = None,
-                 notes: Sequence[str] = ()) -> Report:
+                 notes: Sequence[str] = (), protocol_notes: Mapping[str, Sequence[str]] | None = None) -> Report:
     """Write table.md, table.csv, summary.json, report.md (+ PNG plots and worst-case pictures)."""
     out_dir = Path(out_dir)
     summary = summarize_records(records)
@@ -164,8 +164,9 @@ def write_report(out_dir: str | Path, records: Sequence[Mapping[str, Any]], *, w
                        f"{run.get('max_translation_frac', '?')} of the object diagonal (seed {run.get('seed', '?')}); "
                        "joint states start unknown.",
              "global": "No initial pose; only methods with a global mode."}
-    table_md = "".join(f"## Protocol: {p}\n\n" + "\n".join([about.get(p, ""), *notes]) + "\n\n" + tables[p] + "\n"
-                       for p in protocols)
+    protocol_notes = protocol_notes or {}
+    table_md = "".join(f"## Protocol: {p}\n\n" + "\n".join([about.get(p, ""), *notes, *protocol_notes.get(p, ())])
+                       + "\n\n" + tables[p] + "\n" for p in protocols)
     atomic_write_text(out_dir / "table.md", "# Results (means; per-part lists are root first)\n\n" + table_md)
     atomic_write_text(out_dir / "table.csv", _csv_text(summary))
     failures = [{"method": r["method"], "protocol": r["protocol"], "case": r["case"], "error": r["error"]}

@@ -125,3 +125,18 @@ def test_subsample_spreads_over_instances_and_aliases_are_found():
     specs = [MethodSpec("icp", None, "ICP (= icp+gtsam)"), MethodSpec("icp+gtsam", None, "ICP"),
              MethodSpec("odd", None, "(= not-registered)")]
     assert distinct_methods(specs) == (["icp+gtsam", "odd"], ["icp"])
+
+
+def test_a_method_that_cannot_be_built_fails_each_case_but_is_built_once(cases, tmp_path):
+    from artpose.registry import register_method
+
+    calls = []
+
+    def broken():
+        calls.append(1)
+        raise RuntimeError("no checkpoint")
+
+    register_method("test-broken", broken, "cannot be built (tests)")
+    run = evaluate(cases, ["test-broken"], tmp_path / "b", workers=1)
+    assert [r["status"] for r in run.records] == ["failed"] * 3 and len(calls) == 1
+    assert all("RuntimeError: no checkpoint" == r["error"] for r in run.records)
