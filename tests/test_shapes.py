@@ -187,15 +187,20 @@ def test_small_objects_articulate_plausibly(instances):
     screen, = moving_part_vertices(laptop, [np.pi / 2])
     base = laptop.part_mesh_in_base([np.pi / 2])[0].vertices
     assert np.ptp(screen[:, 2]) > 0.9 * np.ptp(base[:, 0]) and screen[:, 0].max() < base[:, 0].min() + 0.01
+    assert screen[:, 2].min() > base[:, 2].max() - 0.005
     _, glasses = instances["eyeglasses"]  # folding brings the temples' ends inwards, past the middle
     fold = glasses.joint_ranges()[:, 1]
     worn_folded = zip(moving_part_vertices(glasses, 0 * fold), moving_part_vertices(glasses, fold))
     for side, (worn, folded) in zip((1, -1), worn_folded):
         assert np.all(side * worn[:, 1] > 0) and (side * folded[:, 1]).min() < 0
-    _, scissors = instances["scissors"]  # opening spreads the blade tips and the finger loops
-    closed_tip = scissors.part_mesh_in_base([0.0])[1].vertices[:, 1]
+    _, scissors = instances["scissors"]  # opening spreads the blade tips and the finger loops apart
+    closed = scissors.part_mesh_in_base([0.0])[1].vertices
     opened = scissors.part_mesh_in_base(scissors.joint_ranges()[:, 1])[1].vertices
-    assert opened[:, 1].min() < closed_tip.min() - 0.03 and opened[:, 1].max() > closed_tip.max() + 0.01
+    lower_loop_y = scissors.part_mesh_in_base()[0].vertices
+    lower_loop_y = lower_loop_y[lower_loop_y[:, 0] < -0.02, 1].mean()
+    handle, tip = closed[:, 0] < -0.02, closed[:, 0] > 0.03
+    assert lower_loop_y < 0 < closed[handle, 1].mean() < opened[handle, 1].mean() - 0.01
+    assert opened[tip, 1].mean() < closed[tip, 1].mean() - 0.02
 
 
 def first_hit(model, q, origin, direction):
