@@ -45,15 +45,17 @@ def plot_error_cdfs(records: Sequence[Mapping[str, Any]], protocol: str, path: s
             continue
         cell["rot"].extend(p["rot_err_deg"] for p in rec["parts"])
         cell["trans"].extend(p["trans_err_frac"] for p in rec["parts"])
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), dpi=90)
-    for method in sorted(series):
+    fig, axes = plt.subplots(1, 2, figsize=(13, 4.4), dpi=90)
+    colours = plt.get_cmap("tab10")
+    for i, method in enumerate(sorted(series)):
         cell = series[method]
+        style = {"color": colours(i % 10), "linestyle": ("-", "--", ":")[(i // 10) % 3]}
         for ax, key in zip(axes, ("rot", "trans")):
             values = np.sort(np.asarray(cell[key], dtype=float))
             total = len(values) + cell["failed"]
-            if total == 0:
+            if total == 0 or len(values) == 0:
                 continue
-            ax.step(values, np.arange(1, len(values) + 1) / total, where="post", label=method)
+            ax.step(values, np.arange(1, len(values) + 1) / total, where="post", label=method, **style)
     axes[0].set(xlabel="per-part rotation error (deg)", ylabel="fraction of parts", xscale="log",
                 title=f"rotation error CDF — {protocol}")
     axes[1].set(xlabel="per-part translation error (fraction of diagonal)", xscale="log",
@@ -61,7 +63,8 @@ def plot_error_cdfs(records: Sequence[Mapping[str, Any]], protocol: str, path: s
     for ax in axes:
         ax.axvline(5.0 if ax is axes[0] else 0.05, color="0.6", ls=":")
         ax.grid(alpha=0.3)
-    axes[1].legend(fontsize=7, loc="lower right")
+    if any(ax.get_lines() for ax in axes):
+        axes[1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0))
     fig.tight_layout()
     return _save(fig, Path(path))
 
