@@ -208,15 +208,18 @@ class ChamferScorer:
     the truth.
     """
 
-    def __init__(self, source: np.ndarray, target: np.ndarray, mode: str = "target-to-source"):
+    def __init__(self, source: np.ndarray | NearestNeighbours, target: np.ndarray, mode: str = "target-to-source"):
         if mode not in CHAMFER_MODES:
             raise ConfigError(f"chamfer_mode: expected one of {CHAMFER_MODES}, got {mode!r}")
+        # a prebuilt source tree may be passed to share it between scorers
+        source_tree = source if isinstance(source, NearestNeighbours) else None
+        source = source_tree.points if source_tree is not None else source
         for name, cloud in (("source", source), ("target", target)):
             arr = np.asarray(cloud)
             if arr.ndim != 2 or arr.shape[1] != 3 or len(arr) == 0 or not np.all(np.isfinite(arr)):
                 raise RegistrationError(f"{name}: expected a non-empty finite (N, 3) point array, got shape {arr.shape}")
         self.mode = mode
-        self.source_tree = NearestNeighbours(np.asarray(source, dtype=float))
+        self.source_tree = source_tree or NearestNeighbours(np.asarray(source, dtype=float))
         self.target_tree = NearestNeighbours(np.asarray(target, dtype=float))
 
     def __call__(self, target_T_source: np.ndarray) -> np.ndarray | float:

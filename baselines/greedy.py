@@ -16,6 +16,7 @@ from artpose.actions import (
     subsample,
 )
 from artpose.errors import ConfigError
+from artpose.geometry import NearestNeighbours
 from artpose.registration import RegistrationResult, check_clouds
 from baselines._common import SourceCache, make_result, resolve_scale
 
@@ -29,8 +30,11 @@ class GreedyAgent:
         (object diagonal, metres; default the source's bounding-box diagonal).
     max_steps: action budget; running out gives ``converged=False``.
     chamfer_mode: ``target-to-source`` (default; minimal at the true pose for partial targets) or ``two-sided``.
-    num_points: target points scored per candidate (seeded subsample); the cost of a step is
-        12 x num_points nearest-neighbour queries.
+    num_points: target points scored per candidate (seeded subsample), one number or one per level
+        (coarse levels need few points, fine levels more for precision; default 256 on the coarse
+        half of the levels, 1024 on the fine half); a step costs
+        12 x num_points nearest-neighbour queries. A per-level count rescores the current pose when
+        the count changes, so every comparison is made on one subsample.
     max_source_points: source points in the KD-tree (a denser source makes the chamfer smoother).
     seed: seeds the subsampling, so the same inputs give the same pose.
     inlier_frac: inlier threshold of the reported fitness / RMSE, as a fraction of ``scale``.
@@ -39,17 +43,27 @@ class GreedyAgent:
     needs_init = True
 
     def __init__(self, schedule: MagnitudeSchedule | None = None, max_steps: int = 400,
-                 chamfer_mode: str = "target-to-source", num_points: int = 256, max_source_points: int = 4096,
+                 chamfer_mode: str = "target-to-source", num_points: int | tuple[int, ...] | None = None,
+                 max_source_points: int = 4096,
                  scale: float | None = None, seed: int = 0, inlier_frac: float = 0.02, name: str = "greedy"):
         if chamfer_mode not in CHAMFER_MODES:
             raise ConfigError(f"chamfer_mode: expected one of {CHAMFER_MODES}, got {chamfer_mode!r}")
-        if max_steps < 1 or num_points < 3 or max_source_points < 3:
+        self.schedule = schedule or MagnitudeSchedule()
+        levels = self.schedule.num_levels
+        if num_points is None:  # default: 256 points on the coarse half of the levels, 1024 on the fine half
+            counts = (256,) * (levels // 2) + (1024,) * (levels - levels // 2)
+        elif np.isscalar(num_points):
+            counts = (num_points,) * levels
+        else:
+            counts = tuple(num_points)
+        if len(counts) != self.schedule.num_levels:
+            raise ConfigError(f"num_points: expected one count or {self.schedule.num_levels} (one per level), got {len(counts)}")
+        if max_steps < 1 or min(counts) < 3 or max_source_points < 3:
             raise ConfigError("GreedyAgent: expected max_steps >= 1, num_points >= 3 and max_source_points >= 3, "
                               f"got {max_steps}, {num_points}, {max_source_points}")
-        self.schedule = schedule or MagnitudeSchedule()
         self.max_steps = int(max_steps)
         self.chamfer_mode = chamfer_mode
-        self.num_points = int(num_points)
+        self.num_points = tuple(int(n) for n in counts)
         self.max_source_points = int(max_source_points)
         self.scale = scale
         self.seed = int(seed)
@@ -57,23 +71,30 @@ class GreedyAgent:
         self.name = name
         self._sources = SourceCache(self._prepare_source)
 
-    def _prepare_source(self, source: np.ndarray) -> np.ndarray:
-        return subsample(source, self.max_source_points, np.random.default_rng(self.seed))
+    def _prepare_source(self, source: np.ndarray) -> NearestNeighbours:
+        return NearestNeighbours(subsample(source, self.max_source_points, np.random.default_rng(self.seed)))
 
     def register(self, source: np.ndarray, target: np.ndarray,
                  init: np.ndarray | None = None) -> RegistrationResult:
         start = time.perf_counter()
         source, target, init = check_clouds(source, target, min_points=3, init=init, needs_init=True)
         steps = self.schedule.scaled(resolve_scale(source, self.scale))
-        source_s = self._sources.get(source)
-        target_s = subsample(target, self.num_points, np.random.default_rng(self.seed + 1))
-        scorer = ChamferScorer(source_s, target_s, self.chamfer_mode)
+        index = self._sources.get(source)
+        # nested seeded target subsamples, one per distinct per-level count
+        order = np.random.default_rng(self.seed + 1).permutation(len(target))
+        targets = {n: target[np.sort(order[:n])] for n in set(self.num_points)}
         pivot_source = source.mean(axis=0)
 
         state = RegistrationState(init, level=0, step=0)
-        current = scorer(init)
+        count = self.num_points[0]
+        scorer = ChamferScorer(index, targets[count], self.chamfer_mode)
+        current = float(scorer(init[None])[0])
         trajectory, actions, chamfers = [init], [], [current]
         while not state.done and state.step < self.max_steps:
+            if self.num_points[state.level] != count:  # finer level, more points: rescore the pose
+                count = self.num_points[state.level]
+                scorer = ChamferScorer(index, targets[count], self.chamfer_mode)
+                current = float(scorer(state.target_T_source[None])[0])
             # one batched chamfer for the 12 moves; the best one that lowers the chamfer wins
             scores = scorer(candidate_poses(state.target_T_source, state.level, steps, pivot_source))
             best = int(np.argmin(scores))
@@ -87,7 +108,7 @@ class GreedyAgent:
 
         converged = state.done
         message = "" if converged else f"step budget of {self.max_steps} actions spent at level {state.level}"
-        return make_result(scorer.source_tree, target, state.target_T_source, self.inlier_frac * steps.diagonal,
+        return make_result(index, target, state.target_T_source, self.inlier_frac * steps.diagonal,
                            start, converged=converged, iterations=state.step, trajectory=trajectory,
                            message=message, extras={"actions": actions, "chamfer_per_move_m": chamfers,
                                                     "final_level": state.level})

@@ -25,7 +25,7 @@ def perturbed(pair, seed):
 def test_recovers_30_degree_perturbation_of_partial_cloud(pair, seed):
     init = perturbed(pair, seed)
     assert rotation_error_deg(init, pair.true_target_T_source) > 5.0
-    result = GreedyAgent(num_points=128).register(pair.source, pair.target, init)
+    result = GreedyAgent().register(pair.source, pair.target, init)
     assert result.converged and result.message == ""
     assert rotation_error_deg(result.target_T_source, pair.true_target_T_source) < 2.0
     centre = pair.source.mean(axis=0)

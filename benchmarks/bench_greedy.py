@@ -1,0 +1,110 @@
+"""Greedy chamfer-descent agent on the root parts of a benchmark split (refine protocol).
+
+Run:  OMP_NUM_THREADS=1 python benchmarks/bench_greedy.py [--split-dir data/builtin] [--split test]
+
+For every case: the source is the root part's mesh sampled with ``--source-points`` points (seeded
+by the case id), the target the observed points labelled with the root part's links (<= 2048 in the
+built-in split), the init the evaluator's refine perturbation (evaluation.protocols: rotation up to
+30 degrees, translation up to 5 % of the object diagonal, seeded by (seed, case id)). The object
+diagonal is given to the agent as its scale. Prints per-category and overall rotation error
+(degrees), centroid translation error (% of the diagonal) and time per registration (ms).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from collections import defaultdict
+
+import numpy as np
+
+from artpose.data import load_split
+from artpose.geometry import rotation_error_deg, transform_points
+from baselines.greedy import GreedyAgent
+from evaluation.protocols import Protocol, case_rng
+
+
+def root_problems(split_dir: str, split: str, source_points: int, min_target: int = 16, seed: int = 0):
+    """(case, source, target, camera_T_root, diagonal, init) of every case with enough root points."""
+    protocol = Protocol("refine", seed=seed)
+    for case in load_split(split_dir, split=split):
+        model, observation, truth = case.load_model(), case.load_observation(), case.load_ground_truth()
+        root = model.root_part
+        labels = [observation.link_names.index(n) for n in root.links if n in observation.link_names]
+        target = observation.points[np.isin(observation.labels, labels)]
+        if len(target) < min_target:
+            continue
+        source = root.mesh.sample(source_points, case_rng(seed + 1, case.id))
+        camera_T_root = np.asarray(truth.camera_T_link[root.frame_link])
+        init = protocol.initial_root_pose(case.id, camera_T_root, model.diagonal)
+        yield case, source, target, camera_T_root, model.diagonal, init
+
+
+def run(split_dir: str = "data/builtin", split: str = "test", source_points: int = 4096, repeats: int = 1,
+        **agent_options) -> dict:
+    rows = []
+    for case, source, target, truth, diagonal, init in root_problems(split_dir, split, source_points):
+        agent = GreedyAgent(scale=diagonal, **agent_options)
+        times = []
+        for _ in range(repeats):
+            start = time.perf_counter()
+            result = agent.register(source, target, init)
+            times.append(time.perf_counter() - start)
+        centre = source.mean(axis=0)[None]
+        rows.append({
+            "case": case.id, "category": case.category, "target_points": len(target),
+            "init_rotation_deg": float(rotation_error_deg(init, truth)),
+            "rotation_deg": float(rotation_error_deg(result.target_T_source, truth)),
+            "translation_frac": float(np.linalg.norm(transform_points(result.target_T_source, centre)
+                                                     - transform_points(truth, centre)) / diagonal),
+            "time_ms": 1e3 * float(np.median(times)), "steps": result.iterations, "converged": result.converged,
+        })
+    return summarise(rows)
+
+
+def summarise(rows: list[dict]) -> dict:
+    groups = defaultdict(list)
+    for r in rows:
+        groups[r["category"]].append(r)
+    groups["all"] = rows
+
+    def stats(rs):
+        rot = np.array([r["rotation_deg"] for r in rs])
+        return {"cases": len(rs), "mean_rotation_deg": float(rot.mean()), "median_rotation_deg": float(np.median(rot)),
+                "max_rotation_deg": float(rot.max()),
+                "mean_translation_pct": 100 * float(np.mean([r["translation_frac"] for r in rs])),
+                "median_time_ms": float(np.median([r["time_ms"] for r in rs])),
+                "median_steps": float(np.median([r["steps"] for r in rs])),
+                "converged": int(sum(r["converged"] for r in rs))}
+
+    return {"per_category": {k: stats(v) for k, v in sorted(groups.items())}, "rows": rows}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--split-dir", default="data/builtin")
+    parser.add_argument("--split", default="test")
+    parser.add_argument("--source-points", type=int, default=4096)
+    parser.add_argument("--num-points", default="", help="target points per candidate: one count, or one per "
+                        "level comma-separated (default: the agent's)")
+    parser.add_argument("--chamfer-mode", default="target-to-source")
+    parser.add_argument("--repeats", type=int, default=1)
+    parser.add_argument("--json", default="")
+    args = parser.parse_args()
+    counts = [int(n) for n in args.num_points.split(",") if n]
+    num_points = None if not counts else counts[0] if len(counts) == 1 else tuple(counts)
+    out = run(args.split_dir, args.split, args.source_points, args.repeats, num_points=num_points,
+              chamfer_mode=args.chamfer_mode)
+    print("| category | cases | mean rot (deg) | median rot (deg) | max rot (deg) | mean trans (% diag) | median time (ms) | median steps | converged |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for name, s in out["per_category"].items():
+        print(f"| {name} | {s['cases']} | {s['mean_rotation_deg']:.2f} | {s['median_rotation_deg']:.2f} | "
+              f"{s['max_rotation_deg']:.2f} | {s['mean_translation_pct']:.2f} | {s['median_time_ms']:.1f} | "
+              f"{s['median_steps']:.0f} | {s['converged']}/{s['cases']} |")
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(out, fh, indent=1)
+
+
+if __name__ == "__main__":
+    main()
