@@ -6,7 +6,8 @@ local features instead of a trained network:
 
 1. every part of the model (q = 0, part frame) and every observed part are voxel-downsampled and
    described with FPFH; nearest features in both directions give dense correspondences;
-2. a seeded RANSAC per part (Open3D, on those correspondences) gives camera_T_part;
+2. a seeded RANSAC per part on those correspondences (vectorised triples, batched Kabsch) gives
+   camera_T_part;
 3. root candidates (the root's fit, every child's fit carried to the root, the given init) each get
    joint states part by part: the child's fit relative to its parent projected on the joint
    axis, competing with a grid over the joint range, the lowest chamfer winning;
@@ -25,7 +26,6 @@ import time
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-import open3d as o3d
 from scipy.optimize import least_squares
 
 from artpose.errors import ConfigError
@@ -35,7 +35,7 @@ from artpose.model import ArticulatedObject, Joint, JointType
 from artpose.observation import Observation
 from artpose.pipeline import Estimate
 from baselines.dense_features import (PartCloud, describe, feature_matches, model_features,
-                                      observed_parts)
+                                      observed_parts, ransac_rigid)
 
 __all__ = ["DenseConfig", "DenseEstimator", "PartFit", "joint_state_from_relative_pose",
            "KinematicFit", "register_dense_keypoint"]
@@ -48,7 +48,7 @@ class DenseConfig:
     """Options of the dense row (distances in voxels or object diagonals, so they follow size).
 
     points_per_part: model surface samples per part; divisions: object diagonal / voxel;
-    ransac_iterations / ransac_confidence: Open3D RANSAC criteria; inlier_voxels: RANSAC inlier
+    ransac_iterations / ransac_confidence: RANSAC hypotheses at most and stop confidence; inlier_voxels: RANSAC inlier
     distance in voxels; min_part_points: fewer observed points than this and the part gets no
     rigid fit (it still counts in the joint refinement); joint_grid: joint states tried per joint;
     refine_rounds: re-association rounds of the final least squares; init_radius: refine mode
@@ -77,12 +77,11 @@ class DenseConfig:
 @dataclass
 class PartFit:
     """RANSAC outcome of one part: camera_T_part (None when the part could not be fitted),
-    fitness (fraction of model points with an observed point within the inlier distance; higher
-    is better) and the number of correspondences it was drawn from."""
+    fitness (fraction of its correspondences that are RANSAC inliers; higher is better) and the
+    number of correspondences it was drawn from."""
 
     camera_T_part: np.ndarray | None
     fitness: float = 0.0
-    inlier_rmse_m: float = float("inf")
     correspondences: int = 0
 
     def __repr__(self) -> str:
@@ -342,20 +341,12 @@ class DenseEstimator:
                                       observed_cloud.points[matches[:, 1]], matches)
         if len(matches) < 3:
             return PartFit(None, correspondences=len(matches))
-        source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(model_cloud.points))
-        target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(observed_cloud.points))
-        distance = cfg.inlier_voxels * voxel
-        o3d.utility.random.seed(cfg.seed)
-        result = o3d.pipelines.registration.registration_ransac_based_on_correspondence(
-            source, target, o3d.utility.Vector2iVector(matches.astype(np.int32)), distance,
-            o3d.pipelines.registration.TransformationEstimationPointToPoint(False), 3,
-            [o3d.pipelines.registration.CorrespondenceCheckerBasedOnEdgeLength(0.9),
-             o3d.pipelines.registration.CorrespondenceCheckerBasedOnDistance(distance)],
-            o3d.pipelines.registration.RANSACConvergenceCriteria(cfg.ransac_iterations, cfg.ransac_confidence))
-        pose = np.asarray(result.transformation).copy()
-        if result.fitness <= 0 or not np.all(np.isfinite(pose)):
+        result = ransac_rigid(model_cloud.points[matches[:, 0]], observed_cloud.points[matches[:, 1]],
+                              cfg.inlier_voxels * voxel, cfg.seed + index, cfg.ransac_iterations,
+                              cfg.ransac_confidence)
+        if result is None:
             return PartFit(None, correspondences=len(matches))
-        return PartFit(pose, float(result.fitness), float(result.inlier_rmse), len(matches))
+        return PartFit(result.target_T_source, result.inlier_fraction, len(matches))
 
     def _near_init(self, model: ArticulatedObject, index: int, camera_T_root: np.ndarray,
                    model_points: np.ndarray, observed_points: np.ndarray, matches: np.ndarray) -> np.ndarray:
@@ -421,11 +412,12 @@ def register_dense_keypoint() -> None:
     register_method("dense+gtsam", dense_gtsam,
                     "A-NCSH-style correspondences and RANSAC, refined by the GTSAM joint solve",
                     global_mode=True, family="dense")
-    try:
-        from baselines.keypoint import KeypointEstimator
-    except ImportError as exc:  # keypoint row needs torch
-        log.warning("keypoint row not available: %s", exc)
-        return
-    register_method("keypoint", KeypointEstimator,
+
+    def keypoint(**options):
+        from baselines.keypoint import KeypointEstimator  # torch is imported only when used
+
+        return KeypointEstimator(**options)
+
+    register_method("keypoint", keypoint,
                     "OMAD-style: FPS keypoints with FPFH descriptors, torch joint optimisation of root and joints",
                     global_mode=True, family="keypoint")

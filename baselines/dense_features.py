@@ -20,8 +20,9 @@ from artpose.geometry import bounding_box_diagonal
 from artpose.model import ArticulatedObject
 from artpose.observation import Observation
 
-__all__ = ["PartCloud", "part_voxel", "describe", "model_features", "observed_parts",
-           "feature_matches", "farthest_point_sampling", "kabsch"]
+__all__ = ["PartCloud", "part_voxel", "describe", "model_features", "clear_feature_cache", "observed_parts",
+           "feature_matches", "farthest_point_sampling", "kabsch", "ransac_rigid", "RansacFit",
+           "synthetic_observation", "surface_normals"]
 
 log = logging.getLogger(__name__)
 
@@ -126,6 +127,11 @@ def model_features(model: ArticulatedObject, points_per_part: int = 2000, seed: 
     return out
 
 
+def clear_feature_cache() -> None:
+    """Forget every cached model's features (benchmarks time the cold path with it)."""
+    _CACHE.clear()
+
+
 def observed_parts(model: ArticulatedObject, observation: Observation) -> list[np.ndarray]:
     """The observation's camera-frame points grouped by model part (part order; empty when unseen)."""
     observation.check_against(model.link_names)
@@ -203,3 +209,63 @@ def synthetic_observation(model: ArticulatedObject, q: np.ndarray, camera_T_base
     points = points_camera[visible] + rng.normal(scale=noise_m, size=(len(visible), 3))
     link_names = [p.frame_link for p in model.parts]
     return Observation(points, part_index[visible], link_names, init_root_pose)
+
+
+@dataclass
+class RansacFit:
+    """A rigid target_T_source from correspondences: inliers (bool per correspondence, distance
+    below the threshold), hypotheses drawn."""
+
+    target_T_source: np.ndarray
+    inliers: np.ndarray
+    hypotheses: int
+
+    @property
+    def inlier_fraction(self) -> float:
+        return float(self.inliers.mean()) if len(self.inliers) else 0.0
+
+
+def ransac_rigid(source: np.ndarray, target: np.ndarray, threshold: float, seed: int = 0,
+                 max_hypotheses: int = 20000, confidence: float = 0.999, edge_ratio: float = 0.9,
+                 chunk: int = 1000) -> RansacFit | None:
+    """Seeded RANSAC over paired points (K, 3) -> (K, 3): triples drawn in vectorised chunks,
+    pruned by edge-length similarity, solved by batched Kabsch, scored by inlier count, stopped
+    once ``confidence`` is reached; the winner is refitted on its inliers. None when fewer than 3
+    pairs or no triple passes. (Open3D's correspondence RANSAC is not reproducible across runs
+    with its seed under OpenMP; this one gives the same pose for the same seed.)"""
+    k = len(source)
+    if k < 3:
+        return None
+    rng = np.random.default_rng(seed)
+    best_count, best_pose, drawn = -1, None, 0
+    needed = max_hypotheses
+    while drawn < min(needed, max_hypotheses):
+        n = min(chunk, max_hypotheses - drawn)
+        triples = np.stack([rng.integers(0, k, n) for _ in range(3)], axis=1)
+        drawn += n
+        distinct = (triples[:, 0] != triples[:, 1]) & (triples[:, 1] != triples[:, 2]) & (triples[:, 0] != triples[:, 2])
+        triples = triples[distinct]
+        s, t = source[triples], target[triples]
+        es = np.linalg.norm(s - np.roll(s, 1, axis=1), axis=-1)
+        et = np.linalg.norm(t - np.roll(t, 1, axis=1), axis=-1)
+        similar = np.all((es >= edge_ratio * et) & (et >= edge_ratio * es) & (es > 1e-9), axis=1)
+        if not similar.any():
+            continue
+        poses = kabsch(s[similar], t[similar])
+        moved = np.einsum("hij,kj->hki", poses[:, :3, :3], source) + poses[:, None, :3, 3]
+        counts = (np.linalg.norm(moved - target[None], axis=-1) < threshold).sum(axis=1)
+        h = int(np.argmax(counts))
+        if counts[h] > best_count:
+            best_count, best_pose = int(counts[h]), poses[h]
+            w = best_count / k
+            needed = int(np.ceil(np.log(1 - confidence) / np.log(max(1 - w ** 3, 1e-12)))) if w < 1 else 0
+    if best_pose is None:
+        return None
+    pose = best_pose
+    for _ in range(2):  # refit on the inliers
+        inliers = np.linalg.norm(source @ pose[:3, :3].T + pose[:3, 3] - target, axis=1) < threshold
+        if inliers.sum() < 3:
+            break
+        pose = kabsch(source[inliers], target[inliers])
+    inliers = np.linalg.norm(source @ pose[:3, :3].T + pose[:3, 3] - target, axis=1) < threshold
+    return RansacFit(pose, inliers, drawn)
