@@ -7,7 +7,9 @@ by the case id), the target the observed points labelled with the root part's li
 built-in split), the init the evaluator's refine perturbation (evaluation.protocols: rotation up to
 30 degrees, translation up to 5 % of the object diagonal, seeded by (seed, case id)). The object
 diagonal is given to the agent as its scale. Prints per-category and overall rotation error
-(degrees), centroid translation error (% of the diagonal) and time per registration (ms).
+(degrees), centroid translation error (% of the diagonal) and time per registration (ms): the
+median over cases of the median over ``--repeats`` runs, and of the minimum (the best estimate of
+the uncontended cost on a shared machine).
 """
 from __future__ import annotations
 
@@ -57,7 +59,7 @@ def run(split_dir: str = "data/builtin", split: str = "test", source_points: int
             "rotation_deg": float(rotation_error_deg(result.target_T_source, truth)),
             "translation_frac": float(np.linalg.norm(transform_points(result.target_T_source, centre)
                                                      - transform_points(truth, centre)) / diagonal),
-            "time_ms": 1e3 * float(np.median(times)), "steps": result.iterations, "converged": result.converged,
+            "time_ms": 1e3 * float(np.median(times)), "time_min_ms": 1e3 * float(np.min(times)), "steps": result.iterations, "converged": result.converged,
         })
     return summarise(rows)
 
@@ -74,6 +76,7 @@ def summarise(rows: list[dict]) -> dict:
                 "max_rotation_deg": float(rot.max()),
                 "mean_translation_pct": 100 * float(np.mean([r["translation_frac"] for r in rs])),
                 "median_time_ms": float(np.median([r["time_ms"] for r in rs])),
+                "median_min_time_ms": float(np.median([r["time_min_ms"] for r in rs])),
                 "median_steps": float(np.median([r["steps"] for r in rs])),
                 "converged": int(sum(r["converged"] for r in rs))}
 
@@ -95,11 +98,13 @@ def main() -> None:
     num_points = None if not counts else counts[0] if len(counts) == 1 else tuple(counts)
     out = run(args.split_dir, args.split, args.source_points, args.repeats, num_points=num_points,
               chamfer_mode=args.chamfer_mode)
-    print("| category | cases | mean rot (deg) | median rot (deg) | max rot (deg) | mean trans (% diag) | median time (ms) | median steps | converged |")
-    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print("| category | cases | mean rot (deg) | median rot (deg) | max rot (deg) | mean trans (% diag) | median time (ms) "
+          "| median of per-case min time (ms) | median steps | converged |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for name, s in out["per_category"].items():
         print(f"| {name} | {s['cases']} | {s['mean_rotation_deg']:.2f} | {s['median_rotation_deg']:.2f} | "
               f"{s['max_rotation_deg']:.2f} | {s['mean_translation_pct']:.2f} | {s['median_time_ms']:.1f} | "
+              f"{s['median_min_time_ms']:.1f} | "
               f"{s['median_steps']:.0f} | {s['converged']}/{s['cases']} |")
     if args.json:
         with open(args.json, "w") as fh:
