@@ -8,7 +8,8 @@ rotation up to 30 degrees, translation up to 5 % of the diagonal, seeded by (see
 states unknown; ``artpose.estimate`` timed around ``method.estimate`` only (model loading, imports and
 the method's construction excluded; the first call per method is a warm-up and is not timed), scored
 with evaluation.metrics.score_estimate. Prints per method: mean child-part rotation error (degrees),
-mean joint error (revolute degrees; prismatic % of the object diagonal), median and p90 time (ms),
+mean joint error (revolute degrees; prismatic % of the object diagonal), median and p90 wall time
+(ms) and median CPU time of the process (ms; what a loaded machine does not inflate),
 per category; and, child by child, the joint solve against the per-child energy on children with
 fewer than 100 observed points.
 """
@@ -43,15 +44,16 @@ def run(split_dir: str = "data/builtin", split: str = "test", methods=("icp+gtsa
             if method not in warmed:
                 runner.estimate(model, prepared)
                 warmed.add(method)
-            times = []
+            times, cpu = [], []
             for _ in range(repeats):
-                start = time.perf_counter()
+                start, start_cpu = time.perf_counter(), time.process_time()
                 estimate = runner.estimate(model, prepared)
                 times.append(time.perf_counter() - start)
+                cpu.append(time.process_time() - start_cpu)
             metrics = score_estimate(reference, estimate.camera_T_link, estimate.joints, truth, prepared)
             child_rot = [p.rot_err_deg for p in metrics.parts if p.index > 0]
             rows.append({"case": case.id, "category": case.category, "method": method,
-                         "time_s": float(np.median(times)), "points": int(len(prepared.points)),
+                         "time_s": float(np.median(times)), "cpu_s": float(np.median(cpu)), "points": int(len(prepared.points)),
                          "root_rot_deg": metrics.parts[0].rot_err_deg, "child_rot_deg": child_rot})
             for j in metrics.joints:
                 part = metrics.parts[j.part]
@@ -79,8 +81,8 @@ def summarise(result: dict) -> str:
         kids[c["method"]].append(c)
     lines.append(f"{result['cases']} cases")
     lines.append("| method | child rot (deg) | revolute joint (deg) | prismatic joint (% diag) | root rot (deg) "
-                 "| time median (ms) | time p90 (ms) |")
-    lines.append("|---|---|---|---|---|---|---|")
+                 "| time median (ms) | time p90 (ms) | CPU median (ms) |")
+    lines.append("|---|---|---|---|---|---|---|---|")
     for method in result["methods"]:
         rows, ch = by_method[method], kids[method]
         t = np.array([r["time_s"] for r in rows]) * 1000
@@ -88,7 +90,8 @@ def summarise(result: dict) -> str:
             f"| {method} | {_mean([c['rot_deg'] for c in ch]):.2f} | "
             f"{_mean([c['err_deg'] for c in ch if c['type'] != 'prismatic']):.2f} | "
             f"{_mean([c['err_pct_diag'] for c in ch if c['type'] == 'prismatic']):.2f} | "
-            f"{_mean([r['root_rot_deg'] for r in rows]):.2f} | {np.median(t):.1f} | {np.percentile(t, 90):.1f} |")
+            f"{_mean([r['root_rot_deg'] for r in rows]):.2f} | {np.median(t):.1f} | {np.percentile(t, 90):.1f} | "
+            f"{np.median([r['cpu_s'] for r in rows]) * 1000:.1f} |")
     lines.append("")
     lines.append("per category (child rot deg / joint err: deg or % diag / median ms):")
     cats = sorted({r["category"] for r in result["rows"]})

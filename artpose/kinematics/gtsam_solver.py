@@ -178,6 +178,8 @@ class GtsamJointSolver:
     relabel_margin: a point joins another part whose model is closer by this fraction of the
         diagonal (0: labels kept as given).
     flip_candidates: also try the root turned half round about its principal axes.
+    ambiguity, max_contenders: candidates whose scanned cost is within ``ambiguity`` times the
+        best (at most ``max_contenders``) are each solved through; the lowest final cost wins.
     refine_root: False keeps the root pose fixed (only the joints move).
     """
 
@@ -195,6 +197,8 @@ class GtsamJointSolver:
     association_k: int = 6
     relabel_margin: float = 0.01
     flip_candidates: bool = True
+    ambiguity: float = 1.1
+    max_contenders: int = 2
     refine_root: bool = True
     seed: int = 0
     name: str = "gtsam"
@@ -294,44 +298,51 @@ class GtsamJointSolver:
             if self.refine_root else [np.asarray(camera_T_root_init, dtype=float)]
         scan_truncate = self.scan_truncate * diagonal
         scored = []
+        observed_coarse = observed_scan
         for c in candidates:
             qc = q0 if q_init is not None else \
-                self._scan_all(model, tree, samples, observed_scan, c, q0, scan_truncate, fine=False)
-            scored.append((whole_object_cost(model, c, qc, samples.trees, observed_scan, scan_truncate), c, qc))
-        best = min(range(len(scored)), key=lambda i: scored[i][0])
-        _, camera_T_root, q = scored[best]
-        if q_init is None:  # the winner's joints scanned coarse to fine, unseen parts kept out of sight
-            free_space = FreeSpace(observation.points, 0.02 * diagonal)
-            q = self._scan_all(model, tree, samples, observed_scan, camera_T_root, q0, scan_truncate, fine=True,
-                               free_space=free_space)
-
-        # 2. ICP-style rounds of association, robust weights and LM
+                self._scan_all(model, tree, samples, observed_coarse, c, q0, scan_truncate, fine=False)
+            scored.append((whole_object_cost(model, c, qc, samples.trees, observed_coarse, scan_truncate), c, qc))
+        order = sorted(range(len(scored)), key=lambda i: scored[i][0])
+        # a root that is ambiguous alone (a box turned half round, a laptop seen from its screen
+        # side): every candidate about as good as the best is solved through, the lowest final cost wins
+        contenders = [i for i in order[: self.max_contenders] if scored[i][0] <= self.ambiguity * scored[order[0]][0]]
+        free_space = FreeSpace(observation.points, 0.02 * diagonal) if q_init is None else None
         used = [subsample(o, self.max_points_per_part) if has_geometry[p] else o[:0] for p, o in enumerate(observed)]
+        results = []
+        for i in contenders:
+            _, camera_T_root, q = scored[i]
+            if q_init is None:  # the joints scanned coarse to fine, unseen parts kept out of sight
+                q = self._scan_all(model, tree, samples, observed_scan, camera_T_root, q0, scan_truncate, fine=True,
+                                   free_space=free_space)
+            # 2. ICP-style rounds of association, robust weights and LM
+            camera_T_root, q, rounds = self._rounds(model, tree, samples, used, camera_T_root, q, truncate)
+            final = whole_object_cost(model, camera_T_root, q, samples.trees, used, truncate)
+            results.append((final, i, camera_T_root, q, rounds))
+        final, best, camera_T_root, q, rounds = min(results, key=lambda r: r[0])
+        return KinematicSolution(
+            camera_T_root=camera_T_root, q=q, unobserved_parts=unobserved, cost=final,
+            extras={"rounds": rounds, "root_candidates": len(candidates), "chosen_candidate": best,
+                    "solved_candidates": len(contenders), "candidate_costs_m": [s[0] for s in scored],
+                    "time_s": time.perf_counter() - start},
+        )
+
+    def _rounds(self, model, tree, samples, used, camera_T_root, q, truncate):
+        """Association, robust weights and LM, repeated until the estimate settles."""
+        diagonal = model.diagonal
         subtree_points = [sum(len(used[s]) for s in tree.subtree(p)) for p in range(len(model.parts))]
         q_prior = q.copy()
         sigma_floor = 0.002 * diagonal
         point_sigma = 0.005 * diagonal
-        rounds, cost = 0, float("inf")
+        rounds = 0
         for rounds in range(1, self.max_outer + 1):
             camera_T_part, _ = tree.poses(camera_T_root, q)
-            groups = self._relabel(samples, used, camera_T_part, diagonal) if self.relabel_margin > 0 else used
-            matches, all_dist = [], []
-            for p in range(len(model.parts)):
-                if not len(groups[p]):
-                    continue
-                part_T_camera = invert_pose(camera_T_part[p])
-                in_part = groups[p] @ part_T_camera[:3, :3].T + part_T_camera[:3, 3]
-                dist, idx = associate(samples.trees[p], samples.normals[p], in_part, part_T_camera[:3, 3],
-                                      self.association_k)
-                matches.append((p, idx, dist))
-                all_dist.append(dist)
+            groups, matches = self._associate_all(samples, used, camera_T_part, diagonal)
             if not matches:
                 break
-            all_dist = np.concatenate(all_dist)
             # each part its own kernel scale: a part still far off must not be taken for outliers
             # of the parts that already fit
             sigma = {p: max(self.kernel_scale * float(np.median(dist)), sigma_floor) for p, _, dist in matches}
-            cost = float(np.minimum(all_dist, truncate).mean())
             graph, values = self._graph(model, tree, samples, groups, matches, sigma, point_sigma,
                                         camera_T_root, q, q_prior, subtree_points, diagonal)
             try:
@@ -346,13 +357,7 @@ class GtsamJointSolver:
             camera_T_root, q = new_root, new_q
             if step_rot < 5e-4 and step_trans < 1e-4 * diagonal and step_q < 5e-4:
                 break
-        final = whole_object_cost(model, camera_T_root, q, samples.trees, used, truncate)
-        return KinematicSolution(
-            camera_T_root=camera_T_root, q=q, unobserved_parts=unobserved,
-            cost=final if np.isfinite(final) else cost,
-            extras={"rounds": rounds, "root_candidates": len(candidates), "chosen_candidate": best,
-                    "candidate_costs_m": [s[0] for s in scored], "time_s": time.perf_counter() - start},
-        )
+        return camera_T_root, q, rounds
 
     def _lm(self, graph, values):
         params = gtsam.LevenbergMarquardtParams()
@@ -384,29 +389,61 @@ class GtsamJointSolver:
         new_root = result.atPose3(ROOT_KEY).matrix() if self.refine_root else camera_T_root
         return new_root, new_q
 
-    @staticmethod
-    def _relabel_margin_points(samples, used, camera_T_part):
-        """(points (N, 3), given part (N,), distance to every part's model (P, N))."""
-        points = np.concatenate([u for u in used if len(u)])
-        given = np.concatenate([np.full(len(u), p) for p, u in enumerate(used) if len(u)])
-        dist = np.full((len(used), len(points)), np.inf)
-        for r, tree in enumerate(samples.trees):
-            if tree is None:
-                continue
-            part_T_camera = invert_pose(camera_T_part[r])
-            dist[r] = tree.query(points @ part_T_camera[:3, :3].T + part_T_camera[:3, 3])[0]
-        return points, given, dist
+    def _associate_all(self, samples, used, camera_T_part, diagonal):
+        """Observed points grouped by part and matched to model points: (groups, [(part, model
+        index, distance)]). With ``relabel_margin``, a point lying farther than the margin from its
+        own part's model joins another part whose model is closer by the margin -- a segmentation
+        blurs part boundaries, and a wrong label pulls a part away. Only those points are tested
+        against the other parts, so regrouping costs little."""
+        part_T_camera = [invert_pose(T) for T in camera_T_part]
 
-    def _relabel(self, samples, used, camera_T_part, diagonal):
-        """Observed points regrouped by part: a point goes to another part when that part's model
-        at the current estimate is closer than its own by ``relabel_margin`` (fraction of the
-        diagonal) -- a segmentation blurs part boundaries, and a wrong label pulls a part away."""
-        if sum(len(u) > 0 for u in used) < 1 or len(used) < 2:
-            return used
-        points, given, dist = self._relabel_margin_points(samples, used, camera_T_part)
-        margin = np.where(np.arange(len(used))[:, None] == given[None], 0.0, self.relabel_margin * diagonal)
-        chosen = np.argmin(dist + margin, axis=0)
-        return [points[chosen == p] for p in range(len(used))]
+        def match(r, points):
+            in_part = points @ part_T_camera[r][:3, :3].T + part_T_camera[r][:3, 3]
+            return associate(samples.trees[r], samples.normals[r], in_part, part_T_camera[r][:3, 3], self.association_k)
+
+        parts = range(len(used))
+        found = {p: match(p, used[p]) for p in parts if len(used[p])}
+        groups = {p: used[p] for p in found}
+        margin = self.relabel_margin * diagonal
+        others = [r for r in parts if samples.trees[r] is not None]
+        if margin > 0 and len(others) > 1:
+            moved: dict[int, list[np.ndarray]] = {r: [] for r in others}
+            for p in list(found):
+                dist, idx = found[p]
+                far = dist > margin
+                if not far.any():
+                    continue
+                points = groups[p][far]
+                best_r = np.full(len(points), p)
+                best_d = dist[far] - margin
+                for r in others:
+                    if r == p:
+                        continue
+                    in_r = points @ part_T_camera[r][:3, :3].T + part_T_camera[r][:3, 3]
+                    d_r = samples.trees[r].tree.query(in_r, distance_upper_bound=float(best_d.max()))[0]
+                    better = d_r < best_d
+                    best_r[better], best_d[better] = r, d_r[better]
+                leave = np.flatnonzero(far)[best_r != p]
+                if len(leave) == 0:
+                    continue
+                for r in np.unique(best_r[best_r != p]):
+                    moved[int(r)].append(points[best_r == r])
+                keep = np.ones(len(dist), bool)
+                keep[leave] = False
+                groups[p], found[p] = groups[p][keep], (dist[keep], idx[keep])
+            for r, chunks in moved.items():
+                if not chunks:
+                    continue
+                points = np.concatenate(chunks)
+                d_new, i_new = match(r, points)
+                if r in found:
+                    groups[r] = np.concatenate([groups[r], points])
+                    found[r] = (np.concatenate([found[r][0], d_new]), np.concatenate([found[r][1], i_new]))
+                else:
+                    groups[r], found[r] = points, (d_new, i_new)
+        out_groups = [groups.get(p, used[p][:0]) for p in parts]
+        matches = [(p, found[p][1], found[p][0]) for p in parts if p in found and len(found[p][0])]
+        return out_groups, matches
 
     def _graph(self, model, tree, samples, used, matches, sigma, point_sigma, camera_T_root, q, q_prior,
                subtree_points, diagonal):

@@ -56,8 +56,11 @@ def scan_joint(model: ArticulatedObject, part: int, camera_T_root: np.ndarray, q
     for s, p in enumerate(scored_parts):
         if model_trees[p] is None or len(observed[p]) == 0:
             continue
-        in_part = transform_points(invert_pose(camera_T_part[:, s]), observed[p])  # (K, M, 3)
-        dist = np.minimum(model_trees[p].query(in_part)[0], truncate)
+        part_T_camera = invert_pose(camera_T_part[:, s])
+        in_part = observed[p][None] @ np.swapaxes(part_T_camera[:, :3, :3], 1, 2) + part_T_camera[:, None, :3, 3]
+        bound = truncate if np.isfinite(truncate) else np.inf
+        dist = model_trees[p].tree.query(in_part.reshape(-1, 3), distance_upper_bound=bound)[0]
+        dist = np.minimum(dist, truncate).reshape(in_part.shape[:2])  # (K, M)
         if two_sided:
             costs += dist.mean(axis=1)
             moved = transform_points(camera_T_part[:, s], model_points[p])  # (K, N, 3)
@@ -72,7 +75,7 @@ def scan_joint(model: ArticulatedObject, part: int, camera_T_root: np.ndarray, q
 
 
 def refine_scan(joint: Joint, states: np.ndarray, costs: np.ndarray, cost_of, minima: int = 3,
-                substeps: int = 8) -> tuple[float, float]:
+                substeps: int = 4) -> tuple[float, float]:
     """Coarse to fine: around each of the ``minima`` lowest local minima of a coarse scan, a finer
     grid of ``substeps`` states per coarse step (one step either side), all scored with one call
     of ``cost_of(states) -> costs``. Returns (best state, its cost). A narrow basin -- a wide door
