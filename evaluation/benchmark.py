@@ -37,7 +37,7 @@ class Preset:
 
 
 PRESETS = {
-    "default": Preset("default", 3, 1, (("keypoint", "about 30 s per case on 2 cores, alone over the 5-minute budget"),)),
+    "default": Preset("default", 3, 1),
     "full": Preset("full", None, 2),
 }
 
