@@ -18,7 +18,11 @@ from artpose.errors import RegistrationError
 from artpose.geometry import NearestNeighbours, bounding_box_diagonal, invert_pose
 from artpose.registration import RegistrationResult, alignment_scores
 
-__all__ = ["resolve_scale", "SourceCache", "make_result", "pose_change"]
+__all__ = ["resolve_scale", "SourceCache", "make_result", "pose_change", "INLIER_FRACTION"]
+
+# reported fitness / inlier RMSE count target points within this fraction of the scale of the
+# model, the same for every classical registrar so their scores compare
+INLIER_FRACTION = 0.05
 
 
 def resolve_scale(source: np.ndarray, scale: float | None) -> float:
@@ -71,14 +75,15 @@ def pose_change(a_T_b: np.ndarray, a_T_c: np.ndarray) -> tuple[float, float]:
 
 
 def make_result(source_tree: NearestNeighbours, target: np.ndarray, target_T_source: np.ndarray,
-                inlier_threshold: float, start: float, *, converged: bool, iterations: int,
+                scale: float, start: float, *, converged: bool, iterations: int,
                 trajectory: list[np.ndarray] | None = None, message: str = "",
                 extras: dict | None = None) -> RegistrationResult:
-    """A RegistrationResult with the shared scores (chamfer, inlier RMSE, fitness) of the pose;
-    ``start`` is the perf_counter() value at the start of ``register``."""
+    """A RegistrationResult with the shared scores of the pose: chamfer (mean target-to-source
+    distance, metres), inlier RMSE and fitness over target points within INLIER_FRACTION x
+    ``scale`` of the source; ``start`` is the perf_counter() value at the start of ``register``."""
     if not np.all(np.isfinite(target_T_source)):
         raise RegistrationError("registration produced a non-finite pose; expected finite inputs and thresholds")
-    chamfer, rmse, fitness = alignment_scores(source_tree, target, target_T_source, inlier_threshold)
+    chamfer, rmse, fitness = alignment_scores(source_tree, target, target_T_source, INLIER_FRACTION * scale)
     return RegistrationResult(
         target_T_source=target_T_source, converged=converged, iterations=iterations,
         chamfer_m=chamfer, inlier_rmse_m=rmse, fitness=fitness,

@@ -7,9 +7,11 @@ model cloud, estimated once per source and cached. ``direction="source-to-target
 opposite (full model onto the partial view, normals estimated on the observation each call); it is
 kept for comparison (docs/benchmarks.md, "Root registration").
 
-Correspondence thresholds shrink over a few stages (fractions of the object scale). Each stage runs
-in chunks of a fixed number of Open3D iterations, so the iteration count is exact and every chunk's
-pose goes into the trajectory; a stage ends when a chunk moves the pose less than the tolerance.
+Correspondence thresholds and robust-kernel widths shrink over a few stages (fractions of the object
+scale). Each stage is one Open3D call of a fixed number of iterations (relative criteria off), so
+the iteration count is exact; every call's pose goes into the trajectory, and the very last
+iteration runs as a call of its own: the registration has converged when that iteration moved the
+pose less than the tolerance.
 """
 from __future__ import annotations
 
@@ -38,14 +40,18 @@ DIRECTIONS = ("target-to-source", "source-to-target")
 
 @dataclass(frozen=True)
 class IcpStage:
-    """One ICP stage: correspondences farther than ``max_distance`` (fraction of the scale) are
-    dropped; at most ``max_iterations`` Open3D iterations."""
+    """One ICP stage: correspondences farther than ``max_distance`` are dropped; ``kernel`` is the
+    robust kernel's width (None: plain least squares); both fractions of the scale; exactly
+    ``max_iterations`` Open3D iterations."""
 
     max_distance: float
     max_iterations: int
+    kernel: float | None = None
 
 
-DEFAULT_STAGES = (IcpStage(0.1, 10), IcpStage(0.02, 10))
+# a wide, plain stage to close a 30 degree error, then robust stages that shed outliers and
+# mislabelled points (tight widths are accurate but have a small basin: they must come last)
+DEFAULT_STAGES = (IcpStage(0.2, 10), IcpStage(0.1, 10, 0.02), IcpStage(0.05, 10, 0.01))
 
 
 @dataclass
@@ -71,25 +77,25 @@ def _thin(points: np.ndarray, max_points: int | None) -> np.ndarray:
 class Open3DICP:
     """Local ICP refinement of ``init`` (Open3D legacy pipeline).
 
-    variant: "point-to-plane" (normals estimated from ``normal_neighbours`` nearest points) or
-        "point-to-point".
-    robust_kernel: None, "tukey" or "huber", with scale ``kernel_scale`` x the stage's threshold.
+    variant: "point-to-plane" (model normals estimated from ``normal_neighbours`` nearest points)
+        or "point-to-point".
+    robust_kernel: "tukey" (default), "huber" or None: the loss of stages that give a kernel width;
+        None makes every stage plain least squares. Open3D's point-to-point estimation takes no
+        kernel, so point-to-point ignores the stages' widths.
     scale: object size in metres (e.g. the model diagonal); None derives it from the source cloud.
-    stages: IcpStage sequence, thresholds decreasing; ``max_iterations`` caps the total (None: the
-        stages' sum).
-    chunk: Open3D iterations per call (the trajectory's resolution).
-    tolerance_deg / tolerance: a chunk moving the pose less than this angle (degrees) and this
-        distance (fraction of the scale) ends a stage; the last stage ending so is convergence.
+    stages: IcpStage sequence, run in order; ``max_iterations`` caps the total (None: their sum).
+    tolerance_deg / tolerance: convergence is the last iteration moving the pose less than this
+        angle (degrees) and this distance (fraction of the scale).
+    max_points: the observed cloud is thinned to at most this many points (even stride), None keeps all.
     """
 
     needs_init = True
 
-    def __init__(self, variant: str = "point-to-plane", robust_kernel: str | None = None, *,
+    def __init__(self, variant: str = "point-to-plane", robust_kernel: str | None = "tukey", *,
                  scale: float | None = None, stages: Sequence[IcpStage] = DEFAULT_STAGES,
-                 max_iterations: int | None = None, chunk: int = 3, kernel_scale: float = 0.5,
-                 tolerance_deg: float = 0.1, tolerance: float = 1e-3, normal_neighbours: int = 20,
-                 direction: str = "target-to-source", max_points: int | None = 1024,
-                 name: str | None = None):
+                 max_iterations: int | None = None, tolerance_deg: float = 0.05, tolerance: float = 1e-3,
+                 normal_neighbours: int = 20, direction: str = "target-to-source",
+                 max_points: int | None = 1024, name: str | None = None):
         if variant not in VARIANTS:
             raise ConfigError(f"variant: expected one of {VARIANTS}, got {variant!r}")
         if robust_kernel not in KERNELS:
@@ -97,23 +103,18 @@ class Open3DICP:
         if direction not in DIRECTIONS:
             raise ConfigError(f"direction: expected one of {DIRECTIONS}, got {direction!r}")
         stages = tuple(stages)
-        if not stages or any(s.max_distance <= 0 or s.max_iterations < 1 for s in stages):
-            raise ConfigError(f"stages: expected at least one stage with positive distance and iterations, got {stages}")
+        if not stages or any(s.max_distance <= 0 or s.max_iterations < 1 or (s.kernel is not None and s.kernel <= 0)
+                             for s in stages):
+            raise ConfigError(f"stages: expected stages with positive distance, iterations and kernel width, got {stages}")
         if max_iterations is not None and max_iterations < 1:
             raise ConfigError(f"max_iterations: expected at least 1, got {max_iterations}")
-        if robust_kernel and variant == "point-to-point":
-            raise ConfigError("robust_kernel: Open3D's point-to-point estimation takes no kernel; "
-                              "expected variant='point-to-plane' with a robust kernel")
-        if chunk < 1 or normal_neighbours < 3 or kernel_scale <= 0:
-            raise ConfigError("chunk >= 1, normal_neighbours >= 3 and kernel_scale > 0 expected, "
-                              f"got {chunk}, {normal_neighbours}, {kernel_scale}")
+        if normal_neighbours < 3 or (max_points is not None and max_points < 6):
+            raise ConfigError(f"normal_neighbours >= 3 and max_points >= 6 expected, got {normal_neighbours}, {max_points}")
         self.variant = variant
-        self.robust_kernel = robust_kernel
+        self.robust_kernel = robust_kernel if variant == "point-to-plane" else None
         self.scale = scale
         self.stages = stages
         self.max_iterations = max_iterations or sum(s.max_iterations for s in stages)
-        self.chunk = chunk
-        self.kernel_scale = kernel_scale
         self.tolerance_rad = np.radians(tolerance_deg)
         self.tolerance = tolerance
         self.normal_neighbours = normal_neighbours
@@ -121,7 +122,8 @@ class Open3DICP:
         self.max_points = max_points
         self.min_points = 6 if variant == "point-to-plane" else 3
         default = "icp" if variant == "point-to-plane" else "icp-p2p"
-        self.name = name or (default + (f"-{robust_kernel}" if robust_kernel else ""))
+        self.name = name or (default + (f"-{robust_kernel}" if robust_kernel and robust_kernel != "tukey" else "")
+                             + ("-plain" if variant == "point-to-plane" and robust_kernel is None else ""))
         self._cache = SourceCache(self._prepare)
 
     # ------------------------------------------------------------------ preparation
@@ -135,15 +137,27 @@ class Open3DICP:
         k = min(self.normal_neighbours, len(cloud.points))
         cloud.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(k))
 
-    def _estimation(self, threshold: float) -> _reg.TransformationEstimation:
-        kernel = None
-        if self.robust_kernel == "tukey":
-            kernel = _reg.TukeyLoss(self.kernel_scale * threshold)
-        elif self.robust_kernel == "huber":
-            kernel = _reg.HuberLoss(self.kernel_scale * threshold)
+    def _estimation(self, kernel_width: float | None) -> _reg.TransformationEstimation:
         if self.variant == "point-to-point":
             return _reg.TransformationEstimationPointToPoint(False)
-        return _reg.TransformationEstimationPointToPlane(kernel) if kernel else _reg.TransformationEstimationPointToPlane()
+        if self.robust_kernel is None or kernel_width is None:
+            return _reg.TransformationEstimationPointToPlane()
+        loss = _reg.TukeyLoss if self.robust_kernel == "tukey" else _reg.HuberLoss
+        return _reg.TransformationEstimationPointToPlane(loss(kernel_width))
+
+    def _plan(self) -> list[tuple[int, IcpStage, int]]:
+        """(stage index, stage, iterations) of each Open3D call within the iteration budget; the
+        last iteration of all is a call of its own, so its motion tells convergence."""
+        calls, left = [], self.max_iterations
+        for index, stage in enumerate(self.stages):
+            n = min(stage.max_iterations, left)
+            if n > 0:
+                calls.append((index, stage, n))
+            left -= n
+        index, stage, n = calls[-1]
+        if n > 1:
+            calls[-1:] = [(index, stage, n - 1), (index, stage, 1)]
+        return calls
 
     # ------------------------------------------------------------------ registration
     def register(self, source: np.ndarray, target: np.ndarray,
@@ -163,43 +177,31 @@ class Open3DICP:
             return invert_pose(p) if self.direction == "target-to-source" else p.copy()
 
         trajectory = [as_target_T_source(pose)]
-        iterations, stage_done, message = 0, False, ""
-        for index, stage in enumerate(self.stages):
+        iterations, message, angle, shift = 0, "", np.inf, np.inf
+        planned = self._plan()
+        for index, stage, n in planned:
             threshold = stage.max_distance * prepared.scale
-            estimation = self._estimation(threshold)
-            stage_iterations, stage_done = 0, False
-            while stage_iterations < stage.max_iterations and iterations < self.max_iterations:
-                n = min(self.chunk, stage.max_iterations - stage_iterations, self.max_iterations - iterations)
-                # relative criteria 0: Open3D runs exactly n iterations, so the count is exact
-                result = _reg.registration_icp(moving, fixed, threshold, pose, estimation,
-                                               _reg.ICPConvergenceCriteria(0.0, 0.0, n))
-                if result.fitness == 0.0:
-                    message = (f"no correspondences within {threshold:.4g} m at stage {index} "
-                               "(initial pose too far?)")
-                    break
-                iterations += n
-                stage_iterations += n
-                angle, shift = pose_change(pose, result.transformation)
-                pose = np.asarray(result.transformation)
-                trajectory.append(as_target_T_source(pose))
-                if angle < self.tolerance_rad and shift < self.tolerance * prepared.scale:
-                    stage_done = True
-                    break
-            if message:
+            kernel = None if stage.kernel is None else stage.kernel * prepared.scale
+            # relative criteria 0: Open3D runs exactly n iterations, so the count is exact
+            result = _reg.registration_icp(moving, fixed, threshold, pose, self._estimation(kernel),
+                                           _reg.ICPConvergenceCriteria(0.0, 0.0, n))
+            if result.fitness == 0.0:
+                message = f"no correspondences within {threshold:.4g} m at stage {index} (initial pose too far?)"
                 break
-            if not stage_done and iterations >= self.max_iterations:
-                message = (f"iteration budget ({self.max_iterations}) spent at stage {index} "
-                           f"(threshold {threshold:.4g} m) before the pose settled")
-                break
-        converged = stage_done and not message and index == len(self.stages) - 1
+            iterations += n
+            angle, shift = pose_change(pose, result.transformation)
+            pose = np.asarray(result.transformation)
+            trajectory.append(as_target_T_source(pose))
+        converged = not message and angle < self.tolerance_rad and shift < self.tolerance * prepared.scale
         if not converged and not message:
-            message = f"last stage did not settle within {self.stages[-1].max_iterations} iterations"
-        final_threshold = self.stages[-1].max_distance * prepared.scale
-        return make_result(prepared.tree, target, as_target_T_source(pose), final_threshold, start,
+            budget = "the iteration budget" if self.max_iterations < sum(s.max_iterations for s in self.stages) else "the stages"
+            message = (f"not converged: the last of {iterations} iterations ({budget}) still moved the pose "
+                       f"{np.degrees(angle):.3g} deg / {shift:.3g} m")
+        return make_result(prepared.tree, target, as_target_T_source(pose), prepared.scale, start,
                            converged=converged, iterations=iterations, trajectory=trajectory,
                            message=message, extras={"scale_m": prepared.scale})
 
     def __repr__(self) -> str:
-        return (f"Open3DICP(variant={self.variant!r}, robust_kernel={self.robust_kernel!r}, "
-                f"scale={self.scale}, stages={[(s.max_distance, s.max_iterations) for s in self.stages]}, "
+        return (f"Open3DICP(variant={self.variant!r}, robust_kernel={self.robust_kernel!r}, scale={self.scale}, "
+                f"stages={[(s.max_distance, s.max_iterations, s.kernel) for s in self.stages]}, "
                 f"direction={self.direction!r})")

@@ -44,7 +44,7 @@ class KissStage:
     max_iterations: int
 
 
-DEFAULT_STAGES = (KissStage(0.1, 15), KissStage(0.03, 10), KissStage(0.015, 10))
+DEFAULT_STAGES = (KissStage(0.15, 20), KissStage(0.06, 20), KissStage(0.03, 20), KissStage(0.015, 20))
 
 
 def _voxel_map(points: np.ndarray, voxel_size: float, scale: float, max_points_per_voxel: int) -> VoxelHashMap:
@@ -166,8 +166,7 @@ class KissICPRegistrar:
         converged = stage_done and not message and index == len(self.stages) - 1
         if not converged and not message:
             message = f"last stage did not settle within {self.stages[-1].max_iterations} iterations"
-        final_distance = self.stages[-1].voxel_size * scale
-        return make_result(prepared.tree, target, as_target_T_source(pose), final_distance, start,
+        return make_result(prepared.tree, target, as_target_T_source(pose), scale, start,
                            converged=converged, iterations=iterations, trajectory=trajectory,
                            message=message, extras={"scale_m": scale})
 

@@ -10,7 +10,8 @@ links (<= 2048 in the built-in split). Local registrars start from the evaluator
 perturbation (evaluation.protocols: rotation up to 30 degrees, translation up to 5 % of the object
 diagonal, seeded by (seed + trial, case id)); global ones get no initial pose. Reported: rotation
 error (degrees), translation error of the part's centroid (% of the object diagonal), success at
-5 degrees and 5 % of the diagonal, time per ``register`` call (ms, median over calls).
+5 degrees and 5 % of the diagonal, time per ``register`` call (ms, median over calls: wall clock,
+and CPU time of this process, which a machine shared with other jobs inflates less).
 
 ``run(split_dir, registrars, ...)`` is the library entry: ``registrars`` maps a row name to a
 factory ``scale -> Registrar`` (scale = the object diagonal, or None with ``scale="source"`` so the
@@ -55,7 +56,7 @@ class RootProblem:
     diagonal: float
 
 
-def root_problems(split_dir: str | Path, split: str = "test", source_points: int = 2048, seed: int = 0,
+def root_problems(split_dir: str | Path, split: str = "test", source_points: int = 4096, seed: int = 0,
                   min_target: int = 16) -> Iterator[RootProblem]:
     """The root-part problem of every case with at least ``min_target`` observed root points."""
     for case in load_split(split_dir, split=split):
@@ -79,7 +80,7 @@ def default_registrars() -> dict[str, Callable[[float | None], Registrar]]:
 
     return {
         "icp": lambda s: Open3DICP("point-to-plane", scale=s),
-        "icp-tukey": lambda s: Open3DICP("point-to-plane", "tukey", scale=s),
+        "icp-plain": lambda s: Open3DICP("point-to-plane", None, scale=s),
         "icp-p2p": lambda s: Open3DICP("point-to-point", scale=s),
         "kiss-icp": lambda s: KissICPRegistrar(scale=s),
         "fpfh-ransac": lambda s: FPFHRansac(seed=0, scale=s),
@@ -88,7 +89,7 @@ def default_registrars() -> dict[str, Callable[[float | None], Registrar]]:
 
 
 def run(split_dir: str | Path = "data/builtin", registrars: dict[str, Callable[[float | None], Registrar]] | None = None,
-        seed: int = 0, trials: int = 1, split: str = "test", source_points: int = 2048,
+        seed: int = 0, trials: int = 1, split: str = "test", source_points: int = 4096,
         scale: str = "object") -> dict:
     """Every registrar on every root problem (``trials`` initial poses each for local ones).
     Returns {"summary": {name: {"all": stats, category: stats}}, "rows": [...], "settings": {...}}."""
@@ -104,17 +105,17 @@ def run(split_dir: str | Path = "data/builtin", registrars: dict[str, Callable[[
                 if registrar.needs_init:
                     init = Protocol("refine", seed=seed + trial).initial_root_pose(
                         problem.case_id, problem.true_target_T_source, problem.diagonal)
-                start = time.perf_counter()
+                start, cpu_start = time.perf_counter(), time.process_time()
                 result = registrar.register(problem.source, problem.target, init)
-                elapsed = time.perf_counter() - start
-                rows.append(_row(name, problem, trial, result, elapsed))
+                elapsed, cpu = time.perf_counter() - start, time.process_time() - cpu_start
+                rows.append(_row(name, problem, trial, result, elapsed, cpu))
     summary = {name: summarise([r for r in rows if r["method"] == name]) for name in registrars}
     settings = {"split_dir": str(split_dir), "split": split, "seed": seed, "trials": trials,
                 "source_points": source_points, "scale": scale, "problems": len(problems)}
     return {"summary": summary, "rows": rows, "settings": settings}
 
 
-def _row(name: str, problem: RootProblem, trial: int, result, elapsed: float) -> dict:
+def _row(name: str, problem: RootProblem, trial: int, result, elapsed: float, cpu: float = float("nan")) -> dict:
     centre = problem.source.mean(axis=0)[None]
     truth = problem.true_target_T_source
     shift = transform_points(result.target_T_source, centre) - transform_points(truth, centre)
@@ -122,7 +123,7 @@ def _row(name: str, problem: RootProblem, trial: int, result, elapsed: float) ->
             "target_points": len(problem.target),
             "rotation_deg": float(rotation_error_deg(result.target_T_source, truth)),
             "translation_frac": float(np.linalg.norm(shift) / problem.diagonal),
-            "time_ms": 1e3 * elapsed, "iterations": int(result.iterations), "converged": bool(result.converged)}
+            "time_ms": 1e3 * elapsed, "cpu_ms": 1e3 * cpu, "iterations": int(result.iterations), "converged": bool(result.converged)}
 
 
 def _stats(rows: list[dict]) -> dict:
@@ -133,6 +134,7 @@ def _stats(rows: list[dict]) -> dict:
             "mean_translation_pct": 100 * float(trans.mean()),
             "success_rate": float(np.mean((rot < SUCCESS_DEG) & (trans < SUCCESS_FRAC))),
             "median_time_ms": float(np.median([r["time_ms"] for r in rows])),
+            "median_cpu_ms": float(np.median([r["cpu_ms"] for r in rows])),
             "converged_rate": float(np.mean([r["converged"] for r in rows]))}
 
 
@@ -148,8 +150,8 @@ def summarise(rows: list[dict]) -> dict:
 def format_markdown(report: dict, per_category: bool = False) -> str:
     """A markdown table: one row per method (and per category when asked)."""
     lines = ["| method | n | mean rot (deg) | median rot (deg) | p90 rot (deg) | mean trans (% diag) | "
-             "success 5deg/5% | converged | median time (ms) |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "success 5deg/5% | converged | median time (ms) | median CPU (ms) |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for name, groups in report["summary"].items():
         for group, s in groups.items():
             if group != "all" and not per_category:
@@ -157,7 +159,7 @@ def format_markdown(report: dict, per_category: bool = False) -> str:
             label = name if group == "all" else f"{name} / {group}"
             lines.append(f"| {label} | {s['n']} | {s['mean_rotation_deg']:.2f} | {s['median_rotation_deg']:.2f} | "
                          f"{s['p90_rotation_deg']:.2f} | {s['mean_translation_pct']:.2f} | {s['success_rate']:.2f} | "
-                         f"{s['converged_rate']:.2f} | {s['median_time_ms']:.1f} |")
+                         f"{s['converged_rate']:.2f} | {s['median_time_ms']:.1f} | {s['median_cpu_ms']:.1f} |")
     return "\n".join(lines)
 
 
@@ -167,7 +169,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--split", default="test")
     parser.add_argument("--trials", type=int, default=3)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--source-points", type=int, default=2048)
+    parser.add_argument("--source-points", type=int, default=4096)
     parser.add_argument("--scale", choices=("object", "source"), default="object")
     parser.add_argument("--methods", default=None, help="comma list of row names (default: all classical rows)")
     parser.add_argument("--per-category", action="store_true")

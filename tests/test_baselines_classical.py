@@ -1,0 +1,225 @@
+"""Classical root registrars (Open3D ICP, KISS-ICP, FPFH + RANSAC): recovery of a known pose on a
+synthetic partial cloud, bad input, non-convergence, determinism, caching and composition."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from artpose.errors import ConfigError, RegistrationError
+from artpose.geometry import make_pose, perturb_pose, rotation_error_deg, transform_points
+from artpose.mdp import demo_pair
+from artpose.model import Mesh
+from artpose.registration import GlobalThenLocal, Registrar
+from baselines.fpfh import FPFHRansac
+from baselines.icp import IcpStage, Open3DICP
+from baselines.kiss import KissICPRegistrar
+
+
+@pytest.fixture(scope="module")
+def pair():
+    """An asymmetric 0.8 m block seen from one side, 2 mm sensor noise, 1024 model / 512 observed points."""
+    return demo_pair(seed=2, num_source=1024, num_target=512)
+
+
+def _box(size, centre):
+    sx, sy, sz = np.asarray(size) / 2
+    corners = np.array([[x, y, z] for x in (-sx, sx) for y in (-sy, sy) for z in (-sz, sz)]) + centre
+    faces = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
+                      [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])
+    return Mesh(corners, faces)
+
+
+@pytest.fixture(scope="module")
+def asymmetric_pair():
+    """A clearly asymmetric shape (slab, tall post at one corner, arm along one edge) for global
+    registration: (source, target, true target_T_source, diagonal). The target is a separate,
+    denser sampling of the half facing the camera, with 1 mm noise."""
+    rng = np.random.default_rng(5)
+    mesh = Mesh.concatenate([_box((0.6, 0.4, 0.08), (0.0, 0.0, 0.0)), _box((0.08, 0.08, 0.5), (0.26, 0.16, 0.29)),
+                             _box((0.35, 0.06, 0.12), (-0.1, -0.17, 0.1))])
+    source = mesh.sample(1500, rng)
+    dense = mesh.sample(6000, rng)
+    truth = make_pose(perturb_pose(np.eye(4), rng, np.pi, 0.0)[:3, :3], np.array([0.1, -0.05, 1.6]))
+    view = transform_points(truth, dense)
+    centre = view.mean(axis=0)
+    toward_camera = -centre / np.linalg.norm(centre)
+    target = view[(view - centre) @ toward_camera > -0.05][:800]
+    target = target + rng.normal(scale=0.001, size=target.shape)
+    return source, target, truth, float(np.linalg.norm(mesh.vertices.max(0) - mesh.vertices.min(0)))
+
+
+def _init(pair, seed, angle_deg=30.0, frac=0.05):
+    return perturb_pose(pair.true_target_T_source, np.random.default_rng(seed), np.radians(angle_deg), frac * pair.diagonal)
+
+
+def _errors(pose, truth, source, diagonal):
+    centre = source.mean(axis=0)[None]
+    shift = np.linalg.norm(transform_points(pose, centre) - transform_points(truth, centre))
+    return float(rotation_error_deg(pose, truth)), float(shift / diagonal)
+
+
+LOCAL = {
+    "icp": lambda: Open3DICP(),
+    "icp-huber": lambda: Open3DICP(robust_kernel="huber"),
+    "icp-plain": lambda: Open3DICP(robust_kernel=None),
+    "icp-p2p": lambda: Open3DICP("point-to-point"),
+    "kiss-icp": lambda: KissICPRegistrar(),
+}
+# measured on this pair (seeds 0-2): icp ~0.2-0.4 deg, icp-p2p and kiss-icp ~0.3-3.5 deg
+TOLERANCE_DEG = {"icp": 1.5, "icp-huber": 1.5, "icp-plain": 1.5, "icp-p2p": 6.0, "kiss-icp": 6.0}
+
+
+@pytest.mark.parametrize("name", sorted(LOCAL))
+@pytest.mark.parametrize("seed", [0, 1])
+def test_local_registrars_recover_a_perturbation_of_a_partial_cloud(pair, name, seed):
+    registrar = LOCAL[name]()
+    init = _init(pair, seed)
+    init_rot, _ = _errors(init, pair.true_target_T_source, pair.source, pair.diagonal)
+    assert init_rot > 5.0
+    result = registrar.register(pair.source, pair.target, init)
+    rot, shift = _errors(result.target_T_source, pair.true_target_T_source, pair.source, pair.diagonal)
+    assert rot < TOLERANCE_DEG[name] and rot < init_rot / 3
+    assert shift < 0.03
+    assert isinstance(registrar, Registrar) and registrar.needs_init
+    assert result.iterations > 0 and result.time_s > 0
+    assert 0 < result.chamfer_m < 0.03 * pair.diagonal and result.fitness > 0.8
+    # the trajectory starts at the init and ends at the answer
+    np.testing.assert_allclose(result.trajectory[0], init, atol=1e-9)
+    np.testing.assert_allclose(result.trajectory[-1], result.target_T_source, atol=1e-12)
+
+
+def test_icp_converges_and_says_so_from_a_small_error(pair):
+    result = Open3DICP().register(pair.source, pair.target, _init(pair, 3, angle_deg=5.0, frac=0.01))
+    assert result.converged and result.message == ""
+    assert result.iterations == sum(s.max_iterations for s in Open3DICP().stages)
+
+
+@pytest.mark.parametrize("registrar", [Open3DICP(max_iterations=1), Open3DICP("point-to-point", max_iterations=1),
+                                       KissICPRegistrar(max_iterations=1)], ids=["icp", "icp-p2p", "kiss-icp"])
+def test_one_iteration_from_far_is_reported_not_converged(pair, registrar):
+    init = _init(pair, 4)
+    result = registrar.register(pair.source, pair.target, init)
+    assert not result.converged and result.message
+    assert result.iterations == 1
+    assert not np.allclose(result.target_T_source, np.eye(4))
+
+
+@pytest.mark.parametrize("registrar", [Open3DICP(), KissICPRegistrar()], ids=["icp", "kiss-icp"])
+def test_init_out_of_reach_reports_no_correspondences(pair, registrar):
+    far = pair.true_target_T_source.copy()
+    far[:3, 3] += 10 * pair.diagonal
+    result = registrar.register(pair.source, pair.target, far)
+    assert not result.converged and "no correspondences" in result.message
+    assert result.iterations == 0
+    np.testing.assert_allclose(result.target_T_source, far, atol=1e-9)  # the init, never an identity
+
+
+REGISTRARS = [Open3DICP(), Open3DICP("point-to-point"), KissICPRegistrar(), FPFHRansac()]
+IDS = ["icp", "icp-p2p", "kiss-icp", "fpfh"]
+
+
+@pytest.mark.parametrize("registrar", REGISTRARS, ids=IDS)
+@pytest.mark.parametrize("bad, what", [
+    (np.zeros((0, 3)), "at least"),
+    (np.full((50, 3), np.nan), "finite"),
+    (np.zeros((50, 2)), "(N, 3)"),
+    (np.random.default_rng(0).normal(size=(2, 3)), "at least"),
+])
+def test_bad_clouds_raise(pair, registrar, bad, what):
+    init = pair.true_target_T_source
+    with pytest.raises(RegistrationError, match=what.replace("(", r"\(").replace(")", r"\)")):
+        registrar.register(pair.source, bad, init)
+    with pytest.raises(RegistrationError):
+        registrar.register(bad, pair.target, init)
+
+
+@pytest.mark.parametrize("registrar", REGISTRARS, ids=IDS)
+def test_non_rigid_init_raises(pair, registrar):
+    sheared = pair.true_target_T_source.copy()
+    sheared[:3, :3] *= 1.5
+    with pytest.raises(RegistrationError, match="rigid"):
+        registrar.register(pair.source, pair.target, sheared)
+
+
+@pytest.mark.parametrize("registrar", [Open3DICP(), KissICPRegistrar()], ids=["icp", "kiss-icp"])
+def test_local_methods_need_an_init(pair, registrar):
+    with pytest.raises(RegistrationError, match="init"):
+        registrar.register(pair.source, pair.target, None)
+
+
+def test_fpfh_needs_enough_points_after_downsampling(pair):
+    with pytest.raises(RegistrationError, match="down-sampling"):
+        FPFHRansac(voxel=0.5).register(pair.source, pair.target)
+
+
+@pytest.mark.parametrize("make", [lambda: Open3DICP(variant="plane"), lambda: Open3DICP(robust_kernel="cauchy"),
+                                  lambda: Open3DICP(stages=[IcpStage(-1.0, 5)]), lambda: Open3DICP(max_iterations=0),
+                                  lambda: KissICPRegistrar(stages=[]), lambda: FPFHRansac(voxel=0.0),
+                                  lambda: Open3DICP(scale=-1.0).register(np.random.default_rng(0).normal(size=(20, 3)),
+                                                                         np.random.default_rng(1).normal(size=(20, 3)),
+                                                                         np.eye(4))])
+def test_bad_options_raise(make):
+    with pytest.raises((ConfigError, RegistrationError)):
+        make()
+
+
+def test_fpfh_then_icp_finds_an_asymmetric_shape_from_scratch(asymmetric_pair):
+    source, target, truth, diagonal = asymmetric_pair
+    registrar = GlobalThenLocal(FPFHRansac(seed=0), Open3DICP())
+    assert not registrar.needs_init
+    result = registrar.register(source, target)
+    rot, shift = _errors(result.target_T_source, truth, source, diagonal)
+    assert rot < 2.0 and shift < 0.02
+    assert result.converged
+    # the global pose heads the trajectory, then the local one's
+    assert len(result.trajectory) >= 2
+
+
+def test_fpfh_same_seed_same_pose(asymmetric_pair):
+    source, target, _, _ = asymmetric_pair
+    a = FPFHRansac(seed=7).register(source, target)
+    b = FPFHRansac(seed=7).register(source, target)
+    np.testing.assert_array_equal(a.target_T_source, b.target_T_source)
+    assert a.iterations == 0 and a.extras["ransac_max_iterations"] > 0
+
+
+@pytest.mark.parametrize("make", [Open3DICP, KissICPRegistrar], ids=["icp", "kiss-icp"])
+def test_local_registrars_are_deterministic_and_cache_the_source(pair, make):
+    registrar = make()
+    init = _init(pair, 5)
+    a = registrar.register(pair.source, pair.target, init)
+    b = registrar.register(pair.source, pair.target, init)
+    # deterministic up to the last bit of Eigen's vectorised sums (alignment-dependent)
+    np.testing.assert_allclose(a.target_T_source, b.target_T_source, rtol=0, atol=1e-12)
+    assert a.iterations == b.iterations and a.converged == b.converged
+    assert len(registrar._cache) == 1
+    # an edited copy is a new source, never served from the cache
+    moved = pair.source + np.array([0.01, 0.0, 0.0])
+    registrar.register(moved, pair.target, init)
+    assert len(registrar._cache) == 2
+
+
+def test_scale_follows_the_object_size(pair):
+    """The same problem shrunk to 15 % (eyeglasses-sized): thresholds follow the source diagonal."""
+    k = 0.15
+    shrink = np.diag([k, k, k, 1.0])
+    truth = shrink @ pair.true_target_T_source @ np.linalg.inv(shrink)
+    init = perturb_pose(truth, np.random.default_rng(0), np.radians(30), 0.05 * k * pair.diagonal)
+    for registrar in (Open3DICP(), KissICPRegistrar()):
+        result = registrar.register(pair.source * k, pair.target * k, init)
+        rot, shift = _errors(result.target_T_source, truth, pair.source * k, k * pair.diagonal)
+        assert rot < 6.0 and shift < 0.03, registrar.name
+        assert result.extras["scale_m"] == pytest.approx(k * np.linalg.norm(pair.source.max(0) - pair.source.min(0)))
+
+
+def test_source_to_target_direction_registers_but_less_well(pair):
+    """Full model onto the partial view (kept for comparison): unseen model faces find false
+    counterparts, so it ends farther from the truth than the default direction."""
+    init = _init(pair, 0, 15.0, 0.02)
+    errors = {}
+    for direction in ("source-to-target", "target-to-source"):
+        result = Open3DICP(direction=direction).register(pair.source, pair.target, init)
+        errors[direction] = _errors(result.target_T_source, pair.true_target_T_source, pair.source, pair.diagonal)[0]
+    init_rot = _errors(init, pair.true_target_T_source, pair.source, pair.diagonal)[0]
+    assert errors["source-to-target"] < init_rot
+    assert errors["target-to-source"] < errors["source-to-target"]
