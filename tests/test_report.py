@@ -73,3 +73,16 @@ def test_category_order_follows_the_paper_then_all():
 
 def test_table_of_an_empty_protocol_has_only_a_header():
     assert format_table({}, "refine").count("\n") == 2
+
+
+def test_comparison_table_puts_the_papers_numbers_beside_ours():
+    from evaluation.paper import format_comparison, paper_row
+
+    stat = {"mean": 1.25}
+    cell = {"n_cases": 1, "n_failed": 0, "parts": [{"rot_err_deg": stat, "trans_err_m": {"mean": 0.02}}],
+            "joints": [], "success_rate": {}, "time_s": {"mean": 0.5}}
+    text = format_comparison({"refine": {"oven": {"m": cell}, "scissors": {"m": cell}}}, "refine", ["m"])
+    oven = next(line for line in text.splitlines() if line.startswith("| oven"))
+    assert "1.2°" in oven and "0.020" in oven and "1.6°, 2.2°" in oven and "0.9s" in oven
+    assert "ArtImage" in next(line for line in text.splitlines() if line.startswith("| scissors"))
+    assert paper_row("no-such")[0] is None
