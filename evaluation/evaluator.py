@@ -370,12 +370,13 @@ def evaluate(cases: Iterable[Any], methods: Sequence[str], out_dir: str | Path, 
         raise ConfigError("methods: expected at least one method name")
     workers = max(1, int(workers or os.cpu_count() or 1))
     protos = [Protocol(p, max_angle_deg, max_translation_frac, seed) for p in protocols]
-    tasks, skipped = build_tasks(list(cases), list(methods), protos, method_options)
+    cases = list(cases)
+    tasks, skipped = build_tasks(cases, list(methods), protos, method_options)
     if skipped:
         log.warning("no global mode, left out of the global protocol: %s", ", ".join(skipped))
     if not tasks:
         raise ConfigError(f"nothing to run: methods {list(methods)} under {list(protocols)} give no task "
-                          f"(cases given: {len(tasks) or 'none or all skipped'})")
+                          f"({len(cases)} cases given; methods without global mode are left out of the global protocol)")
     out_dir = Path(out_dir)
     try:
         out_dir.mkdir(parents=True, exist_ok=True)

@@ -74,3 +74,21 @@ def test_benchmark_runs_on_an_existing_split_with_chosen_methods(split, tmp_path
                                         "--out", str(tmp_path / "bench"), "--workers", "1"]))
     assert "## refine" in text and "## global" in text
     assert "Preset default" in (tmp_path / "bench" / "table.md").read_text()
+
+
+def test_benchmark_makes_the_data_when_missing(split, tmp_path, monkeypatch):
+    import artpose.data
+    from evaluation.benchmark import run_benchmark
+
+    made = []
+
+    def fake_make_split(out, **kwargs):  # the defaults would take minutes: make the tiny split instead
+        made.append(out)
+        import shutil
+
+        shutil.copytree(split, out)
+
+    monkeypatch.setattr(artpose.data, "make_split", fake_make_split)
+    run, report = run_benchmark(methods=["test-init"], protocols=["refine"], data_dir=tmp_path / "data",
+                                out_dir=tmp_path / "bench", workers=1)
+    assert made == [tmp_path / "data"] and len(run.records) == 4 and "refine" in report.tables
