@@ -324,6 +324,46 @@ def train_cmd(
     typer.echo(" ".join(f"{k}={v:.4g}" for k, v in result.metrics.items()))
 
 
+# ---- robustness (evaluation.robustness)
+@app.command("robustness")
+def robustness_cmd(
+    methods: Optional[str] = typer.Option(None, "--methods", help="Comma-separated methods (default: every registered one, aliases left out)."),
+    data: Path = typer.Option(Path("data/builtin"), "--data", help="Benchmark folder (its test split)."),
+    out: Path = typer.Option(Path("runs/robustness"), "--out", help="Run folder: results.jsonl, curves.csv, summary.json, PNGs (resumed)."),
+    cases: int = typer.Option(1, "--cases", help="Cases per category."),
+    axes: Optional[str] = typer.Option(None, "--axes", help="Comma-separated axes (default all): depth_noise, outliers, boundary_flips, random_flips, occlusion, points, init_error, combined."),
+    categories: Optional[str] = typer.Option(None, "--categories", help="Comma-separated categories (default all)."),
+    img_dir: Optional[Path] = typer.Option(None, "--img-dir", help="Where the PNGs go (default: the run folder)."),
+    workers: int = typer.Option(1, "--workers", help="Worker processes."),
+    seed: int = typer.Option(0, "--seed", help="Seed of every perturbation."),
+    fresh: bool = typer.Option(False, "--fresh", help="Start over instead of resuming the run folder."),
+) -> None:
+    """Robustness curves: accuracy of each method against depth noise, outliers, label flips,
+    occlusion, point count and initial error; CSV + one PNG per axis."""
+    _eval_threads()
+    from tqdm import tqdm
+
+    from artpose.registry import list_methods
+    from evaluation.benchmark import distinct_methods
+    from evaluation.robustness import run_robustness, target_check, summarise, write_curves
+
+    names = _eval_methods(methods) or distinct_methods(list_methods())[0]
+    bar = tqdm(desc="robustness", unit="task", leave=False)
+    try:
+        records = run_robustness(data, names, out, axes=_eval_methods(axes), per_category=cases,
+                                 categories=_eval_methods(categories), seed=seed, workers=workers, fresh=fresh,
+                                 on_start=lambda total: bar.reset(total=total), on_record=lambda recs: bar.update(1))
+    finally:
+        bar.close()
+    written = write_curves(records, out, img_dir)
+    target = target_check(summarise(records))
+    if target.get("measured"):
+        typer.echo(f"target icp+gtsam, 20 % outliers + 10 % flips: part success {target['perturbed']:.3f} vs clean "
+                   f"{target['clean']:.3f} = {target['ratio']:.1%} of clean (target {target['target']:.0%}): "
+                   f"{'met' if target['met'] else 'NOT met'}")
+    typer.echo(f"{out}: {len(records)} records; {', '.join(str(p) for p in written.values())}")
+
+
 # ---- shapes (artpose.shapes)
 shapes_app = typer.Typer(no_args_is_help=True, help="Procedural articulated objects as PartNet-Mobility folders.")
 app.add_typer(shapes_app, name="shapes")
