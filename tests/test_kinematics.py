@@ -1,0 +1,254 @@
+"""artpose.kinematics: forward kinematics of parts, analytic jacobians against numerical ones, and
+known-configuration solves of both child solvers (quirks fixture, procedural shapes, a hand-made
+chain with a continuous joint)."""
+from __future__ import annotations
+
+import textwrap
+
+import gtsam
+import numpy as np
+import pytest
+import trimesh
+
+from artpose.errors import ConfigError
+from artpose.geometry import axis_angle_matrix, make_pose, rotation_error_deg
+from artpose.kinematics import ChildSolver, EnergySolver, GtsamJointSolver, KinematicSolution
+from artpose.kinematics.gtsam_solver import _part_error, part_residual
+from artpose.kinematics.samples import part_samples
+from artpose.kinematics.scan import FreeSpace, feasible_state, joint_candidates, refine_scan
+from artpose.kinematics.tree import KinematicTree
+from artpose.urdf import load_model
+from kinematics_helpers import synthetic_observation
+
+Q_QUIRKS = np.array([0.9, 0.005, 1.2])  # door (revolute), helper (prismatic 0..1 cm), knob (continuous)
+
+
+def _root_error_deg(solution, truth, model):
+    return float(rotation_error_deg(solution.camera_T_root, truth.camera_T_link[model.root_link]))
+
+
+# ---------------------------------------------------------------- forward kinematics and jacobians
+def test_tree_poses_match_model_forward_kinematics(quirks_model):
+    tree = KinematicTree(quirks_model)
+    rng = np.random.default_rng(3)
+    camera_T_root = make_pose(axis_angle_matrix(np.array([0.0, 0.6, 0.8]), 0.7), rng.normal(size=3))
+    q = quirks_model.sample_configuration(rng)
+    camera_T_part, _ = tree.poses(camera_T_root, q)
+    expected = [camera_T_root @ T for T in quirks_model.part_poses(q)]
+    np.testing.assert_allclose(camera_T_part, np.stack(expected), atol=1e-12)
+    assert tree.chain_joints(3) == [0, 1, 2]  # knob hangs from helper, helper from door
+    assert tree.subtree(1) == [1, 2, 3]
+
+
+def _numerical_jacobians(tree, part, camera_T_root, q, x, n, y, scale, plane, eps=1e-6):
+    pose = gtsam.Pose3(camera_T_root)
+    root = np.zeros((len(part_residual(tree, part, camera_T_root, q, x, n, y, scale, plane)), 6))
+    for k in range(6):
+        d = np.zeros(6)
+        d[k] = eps
+        plus = part_residual(tree, part, pose.retract(d).matrix(), q, x, n, y, scale, plane)
+        minus = part_residual(tree, part, pose.retract(-d).matrix(), q, x, n, y, scale, plane)
+        root[:, k] = (plus - minus) / (2 * eps)
+    joints = []
+    for j in tree.chain_joints(part):
+        dq = np.zeros_like(q)
+        dq[j] = eps
+        plus = part_residual(tree, part, camera_T_root, q + dq, x, n, y, scale, plane)
+        minus = part_residual(tree, part, camera_T_root, q - dq, x, n, y, scale, plane)
+        joints.append((plus - minus) / (2 * eps))
+    return root, joints
+
+
+@pytest.mark.parametrize("plane", [True, False], ids=["point-to-plane", "point-to-point"])
+@pytest.mark.parametrize("part", [0, 1, 3])
+def test_part_residual_jacobians_match_numerical_derivatives(quirks_model, plane, part):
+    tree = KinematicTree(quirks_model)
+    rng = np.random.default_rng(part)
+    axis = np.array([0.3, -0.5, 0.81])
+    camera_T_root = make_pose(axis_angle_matrix(axis / np.linalg.norm(axis), 1.1), rng.normal(size=3))
+    q = np.array([0.7, 0.004, -2.0])
+    x = rng.normal(size=(7, 3))
+    n = rng.normal(size=(7, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    y = rng.normal(size=(7, 3))
+    scale = rng.uniform(0.5, 2.0, size=7)
+    jacobians = [None] * (1 + len(tree.chain[part]))
+    part_residual(tree, part, camera_T_root, q, x, n, y, scale, plane, jacobians)
+    root, joints = _numerical_jacobians(tree, part, camera_T_root, q, x, n, y, scale, plane)
+    np.testing.assert_allclose(jacobians[0], root, atol=1e-6)
+    for analytic, numerical in zip(jacobians[1:], joints):
+        np.testing.assert_allclose(analytic[:, 0], numerical, atol=1e-6)
+
+
+def test_custom_factor_linearizes_to_the_analytic_jacobians(quirks_model):
+    """The factor as GTSAM sees it: keys in chain order, whitened jacobians equal to ours."""
+    from functools import partial
+
+    tree = KinematicTree(quirks_model)
+    rng = np.random.default_rng(0)
+    camera_T_root = make_pose(np.eye(3), np.array([0.1, 0.2, 2.0]))
+    q = np.array([0.4, 0.002, 0.5])
+    x, y = rng.normal(size=(5, 3)), rng.normal(size=(5, 3))
+    n = rng.normal(size=(5, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    scale = np.ones(5)
+    joints = tree.chain_joints(3)
+    factor = gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(5), [0, 1, 2, 3],
+                                partial(_part_error, tree, 3, joints, x, n, y, scale, True))
+    values = gtsam.Values()
+    values.insert(0, gtsam.Pose3(camera_T_root))
+    for j in range(3):
+        values.insert(1 + j, float(q[j]))
+    linear = factor.linearize(values)
+    a, b = linear.jacobian()
+    root, numerical = _numerical_jacobians(tree, 3, camera_T_root, q, x, n, y, scale, True)
+    np.testing.assert_allclose(a, np.hstack([root] + [c[:, None] for c in numerical]), atol=1e-6)
+    np.testing.assert_allclose(-b, part_residual(tree, 3, camera_T_root, q, x, n, y, scale, True), atol=1e-12)
+
+
+# ---------------------------------------------------------------- scans
+def test_refine_scan_finds_a_narrow_basin_between_grid_points():
+    from artpose.model import Joint, JointType
+
+    joint = Joint("j", JointType.REVOLUTE, "a", "b", np.eye(4), np.array([0.0, 0.0, 1.0]), 0.0, 1.0)
+    truth = 0.537
+    cost = lambda s: np.minimum(np.abs(np.asarray(s) - truth) * 50.0, 1.0) + 0.1 * np.asarray(s)  # noqa: E731
+    states = joint_candidates(joint, 12)
+    best, value = refine_scan(joint, states, cost(states), cost)
+    assert abs(best - truth) < 0.5 * (states[1] - states[0]) / 4 + 1e-9
+    assert value <= cost(states).min()
+
+
+def test_free_space_rules_out_states_that_hide_observed_points():
+    # a wall of observed points at z = 2; a plate at z = 1 in front of it would hide it
+    grid = np.stack(np.meshgrid(np.linspace(-0.5, 0.5, 30), np.linspace(-0.5, 0.5, 30)), -1).reshape(-1, 2)
+    wall = np.column_stack([grid, np.full(len(grid), 2.0)])
+    space = FreeSpace(wall, margin=0.02)
+    plate = np.column_stack([grid * 0.2, np.full(len(grid), 1.0)])
+    facing = np.tile([0.0, 0.0, -1.0], (len(plate), 1))
+    assert space.violations(plate, facing) > 0.9          # in front of the wall: it would hide it
+    assert space.violations(plate + [0, 0, 2.0], facing) < 0.05  # behind the wall: hidden
+    assert space.violations(plate + [3.0, 0, 0], facing) > 0.9   # off to the side: seen against nothing
+    states = np.linspace(0, 1, 11)
+    assert feasible_state(states, np.where(states > 0.6, 0.0, 0.5)) == pytest.approx(0.8)
+
+
+# ---------------------------------------------------------------- the joint solve
+def test_gtsam_solver_recovers_every_joint_of_the_quirks_fixture(quirks_model):
+    obs, truth = synthetic_observation(quirks_model, Q_QUIRKS, seed=1, init_error=(np.radians(15), 0.03))
+    solver = GtsamJointSolver()
+    assert isinstance(solver, ChildSolver)
+    solution = solver.solve(quirks_model, obs, obs.init_root_pose)
+    assert isinstance(solution, KinematicSolution)
+    assert _root_error_deg(solution, truth, quirks_model) < 1.0
+    assert abs(np.degrees(solution.q[0] - Q_QUIRKS[0])) < 1.0
+    assert abs(solution.q[1] - Q_QUIRKS[1]) < 0.004  # helper link: seen only through the knob
+    assert solution.unobserved_parts == []
+    assert 0.0 <= solution.q[1] <= 0.01
+
+
+def test_unobserved_part_takes_its_prior_and_is_listed(quirks_model):
+    # the door and everything on it unseen: no crash, door state from the prior, within its limits
+    obs, _ = synthetic_observation(quirks_model, Q_QUIRKS, seed=2, drop_parts=(1, 3), init_error=(0.1, 0.02))
+    for solver in (GtsamJointSolver(), EnergySolver()):
+        solution = solver.solve(quirks_model, obs, obs.init_root_pose)
+        assert set(solution.unobserved_parts) == {"link_0", "link_1_helper", "link_1"}
+        for joint, value in zip(quirks_model.movable_joints, solution.q):
+            lo, hi = joint.range
+            assert lo - 1e-9 <= value <= hi + 1e-9
+    # the door alone unseen: listed, but its state still follows from the knob on it
+    obs, _ = synthetic_observation(quirks_model, Q_QUIRKS, seed=2, drop_parts=(1,), init_error=(0.1, 0.02))
+    solution = GtsamJointSolver().solve(quirks_model, obs, obs.init_root_pose)
+    assert solution.unobserved_parts == ["link_0"]
+    assert abs(np.degrees(solution.q[0] - Q_QUIRKS[0])) < 3.0
+
+
+def test_joint_limits_are_respected_at_a_limit(quirks_model):
+    q = np.array([quirks_model.movable_joints[0].range[1], 0.01, 0.3])  # door and helper at their upper limits
+    obs, _ = synthetic_observation(quirks_model, q, seed=4, init_error=(np.radians(10), 0.02))
+    solution = GtsamJointSolver().solve(quirks_model, obs, obs.init_root_pose)
+    assert solution.q[0] <= quirks_model.movable_joints[0].range[1] + 1e-12
+    assert solution.q[1] <= 0.01 + 1e-12
+    assert abs(np.degrees(solution.q[0] - q[0])) < 1.5
+
+
+def test_a_half_turned_root_is_recovered_through_the_children(quirks_model):
+    """The body is a box: turned half round it fits its own points as well; the door decides."""
+    obs, truth = synthetic_observation(quirks_model, Q_QUIRKS, seed=5)
+    tree = KinematicTree(quirks_model)
+    solver = GtsamJointSolver()
+    samples = part_samples(quirks_model)
+    centre = samples.points[0].mean(axis=0)
+    axis = np.linalg.svd(samples.points[0] - centre)[2][0]
+    flip = make_pose(axis_angle_matrix(axis, np.pi), centre - axis_angle_matrix(axis, np.pi) @ centre)
+    flipped = truth.camera_T_link[quirks_model.root_link] @ flip
+    obs.init_root_pose = None
+    solution = solver.solve(quirks_model, obs, flipped)
+    assert _root_error_deg(solution, truth, quirks_model) < 1.0
+    assert solution.extras["root_candidates"] > 1 and tree.num_parts == 4
+
+
+def test_energy_solver_recovers_the_door_with_the_root_fixed(quirks_model):
+    obs, truth = synthetic_observation(quirks_model, Q_QUIRKS, seed=1)
+    solution = EnergySolver().solve(quirks_model, obs, truth.camera_T_link[quirks_model.root_link])
+    np.testing.assert_array_equal(solution.camera_T_root, truth.camera_T_link[quirks_model.root_link])
+    assert abs(np.degrees(solution.q[0] - Q_QUIRKS[0])) < 1.5
+    assert solution.extras["evaluations"] > 0
+
+
+def test_bad_solver_option_is_an_artpose_error():
+    with pytest.raises(ConfigError, match="point-to-plane"):
+        GtsamJointSolver(residual="plane")
+
+
+# ---------------------------------------------------------------- trees of other shapes
+@pytest.fixture(scope="module")
+def chain_model(tmp_path_factory):
+    """A base, a lever on a continuous joint, a slider on the lever (prismatic): a chain whose
+    continuous state is far from zero, so only a scan of the whole circle finds it."""
+    folder = tmp_path_factory.mktemp("chain")
+    (folder / "meshes").mkdir()
+    trimesh.creation.box(bounds=[[-0.3, -0.3, -0.1], [0.3, 0.3, 0.0]]).export(folder / "meshes" / "base.obj")
+    trimesh.creation.box(bounds=[[0.0, -0.04, 0.0], [0.4, 0.04, 0.05]]).export(folder / "meshes" / "lever.obj")
+    trimesh.creation.box(bounds=[[-0.05, -0.05, 0.05], [0.05, 0.05, 0.15]]).export(folder / "meshes" / "slider.obj")
+    (folder / "mobility.urdf").write_text(textwrap.dedent("""\
+        <robot name="chain">
+          <link name="base"><visual><geometry><mesh filename="meshes/base.obj"/></geometry></visual></link>
+          <link name="lever"><visual><geometry><mesh filename="meshes/lever.obj"/></geometry></visual></link>
+          <link name="slider"><visual><geometry><mesh filename="meshes/slider.obj"/></geometry></visual></link>
+          <joint name="spin" type="continuous"><parent link="base"/><child link="lever"/>
+            <origin xyz="0 0 0"/><axis xyz="0 0 1"/></joint>
+          <joint name="slide" type="prismatic"><parent link="lever"/><child link="slider"/>
+            <origin xyz="0.1 0 0"/><axis xyz="1 0 0"/><limit lower="0" upper="0.25"/></joint>
+        </robot>"""))
+    return load_model(folder)
+
+
+def test_chain_with_a_continuous_joint(chain_model):
+    q = np.array([2.6, 0.17])
+    camera_T_base = make_pose(axis_angle_matrix(np.array([1.0, 0.0, 0.0]), np.radians(-120)), [0, 0, 1.5])
+    obs, truth = synthetic_observation(chain_model, q, seed=0, camera_T_base=camera_T_base,
+                                       init_error=(np.radians(10), 0.02))
+    solution = GtsamJointSolver().solve(chain_model, obs, obs.init_root_pose)
+    assert abs(np.degrees((solution.q[0] - q[0] + np.pi) % (2 * np.pi) - np.pi)) < 1.5
+    assert abs(solution.q[1] - q[1]) < 0.01 * chain_model.diagonal
+    assert -np.pi <= solution.q[0] < np.pi
+
+
+@pytest.mark.parametrize("category, q", [("eyeglasses", [0.3, 1.2]), ("drawer", [0.05, 0.2, 0.12])])
+def test_procedural_trees_two_children_and_three_prismatic(tmp_path, category, q):
+    from artpose.shapes import make_instance
+
+    model = load_model(make_instance(category, 0, tmp_path / category))
+    q = np.clip(np.array(q), model.joint_ranges()[:, 0], model.joint_ranges()[:, 1])
+    camera_T_base = make_pose(axis_angle_matrix(np.array([0.0, 1.0, 0.0]), np.radians(-90)) @
+                              axis_angle_matrix(np.array([1.0, 0.0, 0.0]), np.radians(-30)),
+                              [0, 0, 2.0 * model.diagonal])
+    obs, truth = synthetic_observation(model, q, seed=0, camera_T_base=camera_T_base, n_per_part=400,
+                                       init_error=(np.radians(10), 0.02))
+    solution = GtsamJointSolver().solve(model, obs, obs.init_root_pose)
+    for joint, estimate, true in zip(model.movable_joints, solution.q, q):
+        if joint.is_angular:
+            assert abs(np.degrees(estimate - true)) < 1.5, joint.name
+        else:
+            assert abs(estimate - true) < 0.01 * model.diagonal, joint.name

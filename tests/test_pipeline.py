@@ -1,0 +1,128 @@
+"""artpose.pipeline.Estimator and the registered method combos: root registrar + child solver ->
+every link's pose and every joint state, refine and global mode, parts without points."""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+import artpose
+from artpose.errors import ConfigError, RegistrationError
+from artpose.geometry import rotation_error_deg
+from artpose.kinematics import EnergySolver, GtsamJointSolver
+from artpose.pipeline import Estimate, Estimator, estimate_files
+from artpose.registration import RegistrationResult
+from artpose.registry import list_methods, method_spec
+from kinematics_helpers import synthetic_observation
+
+Q = np.array([0.9, 0.005, 1.2])
+
+
+class KeepInit:
+    """Stand-in local registrar: returns the init (counts its calls)."""
+
+    name = "keep-init"
+    needs_init = True
+
+    def __init__(self):
+        self.calls = 0
+
+    def register(self, source, target, init=None):
+        self.calls += 1
+        return RegistrationResult(init, True, 0, 0.0, 0.0, 1.0, 0.0)
+
+
+class FixedPose(KeepInit):
+    """Stand-in global registrar: answers a fixed pose without any init."""
+
+    name = "fixed"
+    needs_init = False
+
+    def __init__(self, pose):
+        super().__init__()
+        self.pose = pose
+
+    def register(self, source, target, init=None):
+        self.calls += 1
+        return RegistrationResult(self.pose, True, 1, 0.0, 0.0, 1.0, 0.0)
+
+
+@pytest.mark.parametrize("solver", [GtsamJointSolver(), EnergySolver()], ids=["gtsam", "energy"])
+def test_estimator_gives_every_link_and_joint(quirks_model, solver):
+    obs, truth = synthetic_observation(quirks_model, Q, seed=1, init_error=(np.radians(2), 0.005))
+    registrar = KeepInit()
+    result = Estimator(registrar, solver, "stand-in").estimate(quirks_model, obs)
+    assert isinstance(result, Estimate) and registrar.calls == 1
+    assert set(result.camera_T_link) == set(quirks_model.link_names)
+    assert set(result.joints) == set(quirks_model.joint_names)
+    assert result.time_s > 0 and result.unobserved_parts == []
+    # fixed links follow their part; the door is where the truth says, up to the root's error
+    door_err = rotation_error_deg(result.camera_T_link["link_0"], truth.camera_T_link["link_0"])
+    assert door_err < rotation_error_deg(obs.init_root_pose, truth.camera_T_link["base"]) + 1.5
+    base_T_link2 = np.linalg.inv(result.camera_T_link["base"]) @ result.camera_T_link["link_2"]
+    np.testing.assert_allclose(base_T_link2, quirks_model.forward_kinematics()["link_2"], atol=1e-9)
+    back = Estimate.from_json(result.to_json())
+    assert back.joints == pytest.approx(result.joints) and back.unobserved_parts == result.unobserved_parts
+
+
+def test_local_method_without_init_names_the_global_ones(quirks_model):
+    obs, _ = synthetic_observation(quirks_model, Q, seed=1)
+    obs.init_root_pose = None
+    with pytest.raises(RegistrationError, match="fpfh-ransac\\+icp"):
+        Estimator(KeepInit(), GtsamJointSolver(), "icp+gtsam").estimate(quirks_model, obs)
+
+
+def test_global_registrar_runs_without_init(quirks_model):
+    obs, truth = synthetic_observation(quirks_model, Q, seed=3)
+    obs.init_root_pose = None
+    root = truth.camera_T_link[quirks_model.root_link]
+    registrar = FixedPose(root)
+    result = Estimator(registrar, GtsamJointSolver(), "global").estimate(quirks_model, obs)
+    assert registrar.calls == 1
+    assert rotation_error_deg(result.camera_T_link["link_0"], truth.camera_T_link["link_0"]) < 1.0
+
+
+def test_unseen_root_keeps_the_init_and_the_children_fix_it(quirks_model):
+    obs, truth = synthetic_observation(quirks_model, Q, seed=2, drop_parts=(0,), init_error=(np.radians(8), 0.02))
+    registrar = KeepInit()
+    result = Estimator(registrar, GtsamJointSolver(), "x").estimate(quirks_model, obs)
+    assert registrar.calls == 0  # too few root points to register
+    assert result.unobserved_parts == ["base"]
+    assert result.extras["root"].startswith("kept the init")
+    # the door is seen (a plate: spun in its plane only its outline holds it); the root only up to
+    # a turn about the hinge (the door
+    # state absorbs it), still better than the init
+    assert rotation_error_deg(result.camera_T_link["link_0"], truth.camera_T_link["link_0"]) < 3.0
+    init_err = rotation_error_deg(obs.init_root_pose, truth.camera_T_link["base"])
+    assert rotation_error_deg(result.camera_T_link["base"], truth.camera_T_link["base"]) < init_err
+
+
+def test_method_combos_are_registered():
+    names = {s.name for s in list_methods()}
+    for root in ("icp", "icp-p2p", "kiss-icp", "greedy", "fpfh-ransac+icp"):
+        assert {root, f"{root}+gtsam", f"{root}+energy"} <= names
+    assert method_spec("fpfh-ransac+icp").global_mode and not method_spec("icp+energy").global_mode
+    assert "(= icp+gtsam)" in method_spec("icp").description
+
+
+def test_estimate_with_a_registered_method(quirks_model):
+    from baselines.methods import make_estimator
+
+    obs, truth = synthetic_observation(quirks_model, Q, seed=1, init_error=(np.radians(15), 0.03))
+    result = artpose.estimate(quirks_model, obs, method="icp+gtsam")
+    assert result.method == "icp+gtsam"
+    assert rotation_error_deg(result.camera_T_link["base"], truth.camera_T_link["base"]) < 1.5
+    assert abs(np.degrees(result.joints["joint_0"] - Q[0])) < 1.5
+    # options go to the child solver or the registrar by name
+    estimator = make_estimator("icp", "gtsam", max_outer=2)
+    assert estimator.child_solver.max_outer == 2 and estimator.name == "icp+gtsam"
+
+
+def test_estimate_files_checks_its_outputs(quirks_dir, tmp_path):
+    with pytest.raises(ConfigError, match="one of them"):
+        estimate_files(quirks_dir, [tmp_path / "a.npz"], output=tmp_path / "o.json", output_dir=tmp_path)
+    with pytest.raises(ConfigError, match="--output-dir"):
+        estimate_files(quirks_dir, [tmp_path / "a.npz", tmp_path / "b.npz"], output=tmp_path / "o.json")
+    with pytest.raises(ConfigError, match="distinct"):
+        estimate_files(quirks_dir, [tmp_path / "x" / "a.npz", tmp_path / "y" / "a.npz"], output_dir=tmp_path)
