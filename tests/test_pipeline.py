@@ -91,8 +91,7 @@ def test_unseen_root_keeps_the_init_and_the_children_fix_it(quirks_model):
     assert result.unobserved_parts == ["base"]
     assert result.extras["root"].startswith("kept the init")
     # the door is seen (a plate: spun in its plane only its outline holds it); the root only up to
-    # a turn about the hinge (the door
-    # state absorbs it), still better than the init
+    # a turn about the hinge (the door state absorbs it), still better than the init
     assert rotation_error_deg(result.camera_T_link["link_0"], truth.camera_T_link["link_0"]) < 3.0
     init_err = rotation_error_deg(obs.init_root_pose, truth.camera_T_link["base"])
     assert rotation_error_deg(result.camera_T_link["base"], truth.camera_T_link["base"]) < init_err
