@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.optimize import least_squares
@@ -34,7 +34,7 @@ from artpose.geometry import (NearestNeighbours, axis_angle_matrix, batched_cham
 from artpose.model import ArticulatedObject, Joint, JointType
 from artpose.observation import Observation
 from artpose.pipeline import Estimate
-from baselines.dense_features import (PartCloud, describe, feature_matches, model_features,
+from baselines.dense_features import (PartCloud, _configure, describe, feature_matches, model_features,
                                       observed_parts, ransac_rigid)
 
 __all__ = ["DenseConfig", "DenseEstimator", "PartFit", "joint_state_from_relative_pose",
@@ -276,7 +276,7 @@ class DenseEstimator:
     needs_init = False
 
     def __init__(self, config: DenseConfig | None = None, child_solver=None, **options):
-        self.config = replace(config or DenseConfig(), **options)
+        self.config = _configure(DenseConfig, config, options)
         self.child_solver = child_solver
 
     def estimate(self, model: ArticulatedObject, observation: Observation) -> Estimate:

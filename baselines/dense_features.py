@@ -42,6 +42,20 @@ class PartCloud:
         return f"PartCloud(points={len(self.points)})"
 
 
+def _configure(cls, config, options: dict):
+    """``config`` (or the defaults of dataclass ``cls``) with ``options`` replaced; an unknown
+    option raises ConfigError naming the accepted ones."""
+    import dataclasses
+
+    from artpose.errors import ConfigError
+
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(options) - names)
+    if unknown:
+        raise ConfigError(f"{cls.__name__}: unknown options {unknown}; expected some of {sorted(names)}")
+    return dataclasses.replace(config or cls(), **options)
+
+
 def part_voxel(object_diagonal: float, part_diagonal: float, divisions: float = 30.0) -> float:
     """Voxel (metres) for a part: 1/divisions of the object's diagonal, smaller for small parts
     so that a thin temple or a knob still keeps ~12 voxels across."""

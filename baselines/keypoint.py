@@ -9,7 +9,7 @@ shape without a trained network:
 2. a differentiable forward kinematics in torch (:class:`TorchKinematics`, vectorised over
    restarts and points) maps root pose (axis-angle + translation) and joint states (limits by a
    sigmoid reparametrisation) to every part's camera pose;
-3. Adam minimises robust (Geman-McClure) keypoint distances plus a truncated chamfer of the
+3. Adam minimises robust (Geman-McClure) keypoint distances plus a Cauchy-robust chamfer of the
    observed points to their parts' model points, for a batch of restarts at once: in global mode
    candidate root rotations (the 24 rotations of the cube and rotations from keypoint-match
    RANSAC), in refine mode the given init and small turns of it; the lowest cost wins and is
@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -31,7 +31,7 @@ from artpose.model import ArticulatedObject, JointType
 from artpose.observation import Observation
 from artpose.pipeline import Estimate
 from baselines.dense import joint_offset
-from baselines.dense_features import (describe, farthest_point_sampling, feature_matches, kabsch,
+from baselines.dense_features import (_configure, describe, farthest_point_sampling, feature_matches, kabsch,
                                       model_features, observed_parts)
 
 __all__ = ["KeypointConfig", "KeypointEstimator", "TorchKinematics", "rotvec_to_matrix_torch"]
@@ -109,12 +109,14 @@ class KeypointConfig:
 
     keypoints_per_part: FPS keypoints per part (model and observation); chamfer_points: observed
     points in the chamfer term (matched to the dense model samples; a third of them in the
-    screening stage, four times as many in the polish); screen_steps: Adam steps of every
-    restart; keep: restarts that survive the screening; steps: Adam steps of the survivors;
+    screening stages, four times as many in the polish); screen_iterations: rigid ICP steps of
+    the root for every start (global mode); screen_keep: starts that go on to ``screen2_steps``
+    Adam steps on a third of the points; keep: restarts that survive that; steps: Adam steps of
+    the survivors;
     polish_rounds: L-BFGS rounds (15 iterations each, re-associated between) polishing the
     winner; lr: Adam step (radians, object
     diagonals, joint parameters); keypoint_weight: weight of the keypoint term beside the chamfer
-    one; robust_scale: Geman-McClure scale and chamfer truncation in object diagonals;
+    one; robust_scale: Geman-McClure and Cauchy scale in object diagonals;
     ransac_hypotheses: root rotations from keypoint RANSAC added to the cube's 24 in global mode;
     reassign_every: Adam steps between nearest-point re-associations of the chamfer term;
     seed: sampling seed.
@@ -122,8 +124,10 @@ class KeypointConfig:
 
     keypoints_per_part: int = 48
     chamfer_points: int = 300
-    screen_steps: int = 40
-    keep: int = 4
+    screen_iterations: int = 12
+    screen_keep: int = 12
+    screen2_steps: int = 30
+    keep: int = 3
     steps: int = 60
     polish_rounds: int = 4
     lr: float = 0.04
@@ -138,8 +142,9 @@ class KeypointConfig:
     def __post_init__(self) -> None:
         if self.keypoints_per_part < 3 or self.chamfer_points < 10:
             raise ConfigError("KeypointConfig: expected keypoints_per_part >= 3 and chamfer_points >= 10")
-        if self.steps < 1 or self.screen_steps < 1 or self.keep < 1 or self.polish_rounds < 0:
-            raise ConfigError("KeypointConfig: expected steps, screen_steps, keep >= 1 and polish_rounds >= 0")
+        if min(self.steps, self.screen_iterations, self.screen2_steps, self.keep, self.screen_keep) < 1 or self.polish_rounds < 0:
+            raise ConfigError("KeypointConfig: expected steps, screen_iterations, screen2_steps, keep, screen_keep >= 1 "
+                              "and polish_rounds >= 0")
         if self.lr <= 0 or self.robust_scale <= 0:
             raise ConfigError("KeypointConfig: expected lr > 0 and robust_scale > 0")
 
@@ -148,6 +153,15 @@ def _slices(sorted_parts: np.ndarray) -> dict[int, tuple[int, int]]:
     """{part: (start, stop)} of the runs of a sorted part-index array."""
     parts, starts, counts = np.unique(sorted_parts, return_index=True, return_counts=True)
     return {int(p): (int(a), int(a + c)) for p, a, c in zip(parts, starts, counts)}
+
+
+def start_rotations(seed: int = 0) -> np.ndarray:
+    """Root rotations for global mode (144): the cube's 24 and the icosahedron's 60 twice (as is
+    and turned by one seeded random rotation), no two starts farther than ~35 degrees from a
+    rotation that is not covered."""
+    icosahedral = Rotation.create_group("I").as_matrix()
+    turn = Rotation.random(random_state=seed).as_matrix()
+    return np.concatenate([cube_rotations(), icosahedral, turn @ icosahedral])
 
 
 def cube_rotations() -> np.ndarray:
@@ -170,7 +184,7 @@ class KeypointEstimator:
     needs_init = False
 
     def __init__(self, config: KeypointConfig | None = None, **options):
-        self.config = replace(config or KeypointConfig(), **options)
+        self.config = _configure(KeypointConfig, config, options)
 
     # -------------------------------------------------------------- data
     def _problem(self, model: ArticulatedObject, observation: Observation) -> dict:
@@ -226,10 +240,15 @@ class KeypointEstimator:
             rotations = np.stack([t @ init[:3, :3] for t in turns])
             translations = np.stack([init[:3, 3] + init[:3, :3] @ model_centroid - r @ model_centroid for r in rotations])
             return rotations, translations
-        rotations = list(cube_rotations())
+        rotations = list(start_rotations(cfg.seed))
         rotations += self._ransac_rotations(problem, model)
         rotations = np.stack(rotations)
-        translations = obs_centroid[None] - rotations @ model_centroid
+        # the observed points lie on the near side: put the model's centre half its depth (along
+        # the viewing ray, for each rotation) behind their centroid
+        ray = obs_centroid / max(np.linalg.norm(obs_centroid), 1e-12)
+        depth = np.einsum("bij,nj,i->bn", rotations, base_points - model_centroid, ray)
+        behind = 0.5 * (depth.max(axis=1) - depth.min(axis=1))
+        translations = obs_centroid[None] + behind[:, None] * ray - rotations @ model_centroid
         return rotations, translations
 
     def _ransac_rotations(self, problem: dict, model: ArticulatedObject) -> list[np.ndarray]:
@@ -254,6 +273,27 @@ class KeypointEstimator:
         return [(poses[h] @ part_T_base)[:3, :3] for h in order]
 
     # -------------------------------------------------------------- optimisation
+    def _rigid_screen(self, model: ArticulatedObject, problem: dict, rotations: np.ndarray,
+                      translations: np.ndarray, iterations: int) -> tuple[np.ndarray, np.ndarray]:
+        """A few Cauchy-weighted rigid ICP steps of the root part's observed points for every start
+        at once (batched nearest neighbours and Kabsch); returns the moved starts."""
+        cfg = self.config
+        root_points = problem["obs"][problem["obs_part"] == 0]
+        if len(root_points) < 3 or not len(problem["samples"][0]):
+            return rotations, translations
+        rng = np.random.default_rng(cfg.seed)
+        if len(root_points) > cfg.chamfer_points // 2:
+            root_points = root_points[rng.choice(len(root_points), cfg.chamfer_points // 2, replace=False)]
+        tree = NearestNeighbours(problem["samples"][0])
+        sigma = cfg.robust_scale * model.diagonal
+        poses = make_pose(rotations, translations)
+        for _ in range(iterations):
+            local = np.einsum("bji,bmj->bmi", poses[:, :3, :3], root_points[None] - poses[:, None, :3, 3])
+            dist, index = tree.query(local)
+            weights = 1.0 / (1.0 + (dist / sigma) ** 2)
+            poses = kabsch(tree.points[index], np.broadcast_to(root_points, local.shape), weights)
+        return poses[:, :3, :3], poses[:, :3, 3]
+
     def _optimise(self, kin: TorchKinematics, problem: dict, rotations: np.ndarray, translations: np.ndarray,
                   q_start: np.ndarray, steps: int, n_obs: int, model: ArticulatedObject,
                   lbfgs: bool = False) -> tuple:
@@ -328,13 +368,14 @@ class KeypointEstimator:
             camera_T_root = root_pose()
             q = states(raw)
             poses = kin.part_poses(camera_T_root, q)  # (B, P, 4, 4)
-            # chamfer: held nearest model points moved onto the observed ones, truncated
+            # chamfer: held nearest model points moved onto the observed ones, Cauchy-robust
+            # (quadratic near zero, logarithmic far out: far points still pull, outliers barely)
             gap = moved(poses, matched, obs_slices, True) - obs[None]
-            per_restart = (torch.sqrt((gap * gap).sum(-1) + 1e-12).clamp(max=2 * sigma) / scale).mean(-1)
+            per_restart = torch.log1p((gap * gap).sum(-1) / sigma ** 2).mean(-1)
             if kp_slices:
                 r2 = ((moved(poses, kp_model, kp_slices, False) - kp_obs[None]) ** 2).sum(-1)
                 gm = r2 / (r2 + sigma ** 2)
-                per_restart = per_restart + cfg.keypoint_weight * cfg.robust_scale * (gm * kp_w).sum(-1) / kp_norm
+                per_restart = per_restart + cfg.keypoint_weight * (gm * kp_w).sum(-1) / kp_norm
             return per_restart, camera_T_root, q, poses
 
         with torch.no_grad():
@@ -382,12 +423,17 @@ class KeypointEstimator:
         trans = np.repeat(translations, len(fractions), axis=0)
         q_start = np.tile(np.stack([ranges[:, 0] + f * (ranges[:, 1] - ranges[:, 0]) for f in fractions]),
                           (len(rotations), 1))
-        # screen every restart briefly on few points, continue the best few, polish the winner
-        costs, roots, qs = self._optimise(kin, problem, rot, trans, q_start, cfg.screen_steps,
+        # screen every start by a few rigid ICP steps of the root, then Adam on the best few
+        # (jointly over root and joints), fewer and longer each stage, and polish the winner
+        if len(rot) > cfg.screen_keep:
+            rot, trans = self._rigid_screen(model, problem, rot, trans, cfg.screen_iterations)
+        costs, roots, qs = self._optimise(kin, problem, rot, trans, q_start, 0,
                                           max(cfg.chamfer_points // 3, 10), model)
-        survivors = np.argsort(costs, kind="stable")[: cfg.keep]
-        costs, roots, qs = self._optimise(kin, problem, roots[survivors, :3, :3], roots[survivors, :3, 3],
-                                          qs[survivors], cfg.steps, cfg.chamfer_points, model)
+        for keep, steps, points in ((cfg.screen_keep, cfg.screen2_steps, max(cfg.chamfer_points // 3, 10)),
+                                    (cfg.keep, cfg.steps, cfg.chamfer_points)):
+            survivors = np.argsort(costs, kind="stable")[:keep]
+            costs, roots, qs = self._optimise(kin, problem, roots[survivors, :3, :3], roots[survivors, :3, 3],
+                                              qs[survivors], steps, points, model)
         best = int(np.argmin(costs))
         camera_T_root, q = roots[best], qs[best]
         if cfg.polish_rounds:
