@@ -11,9 +11,10 @@ local features instead of a trained network:
 3. root candidates (the root's fit, every child's fit carried to the root, the given init) each get
    joint states part by part: the child's fit relative to its parent projected on the joint
    axis, competing with a grid over the joint range, the lowest chamfer winning;
-4. the best candidate is refined on all points at once: root pose and joint states in one robust
-   least-squares problem (scipy), correspondences re-associated between solves, joint limits as
-   bounds.
+4. the best candidate is refined on all points at once: root pose and joint states together,
+   by the GTSAM joint solve of artpose.kinematics (``dense`` = ``dense+gtsam``) or by this
+   module's robust least squares (``dense+lsq``: scipy, point-to-plane, correspondences and
+   part membership re-associated between solves, joint limits as bounds).
 
 In refine mode (``observation.init_root_pose`` given) correspondences farther than
 ``init_radius`` x diagonal from where the init puts them are dropped and the init itself is a
@@ -38,7 +39,7 @@ from baselines.dense_features import (PartCloud, _configure, describe, feature_m
                                       observed_parts, ransac_rigid)
 
 __all__ = ["DenseConfig", "DenseEstimator", "PartFit", "joint_state_from_relative_pose",
-           "KinematicFit", "register_dense_keypoint"]
+           "KinematicFit", "dense_estimator", "register_dense_keypoint"]
 
 log = logging.getLogger(__name__)
 
@@ -62,7 +63,7 @@ class DenseConfig:
     inlier_voxels: float = 1.5
     min_part_points: int = 15
     joint_grid: int = 24
-    refine_rounds: int = 6
+    refine_rounds: int = 8
     init_radius: float = 0.35
     max_points: int = 1500
     seed: int = 0
@@ -125,7 +126,8 @@ class KinematicFit:
     """Observed points and model part samples of one object, with the chamfer-type costs and the
     joint-constrained least squares the dense row (and the keypoint row's polish) use."""
 
-    point_weight = 0.3  # weight of the point-to-point residuals beside the point-to-plane ones
+    point_weight = 0.05  # weight of the point-to-point residuals beside the point-to-plane ones
+    max_nfev = 30  # residual evaluations per least-squares round
 
     def __init__(self, model: ArticulatedObject, observed: list[np.ndarray], samples: list[np.ndarray],
                  scale_m: float, max_points: int = 1500, seed: int = 0, normals: list[np.ndarray] | None = None):
@@ -230,19 +232,32 @@ class KinematicFit:
         if not parts or rounds == 0:
             return camera_T_root, q
         points = np.concatenate([self.observed[p] for p in parts])
-        part_idx = np.concatenate([np.full(len(self.observed[p]), p) for p in parts])
+        labelled = np.concatenate([np.full(len(self.observed[p]), p) for p in parts])
+        geometric = [i for i, tree in enumerate(self.trees) if tree is not None]
         root, q = camera_T_root.copy(), np.clip(q, lower, upper)
         for _ in range(rounds):
-            poses = self.part_poses(root, q)
-            local = np.einsum("nij,nj->ni", invert_pose(poses)[part_idx, :3, :3], points) + invert_pose(poses)[part_idx, :3, 3]
+            # each point goes to the nearest part surface at the current estimate: labels near
+            # part boundaries are unreliable (flipped), geometry decides there
+            part_T_camera = invert_pose(self.part_poses(root, q))
+            dist = np.full((len(geometric), len(points)), np.inf)
+            nearest = np.zeros((len(geometric), len(points)), dtype=np.int64)
+            for k, p in enumerate(geometric):
+                local = transform_points(part_T_camera[p], points)
+                dist[k], nearest[k] = self.trees[p].query(local)
+            own = np.array([geometric.index(p) for p in labelled])
+            best = np.argmin(dist, axis=0)
+            # a point keeps its label unless another part is clearly nearer (half a voxel)
+            keep = dist[own, np.arange(len(points))] <= dist[best, np.arange(len(points))] + 0.5 * robust_m
+            choice = np.where(keep, own, best)
+            part_idx = np.array(geometric)[choice]
+            index = nearest[choice, np.arange(len(points))]
             matched = np.empty_like(points)
             normal = np.zeros_like(points)
-            for p in parts:
+            for p in np.unique(part_idx):
                 sel = part_idx == p
-                nearest = self.trees[p].query(local[sel])[1]
-                matched[sel] = self.trees[p].points[nearest]
+                matched[sel] = self.trees[p].points[index[sel]]
                 if self.normals is not None:
-                    normal[sel] = self.normals[p][nearest]
+                    normal[sel] = self.normals[p][index[sel]]
 
             def residuals(x: np.ndarray) -> np.ndarray:
                 pose = make_pose(rotvec_to_matrix(x[:3]) @ root[:3, :3], root[:3, 3] + x[3:6] * self.scale_m)
@@ -255,7 +270,7 @@ class KinematicFit:
             lb = np.concatenate([np.full(6, -np.inf), lower_b])
             ub = np.concatenate([np.full(6, np.inf), upper_b])
             sol = least_squares(residuals, x0, bounds=(lb, ub), loss="soft_l1", f_scale=robust_m,
-                                max_nfev=30, x_scale="jac")
+                                max_nfev=self.max_nfev, x_scale="jac")
             x = sol.x
             root = make_pose(rotvec_to_matrix(x[:3]) @ root[:3, :3], root[:3, 3] + x[3:6] * self.scale_m)
             step = np.abs(x - x0)
@@ -394,23 +409,35 @@ def _half_turns(points: np.ndarray) -> list[np.ndarray]:
     return turns
 
 
+def dense_estimator(solver: str = "gtsam", **options) -> DenseEstimator:
+    """The dense row with its joint-constrained refinement by ``solver``: ``gtsam`` (the GTSAM
+    joint solve of artpose.kinematics, started from the chosen candidate) or ``lsq`` (this
+    module's scipy least squares)."""
+    if solver == "lsq":
+        estimator = DenseEstimator(**options)
+        estimator.name = "dense+lsq"
+        return estimator
+    if solver != "gtsam":
+        raise ConfigError(f"dense solver {solver!r}: expected 'gtsam' or 'lsq'")
+    from artpose.kinematics import GtsamJointSolver
+
+    estimator = DenseEstimator(child_solver=GtsamJointSolver(), **options)
+    estimator.name = "dense+gtsam"
+    return estimator
+
+
 def register_dense_keypoint() -> None:
-    """Add the ``dense``, ``dense+gtsam`` and ``keypoint`` rows to the method registry."""
+    """Add the ``dense`` (= ``dense+gtsam``), ``dense+lsq`` and ``keypoint`` rows to the registry."""
+    from functools import partial
+
     from artpose.registry import register_method
 
-    register_method("dense", DenseEstimator,
-                    "A-NCSH-style: FPFH correspondences, per-part RANSAC, joint-constrained least squares",
+    text = "A-NCSH-style: FPFH correspondences, per-part RANSAC, joint-constrained refinement"
+    register_method("dense+gtsam", partial(dense_estimator, "gtsam"), f"{text} by the GTSAM joint solve",
                     global_mode=True, family="dense")
-
-    def dense_gtsam(**options):
-        from artpose.kinematics import GtsamJointSolver
-
-        estimator = DenseEstimator(child_solver=GtsamJointSolver(), **options)
-        estimator.name = "dense+gtsam"
-        return estimator
-
-    register_method("dense+gtsam", dense_gtsam,
-                    "A-NCSH-style correspondences and RANSAC, refined by the GTSAM joint solve",
+    register_method("dense", partial(dense_estimator, "gtsam"), f"{text} by the GTSAM joint solve (= dense+gtsam)",
+                    global_mode=True, family="dense")
+    register_method("dense+lsq", partial(dense_estimator, "lsq"), f"{text} by scipy least squares",
                     global_mode=True, family="dense")
 
     def keypoint(**options):

@@ -17,12 +17,12 @@ from scipy.spatial import cKDTree
 
 from artpose.errors import ObservationError, RegistrationError
 from artpose.geometry import bounding_box_diagonal
-from artpose.model import ArticulatedObject
+from artpose.model import ArticulatedObject, Mesh
 from artpose.observation import Observation
 
 __all__ = ["PartCloud", "part_voxel", "describe", "model_features", "clear_feature_cache", "observed_parts",
            "feature_matches", "farthest_point_sampling", "kabsch", "ransac_rigid", "RansacFit",
-           "synthetic_observation", "surface_normals"]
+           "synthetic_observation", "sample_with_normals"]
 
 log = logging.getLogger(__name__)
 
@@ -96,14 +96,21 @@ def describe(points: np.ndarray, voxel: float, viewpoint: np.ndarray | None = No
     return PartCloud(down.copy(), normals, np.asarray(fpfh.data).T.copy())
 
 
-def surface_normals(points: np.ndarray, voxel: float) -> np.ndarray:
-    """Unit normals (N, 3) of a dense cloud from its neighbourhoods (sign arbitrary: used in
-    point-to-plane residuals only)."""
-    if len(points) < 3:
-        return np.zeros((len(points), 3))
-    pcd = _to_o3d(points)
-    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=1.5 * voxel, max_nn=20))
-    return np.asarray(pcd.normals).copy()
+def sample_with_normals(mesh: Mesh, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """n points uniformly over a mesh (area-weighted triangles) with their triangles' unit normals
+    (sign as the mesh winds them; used in point-to-plane residuals only)."""
+    if mesh.is_empty or n <= 0 or mesh.triangle_areas.sum() <= 0:
+        return np.zeros((0, 3)), np.zeros((0, 3))
+    areas = mesh.triangle_areas
+    tri = rng.choice(len(areas), size=n, p=areas / areas.sum())
+    u, v = rng.random(n), rng.random(n)
+    flip = u + v > 1.0
+    u[flip], v[flip] = 1.0 - u[flip], 1.0 - v[flip]
+    corners = mesh.vertices[mesh.faces[tri]]
+    e1, e2 = corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]
+    normals = np.cross(e1, e2)
+    normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+    return corners[:, 0] + u[:, None] * e1 + v[:, None] * e2, normals
 
 
 @dataclass
@@ -128,13 +135,15 @@ def model_features(model: ArticulatedObject, points_per_part: int = 2000, seed: 
     per_model = _CACHE.setdefault(model, {})
     if key in per_model:
         return per_model[key]
-    samples = model.sample_part_points(points_per_part, seed)
-    clouds, voxels, normals = [], [], []
-    for pts in samples:
+    rng = np.random.default_rng(seed)
+    samples, clouds, voxels, normals = [], [], [], []
+    for part in model.parts:
+        pts, nrm = sample_with_normals(part.mesh, points_per_part, rng)
         part_diag = bounding_box_diagonal(pts) if len(pts) else 0.0
         voxel = part_voxel(model.diagonal, part_diag, divisions)
         clouds.append(describe(pts, voxel) if len(pts) else PartCloud(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 33))))
-        normals.append(surface_normals(pts, voxel))
+        samples.append(pts)
+        normals.append(nrm)
         voxels.append(voxel)
     out = ModelFeatures(samples, normals, clouds, voxels)
     per_model[key] = out

@@ -129,5 +129,8 @@ def test_registered_rows():
     register_dense_keypoint()
     spec = method_spec("dense")
     assert spec.global_mode and spec.family == "dense"
-    assert isinstance(spec.factory(), DenseEstimator)
+    assert isinstance(spec.factory(), DenseEstimator) and spec.factory().child_solver is not None
+    assert method_spec("dense+lsq").factory().child_solver is None
     assert method_spec("keypoint").family == "keypoint"
+    with pytest.raises(ConfigError):
+        method_spec("dense+lsq").factory(no_such_option=3)
