@@ -42,11 +42,13 @@ DIRECTIONS = ("target-to-source", "source-to-target")
 class IcpStage:
     """One ICP stage: correspondences farther than ``max_distance`` are dropped; ``kernel`` is the
     robust kernel's width (None: plain least squares); both fractions of the scale; exactly
-    ``max_iterations`` Open3D iterations."""
+    ``max_iterations`` Open3D iterations; ``stride`` > 1 keeps every stride-th point of both clouds
+    (a cheaper coarse stage)."""
 
     max_distance: float
     max_iterations: int
     kernel: float | None = None
+    stride: int = 1
 
 
 # a wide, plain stage to close a 30 degree error, then robust stages that shed outliers and
@@ -56,9 +58,9 @@ DEFAULT_STAGES = (IcpStage(0.2, 10), IcpStage(0.1, 10, 0.02), IcpStage(0.05, 10,
 
 @dataclass
 class _Prepared:
-    """A source cloud made ready once: Open3D cloud with normals, KD-tree, scale."""
+    """A source cloud made ready once: Open3D clouds with normals (one per stage stride), KD-tree, scale."""
 
-    cloud: o3d.geometry.PointCloud
+    clouds: dict[int, o3d.geometry.PointCloud]
     tree: NearestNeighbours
     scale: float
 
@@ -103,9 +105,9 @@ class Open3DICP:
         if direction not in DIRECTIONS:
             raise ConfigError(f"direction: expected one of {DIRECTIONS}, got {direction!r}")
         stages = tuple(stages)
-        if not stages or any(s.max_distance <= 0 or s.max_iterations < 1 or (s.kernel is not None and s.kernel <= 0)
-                             for s in stages):
-            raise ConfigError(f"stages: expected stages with positive distance, iterations and kernel width, got {stages}")
+        if not stages or any(s.max_distance <= 0 or s.max_iterations < 1 or s.stride < 1
+                             or (s.kernel is not None and s.kernel <= 0) for s in stages):
+            raise ConfigError(f"stages: expected stages with positive distance, iterations, stride and kernel width, got {stages}")
         if max_iterations is not None and max_iterations < 1:
             raise ConfigError(f"max_iterations: expected at least 1, got {max_iterations}")
         if normal_neighbours < 3 or (max_points is not None and max_points < 6):
@@ -130,8 +132,11 @@ class Open3DICP:
     def _prepare(self, source: np.ndarray) -> _Prepared:
         cloud = _cloud(source)
         if self.variant == "point-to-plane" and self.direction == "target-to-source":
-            self._estimate_normals(cloud)
-        return _Prepared(cloud, NearestNeighbours(source), resolve_scale(source, self.scale))
+            self._estimate_normals(cloud)  # on the full cloud: strided copies keep its normals
+        clouds = {1: cloud}
+        for stride in {s.stride for s in self.stages} - {1}:
+            clouds[stride] = cloud.select_by_index(np.arange(0, len(source), stride))
+        return _Prepared(clouds, NearestNeighbours(source), resolve_scale(source, self.scale))
 
     def _estimate_normals(self, cloud: o3d.geometry.PointCloud) -> None:
         k = min(self.normal_neighbours, len(cloud.points))
@@ -165,21 +170,21 @@ class Open3DICP:
         start = time.perf_counter()
         source, target, target_T_source = check_clouds(source, target, self.min_points, init, needs_init=True)
         prepared = self._cache.get(source)
-        observed = _cloud(_thin(target, self.max_points))
-        if self.direction == "target-to-source":
-            moving, fixed, pose = observed, prepared.cloud, invert_pose(target_T_source)
-        else:
-            if self.variant == "point-to-plane":
-                self._estimate_normals(observed)
-            moving, fixed, pose = prepared.cloud, observed, target_T_source
+        observed = {1: _cloud(_thin(target, self.max_points))}
+        if self.direction == "source-to-target" and self.variant == "point-to-plane":
+            self._estimate_normals(observed[1])
+        for stride in {s.stride for s in self.stages} - {1}:
+            observed[stride] = observed[1].select_by_index(np.arange(0, len(observed[1].points), stride))
 
         def as_target_T_source(p: np.ndarray) -> np.ndarray:
             return invert_pose(p) if self.direction == "target-to-source" else p.copy()
 
+        pose = invert_pose(target_T_source) if self.direction == "target-to-source" else target_T_source
         trajectory = [as_target_T_source(pose)]
         iterations, message, angle, shift = 0, "", np.inf, np.inf
-        planned = self._plan()
-        for index, stage, n in planned:
+        for index, stage, n in self._plan():
+            model, view = prepared.clouds[stage.stride], observed[stage.stride]
+            moving, fixed = (view, model) if self.direction == "target-to-source" else (model, view)
             threshold = stage.max_distance * prepared.scale
             kernel = None if stage.kernel is None else stage.kernel * prepared.scale
             # relative criteria 0: Open3D runs exactly n iterations, so the count is exact

@@ -143,9 +143,12 @@ class KissICPRegistrar:
                 n = min(self.chunk, stage.max_iterations - stage_iterations, self.max_iterations - iterations)
                 registration = self._registration if n == self.chunk else Registration(n, 0.0, 1)
                 new_pose = registration.align_points_to_map(stage_frame, voxel_map, pose, distance, distance / 3.0)
-                angle, shift = pose_change(pose, new_pose) if np.all(np.isfinite(new_pose)) else (np.nan, np.nan)
-                # KISS-ICP returns its guess unchanged (or NaN) when no point found a neighbour
-                if not (angle >= 1e-10 or shift >= 1e-10 * scale) and not self._has_correspondences(
+                if not np.all(np.isfinite(new_pose)):
+                    message = f"KISS-ICP returned a non-finite pose at stage {index} (degenerate correspondences)"
+                    break
+                angle, shift = pose_change(pose, new_pose)
+                # KISS-ICP returns its guess unchanged when no point found a neighbour
+                if angle < 1e-10 and shift < 1e-10 * scale and not self._has_correspondences(
                         prepared.tree, target, as_target_T_source(pose), distance):
                     message = (f"no correspondences within {distance:.4g} m at stage {index} "
                                "(initial pose too far?)")

@@ -8,7 +8,10 @@ For every case of the split: the source is the root part's mesh sampled with ``-
 points (seeded by (seed, case id)), the target the observed points labelled with the root part's
 links (<= 2048 in the built-in split). Local registrars start from the evaluator's refine
 perturbation (evaluation.protocols: rotation up to 30 degrees, translation up to 5 % of the object
-diagonal, seeded by (seed + trial, case id)); global ones get no initial pose. Reported: rotation
+diagonal, seeded by (seed + trial, case id)); global ones get no initial pose (and run at most twice,
+the second time warm). One registrar is built per case, so its first call (cold) prepares the source
+(normals, KD-tree, voxel maps, features) and later calls reuse it; times are medians over the warm
+calls, the cold median beside them. Reported: rotation
 error (degrees), translation error of the part's centroid (% of the object diagonal), success at
 5 degrees and 5 % of the diagonal, time per ``register`` call (ms, median over calls: wall clock,
 and CPU time of this process, which a machine shared with other jobs inflates less).
@@ -22,6 +25,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
 import time
 from collections import defaultdict
@@ -73,7 +77,8 @@ def root_problems(split_dir: str | Path, split: str = "test", source_points: int
 
 
 def default_registrars() -> dict[str, Callable[[float | None], Registrar]]:
-    """The classical rows: name -> factory(scale)."""
+    """The classical rows: name -> factory(scale). ``-s2t`` rows run the other direction (full model
+    moved onto the partial view; for KISS-ICP, the voxel map holds the observation)."""
     from baselines.fpfh import FPFHRansac
     from baselines.icp import Open3DICP
     from baselines.kiss import KissICPRegistrar
@@ -82,7 +87,9 @@ def default_registrars() -> dict[str, Callable[[float | None], Registrar]]:
         "icp": lambda s: Open3DICP("point-to-plane", scale=s),
         "icp-plain": lambda s: Open3DICP("point-to-plane", None, scale=s),
         "icp-p2p": lambda s: Open3DICP("point-to-point", scale=s),
+        "icp-s2t": lambda s: Open3DICP("point-to-plane", scale=s, direction="source-to-target"),
         "kiss-icp": lambda s: KissICPRegistrar(scale=s),
+        "kiss-icp-s2t": lambda s: KissICPRegistrar(scale=s, direction="source-to-target"),
         "fpfh-ransac": lambda s: FPFHRansac(seed=0, scale=s),
         "fpfh-ransac+icp": lambda s: GlobalThenLocal(FPFHRansac(seed=0, scale=s), Open3DICP(scale=s)),
     }
@@ -99,7 +106,7 @@ def run(split_dir: str | Path = "data/builtin", registrars: dict[str, Callable[[
     for name, factory in registrars.items():
         for problem in problems:
             registrar = factory(problem.diagonal if scale == "object" else None)
-            n_trials = trials if registrar.needs_init else 1
+            n_trials = trials if registrar.needs_init else max(1, min(trials, 2))
             for trial in range(n_trials):
                 init = None
                 if registrar.needs_init:
@@ -109,9 +116,11 @@ def run(split_dir: str | Path = "data/builtin", registrars: dict[str, Callable[[
                 result = registrar.register(problem.source, problem.target, init)
                 elapsed, cpu = time.perf_counter() - start, time.process_time() - cpu_start
                 rows.append(_row(name, problem, trial, result, elapsed, cpu))
+                rows[-1]["cold"] = trial == 0  # the first call on a source prepares it (normals, trees, maps)
     summary = {name: summarise([r for r in rows if r["method"] == name]) for name in registrars}
     settings = {"split_dir": str(split_dir), "split": split, "seed": seed, "trials": trials,
-                "source_points": source_points, "scale": scale, "problems": len(problems)}
+                "source_points": source_points, "scale": scale, "problems": len(problems),
+                "load_average_1min_at_end": os.getloadavg()[0], "cpu_count": os.cpu_count()}
     return {"summary": summary, "rows": rows, "settings": settings}
 
 
@@ -127,14 +136,18 @@ def _row(name: str, problem: RootProblem, trial: int, result, elapsed: float, cp
 
 
 def _stats(rows: list[dict]) -> dict:
+    """Accuracy over all rows; times over warm calls (a registrar's later calls on the same source)
+    when there are any, else over all."""
+    warm = [r for r in rows if not r.get("cold", True)] or rows
     rot = np.array([r["rotation_deg"] for r in rows])
     trans = np.array([r["translation_frac"] for r in rows])
     return {"n": len(rows), "mean_rotation_deg": float(rot.mean()), "median_rotation_deg": float(np.median(rot)),
             "p90_rotation_deg": float(np.percentile(rot, 90)),
             "mean_translation_pct": 100 * float(trans.mean()),
             "success_rate": float(np.mean((rot < SUCCESS_DEG) & (trans < SUCCESS_FRAC))),
-            "median_time_ms": float(np.median([r["time_ms"] for r in rows])),
-            "median_cpu_ms": float(np.median([r["cpu_ms"] for r in rows])),
+            "median_time_ms": float(np.median([r["time_ms"] for r in warm])),
+            "median_cpu_ms": float(np.median([r["cpu_ms"] for r in warm])),
+            "median_cold_time_ms": float(np.median([r["time_ms"] for r in rows if r.get("cold", True)])),
             "converged_rate": float(np.mean([r["converged"] for r in rows]))}
 
 
@@ -150,8 +163,8 @@ def summarise(rows: list[dict]) -> dict:
 def format_markdown(report: dict, per_category: bool = False) -> str:
     """A markdown table: one row per method (and per category when asked)."""
     lines = ["| method | n | mean rot (deg) | median rot (deg) | p90 rot (deg) | mean trans (% diag) | "
-             "success 5deg/5% | converged | median time (ms) | median CPU (ms) |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "success 5deg/5% | converged | median time (ms) | median CPU (ms) | median cold call (ms) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, groups in report["summary"].items():
         for group, s in groups.items():
             if group != "all" and not per_category:
@@ -159,7 +172,8 @@ def format_markdown(report: dict, per_category: bool = False) -> str:
             label = name if group == "all" else f"{name} / {group}"
             lines.append(f"| {label} | {s['n']} | {s['mean_rotation_deg']:.2f} | {s['median_rotation_deg']:.2f} | "
                          f"{s['p90_rotation_deg']:.2f} | {s['mean_translation_pct']:.2f} | {s['success_rate']:.2f} | "
-                         f"{s['converged_rate']:.2f} | {s['median_time_ms']:.1f} | {s['median_cpu_ms']:.1f} |")
+                         f"{s['converged_rate']:.2f} | {s['median_time_ms']:.1f} | {s['median_cpu_ms']:.1f} | "
+                         f"{s['median_cold_time_ms']:.1f} |")
     return "\n".join(lines)
 
 
@@ -184,8 +198,10 @@ def main(argv: list[str] | None = None) -> None:
         registrars = {n: registrars[n] for n in names}
     report = run(args.split_dir, registrars, seed=args.seed, trials=args.trials, split=args.split,
                  source_points=args.source_points, scale=args.scale)
-    print(f"split {args.split_dir} [{args.split}], {report['settings']['problems']} root problems, "
-          f"trials {args.trials}, seed {args.seed}, scale {args.scale}")
+    st = report["settings"]
+    print(f"split {args.split_dir} [{args.split}], {st['problems']} root problems, trials {args.trials}, "
+          f"seed {args.seed}, scale {args.scale}, source points {args.source_points}, "
+          f"load average {st['load_average_1min_at_end']:.1f} on {st['cpu_count']} cores")
     print(format_markdown(report, args.per_category))
     if args.json:
         from artpose.observation import atomic_write_text
