@@ -46,9 +46,9 @@ def run(split_dir: str = "data/builtin", split: str = "test", source_points: int
         **agent_options) -> dict:
     rows = []
     for case, source, target, truth, diagonal, init in root_problems(split_dir, split, source_points):
-        agent = GreedyAgent(scale=diagonal, **agent_options)
         times = []
         for _ in range(repeats):
+            agent = GreedyAgent(scale=diagonal, **agent_options)  # a fresh agent: no cached source fields
             start = time.perf_counter()
             result = agent.register(source, target, init)
             times.append(time.perf_counter() - start)
@@ -91,13 +91,14 @@ def main() -> None:
     parser.add_argument("--num-points", default="", help="target points per candidate: one count, or one per "
                         "level comma-separated (default: the agent's)")
     parser.add_argument("--chamfer-mode", default="target-to-source")
+    parser.add_argument("--distance", default="field", help="field (distance-field chamfer) or exact (KD-tree)")
     parser.add_argument("--repeats", type=int, default=1)
     parser.add_argument("--json", default="")
     args = parser.parse_args()
     counts = [int(n) for n in args.num_points.split(",") if n]
     num_points = None if not counts else counts[0] if len(counts) == 1 else tuple(counts)
     out = run(args.split_dir, args.split, args.source_points, args.repeats, num_points=num_points,
-              chamfer_mode=args.chamfer_mode)
+              chamfer_mode=args.chamfer_mode, distance=args.distance)
     print("| category | cases | mean rot (deg) | median rot (deg) | max rot (deg) | mean trans (% diag) | median time (ms) "
           "| median of per-case min time (ms) | median steps | converged |")
     print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")

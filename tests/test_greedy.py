@@ -93,3 +93,47 @@ def test_bad_inputs_raise(pair):
         GreedyAgent(chamfer_mode="nope")
     with pytest.raises(ArtposeError, match="scale"):
         GreedyAgent(scale=-1.0).register(pair.source, pair.target, init)
+
+
+def test_distance_field_matches_exact_distances_within_its_bound(pair):
+    from artpose.geometry import NearestNeighbours, directed_distances
+    from baselines.distance_field import DistanceField
+
+    tree = NearestNeighbours(pair.source)
+    field = DistanceField(tree, voxel=pair.diagonal / 32, margin=0.1 * pair.diagonal)
+    rng = np.random.default_rng(0)
+    lo, hi = pair.source.min(0), pair.source.max(0)
+    queries = rng.uniform(lo - 0.3 * pair.diagonal, hi + 0.3 * pair.diagonal, size=(3000, 3))
+    exact = directed_distances(queries, pair.source)
+    approx = field(queries)
+    assert np.all(np.abs(approx - exact) <= np.sqrt(3) * field.voxel + 1e-12)
+    assert np.abs(approx - exact).mean() < 0.2 * field.voxel  # interpolation, not a constant offset
+    top = field.origin + (np.array(field.grid.shape) - 1) * field.voxel
+    outside = np.any((queries < field.origin) | (queries >= top), axis=1)
+    assert 100 < outside.sum() < len(queries) - 100
+    np.testing.assert_allclose(approx[outside], exact[outside])  # outside the grid: exact fallback
+    filled, lookups = int(field.filled.sum()), field.exact_queries
+    field(queries)  # a second lookup fills nothing new
+    assert int(field.filled.sum()) == filled and field.exact_queries == lookups + int(outside.sum())
+
+
+def test_field_and_exact_scorers_agree_and_exact_mode_recovers(pair):
+    from artpose.actions import ChamferScorer, candidate_poses
+    from artpose.geometry import NearestNeighbours
+    from baselines.distance_field import DistanceField
+    from baselines.greedy import FieldChamfer
+
+    init = perturbed(pair, 6)
+    steps = MagnitudeSchedule().scaled(pair.diagonal)
+    cands = candidate_poses(init, 1, steps, pair.source.mean(axis=0))
+    tree = NearestNeighbours(pair.source)
+    field = DistanceField(tree, voxel=pair.diagonal / 32, margin=0.15 * pair.diagonal)
+    approx, exact = FieldChamfer(field, pair.target)(cands), ChamferScorer(pair.source, pair.target)(cands)
+    assert np.all(np.abs(approx - exact) <= np.sqrt(3) * field.voxel)
+    assert np.corrcoef(approx, exact)[0, 1] > 0.95  # same ranking of the moves, up to small swaps
+    result = GreedyAgent(distance="exact").register(pair.source, pair.target, init)
+    assert rotation_error_deg(result.target_T_source, pair.true_target_T_source) < 2.5
+    with pytest.raises(ArtposeError, match="distance"):
+        GreedyAgent(distance="approximate")
+    with pytest.raises(ArtposeError, match="field_resolution"):
+        GreedyAgent(field_resolution=(16.0, 32.0))
