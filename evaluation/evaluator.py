@@ -3,7 +3,7 @@
 Steps: lock the run folder; read what ``results.jsonl`` already holds (an interrupted run resumes
 there); build one task per (protocol, method, case) still missing; run the tasks in worker
 processes (or in-process, or on a dask.distributed cluster); append each record as it arrives
-(flush + fsync), so a stop loses nothing finished; finally rewrite the file sorted, so the same
+(flushed at once, fsynced at most once a second), so a stop loses nothing finished; finally rewrite the file sorted, so the same
 seed gives the same file whatever the worker order (time fields aside).
 
 A worker loads each model once, builds each method once, prepares the observation under the
@@ -30,7 +30,7 @@ from artpose.observation import atomic_write_text
 
 from evaluation.protocols import Protocol
 
-__all__ = ["CaseTask", "EvaluationRun", "EvaluationError", "RunLock", "evaluate", "run_task", "read_records",
+__all__ = ["CaseTask", "EvaluationRun", "EvaluationError", "RunLock", "evaluate", "run_task", "read_records", "round_floats",
            "RESULTS_FILE", "BACKENDS"]
 
 log = logging.getLogger(__name__)
@@ -145,7 +145,25 @@ def run_task(task: CaseTask) -> dict[str, Any]:
         if not isinstance(exc, ArtposeError):
             log.warning("%s on %s raised:\n%s", task.method, task.case_id, traceback.format_exc(limit=6))
     record["eval_time_s"] = time.perf_counter() - started
-    return record
+    return round_floats(record)
+
+
+#: significant digits kept of every float in a record: the last bits of a float sum depend on
+#: memory alignment (BLAS kernels) and differ between processes by ~1e-13 relative; rounded, the
+#: same seed gives the same results file with 1 or N workers
+RECORD_DIGITS = 6
+
+
+def round_floats(value: Any, digits: int = RECORD_DIGITS) -> Any:
+    """``value`` (JSON-like: dicts, lists, floats) with every finite float rounded to ``digits``
+    significant digits."""
+    if isinstance(value, float):
+        return float(f"{value:.{digits}g}") if np.isfinite(value) else value
+    if isinstance(value, dict):
+        return {k: round_floats(v, digits) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [round_floats(v, digits) for v in value]
+    return value
 
 
 # ---------------------------------------------------------------------------------------- run folder
