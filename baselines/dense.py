@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import least_squares
 
-from artpose.errors import ConfigError
+from artpose.errors import ConfigError, ObservationError
 from artpose.geometry import (NearestNeighbours, axis_angle_matrix, batched_chamfer, invert_pose,
                               make_pose, rotvec_to_matrix, transform_points)
 from artpose.model import ArticulatedObject, Joint, JointType
@@ -123,8 +123,8 @@ def _joint_grid(joint: Joint, n: int) -> np.ndarray:
 
 
 class KinematicFit:
-    """Observed points and model part samples of one object, with the chamfer-type costs and the
-    joint-constrained least squares the dense row (and the keypoint row's polish) use."""
+    """Observed points and model part samples of one object, with the chamfer-type cost that ranks
+    candidates, the per-joint state search and the joint-constrained least squares."""
 
     point_weight = 0.05  # weight of the point-to-point residuals beside the point-to-plane ones
     max_nfev = 30  # residual evaluations per least-squares round
@@ -183,8 +183,7 @@ class KinematicFit:
             if fits is not None and fits[part.index].camera_T_part is not None:
                 candidates.append(joint_state_from_relative_pose(
                     joint, invert_pose(camera_T_joint) @ fits[part.index].camera_T_part))
-            targets = self._descendant_points(part.index)
-            if targets is not None:
+            if self._has_evidence(part.index):
                 candidates = np.concatenate([candidates, _joint_grid(joint, grid)])
                 costs = self._joint_costs(part.index, camera_T_joint, joint, candidates)
                 q[j] = candidates[int(np.argmin(costs))]
@@ -193,13 +192,12 @@ class KinematicFit:
             camera_T_part[part.index] = camera_T_joint @ joint.motion(q[j])
         return q
 
-    def _descendant_points(self, part_index: int) -> bool | None:
+    def _has_evidence(self, part_index: int) -> bool:
+        """Whether the part or a part hanging from it has observed points."""
         if self.obs_trees[part_index] is not None:
             return True
-        for p in self.model.parts:
-            if p.joint is not None and self.model.parent_part(p) == part_index and self._descendant_points(p.index):
-                return True
-        return None
+        return any(p.joint is not None and self.model.parent_part(p) == part_index and self._has_evidence(p.index)
+                   for p in self.model.parts)
 
     def _joint_costs(self, part_index: int, camera_T_joint: np.ndarray, joint: Joint, states: np.ndarray) -> np.ndarray:
         poses = camera_T_joint @ joint.motion(states)  # (K, 4, 4) camera_T_part
@@ -303,8 +301,6 @@ class DenseEstimator:
         fit = KinematicFit(model, observed, features.samples, model.diagonal, cfg.max_points, cfg.seed,
                            features.normals)
         if not fit.observed_parts:
-            from artpose.errors import ObservationError
-
             raise ObservationError("points: expected observed points on at least one part with geometry")
         # 1-2. dense correspondences and a rigid RANSAC fit per part
         part_fits = [self._fit_part(model, i, features.clouds[i], observed[i], features.voxels[i], init)

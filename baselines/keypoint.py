@@ -157,8 +157,8 @@ def _slices(sorted_parts: np.ndarray) -> dict[int, tuple[int, int]]:
 
 def start_rotations(seed: int = 0) -> np.ndarray:
     """Root rotations for global mode (144): the cube's 24 and the icosahedron's 60 twice (as is
-    and turned by one seeded random rotation), no two starts farther than ~35 degrees from a
-    rotation that is not covered."""
+    and turned by one seeded random rotation), so that every rotation lies within 41 degrees (median
+    26) of some start."""
     icosahedral = Rotation.create_group("I").as_matrix()
     turn = Rotation.random(random_state=seed).as_matrix()
     return np.concatenate([cube_rotations(), icosahedral, turn @ icosahedral])
@@ -189,7 +189,6 @@ class KeypointEstimator:
     # -------------------------------------------------------------- data
     def _problem(self, model: ArticulatedObject, observation: Observation) -> dict:
         cfg = self.config
-        rng = np.random.default_rng(cfg.seed)
         features = model_features(model, cfg.points_per_part, cfg.seed, cfg.divisions)
         observed = observed_parts(model, observation)
         match_part, match_model, match_obs, match_weight = [], [], [], []
