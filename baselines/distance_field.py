@@ -39,6 +39,7 @@ class DistanceField:
         self.num_blocks = cells // self.block + 1
         self.grid = np.zeros(self.num_blocks * self.block + 1)  # corner values
         self.filled = np.zeros(int(np.prod(self.num_blocks)), dtype=bool)
+        self._upper = np.array(self.grid.shape, dtype=float) - 1.0
         self._block_strides = np.array([self.num_blocks[1] * self.num_blocks[2], self.num_blocks[2], 1])
         r = np.arange(self.block + 1)
         self._block_corners = np.stack(np.meshgrid(r, r, r, indexing="ij"), -1).reshape(-1, 3)
@@ -54,18 +55,24 @@ class DistanceField:
     def __call__(self, points: np.ndarray) -> np.ndarray:
         """Distances (...,) of query points (..., 3)."""
         flat = np.asarray(points, dtype=float).reshape(-1, 3)
-        cell = (flat - self.origin) / self.voxel
-        inside = np.all((cell >= 0) & (cell < np.array(self.grid.shape) - 1), axis=1)
+        cell = (flat - self.origin) * (1.0 / self.voxel)
+        inside = np.all((cell >= 0) & (cell < self._upper), axis=1)
+        all_inside = bool(inside.all())
         out = np.empty(len(flat))
-        if not inside.all():
+        if not all_inside:
             out[~inside] = self.tree.query(flat[~inside])[0]
             self.exact_queries += int((~inside).sum())
-        cell = cell[inside]
-        blocks = (cell.astype(np.int64) // self.block) @ self._block_strides
-        missing = ~self.filled[blocks]
+            cell = cell[inside]
+        block = cell.astype(np.int64) // self.block
+        ids = block[:, 0] * self._block_strides[0] + block[:, 1] * self._block_strides[1] + block[:, 2]
+        missing = ~self.filled[ids]
         if missing.any():
-            self._fill(np.unique(blocks[missing]))
-        out[inside] = map_coordinates(self.grid, cell.T, order=1, mode="nearest", prefilter=False)
+            self._fill(np.unique(ids[missing]))
+        values = map_coordinates(self.grid, cell.T, order=1, mode="nearest", prefilter=False)
+        if all_inside:
+            out = values
+        else:
+            out[inside] = values
         return out.reshape(np.shape(points)[:-1])
 
     def __repr__(self) -> str:

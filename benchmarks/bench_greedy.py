@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 from collections import defaultdict
 
@@ -46,12 +47,13 @@ def run(split_dir: str = "data/builtin", split: str = "test", source_points: int
         **agent_options) -> dict:
     rows = []
     for case, source, target, truth, diagonal, init in root_problems(split_dir, split, source_points):
-        times = []
+        times, cpu = [], []
         for _ in range(repeats):
             agent = GreedyAgent(scale=diagonal, **agent_options)  # a fresh agent: no cached source fields
-            start = time.perf_counter()
+            start, cpu_start = time.perf_counter(), time.process_time()
             result = agent.register(source, target, init)
             times.append(time.perf_counter() - start)
+            cpu.append(time.process_time() - cpu_start)
         centre = source.mean(axis=0)[None]
         rows.append({
             "case": case.id, "category": case.category, "target_points": len(target),
@@ -59,7 +61,8 @@ def run(split_dir: str = "data/builtin", split: str = "test", source_points: int
             "rotation_deg": float(rotation_error_deg(result.target_T_source, truth)),
             "translation_frac": float(np.linalg.norm(transform_points(result.target_T_source, centre)
                                                      - transform_points(truth, centre)) / diagonal),
-            "time_ms": 1e3 * float(np.median(times)), "time_min_ms": 1e3 * float(np.min(times)), "steps": result.iterations, "converged": result.converged,
+            "time_ms": 1e3 * float(np.median(times)), "time_min_ms": 1e3 * float(np.min(times)),
+            "cpu_ms": 1e3 * float(np.median(cpu)), "steps": result.iterations, "converged": result.converged,
         })
     return summarise(rows)
 
@@ -77,6 +80,7 @@ def summarise(rows: list[dict]) -> dict:
                 "mean_translation_pct": 100 * float(np.mean([r["translation_frac"] for r in rs])),
                 "median_time_ms": float(np.median([r["time_ms"] for r in rs])),
                 "median_min_time_ms": float(np.median([r["time_min_ms"] for r in rs])),
+                "median_cpu_ms": float(np.median([r["cpu_ms"] for r in rs])),
                 "median_steps": float(np.median([r["steps"] for r in rs])),
                 "converged": int(sum(r["converged"] for r in rs))}
 
@@ -100,12 +104,13 @@ def main() -> None:
     out = run(args.split_dir, args.split, args.source_points, args.repeats, num_points=num_points,
               chamfer_mode=args.chamfer_mode, distance=args.distance)
     print("| category | cases | mean rot (deg) | median rot (deg) | max rot (deg) | mean trans (% diag) | median time (ms) "
-          "| median of per-case min time (ms) | median steps | converged |")
-    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+          "| median of per-case min time (ms) | median CPU time (ms) | median steps | converged |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print(f"load average (1 min) at the end: {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
     for name, s in out["per_category"].items():
         print(f"| {name} | {s['cases']} | {s['mean_rotation_deg']:.2f} | {s['median_rotation_deg']:.2f} | "
               f"{s['max_rotation_deg']:.2f} | {s['mean_translation_pct']:.2f} | {s['median_time_ms']:.1f} | "
-              f"{s['median_min_time_ms']:.1f} | "
+              f"{s['median_min_time_ms']:.1f} | {s['median_cpu_ms']:.1f} | "
               f"{s['median_steps']:.0f} | {s['converged']}/{s['cases']} |")
     if args.json:
         with open(args.json, "w") as fh:
