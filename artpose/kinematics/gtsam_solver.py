@@ -167,7 +167,8 @@ class GtsamJointSolver:
     residual: "point-to-plane" (model normals) or "point-to-point".
     model_points: surface samples per part (the association targets).
     max_points_per_part: observed points per part used in the solve (evenly strided subsample).
-    max_outer: association / weighting / LM rounds; lm_iterations: LM iterations per round.
+    max_outer: association / weighting / LM rounds; lm_iterations: LM iterations per round;
+    settle_rad: rounds stop when a step moves less than this (radians; metres per diagonal).
     scan_states: grid size of the coarse scan of each joint's range (then refined around its
         best local minima); scan_points: observed points per part in the scans; scan_truncate:
         distances cut there (fraction of the diagonal) in the scan costs.
@@ -179,7 +180,8 @@ class GtsamJointSolver:
         diagonal (0: labels kept as given).
     flip_candidates: also try the root turned half round about its principal axes.
     ambiguity, max_contenders: candidates whose scanned cost is within ``ambiguity`` times the
-        best (at most ``max_contenders``) are each solved through; the lowest final cost wins.
+        best (at most ``max_contenders``) each get ``contender_rounds`` rounds, and the one that
+        then explains the points best is solved through.
     refine_root: False keeps the root pose fixed (only the joints move).
     """
 
@@ -197,8 +199,10 @@ class GtsamJointSolver:
     association_k: int = 6
     relabel_margin: float = 0.01
     flip_candidates: bool = True
-    ambiguity: float = 1.1
+    ambiguity: float = 1.25
     max_contenders: int = 2
+    contender_rounds: int = 4
+    settle_rad: float = 1e-3
     refine_root: bool = True
     seed: int = 0
     name: str = "gtsam"
@@ -309,17 +313,30 @@ class GtsamJointSolver:
         contenders = [i for i in order[: self.max_contenders] if scored[i][0] <= self.ambiguity * scored[order[0]][0]]
         free_space = FreeSpace(observation.points, 0.02 * diagonal) if q_init is None else None
         used = [subsample(o, self.max_points_per_part) if has_geometry[p] else o[:0] for p, o in enumerate(observed)]
-        results = []
+        starts = []
         for i in contenders:
             _, camera_T_root, q = scored[i]
             if q_init is None:  # the joints scanned coarse to fine, unseen parts kept out of sight
                 q = self._scan_all(model, tree, samples, observed_scan, camera_T_root, q0, scan_truncate, fine=True,
                                    free_space=free_space)
-            # 2. ICP-style rounds of association, robust weights and LM
-            camera_T_root, q, rounds = self._rounds(model, tree, samples, used, camera_T_root, q, truncate)
-            final = whole_object_cost(model, camera_T_root, q, samples.trees, used, truncate)
-            results.append((final, i, camera_T_root, q, rounds))
-        final, best, camera_T_root, q, rounds = min(results, key=lambda r: r[0])
+            starts.append((i, camera_T_root, q))
+        # 2. ICP-style rounds of association, robust weights and LM: a few for every contender,
+        # then the rest for the one that explains the points best
+        results = []
+        for i, camera_T_root, q in starts:
+            budget = self.max_outer if len(starts) == 1 else self.contender_rounds
+            state = self._rounds(model, tree, samples, used, camera_T_root, q, q, truncate, budget)
+            results.append((whole_object_cost(model, state[0], state[1], samples.trees, used, truncate), i, *state))
+        if len(starts) > 1:
+            _, i, camera_T_root, q, rounds, settled = min(results, key=lambda r: r[0])
+            q_prior = next(start_q for j, _, start_q in starts if j == i)
+            if not settled:
+                camera_T_root, q, more, settled = self._rounds(model, tree, samples, used, camera_T_root, q, q_prior,
+                                                               truncate, self.max_outer - rounds)
+                rounds += more
+            results = [(whole_object_cost(model, camera_T_root, q, samples.trees, used, truncate), i,
+                        camera_T_root, q, rounds, settled)]
+        final, best, camera_T_root, q, rounds, _ = min(results, key=lambda r: r[0])
         return KinematicSolution(
             camera_T_root=camera_T_root, q=q, unobserved_parts=unobserved, cost=final,
             extras={"rounds": rounds, "root_candidates": len(candidates), "chosen_candidate": best,
@@ -327,18 +344,19 @@ class GtsamJointSolver:
                     "time_s": time.perf_counter() - start},
         )
 
-    def _rounds(self, model, tree, samples, used, camera_T_root, q, truncate):
-        """Association, robust weights and LM, repeated until the estimate settles."""
+    def _rounds(self, model, tree, samples, used, camera_T_root, q, q_prior, truncate, max_rounds):
+        """Association, robust weights and LM, repeated until the estimate settles or
+        ``max_rounds`` are spent: (camera_T_root, q, rounds, settled)."""
         diagonal = model.diagonal
         subtree_points = [sum(len(used[s]) for s in tree.subtree(p)) for p in range(len(model.parts))]
-        q_prior = q.copy()
         sigma_floor = 0.002 * diagonal
         point_sigma = 0.005 * diagonal
-        rounds = 0
-        for rounds in range(1, self.max_outer + 1):
+        rounds, settled = 0, False
+        for rounds in range(1, max_rounds + 1):
             camera_T_part, _ = tree.poses(camera_T_root, q)
             groups, matches = self._associate_all(samples, used, camera_T_part, diagonal)
             if not matches:
+                settled = True
                 break
             # each part its own kernel scale: a part still far off must not be taken for outliers
             # of the parts that already fit
@@ -349,15 +367,17 @@ class GtsamJointSolver:
                 new_root, new_q = self._optimize(model, graph, values, camera_T_root, q)
             except RuntimeError as exc:  # an indeterminant system: keep the last good estimate
                 log.warning("joint solve: LM failed (%s); keeping the previous estimate", exc)
+                settled = True
                 break
             new_q = _wrap(model, new_q)
             step_rot = float(np.linalg.norm(matrix_to_rotvec(camera_T_root[:3, :3].T @ new_root[:3, :3])))
             step_trans = float(np.linalg.norm(new_root[:3, 3] - camera_T_root[:3, 3]))
             step_q = float(np.max(np.abs(new_q - q))) if len(q) else 0.0
             camera_T_root, q = new_root, new_q
-            if step_rot < 5e-4 and step_trans < 1e-4 * diagonal and step_q < 5e-4:
+            if step_rot < self.settle_rad and step_trans < self.settle_rad * diagonal and step_q < self.settle_rad:
+                settled = True
                 break
-        return camera_T_root, q, rounds
+        return camera_T_root, q, rounds, settled
 
     def _lm(self, graph, values):
         params = gtsam.LevenbergMarquardtParams()
