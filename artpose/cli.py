@@ -136,16 +136,23 @@ def _eval_progress(desc: str):
     """tqdm callbacks (on_start, on_record) for the evaluator, and the bar to close."""
     from tqdm import tqdm
 
-    bar = tqdm(desc=desc, unit="case", leave=False)
+    # the bar is made when the run starts, so a refused run prints nothing but its error line
+    bars: list = []
 
     def on_start(total: int) -> None:
-        bar.reset(total=total)
+        bars.append(tqdm(desc=desc, unit="case", leave=False, total=total))
 
     def on_record(record: dict) -> None:
-        bar.set_postfix_str(f"{record['method']} {record['case']}", refresh=False)
-        bar.update(1)
+        if bars:
+            bars[0].set_postfix_str(f"{record['method']} {record['case']}", refresh=False)
+            bars[0].update(1)
 
-    return on_start, on_record, bar
+    class _Closer:
+        def close(self) -> None:
+            for bar in bars:
+                bar.close()
+
+    return on_start, on_record, _Closer()
 
 
 def _eval_threads() -> None:
@@ -216,11 +223,12 @@ def benchmark_cmd(
     from evaluation.benchmark import run_benchmark
     from evaluation.protocols import parse_protocols
 
-    data_bar = tqdm(desc="data make", unit="case", leave=False)
+    data_bars: list[tqdm] = []  # made on the first case, so a refused run prints no bar
 
     def data_progress(done: int, total: int, case_id: str) -> None:
-        data_bar.total = total
-        data_bar.update(done - data_bar.n)
+        if not data_bars:
+            data_bars.append(tqdm(desc="data make", unit="case", leave=False, total=total))
+        data_bars[0].update(done - data_bars[0].n)
 
     on_start, on_record, bar = _eval_progress("benchmark")
     try:
@@ -229,7 +237,8 @@ def benchmark_cmd(
                                     retry_failed=retry_failed,
                                     on_data_progress=data_progress, on_start=on_start, on_record=on_record)
     finally:
-        data_bar.close()
+        for data_bar in data_bars:
+            data_bar.close()
         bar.close()
     for name, table in report.tables.items():
         typer.echo(f"## {name}\n\n{table}")
@@ -312,7 +321,9 @@ def train_cmd(
         if key in stats:
             bar.set_postfix({key.split("/")[1]: f"{stats[key]:.3f}"}, refresh=False)
 
-    command = " ".join(["artpose", *sys.argv[1:]])
+    command = (f"artpose train --config {config} --out {out} --data {data} --seed {cfg.seed} "
+               f"--imitation-steps {cfg.imitation_steps} --rl-steps {cfg.rl_steps}"
+               + "".join(f" --exclude-category {c}" for c in cfg.exclude_categories))
     result = train(cfg, data, out, resume=resume, progress=progress,
                    meta={"command": command, "preset": config, "data": str(data)})
     for bar in bars.values():
@@ -348,13 +359,15 @@ def robustness_cmd(
     from evaluation.robustness import run_robustness, target_check, summarise, write_curves
 
     names = _eval_methods(methods) or distinct_methods(list_methods())[0]
-    bar = tqdm(desc="robustness", unit="task", leave=False)
+    bars: list[tqdm] = []  # made when the run starts, so a refused run prints no bar
     try:
         records = run_robustness(data, names, out, axes=_eval_methods(axes), per_category=cases,
                                  categories=_eval_methods(categories), seed=seed, workers=workers, fresh=fresh,
-                                 on_start=lambda total: bar.reset(total=total), on_record=lambda recs: bar.update(1))
+                                 on_start=lambda total: bars.append(tqdm(total=total, desc="robustness", unit="task", leave=False)),
+                                 on_record=lambda recs: bars[0].update(1))
     finally:
-        bar.close()
+        for bar in bars:
+            bar.close()
     written = write_curves(records, out, img_dir)
     target = target_check(summarise(records))
     if target.get("measured"):

@@ -19,9 +19,46 @@ import numpy as np
 from artpose.model import ArticulatedObject
 from artpose.observation import Observation, atomic_write_text, load_observation
 
-__all__ = ["Estimate", "Method", "Estimator", "estimate"]
+__all__ = ["Estimate", "Method", "Estimator", "estimate", "downsample_large", "MAX_OBSERVED_POINTS"]
 
 log = logging.getLogger(__name__)
+
+#: observations with more points are voxel-downsampled (per label) before a method sees them
+MAX_OBSERVED_POINTS = 200_000
+
+
+def downsample_large(observation: Observation, max_points: int | None = MAX_OBSERVED_POINTS) -> Observation:
+    """``observation`` itself when it holds at most ``max_points`` points; otherwise a copy
+    voxel-downsampled per label (one centroid per occupied (voxel, label) cell, so part labels
+    stay apart) to at most ``max_points`` points, with a logged warning. The voxel edge is found
+    by a few rescalings from the cloud's extent; deterministic (no randomness)."""
+    n = len(observation.points)
+    if max_points is None or n <= max_points:
+        return observation
+    from artpose.errors import ConfigError
+
+    if max_points < 1:
+        raise ConfigError(f"max_points: expected at least 1, got {max_points}")
+    points, labels = observation.points, observation.labels
+    lo = points.min(0)
+    extent = float(np.linalg.norm(points.max(0) - lo)) or 1.0
+    voxel = extent / np.sqrt(max_points)  # a surface of this extent holds about max_points such cells
+    for _ in range(12):
+        cells = np.floor((points - lo) / voxel).astype(np.int64)  # at most sqrt(max_points) + 1 per axis
+        dims = cells.max(0) + 1
+        keys = ((cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]) * len(observation.link_names) + labels
+        _, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)
+        if len(counts) <= max_points:
+            break
+        voxel *= max(np.sqrt(len(counts) / max_points), 1.05)
+    inverse = inverse.ravel()
+    m = len(counts)
+    centroids = np.stack([np.bincount(inverse, points[:, k], minlength=m) for k in range(3)], 1) / counts[:, None]
+    cell_labels = np.zeros(m, dtype=np.int64)
+    cell_labels[inverse] = labels
+    log.warning("observation of %d points: voxel-downsampled per label to %d points (voxel %.4g m) "
+                "to bound memory (limit %d)", n, m, voxel, max_points)
+    return Observation(centroids, cell_labels, list(observation.link_names), observation.init_root_pose)
 
 
 @dataclass
@@ -98,7 +135,7 @@ def estimate(model: ArticulatedObject | str | Path, observation: Observation | s
     from artpose.registry import get_method
 
     model = _as_model(model)
-    observation = _as_observation(observation)
+    observation = downsample_large(_as_observation(observation), options.pop("max_observed_points", MAX_OBSERVED_POINTS))
     observation.check_against(model.link_names)
     runner = get_method(method, **options) if isinstance(method, str) else method
     start = time.perf_counter()
@@ -115,7 +152,8 @@ class Estimator:
     (:class:`~artpose.kinematics.ChildSolver`).
 
     The root part's model samples (``root_points`` of them, cached per model object) are registered
-    to the observed root points, starting from ``observation.init_root_pose``. A local registrar
+    to the observed root points (at most ``max_root_target``, evenly strided), starting from
+    ``observation.init_root_pose``. A local registrar
     without an init raises an ArtposeError naming the global methods. When the root is seen by
     fewer than ``min_root_points`` points (a laptop seen from its screen side), the registrar is
     skipped: the init (or, in global mode, a registration of the whole object) is handed on and the
@@ -124,12 +162,13 @@ class Estimator:
     """
 
     def __init__(self, root_registrar: Any, child_solver: Any, name: str = "", root_points: int = 1024,
-                 min_root_points: int = 10, seed: int = 0):
+                 min_root_points: int = 10, max_root_target: int = 800, seed: int = 0):
         self.root_registrar = root_registrar
         self.child_solver = child_solver
         self.name = name or f"{getattr(root_registrar, 'name', 'root')}+{getattr(child_solver, 'name', 'children')}"
         self.root_points = root_points
         self.min_root_points = min_root_points
+        self.max_root_target = max_root_target
         self.seed = seed
         self._sources: "weakref.WeakKeyDictionary[ArticulatedObject, np.ndarray]" = weakref.WeakKeyDictionary()
 
@@ -171,7 +210,9 @@ class Estimator:
             source, target = self._whole_source(model), observation.points
             info["root"] = "registered the whole object: too few root points"
         else:
-            target = root_observed
+            from artpose.kinematics.samples import subsample
+
+            target = subsample(root_observed, self.max_root_target)  # the joint solve refines the root anyway
         try:
             result = self.root_registrar.register(source, target, init)
         except RegistrationError as exc:
@@ -228,11 +269,12 @@ def estimate_files(model_path: str | Path, observation_paths: list[str | Path], 
         targets = [Path(output_dir) / f"{p.stem}.json" for p in paths]
         if len(set(targets)) != len(targets):
             raise ConfigError("--output-dir: expected observations with distinct file names, some share a stem")
+    max_observed = options.pop("max_observed_points", MAX_OBSERVED_POINTS)
     model = load_model(model_path)
     runner = get_method(method, **options)
     out = []
     for done, (path, target) in enumerate(zip(paths, targets), start=1):
-        observation = load_observation(path)
+        observation = downsample_large(load_observation(path), max_observed)
         observation.check_against(model.link_names)
         start = time.perf_counter()
         result = runner.estimate(model, observation)

@@ -266,6 +266,7 @@ def _score(reference: Any, estimate: Any, truth: GroundTruth) -> dict[str, Any]:
 def _run_task(task: _Task) -> list[dict[str, Any]]:
     """Every perturbation of one (method, case); a failing estimate is a record with status failed."""
     from artpose.urdf import load_model
+    from evaluation.evaluator import round_floats
     from evaluation.metrics import ModelReference
 
     model, reference = _cached(task.model_path, lambda: (lambda m: (m, ModelReference(m)))(load_model(task.model_path)))
@@ -294,7 +295,7 @@ def _run_task(task: _Task) -> list[dict[str, Any]]:
             record.update(_score(reference, estimate, truth), status="ok")
         except Exception as exc:  # a failing case is a point of the curve, not a crash of the run
             record["error"] = f"{type(exc).__name__}: {' '.join(str(exc).split())}"
-        records.append(record)
+        records.append(round_floats(record))
     return records
 
 

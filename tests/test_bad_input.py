@@ -287,3 +287,36 @@ def test_real_processes_print_one_line_and_exit_2(laptop, good_arrays, tmp_path)
                               cwd=REPO, timeout=120)
         _assert_one_error_line(proc.returncode, proc.stderr, expected, out)
         assert proc.stdout == ""
+
+
+# ---------------------------------------------------------------- huge clouds
+def test_huge_cloud_is_voxel_downsampled_per_label_with_a_warning(laptop, caplog):
+    import artpose
+    from artpose.pipeline import downsample_large
+    from artpose.urdf import load_model
+
+    model = load_model(laptop)
+    points, parts = model.sample_surface(30_000, seed=1)
+    names = list(model.link_names)
+    labels = np.array([names.index(model.parts[p].frame_link) for p in parts])
+    from artpose.geometry import make_pose
+
+    obs = Observation(points + [0.0, 0.0, 1.0], labels, names, make_pose(None, [0.0, 0.0, 1.0]))
+    assert downsample_large(obs, 30_000) is obs  # at or below the limit: untouched
+    with caplog.at_level("WARNING", logger="artpose.pipeline"):
+        small = downsample_large(obs, 2_000)
+    assert "voxel-downsampled" in caplog.text
+    assert 500 < len(small.points) <= 2_000
+    assert set(np.unique(small.labels)) == set(np.unique(labels))
+    # each centroid averages points of its own label only: it lies near that label's points
+    from scipy.spatial import cKDTree
+
+    for label in np.unique(labels):
+        d_own = cKDTree(obs.points[obs.labels == label]).query(small.points[small.labels == label])[0]
+        assert d_own.max() < 0.05 * model.diagonal
+    np.testing.assert_array_equal(downsample_large(obs, 2_000).points, small.points)  # deterministic
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="artpose.pipeline"):
+        result = artpose.estimate(model, obs, method="icp+gtsam", max_observed_points=5_000)
+    assert "voxel-downsampled" in caplog.text
+    assert all(np.all(np.isfinite(T)) for T in result.camera_T_link.values())
