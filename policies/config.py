@@ -21,17 +21,26 @@ class ReaperConfig:
     """'pointnet2' (set abstraction: FPS, ball query, grouping, shared MLP, max-pool) or 'pointnet'."""
     num_points: int = 256
     """points per cloud (source and target) given to the encoder; clouds are resampled to this."""
-    sa_npoints: tuple[int, ...] = (64, 16)
+    sa_npoints: tuple[int, ...] = (32, 8)
     """centroids chosen by farthest point sampling in each set-abstraction level."""
     sa_radius: tuple[float, ...] = (0.15, 0.35)
     """ball-query radius of each level (normalised units: fraction of the object diagonal)."""
-    sa_nsample: tuple[int, ...] = (16, 16)
+    sa_nsample: tuple[int, ...] = (16, 8)
     """neighbours grouped per centroid in each level."""
     sa_mlps: tuple[tuple[int, ...], ...] = ((32, 32, 64), (64, 64, 128))
     """shared-MLP widths of each level."""
     global_mlp: tuple[int, ...] = (128, 256)
     """MLP of the final global set abstraction (or of the plain PointNet); its last width is the
     embedding size (the paper: 2048)."""
+    residual: bool = True
+    """add the residual branch: every target point grouped with its nearest moved-source point; the
+    offsets, in coarse units and in units of the current level's step ('zoomed'), go through a
+    shared MLP, max- and mean-pooled. It shows the network the misalignment at every scale."""
+    residual_mlp: tuple[int, ...] = (64, 128)
+    """shared-MLP widths of the residual branch (its embedding is 2 x the last width)."""
+    level_scale: tuple[float, ...] = (0.032, 0.016, 0.008, 0.004, 0.002, 0.001, 0.0005, 0.00025)
+    """zoom of the residual offsets per level (normalised units): the MDP's translation step
+    fractions (artpose.actions.MagnitudeSchedule.translation_frac)."""
     head_hidden: int = 256
     """hidden width of the state MLP shared by the rotation, translation and value heads."""
     num_levels: int = 8
@@ -45,11 +54,11 @@ class ReaperConfig:
     init_max_translation: float = 0.05
     """initial translation error of training episodes: uniform in [0, this] x object diagonal."""
     # ---- imitation (paper 3.1, Eq. 1)
-    imitation_steps: int = 3000
+    imitation_steps: int = 2000
     """gradient steps of imitation learning."""
     batch_size: int = 32
     """minibatch size (the paper: 32)."""
-    lr: float = 1e-3
+    lr: float = 2e-3
     """Adam learning rate of imitation learning."""
     lambda_r: float = 0.3
     """weight of the rotation cross-entropy in Eq. 1."""
@@ -58,7 +67,7 @@ class ReaperConfig:
     dagger_beta_decay: float = 0.5
     """DAgger mixing: beta (probability the expert acts during data collection) is multiplied by
     this after each round; beta starts at 1 (pure expert)."""
-    dagger_rounds: int = 6
+    dagger_rounds: int = 5
     """data-collection rounds spread evenly over the imitation steps."""
     episodes_per_round: int = 64
     """episodes rolled out (and expert-labelled at every visited state) per DAgger round."""
@@ -107,6 +116,8 @@ class ReaperConfig:
                               f"got lengths {n}, {len(self.sa_radius)}, {len(self.sa_nsample)}, {len(self.sa_mlps)}")
         if any(a >= self.num_points for a in self.sa_npoints[:1]) or list(self.sa_npoints) != sorted(self.sa_npoints, reverse=True):
             raise ConfigError(f"sa_npoints: expected decreasing counts below num_points={self.num_points}, got {self.sa_npoints}")
+        if len(self.level_scale) != self.num_levels:
+            raise ConfigError(f"level_scale: expected {self.num_levels} values (one per level), got {len(self.level_scale)}")
         if self.num_points < 8 or self.max_steps < 1 or self.batch_size < 1:
             raise ConfigError("num_points >= 8, max_steps >= 1 and batch_size >= 1 expected")
 
@@ -117,7 +128,7 @@ class ReaperConfig:
     def architecture(self) -> dict[str, Any]:
         """The fields that decide the shapes of the network's weights."""
         keys = ("encoder", "sa_npoints", "sa_radius", "sa_nsample", "sa_mlps",
-                "global_mlp", "head_hidden", "num_levels")
+                "global_mlp", "residual", "residual_mlp", "head_hidden", "num_levels")
         return {k: _plain(getattr(self, k)) for k in keys}
 
     def to_dict(self) -> dict[str, Any]:
@@ -155,7 +166,7 @@ PRESETS: dict[str, ReaperConfig] = {
                           sa_mlps=((64, 64, 128), (128, 128, 256)), global_mlp=(256, 512, 2048), head_hidden=512),
     # seconds-long runs for tests and smoke checks
     "tiny": ReaperConfig(num_points=64, sa_npoints=(16, 4), sa_nsample=(8, 4), sa_mlps=((8, 16), (16, 32)),
-                         global_mlp=(32,), head_hidden=32, max_steps=8, imitation_steps=20, dagger_rounds=2,
+                         global_mlp=(32,), residual_mlp=(16,), head_hidden=32, max_steps=8, imitation_steps=20, dagger_rounds=2,
                          episodes_per_round=4, rl_steps=2, rl_episodes=2, rl_epochs=1, checkpoint_every=10),
 }
 

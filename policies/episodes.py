@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
+from scipy.spatial import cKDTree
 
 from artpose.actions import (STOP, ChamferScorer, MagnitudeSchedule, RegistrationState, StepSizes, apply_action,
                              candidate_poses, pose_distance, subsample)
@@ -25,7 +26,7 @@ from policies.heads import NONE
 from policies.model import ReaperPolicy
 
 __all__ = ["Problem", "EpisodeContext", "make_context", "expert_labels", "StepRecord", "EpisodeResult",
-           "run_episodes", "step_state", "problems_from_split", "perturbed_inits", "pose_errors"]
+           "run_episodes", "step_state", "residual_inputs", "estimate_normals", "problems_from_split", "perturbed_inits", "pose_errors"]
 
 
 @dataclass
@@ -52,7 +53,8 @@ class Problem:
 @dataclass
 class EpisodeContext:
     """Per-episode fixed inputs: the network's point subsets (source in its frame, target
-    normalised), the step sizes, the rotation pivot and the scorer."""
+    normalised), the step sizes, the rotation pivot, the residual branch's dense source (KD-tree
+    and normals, source frame) and, for RL, the chamfer scorer."""
 
     problem: Problem
     steps: StepSizes
@@ -60,21 +62,76 @@ class EpisodeContext:
     net_source: np.ndarray
     net_target: np.ndarray
     centre: np.ndarray
+    dense_tree: cKDTree
+    dense_normals: np.ndarray
     scorer: ChamferScorer | None = None
+    source_idx: list | None = None
+    """the encoder's sampling/grouping indices of net_source (batch of 1), set by the first episode."""
+    target_idx: list | None = None
+
+
+def estimate_normals(points: np.ndarray, k: int = 12) -> tuple[cKDTree, np.ndarray]:
+    """A KD-tree over ``points`` and unit normals (unoriented) from the PCA of k neighbours."""
+    tree = cKDTree(points)
+    _, idx = tree.query(points, k=min(k, len(points)))
+    nbrs = points[idx] - points[idx].mean(axis=1, keepdims=True)
+    _, vecs = np.linalg.eigh(np.einsum("nki,nkj->nij", nbrs, nbrs))
+    return tree, vecs[:, :, 0]
 
 
 def make_context(problem: Problem, num_points: int, rng: np.random.Generator,
                  schedule: MagnitudeSchedule = MagnitudeSchedule(), with_scorer: bool = False,
-                 scorer_points: int = 512) -> EpisodeContext:
+                 scorer_points: int = 512, dense_points: int = 1024,
+                 dense: tuple[cKDTree, np.ndarray] | None = None) -> EpisodeContext:
+    """``dense`` (tree, normals) of the problem's source may be passed in to reuse it."""
     source = subsample(problem.source, num_points, rng, replace_if_short=True)
     target = subsample(problem.target, num_points, rng, replace_if_short=True)
     centre = problem.target.mean(axis=0)
     net_target = ((target - centre) / problem.diagonal).astype(np.float32)
+    if dense is None:
+        dense = estimate_normals(subsample(problem.source, dense_points, rng))
     scorer = None
     if with_scorer:
         scorer = ChamferScorer(subsample(problem.source, scorer_points, rng), subsample(problem.target, scorer_points, rng))
     return EpisodeContext(problem, schedule.scaled(problem.diagonal), problem.source.mean(axis=0), source, net_target,
-                          centre, scorer)
+                          centre, dense[0], dense[1], scorer)
+
+
+def residual_inputs(ctx: EpisodeContext, pose: np.ndarray, level: int, level_scale, radius: float,
+                    damping: float = 1e-3) -> np.ndarray:
+    """Inputs (M + 1, 13) of the residual branch at ``pose``, normalised camera-frame units.
+
+    Rows 0..M-1, per target point y with nearest dense source point x (normal n): lever arm y - c
+    (c the moved source centroid), the point-to-plane residual vector r n (r = n.(x - y)) in coarse
+    units (/ radius) and zoomed by the level's step s (tanh(r n / 2s)), the zoomed torque
+    tanh((y - c) x r n / 0.6s) and tanh(r / 2s).
+    Row M: the damped Gauss-Newton step of the point-to-plane residuals (rotation about c, radians;
+    translation) zoomed, tanh(step / s) for translation and tanh(angle / s_rot) for rotation, then the
+    same unzoomed (x 10), and a 1: what one linearised ICP step would do, in units of this level's moves.
+    """
+    rotation, translation = pose[:3, :3], pose[:3, 3]
+    diag = ctx.problem.diagonal
+    target_cam = ctx.net_target.astype(float) * diag + ctx.centre
+    target_src = (target_cam - translation) @ rotation  # into the source frame
+    dist, nearest = ctx.dense_tree.query(target_src)
+    normals = ctx.dense_normals[nearest] @ rotation.T  # camera frame
+    matched = ((ctx.dense_tree.data[nearest] @ rotation.T + translation) - ctx.centre) / diag
+    r = np.einsum("ij,ij->i", matched - ctx.net_target, normals)
+    plane = r[:, None] * normals
+    centroid = ((rotation @ ctx.pivot_source + translation) - ctx.centre) / diag
+    lever = ctx.net_target - centroid
+    zoom = 2.0 * float(level_scale[level])
+    torque = np.cross(lever, plane)
+    rows = np.concatenate([lever, plane / radius, np.tanh(plane / zoom), np.tanh(torque / (0.3 * zoom)),
+                           np.tanh(r / zoom)[:, None]], axis=1)
+    # damped, robustly weighted Gauss-Newton step: J = [(x - c) x n, n], J d = -r
+    jac = np.concatenate([np.cross(matched - centroid, normals), normals], axis=1)
+    weight = 1.0 / (1.0 + (dist / diag / (4 * zoom + 0.01)) ** 2)
+    jtj = (jac * weight[:, None]).T @ jac / len(r) + damping * np.eye(6)
+    step = -np.linalg.solve(jtj, (jac * weight[:, None]).T @ r / len(r))
+    rot_step = np.radians(float(ctx.steps.rotation_rad[level]) * 180 / np.pi)
+    gn = np.concatenate([np.tanh(step[:3] / rot_step), np.tanh(step[3:] / (zoom / 2)), np.tanh(10 * step), [1.0]])
+    return np.concatenate([rows, gn[None]], axis=0).astype(np.float32)
 
 
 def expert_labels(ctx: EpisodeContext, state: RegistrationState) -> tuple[int, int]:
@@ -145,9 +202,12 @@ def run_episodes(policy: ReaperPolicy, contexts: list[EpisodeContext], inits: li
     records: list[StepRecord] = []
     trajectories = [[s.target_T_source] for s in states] if keep_trajectories else None
     target = torch.from_numpy(np.stack([c.net_target for c in contexts]))
-    target_features, _ = policy.encode(target)
+    target_features, target_idx = policy.encode(target)
     source0 = torch.from_numpy(np.stack([_moved(c, s.target_T_source) for c, s in zip(contexts, states)]))
     _, source_idx = policy.encode(source0)
+    for i, c in enumerate(contexts):  # kept so training batches skip FPS and ball query
+        c.source_idx = [(a[i:i + 1], b[i:i + 1]) for a, b in source_idx]
+        c.target_idx = [(a[i:i + 1], b[i:i + 1]) for a, b in target_idx]
     chamfer = [c.scorer(s.target_T_source) if c.scorer is not None else 0.0 for c, s in zip(contexts, states)]
     for _ in range(max_steps):
         active = [i for i in range(n) if not states[i].done]
@@ -158,7 +218,12 @@ def run_episodes(policy: ReaperPolicy, contexts: list[EpisodeContext], inits: li
         idx = [(a[sel], b[sel]) for a, b in source_idx]
         feats, _ = policy.encode(source, idx if idx else None)
         levels = torch.as_tensor([states[i].level for i in active])
-        out = policy.heads_from_features(feats, target_features[sel], levels)
+        residual = None
+        if policy.config.residual:
+            residual = torch.from_numpy(np.stack([
+                residual_inputs(contexts[i], states[i].target_T_source, states[i].level, policy.config.level_scale,
+                                policy.coarse_radius) for i in active]))
+        out = policy.heads_from_features(feats, target_features[sel], levels, residual)
         if mode == "sample":
             dist_r = torch.distributions.Categorical(logits=out.rotation_logits)
             dist_t = torch.distributions.Categorical(logits=out.translation_logits)

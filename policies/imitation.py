@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from policies.config import ReaperConfig
-from policies.episodes import EpisodeContext, Problem, make_context, perturbed_inits, run_episodes
+from policies.episodes import EpisodeContext, Problem, make_context, perturbed_inits, residual_inputs, run_episodes
 from policies.heads import imitation_loss
 from policies.model import ReaperPolicy
 
@@ -30,6 +30,7 @@ class LabelledStates:
     """Expert-labelled states (a ring buffer): context id, pose, level, rotation/translation labels."""
 
     capacity: int
+    config: ReaperConfig
     contexts: list[EpisodeContext] = field(default_factory=list)
     rows: list[tuple[int, np.ndarray, int, int, int]] = field(default_factory=list)
 
@@ -53,18 +54,30 @@ class LabelledStates:
         picks = rng.integers(len(self.rows), size=batch_size)
         rows = [self.rows[i] for i in picks]
         contexts = [self.contexts[r[0]] for r in rows]
-        source, target, level = batch_inputs(contexts, [r[1] for r in rows], [r[2] for r in rows])
+        inputs = batch_inputs(contexts, [r[1] for r in rows], [r[2] for r in rows], self.config)
         labels_r = torch.as_tensor([r[3] for r in rows])
         labels_t = torch.as_tensor([r[4] for r in rows])
-        return source, target, level, labels_r, labels_t
+        return inputs, labels_r, labels_t
 
 
-def batch_inputs(contexts: list[EpisodeContext], poses: list[np.ndarray], levels: list[int]):
-    """Network inputs (source (B,N,3), target (B,N,3), level (B,)) of states given by context + pose."""
+def batch_inputs(contexts: list[EpisodeContext], poses: list[np.ndarray], levels: list[int], config: ReaperConfig):
+    """Network inputs (source (B,N,3), target (B,N,3), level (B,), residual (B,M+1,13) or None,
+    source / target encoder indices or None) of states given by context + pose + level."""
     source = np.stack([((c.net_source @ p[:3, :3].T + p[:3, 3] - c.centre) / c.problem.diagonal)
                        for c, p in zip(contexts, poses)]).astype(np.float32)
     target = np.stack([c.net_target for c in contexts])
-    return torch.from_numpy(source), torch.from_numpy(target), torch.as_tensor(levels)
+    residual = None
+    if config.residual:
+        residual = torch.from_numpy(np.stack([residual_inputs(c, p, lv, config.level_scale, config.sa_radius[0])
+                                              for c, p, lv in zip(contexts, poses, levels)]))
+    source_idx = target_idx = None
+    if all(c.source_idx for c in contexts) and all(c.target_idx for c in contexts):
+        source_idx = [tuple(torch.cat([c.source_idx[k][j] for c in contexts]) for j in range(2))
+                      for k in range(len(contexts[0].source_idx))]
+        target_idx = [tuple(torch.cat([c.target_idx[k][j] for c in contexts]) for j in range(2))
+                      for k in range(len(contexts[0].target_idx))]
+    return (torch.from_numpy(source), torch.from_numpy(target), torch.as_tensor(levels), residual,
+            source_idx, target_idx)
 
 
 def collect_round(policy: ReaperPolicy, problems: list[Problem], config: ReaperConfig, beta: float,
@@ -83,8 +96,8 @@ def imitation_step(policy: ReaperPolicy, optimizer: torch.optim.Optimizer, buffe
                    config: ReaperConfig, rng: np.random.Generator) -> dict[str, float]:
     """One Adam step of Eq. 1 on a minibatch; returns namespaced scalars."""
     policy.train()
-    source, target, level, labels_r, labels_t = buffer.sample(config.batch_size, rng)
-    out = policy(source, target, level)
+    inputs, labels_r, labels_t = buffer.sample(config.batch_size, rng)
+    out = policy(*inputs)
     loss = imitation_loss(out.rotation_logits, out.translation_logits, labels_r, labels_t,
                           config.lambda_r, config.lambda_t)
     optimizer.zero_grad()

@@ -1,19 +1,27 @@
 """ReaperPolicy: a shared (siamese) encoder embeds the moved source and the target; the two
-embeddings and the one-hot magnitude level form the state of Eq. 1's heads."""
+embeddings, a residual embedding of the misalignment and the one-hot magnitude level form the
+state of Eq. 1's heads.
+
+Residual branch (``config.residual``): per target point, the point-to-plane residual to the nearest
+point of a dense copy of the moved source, its lever arm and torque about the source centroid,
+in coarse units and zoomed by the current level's step size
+(:func:`policies.episodes.residual_inputs`), go through a shared MLP and are max- and mean-pooled.
+The zoom makes the decision "does one step this way help?" look alike at every level; the network
+still scores no candidate move (the greedy agent's per-step cost).
+"""
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from policies.config import ReaperConfig
-from policies.encoder import make_encoder
+from policies.encoder import make_encoder, shared_mlp
 from policies.heads import PolicyHeads
 
-__all__ = ["PolicyOutput", "ReaperPolicy", "normalise"]
+__all__ = ["PolicyOutput", "ReaperPolicy"]
 
 
 @dataclass
@@ -23,30 +31,47 @@ class PolicyOutput:
     value: torch.Tensor
 
 
-def normalise(points: np.ndarray, centre: np.ndarray, scale: float) -> np.ndarray:
-    """(points - centre) / scale as float32: the network's input frame."""
-    return ((points - centre) / scale).astype(np.float32)
-
-
 class ReaperPolicy(nn.Module):
     def __init__(self, config: ReaperConfig):
         super().__init__()
         self.config = config
         self.encoder = make_encoder(config)
-        dim = self.encoder.out_dim
-        self.heads = PolicyHeads(2 * dim + config.num_levels, config.head_hidden)
+        self.norm = nn.LayerNorm(2 * self.encoder.out_dim)
+        dim = 2 * self.encoder.out_dim + config.num_levels
+        if config.residual:
+            self.residual = shared_mlp([13, *config.residual_mlp])
+            self.residual_norm = nn.LayerNorm(2 * config.residual_mlp[-1])
+            dim += 2 * config.residual_mlp[-1] + 13
+            # the Gauss-Newton row, alone and per level, straight to both heads' logits
+            self.direct = nn.Sequential(nn.Linear(13 * (config.num_levels + 1) + config.num_levels, 128), nn.ReLU(),
+                                        nn.Linear(128, 2 * 7))
+        self.coarse_radius = float(config.sa_radius[0])
+        self.heads = PolicyHeads(dim, config.head_hidden)
 
     def encode(self, xyz: torch.Tensor, idx: list | None = None):
         """Embedding (B, D) of normalised clouds (B, N, 3) and the reusable sampling indices."""
         return self.encoder(xyz, idx)
 
     def heads_from_features(self, source_features: torch.Tensor, target_features: torch.Tensor,
-                            level: torch.Tensor) -> PolicyOutput:
-        onehot = F.one_hot(level.long().clamp(0, self.config.num_levels - 1), self.config.num_levels).to(source_features.dtype)
-        state = torch.cat([source_features, target_features, onehot], dim=-1)
-        return PolicyOutput(*self.heads(state))
+                            level: torch.Tensor, residual: torch.Tensor | None = None) -> PolicyOutput:
+        level = level.long().clamp(0, self.config.num_levels - 1)
+        onehot = F.one_hot(level, self.config.num_levels).to(source_features.dtype)
+        parts = [self.norm(torch.cat([source_features, target_features], dim=-1)), onehot]
+        if self.config.residual:
+            h = self.residual(residual[:, :-1])
+            gn = residual[:, -1]
+            parts += [self.residual_norm(torch.cat([h.max(dim=1).values, h.mean(dim=1)], dim=-1)), gn]
+        rotation, translation, value = self.heads(torch.cat(parts, dim=-1))
+        if self.config.residual:
+            direct = self.direct(torch.cat([gn, onehot, (gn[:, :, None] * onehot[:, None, :]).flatten(1)], dim=-1))
+            rotation, translation = rotation + direct[:, :7], translation + direct[:, 7:]
+        return PolicyOutput(rotation, translation, value)
 
-    def forward(self, source: torch.Tensor, target: torch.Tensor, level: torch.Tensor) -> PolicyOutput:
+    def forward(self, source: torch.Tensor, target: torch.Tensor, level: torch.Tensor,
+                residual: torch.Tensor | None = None, source_idx: list | None = None,
+                target_idx: list | None = None) -> PolicyOutput:
         """source (B, N, 3) model points moved by the current estimate, target (B, M, 3) observed
-        points, both normalised; level (B,) magnitude level."""
-        return self.heads_from_features(self.encode(source)[0], self.encode(target)[0], level)
+        points, both normalised; level (B,) magnitude level; residual (B, M + 1, 13) residual inputs
+        (:func:`policies.episodes.residual_inputs`); optional encoder indices to skip FPS/ball query."""
+        return self.heads_from_features(self.encode(source, source_idx)[0], self.encode(target, target_idx)[0],
+                                        level, residual)

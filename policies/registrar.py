@@ -8,17 +8,18 @@ No chamfer is scored per step; the final pose's chamfer / fitness are computed o
 from __future__ import annotations
 
 import time
+import zlib
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from artpose.actions import MagnitudeSchedule
+from artpose.actions import MagnitudeSchedule, subsample
 from artpose.errors import ConfigError
 from artpose.geometry import NearestNeighbours, bounding_box_diagonal
 from artpose.registration import RegistrationResult, alignment_scores, check_clouds
 from policies.checkpoint import load_policy
-from policies.episodes import Problem, make_context, run_episodes
+from policies.episodes import Problem, estimate_normals, make_context, run_episodes
 
 __all__ = ["ReaperRegistrar"]
 
@@ -54,6 +55,19 @@ class ReaperRegistrar:
         self.inlier_frac = float(inlier_frac)
         self.schedule = MagnitudeSchedule()
         self.name = name
+        self._dense: dict[tuple, tuple[np.ndarray, tuple]] = {}
+
+    def _dense_source(self, source: np.ndarray):
+        """(KD-tree, normals) of the residual branch's dense source, kept for the last 8 sources."""
+        key = (source.shape, zlib.crc32(np.ascontiguousarray(source).view(np.uint8)))
+        hit = self._dense.get(key)
+        if hit is None or not np.array_equal(hit[0], source):
+            dense = estimate_normals(subsample(source, 1024, np.random.default_rng(self.seed)))
+            self._dense.pop(key, None)
+            self._dense[key] = hit = (source.copy(), dense)
+            while len(self._dense) > 8:
+                self._dense.pop(next(iter(self._dense)))
+        return hit[1]
 
     def register(self, source: np.ndarray, target: np.ndarray,
                  init: np.ndarray | None = None) -> RegistrationResult:
@@ -61,7 +75,8 @@ class ReaperRegistrar:
         source, target, init = check_clouds(source, target, min_points=3, init=init, needs_init=True)
         diagonal = float(self.scale) if self.scale else max(bounding_box_diagonal(source), 1e-9)
         problem = Problem(source, target, None, diagonal=diagonal)
-        ctx = make_context(problem, self.num_points, np.random.default_rng(self.seed), self.schedule)
+        ctx = make_context(problem, self.num_points, np.random.default_rng(self.seed), self.schedule,
+                           dense=self._dense_source(source))
         threads = torch.get_num_threads()
         torch.set_num_threads(self.threads)
         try:

@@ -65,9 +65,9 @@ def ppo_iteration(policy: ReaperPolicy, optimizer: torch.optim.Optimizer, proble
         order = rng.permutation(len(records))
         for start in range(0, len(order), config.batch_size):
             mb = order[start:start + config.batch_size]
-            source, target, level = batch_inputs([contexts[records[i].episode] for i in mb],
-                                                 [records[i].pose for i in mb], [records[i].level for i in mb])
-            out = policy(source, target, level)
+            inputs = batch_inputs([contexts[records[i].episode] for i in mb], [records[i].pose for i in mb],
+                                  [records[i].level for i in mb], config)
+            out = policy(*inputs)
             dist_r = torch.distributions.Categorical(logits=out.rotation_logits)
             dist_t = torch.distributions.Categorical(logits=out.translation_logits)
             logp = dist_r.log_prob(act_r[mb]) + dist_t.log_prob(act_t[mb])

@@ -138,7 +138,7 @@ def train(config: ReaperConfig, data_dir: str | Path, out_dir: str | Path, resum
     # 3. imitation: DAgger rounds, Eq. 1 minibatches
     total = config.imitation_steps
     per_round = max(1, math.ceil(total / max(1, config.dagger_rounds)))
-    buffer = LabelledStates(config.buffer_size)
+    buffer = LabelledStates(config.buffer_size, config)
     while phase == "imitation" and step < total:
         round_index = step // per_round
         rng = np.random.default_rng([config.seed, 1, round_index, step])

@@ -47,10 +47,19 @@ def test_policy_output_shapes(preset):
     cfg = get_config(preset)
     policy = ReaperPolicy(cfg)
     n = cfg.num_points
-    out = policy(torch.randn(2, n, 3), torch.randn(2, n, 3), torch.tensor([0, 3]))
+    residual = torch.randn(2, n + 1, 13) if cfg.residual else None
+    out = policy(torch.randn(2, n, 3), torch.randn(2, n, 3), torch.tensor([0, 3]), residual)
     assert out.rotation_logits.shape == (2, 7) and out.translation_logits.shape == (2, 7)
     assert out.value.shape == (2,)
     assert policy.encoder.out_dim == cfg.feature_dim
+
+
+def test_residual_branch_requires_its_inputs():
+    policy = ReaperPolicy(get_config("tiny"))
+    with pytest.raises(TypeError):
+        policy(torch.randn(1, 64, 3), torch.randn(1, 64, 3), torch.tensor([0]))
+    plain = ReaperPolicy(get_config("tiny", residual=False))
+    assert plain(torch.randn(1, 64, 3), torch.randn(1, 64, 3), torch.tensor([0])).value.shape == (1,)
 
 
 def test_paper_preset_has_a_2048_d_final_layer():

@@ -69,7 +69,7 @@ def test_a_few_seconds_of_imitation_lower_the_loss(problems):
     cfg = get_config("tiny", lr=3e-3)
     policy = ReaperPolicy(cfg)
     rng = np.random.default_rng(0)
-    buffer = LabelledStates(10000)
+    buffer = LabelledStates(10000, cfg)
     buffer.add_episodes(*collect_round(policy, problems, cfg, 1.0, rng, 8))
     optimizer = torch.optim.Adam(policy.parameters(), lr=cfg.lr)
     eval_rng = np.random.default_rng(5)
@@ -77,8 +77,8 @@ def test_a_few_seconds_of_imitation_lower_the_loss(problems):
 
     def loss_now():
         with torch.no_grad():
-            out = policy(*batch[:3])
-            return imitation_loss(out.rotation_logits, out.translation_logits, batch[3], batch[4]).item()
+            out = policy(*batch[0])
+            return imitation_loss(out.rotation_logits, out.translation_logits, batch[1], batch[2]).item()
 
     before = loss_now()
     for _ in range(60):

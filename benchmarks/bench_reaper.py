@@ -1,0 +1,136 @@
+"""ReAPER on the root parts of a benchmark split (refine protocol), against the greedy agent.
+
+Run:  OMP_NUM_THREADS=1 python benchmarks/bench_reaper.py [--split-dir data/builtin] [--split test]
+          [--checkpoint NAME=PATH ...] [--max-steps 40,20,10] [--greedy] [--estimate reaper+gtsam]
+          [--categories a,b] [--json out.json]
+
+Every row gets the same inputs per case: the root part's mesh sampled with ``--source-points``
+points (1024, what artpose.pipeline.Estimator gives a root registrar; seeded by the case id), the
+observed points labelled with the root part's links, and the evaluator's refine init (rotation up
+to 30 degrees, translation up to 5 % of the object diagonal, seeded by (seed, case id)). The greedy
+agent gets the object diagonal as its scale (as in bench_greedy.py); ReAPER normalises by the
+source's bounding-box diagonal, as in training. Errors: rotation (degrees), centroid translation
+(% of the object diagonal); times per registration (ms, wall clock, one run per case: on a shared
+machine read them with the load average printed at the end). ``--estimate`` also times the whole
+``artpose.estimate`` (root + child solver) per case.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_greedy import root_problems, summarise  # noqa: E402  (same cases, same summary as the greedy bench)
+
+
+def run_rows(registrar_factory, problems) -> list[dict]:
+    from artpose.geometry import rotation_error_deg, transform_points
+
+    rows = []
+    for case, source, target, truth, diagonal, init in problems:
+        registrar = registrar_factory(diagonal)
+        start, cpu_start = time.perf_counter(), time.process_time()
+        result = registrar.register(source, target, init)
+        elapsed, cpu = time.perf_counter() - start, time.process_time() - cpu_start
+        centre = source.mean(axis=0)[None]
+        rows.append({
+            "case": case.id, "category": case.category, "target_points": len(target),
+            "init_rotation_deg": float(rotation_error_deg(init, truth)),
+            "rotation_deg": float(rotation_error_deg(result.target_T_source, truth)),
+            "translation_frac": float(np.linalg.norm(transform_points(result.target_T_source, centre)
+                                                     - transform_points(truth, centre)) / diagonal),
+            "time_ms": 1e3 * elapsed, "time_min_ms": 1e3 * elapsed, "cpu_ms": 1e3 * cpu,
+            "steps": result.iterations, "converged": result.converged,
+        })
+    return rows
+
+
+def estimate_times(method: str, split_dir: str, split: str, categories, checkpoint=None) -> dict:
+    import artpose
+    from artpose.data import load_split
+    from artpose.observation import Observation
+    from evaluation.protocols import Protocol
+
+    protocol = Protocol("refine")
+    times = []
+    options = {"checkpoint": checkpoint} if checkpoint else {}
+    for case in load_split(split_dir, split=split, categories=categories):
+        model, obs, truth = case.load_model(), case.load_observation(), case.load_ground_truth()
+        init = protocol.initial_root_pose(case.id, np.asarray(truth.camera_T_link[model.root_part.frame_link]),
+                                          model.diagonal)
+        est = artpose.estimate(model, Observation(obs.points, obs.labels, obs.link_names, init), method=method, **options)
+        times.append(est.time_s)
+    return {"method": method, "cases": len(times), "median_ms": 1e3 * float(np.median(times)),
+            "mean_ms": 1e3 * float(np.mean(times)), "p90_ms": 1e3 * float(np.percentile(times, 90))}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--split-dir", default="data/builtin")
+    parser.add_argument("--split", default="test")
+    parser.add_argument("--source-points", type=int, default=1024)
+    parser.add_argument("--checkpoint", action="append", default=[], help="NAME=PATH (repeatable; default: the shipped one)")
+    parser.add_argument("--max-steps", default="", help="comma-separated step budgets (default: the checkpoint's)")
+    parser.add_argument("--greedy", action="store_true", help="add the greedy agent's row")
+    parser.add_argument("--estimate", default="", help="also time artpose.estimate with this method")
+    parser.add_argument("--categories", default="")
+    parser.add_argument("--json", default="")
+    args = parser.parse_args()
+    import torch
+
+    torch.set_num_threads(1)
+    from policies.registrar import ReaperRegistrar
+
+    categories = [c for c in args.categories.split(",") if c] or None
+    problems = [p for p in root_problems(args.split_dir, args.split, args.source_points)
+                if categories is None or p[0].category in categories]
+    checkpoints = [c.split("=", 1) for c in args.checkpoint] or [["reaper", None]]
+    budgets = [int(b) for b in args.max_steps.split(",") if b] or [None]
+    results = {}
+    for name, path in checkpoints:
+        for budget in budgets:
+            label = name if budget is None else f"{name} (max {budget} steps)"
+            rows = run_rows(lambda diag: ReaperRegistrar(checkpoint=path, max_steps=budget), problems)
+            results[label] = summarise(rows)
+    if args.greedy:
+        from baselines.greedy import GreedyAgent
+
+        results["greedy"] = summarise(run_rows(lambda diag: GreedyAgent(scale=diag), problems))
+    print(f"cases: {len(problems)} ({args.split} split of {args.split_dir}"
+          f"{', categories ' + ','.join(categories) if categories else ''})\n")
+    print("| method | mean rot (deg) | median rot (deg) | max rot (deg) | mean trans (% diag) | median time (ms) "
+          "| median CPU (ms) | median steps | converged |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for label, out in results.items():
+        s = out["per_category"]["all"]
+        print(f"| {label} | {s['mean_rotation_deg']:.2f} | {s['median_rotation_deg']:.2f} | {s['max_rotation_deg']:.2f} | "
+              f"{s['mean_translation_pct']:.2f} | {s['median_time_ms']:.1f} | {s['median_cpu_ms']:.1f} | "
+              f"{s['median_steps']:.0f} | {s['converged']}/{s['cases']} |")
+    first = next(iter(results.values()))["per_category"]
+    print("\nper category (" + next(iter(results)) + "):\n")
+    print("| category | cases | mean rot (deg) | mean trans (% diag) |" + (" greedy mean rot | greedy mean trans |" if args.greedy else ""))
+    print("|---|---:|---:|---:|" + ("---:|---:|" if args.greedy else ""))
+    for cat, s in first.items():
+        line = f"| {cat} | {s['cases']} | {s['mean_rotation_deg']:.2f} | {s['mean_translation_pct']:.2f} |"
+        if args.greedy:
+            g = results["greedy"]["per_category"][cat]
+            line += f" {g['mean_rotation_deg']:.2f} | {g['mean_translation_pct']:.2f} |"
+        print(line)
+    if args.estimate:
+        est = estimate_times(args.estimate, args.split_dir, args.split, categories, checkpoints[0][1])
+        results["estimate"] = est
+        print(f"\nartpose.estimate {est['method']}: median {est['median_ms']:.1f} ms, mean {est['mean_ms']:.1f} ms, "
+              f"p90 {est['p90_ms']:.1f} ms over {est['cases']} cases")
+    print(f"\nload average (1 min) at the end: {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=1))
+
+
+if __name__ == "__main__":
+    main()

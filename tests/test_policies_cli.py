@@ -1,0 +1,74 @@
+"""`artpose train` end to end at a tiny budget, resume, and the registered reaper methods."""
+from __future__ import annotations
+
+import csv
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from artpose.cli import app
+
+
+@pytest.fixture(scope="module")
+def split_dir(tmp_path_factory):
+    from artpose.data import make_split
+
+    out = tmp_path_factory.mktemp("reaper_split")
+    make_split(out, ["oven"], instances=2, views=2, seed=0, max_points=256)
+    return out
+
+
+def test_train_writes_checkpoint_curves_and_resumes(split_dir, tmp_path):
+    from policies.checkpoint import load_checkpoint
+
+    out = tmp_path / "run"
+    args = ["train", "--config", "tiny", "--data", str(split_dir), "--out", str(out), "--imitation-steps", "12",
+            "--rl-steps", "1", "--export", str(tmp_path / "ship.pt")]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    for name in ("checkpoint.pt", "policy.pt", "curves.csv", "curves.png"):
+        assert (out / name).is_file()
+    rows = list(csv.DictReader((out / "curves.csv").open()))
+    assert any(r["imitation/loss"] for r in rows) and rows[-1]["phase"] == "final"
+    ckpt = load_checkpoint(out / "checkpoint.pt")
+    assert ckpt.optimizer is not None and ckpt.phase == "rl" and ckpt.step == 1
+    shipped = load_checkpoint(tmp_path / "ship.pt")
+    assert shipped.optimizer is None and "artpose train" in shipped.meta["command"]
+    # resume with one more PPO iteration continues from the saved state
+    again = CliRunner().invoke(app, [*args[:-2], "--rl-steps", "2", "--resume"])
+    assert again.exit_code == 0, again.output
+    assert load_checkpoint(out / "checkpoint.pt").step == 2
+
+
+def test_train_rejects_an_unknown_preset(tmp_path):
+    from artpose.cli import main  # noqa: F401  (the error path goes through main)
+    from artpose.errors import ConfigError
+
+    result = CliRunner().invoke(app, ["train", "--config", "huge", "--out", str(tmp_path)])
+    assert isinstance(result.exception, ConfigError)
+
+
+def test_reaper_methods_are_registered_and_estimate(split_dir, tmp_path):
+    from artpose.data import load_split
+    from artpose.geometry import is_rigid, perturb_pose
+    from artpose.observation import Observation
+    from artpose.registry import list_methods
+    from policies.checkpoint import save_checkpoint
+    from policies.config import get_config
+    from policies.model import ReaperPolicy
+
+    names = {m.name for m in list_methods()}
+    assert {"reaper", "reaper+gtsam", "reaper+energy"} <= names
+    ckpt = save_checkpoint(tmp_path / "tiny.pt", ReaperPolicy(get_config("tiny")))
+    case = load_split(split_dir, "test")[0]
+    model, obs, truth = case.load_model(), case.load_observation(), case.load_ground_truth()
+    root = model.root_part.frame_link
+    init = perturb_pose(np.asarray(truth.camera_T_link[root]), np.random.default_rng(0), 0.1, 0.01)
+    obs = Observation(obs.points, obs.labels, obs.link_names, init)
+    import artpose
+
+    for method in ("reaper+energy",):
+        est = artpose.estimate(model, obs, method=method, checkpoint=ckpt, max_steps=4)
+        assert set(est.camera_T_link) == set(model.link_names)
+        assert all(is_rigid(T, 1e-5) for T in est.camera_T_link.values())
