@@ -42,7 +42,7 @@ from artpose.errors import ArtposeError, ConfigError
 from artpose.geometry import axis_angle_matrix, make_pose
 from artpose.observation import GroundTruth, Observation, atomic_write_bytes, atomic_write_text
 
-__all__ = ["AXES", "AXIS_UNITS", "CLEAN_POINTS", "Perturbation", "clean_render", "perturb",
+__all__ = ["AXES", "AXIS_UNITS", "CLEAN_POINTS", "Perturbation", "clean_render", "perturb", "parse_method",
            "run_robustness", "summarise", "write_curves", "target_check"]
 
 log = logging.getLogger(__name__)
@@ -276,7 +276,8 @@ def _run_task(task: _Task) -> list[dict[str, Any]]:
     try:
         from artpose.registry import get_method
 
-        runner = _cached(f"method:{task.method}", lambda: get_method(task.method))
+        name, options = parse_method(task.method)
+        runner = _cached(f"method:{task.method}", lambda: get_method(name, **options))
         runner_error = None
     except ArtposeError as exc:
         runner, runner_error = None, exc
@@ -300,6 +301,35 @@ def _run_task(task: _Task) -> list[dict[str, Any]]:
 
 
 # ---------------------------------------------------------------------------------------- the run
+def parse_method(spec: str) -> tuple[str, dict[str, Any]]:
+    """``name`` or ``name[key=value;key=value]`` (an ablation: options given to the method's
+    factory, e.g. ``icp+gtsam[kernel_scale=1e9;robust_kernel=none]``) -> (name, options). Values
+    are numbers, true/false, none, or text."""
+    spec = spec.strip()
+    if not spec.endswith("]") or "[" not in spec:
+        if "[" in spec or "]" in spec:
+            raise ConfigError(f"method {spec!r}: expected NAME or NAME[key=value;...]")
+        return spec, {}
+    name, _, body = spec[:-1].partition("[")
+    options: dict[str, Any] = {}
+    for item in filter(None, (x.strip() for x in body.split(";"))):
+        key, eq, text = item.partition("=")
+        if not eq or not key.strip():
+            raise ConfigError(f"method {spec!r}: expected key=value options, got {item!r}")
+        low = text.strip().lower()
+        if low in ("none", "null"):
+            value: Any = None
+        elif low in ("true", "false"):
+            value = low == "true"
+        else:
+            try:
+                value = int(text) if text.strip().lstrip("-").isdigit() else float(text)
+            except ValueError:
+                value = text.strip()
+        options[key.strip()] = value
+    return name.strip(), options
+
+
 def _key(record: Mapping[str, Any]) -> tuple[str, str, str, float]:
     return (record["method"], record["case"], record["axis"], float(record["level"]))
 
@@ -329,7 +359,7 @@ def run_robustness(split_dir: str | Path, methods: Sequence[str], out_dir: str |
     if not methods:
         raise ConfigError("methods: expected at least one method name")
     for m in methods:
-        method_spec(m)  # unknown names fail before any work, with close names suggested
+        method_spec(parse_method(m)[0])  # unknown names fail before any work, with close names suggested
     if per_category < 1:
         raise ConfigError(f"--cases: expected at least 1 case per category, got {per_category}")
     cases = subsample(load_split(split_dir, split, categories), per_category)
