@@ -487,7 +487,7 @@ def write_curves(records: Sequence[Mapping[str, Any]], out_dir: str | Path, img_
         axes[0].set_ylabel("part success (5 deg, 5 cm)")
         axes[0].set_ylim(-0.02, 1.02)
         axes[1].set_ylabel("mean part rotation error (deg)")
-        axes[1].set_yscale("log")
+        axes[1].set_yscale("symlog", linthresh=1.0)
         for ax in axes:
             ax.set_xlabel(AXIS_UNITS[axis])
             if axis == "points":
