@@ -73,7 +73,7 @@ def _solver(kind: str, **options: Any):
 
 def make_estimator(root: str, solver: str = "gtsam", name: str | None = None, **options: Any):
     """An Estimator of the ``root`` registrar and the ``solver`` child solver. Options named like a
-    field of the child solver's dataclass go to it, ``root_points`` / ``min_root_points`` to the
+    field of the child solver's dataclass go to it, ``root_points`` / ``min_root_points`` / ``max_root_target`` to the
     Estimator, the rest to the registrar."""
     from artpose.kinematics import EnergySolver, GtsamJointSolver
     from artpose.pipeline import Estimator
@@ -81,7 +81,8 @@ def make_estimator(root: str, solver: str = "gtsam", name: str | None = None, **
     cls = GtsamJointSolver if solver == "gtsam" else EnergySolver
     solver_fields = {f.name for f in dataclasses.fields(cls)} - {"name"}
     solver_options = {k: options.pop(k) for k in list(options) if k in solver_fields}
-    estimator_options = {k: options.pop(k) for k in ("root_points", "min_root_points") if k in options}
+    estimator_options = {k: options.pop(k) for k in ("root_points", "min_root_points", "max_root_target")
+                         if k in options}
     registrar = ROOTS[root][0](**options)
     return Estimator(registrar, cls(**solver_options), name or f"{root}+{solver}", **estimator_options)
 

@@ -108,7 +108,7 @@ def summarise(result: dict) -> str:
     pairs = defaultdict(dict)
     for c in result["children"]:
         pairs[(c["case"], c["joint"])][c["method"]] = c
-    for gtsam_name in [m for m in result["methods"] if m.endswith("+gtsam") or "+" not in m]:
+    for gtsam_name in [m for m in result["methods"] if m.endswith(("+gtsam", "+gtsam-rootfixed")) or "+" not in m]:
         root = gtsam_name.split("+")[0]
         energy_name = f"{root}+energy"
         if energy_name not in result["methods"]:
@@ -142,8 +142,21 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--repeats", type=int, default=1)
     parser.add_argument("--json", default=None, help="write the raw rows here")
+    parser.add_argument("--root-fixed", action="store_true",
+                        help="also run icp+gtsam-rootfixed: the joint solve with the ICP root kept, to set the "
+                             "child solve against the per-child energy on the same root")
     args = parser.parse_args()
-    result = run(args.split_dir, args.split, [m for m in args.methods.split(",") if m], args.seed, args.repeats,
+    methods = [m for m in args.methods.split(",") if m]
+    if args.root_fixed:
+        from functools import partial
+
+        from artpose.registry import register_method
+        from baselines.methods import make_estimator
+
+        register_method("icp+gtsam-rootfixed", partial(make_estimator, "icp", "gtsam", "icp+gtsam-rootfixed",
+                                                        refine_root=False), "benchmark variant")
+        methods.append("icp+gtsam-rootfixed")
+    result = run(args.split_dir, args.split, methods, args.seed, args.repeats,
                  args.categories.split(",") if args.categories else None)
     print(summarise(result))
     if args.json:

@@ -39,7 +39,7 @@ class EnergySolver:
     model_points: int = 600
     max_points_per_part: int = 400
     scan_states: int = 36
-    xatol: float = 1e-4
+    xatol: float = 1e-2
     seed: int = 0
     name: str = "energy"
 

@@ -3,14 +3,19 @@
 Variables: ``camera_T_root`` (Pose3, key 0) and one scalar per movable joint (key 1 + j). Each part
 with observed points gives one vectorised CustomFactor (its stacked point residuals through forward
 kinematics, analytic jacobians). Around the Levenberg-Marquardt solves runs an ICP-style loop:
-associate each observed point with its nearest model point at the current estimate, weight points
-with a Geman-McClure kernel whose scale follows the residuals (a robust kernel on a stacked factor
-would act on the whole part), solve, clamp to the joint limits, repeat.
+associate each observed point with its nearest camera-facing model point at the current estimate
+(a point whose own part is clearly farther than another part's joins that part: segmentations blur
+boundaries), weight points with a Geman-McClure kernel whose scale follows each part's residuals (a
+robust kernel on a stacked factor would act on the whole part), solve (a joint that leaves its range
+is pinned at the limit and the solve repeated), repeat until the estimate settles.
 
 Before that, the start is chosen: the root is often the part seen least, and a box-shaped body
 looks the same turned half round, so the given root pose, the observation's init and their
-180-degree flips about the root's principal axes are each completed by a coarse scan of every joint
-and the one the whole object explains best is kept.
+180-degree flips about the root's principal axes are each completed by a scan of every joint; the
+candidates that explain the whole object about as well as the best get a few rounds each and the
+best of them is solved through. Scans refine around their best minima, and a part that (almost)
+nothing sees is kept where it would not have hidden observed points nor been seen against the
+background.
 """
 from __future__ import annotations
 
@@ -28,7 +33,7 @@ from artpose.kinematics.samples import observed_by_part, part_samples, subsample
 from artpose.kinematics.scan import (FreeSpace, feasible_state, free_space_scan, joint_candidates, prior_state,
                                      refine_scan, scan_joint, whole_object_cost)
 from artpose.kinematics.tree import KinematicTree
-from artpose.model import ArticulatedObject, JointType
+from artpose.model import ArticulatedObject
 from artpose.observation import Observation
 
 __all__ = ["GtsamJointSolver", "part_residual", "initial_states", "unobserved_parts"]
@@ -241,7 +246,7 @@ class GtsamJointSolver:
         for c in candidates:
             in_root = root_obs @ invert_pose(c)[:3, :3].T + invert_pose(c)[:3, 3]
             fits.append(float(np.minimum(samples.trees[0].query(in_root)[0], truncate).mean()))
-        best_base = min(fits[i * 4] for i in range(len(bases)))
+        best_base = min(fits[i * (len(flips) + 1)] for i in range(len(bases)))
         return [c for c, f in zip(candidates, fits) if f <= 1.5 * best_base + 0.01 * model.diagonal]
 
     def _scan_all(self, model, tree, samples, observed_scan, camera_T_root, q, truncate, fine=True,
@@ -251,6 +256,9 @@ class GtsamJointSolver:
         seen by fewer than ``barely_seen`` points is also kept out of where it would have hidden
         observed points -- the only evidence there is for a part nothing sees."""
         q = q.copy()
+        if free_space is not None:
+            models = [subsample(points, 300) for points in samples.points]
+            normals = [subsample(n, 300) for n in samples.normals]
         for p in range(1, len(model.parts)):
             joint = model.joints[model.parts[p].joint]
             j = tree.part_joint[p].joint_index
@@ -259,8 +267,6 @@ class GtsamJointSolver:
             seen = sum(len(observed_scan[s]) for s in scored)
             if free_space is not None and seen < self.barely_seen and subtree:
                 states = joint_candidates(joint, 2 * self.scan_states)
-                models = [subsample(samples.points[s], 300) for s in range(len(model.parts))]
-                normals = [subsample(samples.normals[s], 300) for s in range(len(model.parts))]
                 violations = free_space_scan(model, p, camera_T_root, q, states, models, normals, subtree, free_space)
                 if not scored:
                     q[j] = feasible_state(states, violations)
@@ -302,14 +308,13 @@ class GtsamJointSolver:
             if self.refine_root else [np.asarray(camera_T_root_init, dtype=float)]
         scan_truncate = self.scan_truncate * diagonal
         scored = []
-        observed_coarse = observed_scan
         for c in candidates:
             qc = q0 if q_init is not None else \
-                self._scan_all(model, tree, samples, observed_coarse, c, q0, scan_truncate, fine=False)
-            scored.append((whole_object_cost(model, c, qc, samples.trees, observed_coarse, scan_truncate), c, qc))
+                self._scan_all(model, tree, samples, observed_scan, c, q0, scan_truncate, fine=False)
+            scored.append((whole_object_cost(model, c, qc, samples.trees, observed_scan, scan_truncate), c, qc))
         order = sorted(range(len(scored)), key=lambda i: scored[i][0])
         # a root that is ambiguous alone (a box turned half round, a laptop seen from its screen
-        # side): every candidate about as good as the best is solved through, the lowest final cost wins
+        # side, a registrar that slid along a face): the candidates about as good as the best go on
         contenders = [i for i in order[: self.max_contenders] if scored[i][0] <= self.ambiguity * scored[order[0]][0]]
         free_space = FreeSpace(observation.points, 0.02 * diagonal) if q_init is None else None
         used = [subsample(o, self.max_points_per_part) if has_geometry[p] else o[:0] for p, o in enumerate(observed)]
