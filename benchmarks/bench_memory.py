@@ -1,7 +1,7 @@
 """Peak memory (max RSS) of `artpose estimate` on large observations.
 
 Run:  OMP_NUM_THREADS=1 python benchmarks/bench_memory.py [--points 2048,100000,1000000]
-          [--methods icp+gtsam] [--category oven] [--json out.json]
+          [--methods icp+gtsam] [--category oven] [--json out.json] [--no-downsample]
 
 For each point count an observation of a procedural instance (seed 0) is written: N points sampled
 uniformly on the posed surface (seeded, labels of their links), 2 diagonals in front of the camera,
@@ -60,6 +60,8 @@ def main() -> None:
     parser.add_argument("--methods", default="icp+gtsam")
     parser.add_argument("--category", default="oven")
     parser.add_argument("--json", default=None)
+    parser.add_argument("--no-downsample", action="store_true",
+                        help="also run artpose.estimate(..., max_observed_points=None) in its own process (no voxel step)")
     args = parser.parse_args()
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -79,6 +81,13 @@ def main() -> None:
                        "downsampled_to": int(found.group(1)) if found else None}
                 rows.append(row)
                 print(f"| {method} | {n} | {rss:.0f} | {wall:.1f} | {row['downsampled_to'] or 'no'} |", flush=True)
+                if args.no_downsample and n > 200_000:
+                    code = ("import artpose; artpose.estimate(%r, %r, method=%r, max_observed_points=None)"
+                            % (str(model_dir), str(obs), method))
+                    rss, wall, _ = peak_rss_mb([sys.executable, "-c", code])
+                    rows.append({"method": method, "points": n, "peak_rss_mb": round(rss, 1), "wall_s": round(wall, 2),
+                                 "downsampled_to": None, "library_without_downsampling": True})
+                    print(f"| {method} (library, max_observed_points=None) | {n} | {rss:.0f} | {wall:.1f} | no |", flush=True)
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=1))
 

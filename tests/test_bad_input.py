@@ -247,8 +247,10 @@ def test_unknown_method_suggests_close_names(laptop, good_arrays, tmp_path, capf
 
 
 # ---------------------------------------------------------------- checkpoints
-def test_checkpoints_of_another_version_or_architecture(tmp_path):
+def test_checkpoints_of_another_version_or_architecture(tmp_path, laptop, good_arrays):
     torch = pytest.importorskip("torch")
+    model_path, obs_path = laptop, tmp_path / "obs.npz"
+    obs_path.write_bytes(npz_bytes(good_arrays))
     from policies.checkpoint import load_checkpoint, save_checkpoint
     from policies.config import get_config
     from policies.model import ReaperPolicy
@@ -274,6 +276,11 @@ def test_checkpoints_of_another_version_or_architecture(tmp_path):
         load_checkpoint(tmp_path / "junk.pt")
     with pytest.raises(ArtposeError):
         load_checkpoint(tmp_path / "missing.pt")
+    # and through a method: reaper built on a checkpoint of another version
+    import artpose
+
+    with pytest.raises(CheckpointError, match="expected checkpoint version"):
+        artpose.estimate(model_path, obs_path, method="reaper+gtsam", checkpoint=tmp_path / "version.pt")
 
 
 # ---------------------------------------------------------------- real subprocesses (the honest check)
