@@ -89,6 +89,10 @@ class Open3DICP:
     tolerance_deg / tolerance: convergence is the last iteration moving the pose less than this
         angle (degrees) and this distance (fraction of the scale).
     max_points: the observed cloud is thinned to at most this many points (even stride), None keeps all.
+    divergence_ratio: when the final pose's chamfer (mean observed-to-model distance) exceeds this
+        times the best chamfer among the poses after each call, that better pose is returned and the
+        result says "diverged" (converged False); the trajectory still lists every pose visited.
+        None turns the check off.
     """
 
     needs_init = True
@@ -97,7 +101,8 @@ class Open3DICP:
                  scale: float | None = None, stages: Sequence[IcpStage] = DEFAULT_STAGES,
                  max_iterations: int | None = None, tolerance_deg: float = 0.05, tolerance: float = 1e-3,
                  normal_neighbours: int = 20, direction: str = "target-to-source",
-                 max_points: int | None = 1024, name: str | None = None):
+                 max_points: int | None = 1024, divergence_ratio: float | None = 1.1,
+                 name: str | None = None):
         if variant not in VARIANTS:
             raise ConfigError(f"variant: expected one of {VARIANTS}, got {variant!r}")
         if robust_kernel not in KERNELS:
@@ -110,6 +115,8 @@ class Open3DICP:
             raise ConfigError(f"stages: expected stages with positive distance, iterations, stride and kernel width, got {stages}")
         if max_iterations is not None and max_iterations < 1:
             raise ConfigError(f"max_iterations: expected at least 1, got {max_iterations}")
+        if divergence_ratio is not None and divergence_ratio < 1.0:
+            raise ConfigError(f"divergence_ratio: expected None or a ratio >= 1, got {divergence_ratio}")
         if normal_neighbours < 3 or (max_points is not None and max_points < 6):
             raise ConfigError(f"normal_neighbours >= 3 and max_points >= 6 expected, got {normal_neighbours}, {max_points}")
         self.variant = variant
@@ -122,6 +129,7 @@ class Open3DICP:
         self.normal_neighbours = normal_neighbours
         self.direction = direction
         self.max_points = max_points
+        self.divergence_ratio = divergence_ratio
         self.min_points = 6 if variant == "point-to-plane" else 3
         default = "icp" if variant == "point-to-plane" else "icp-p2p"
         self.name = name or (default + (f"-{robust_kernel}" if robust_kernel and robust_kernel != "tukey" else "")
@@ -164,6 +172,11 @@ class Open3DICP:
             calls[-1:] = [(index, stage, n - 1), (index, stage, 1)]
         return calls
 
+    @staticmethod
+    def _chamfer(tree: NearestNeighbours, target: np.ndarray, target_T_source: np.ndarray) -> float:
+        source_T_target = invert_pose(target_T_source)
+        return float(tree.query(target @ source_T_target[:3, :3].T + source_T_target[:3, 3])[0].mean())
+
     # ------------------------------------------------------------------ registration
     def register(self, source: np.ndarray, target: np.ndarray,
                  init: np.ndarray | None = None) -> RegistrationResult:
@@ -202,7 +215,19 @@ class Open3DICP:
             budget = "the iteration budget" if self.max_iterations < sum(s.max_iterations for s in self.stages) else "the stages"
             message = (f"not converged: the last of {iterations} iterations ({budget}) still moved the pose "
                        f"{np.degrees(angle):.3g} deg / {shift:.3g} m")
-        return make_result(prepared.tree, target, as_target_T_source(pose), prepared.scale, start,
+        answer = trajectory[-1]
+        if self.divergence_ratio is not None and len(trajectory) > 2:
+            # a later stage that leaves the plain fit clearly worse than an earlier pose has wandered
+            # off (a small view pulled into another minimum): keep the better earlier pose, flagged
+            view = np.asarray(observed[1].points)
+            chamfers = [self._chamfer(prepared.tree, view, T) for T in trajectory[1:]]
+            best = int(np.argmin(chamfers))
+            if best != len(chamfers) - 1 and chamfers[-1] > self.divergence_ratio * chamfers[best]:
+                answer = trajectory[1 + best]
+                converged = False
+                message = (f"diverged: the final pose fits {chamfers[-1] / chamfers[best]:.2f}x worse (chamfer) "
+                           f"than the pose after call {best + 1}, which is returned")
+        return make_result(prepared.tree, target, answer, prepared.scale, start,
                            converged=converged, iterations=iterations, trajectory=trajectory,
                            message=message, extras={"scale_m": prepared.scale})
 

@@ -212,6 +212,22 @@ def test_scale_follows_the_object_size(pair):
         assert result.extras["scale_m"] == pytest.approx(k * np.linalg.norm(pair.source.max(0) - pair.source.min(0)))
 
 
+def test_icp_returns_the_better_earlier_pose_when_a_later_stage_diverges(pair, monkeypatch):
+    registrar = Open3DICP()
+    init = _init(pair, 6)
+    honest = registrar.register(pair.source, pair.target, init)
+    assert "diverged" not in honest.message
+    # pretend the last call's pose fits 1.5x worse than the pose after the first call
+    fake = iter([1.0, 1.2, 1.3, 1.5])
+    monkeypatch.setattr(Open3DICP, "_chamfer", staticmethod(lambda tree, target, pose: next(fake)))
+    result = registrar.register(pair.source, pair.target, init)
+    assert not result.converged and "diverged" in result.message
+    np.testing.assert_allclose(result.target_T_source, result.trajectory[1], atol=1e-12)
+    assert not np.allclose(result.target_T_source, result.trajectory[-1])
+    with pytest.raises(ConfigError):
+        Open3DICP(divergence_ratio=0.5)
+
+
 def test_source_to_target_direction_registers_but_less_well(pair):
     """Full model onto the partial view (kept for comparison): unseen model faces find false
     counterparts, so it ends farther from the truth than the default direction."""
