@@ -54,7 +54,7 @@ class ReaperConfig:
     init_max_translation: float = 0.05
     """initial translation error of training episodes: uniform in [0, this] x object diagonal."""
     # ---- imitation (paper 3.1, Eq. 1)
-    imitation_steps: int = 2000
+    imitation_steps: int = 1500
     """gradient steps of imitation learning."""
     batch_size: int = 32
     """minibatch size (the paper: 32)."""

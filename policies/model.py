@@ -45,6 +45,11 @@ class ReaperPolicy(nn.Module):
             # the Gauss-Newton row, alone and per level, straight to both heads' logits
             self.direct = nn.Sequential(nn.Linear(13 * (config.num_levels + 1) + config.num_levels, 128), nn.ReLU(),
                                         nn.Linear(128, 2 * 7))
+            # structured prior: the logit of "move along +/- axis a" is +/- alpha_level * (zoomed GN step)_a,
+            # the logit of "none" beta_level; initialised so that moves start where one GN step of at
+            # least half this level's step size points (a hand policy), imitation then corrects it
+            self.prior_gain = nn.Parameter(torch.full((config.num_levels, 2), 4.0))
+            self.prior_none = nn.Parameter(torch.full((config.num_levels, 2), 2.0))
         self.coarse_radius = float(config.sa_radius[0])
         self.heads = PolicyHeads(dim, config.head_hidden)
 
@@ -65,6 +70,14 @@ class ReaperPolicy(nn.Module):
         if self.config.residual:
             direct = self.direct(torch.cat([gn, onehot, (gn[:, :, None] * onehot[:, None, :]).flatten(1)], dim=-1))
             rotation, translation = rotation + direct[:, :7], translation + direct[:, 7:]
+            signs = torch.tensor([1.0, -1.0], dtype=gn.dtype)
+            for head, (lo, which) in enumerate(((0, "r"), (3, "t"))):
+                moves = (gn[:, lo:lo + 3, None] * signs).flatten(1) * self.prior_gain[level, head, None]
+                prior = torch.cat([moves, self.prior_none[level, head, None]], dim=-1)
+                if which == "r":
+                    rotation = rotation + prior
+                else:
+                    translation = translation + prior
         return PolicyOutput(rotation, translation, value)
 
     def forward(self, source: torch.Tensor, target: torch.Tensor, level: torch.Tensor,

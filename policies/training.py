@@ -3,7 +3,8 @@
 Reads like the algorithm: load the train split's root-part problems; imitation rounds (collect
 with the expert mixed in, then Eq.-1 minibatches); PPO iterations; evaluate on the val split after
 each round / every few iterations; write DIR/checkpoint.pt (resumable: optimizer and phase),
-DIR/policy.pt (weights only, the shippable file), DIR/curves.csv and DIR/curves.png.
+DIR/policy.pt (weights only, the shippable file), DIR/policy-imitation.pt (the policy before PPO),
+DIR/curves.csv and DIR/curves.png.
 """
 from __future__ import annotations
 
@@ -161,6 +162,7 @@ def train(config: ReaperConfig, data_dir: str | Path, out_dir: str | Path, resum
         log.info("imitation step %d: %s", step, evaluation)
         save(ckpt_path)
     if phase == "imitation":
+        save(out_dir / "policy-imitation.pt", with_optimizer=False)  # the imitation-only policy (ablation)
         phase, step = "rl", 0
         optimizer = torch.optim.Adam(policy.parameters(), lr=config.rl_lr)
 

@@ -134,3 +134,18 @@ def test_registrar_returns_a_rigid_pose(tmp_path, problems):
     assert np.array_equal(again.target_T_source, result.target_T_source)
     with pytest.raises(RegistrationError):
         registrar.register(p.source, p.target, None)
+
+
+def test_gauss_newton_row_points_back_to_the_truth(problems):
+    from policies.episodes import residual_inputs
+
+    p = problems[1]
+    ctx = make_context(p, 256, np.random.default_rng(0))
+    cfg = get_config("default")
+    shifted = p.target_T_source.copy()
+    shifted[1, 3] += 0.01 * p.diagonal  # source too far along +y: the step must be along -y
+    gn = residual_inputs(ctx, shifted, 2, cfg.level_scale, cfg.sa_radius[0])[-1]
+    assert gn.shape == (13,)
+    assert gn[4] < -0.3 and abs(gn[4]) > max(abs(gn[3]), abs(gn[5]))
+    at_truth = residual_inputs(ctx, p.target_T_source, 2, cfg.level_scale, cfg.sa_radius[0])[-1]
+    assert abs(at_truth[4]) < abs(gn[4])
