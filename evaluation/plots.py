@@ -71,20 +71,23 @@ def plot_error_cdfs(records: Sequence[Mapping[str, Any]], protocol: str, path: s
 
 def plot_accuracy_vs_time(summary: Mapping[str, Any], path: str | Path, category: str = "all",
                           success_key: str = "success_5deg_5cm") -> Path:
-    """Per method and protocol: mean time per object against the 5 deg / 5 cm success rate."""
+    """Per protocol (one panel each) and method: mean time per object against the root part's
+    5 deg / 5 cm success rate over all categories."""
     plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(6.5, 4.5), dpi=90)
-    markers = {"refine": "o", "global": "^"}
-    for protocol, cats in summary.items():
-        for method, cell in sorted(cats.get(category, {}).items()):
+    order = [p for p in ("refine", "global") if p in summary] + sorted(set(summary) - {"refine", "global"})
+    protocols = [p for p in order if summary[p].get(category)] or ["refine"]
+    fig, axes = plt.subplots(1, len(protocols), figsize=(7.5 * len(protocols), 6), dpi=90, squeeze=False)
+    colours = plt.get_cmap("tab10")
+    for ax, protocol in zip(axes[0], protocols):
+        for i, (method, cell) in enumerate(sorted(summary.get(protocol, {}).get(category, {}).items())):
             t = cell["time_s"]["mean"]
             if t is None:
                 continue
             rate = cell["success_rate"].get(success_key, 0.0)
-            ax.scatter([t], [rate], marker=markers.get(protocol, "s"))
-            ax.annotate(f"{method} ({protocol})", (t, rate), fontsize=6, xytext=(3, 3), textcoords="offset points")
-    ax.set(xlabel="mean time per object (s)", ylabel=f"root-part {success_key.replace('success_', '')} success",
-           xscale="log", ylim=(-0.03, 1.03), title="accuracy against time")
-    ax.grid(alpha=0.3)
+            ax.scatter([t], [rate], color=colours(i % 10), marker="os^D"[(i // 10) % 4])
+            ax.annotate(method, (t, rate), fontsize=7, xytext=(4, 4 - 9 * (i % 3)), textcoords="offset points")
+        ax.set(xlabel="mean time per object (s)", ylabel=f"root-part {success_key.replace('success_', '')} success",
+               xscale="log", ylim=(-0.03, 1.05), title=f"accuracy against time — {protocol}")
+        ax.grid(alpha=0.3)
     fig.tight_layout()
     return _save(fig, Path(path))
