@@ -172,6 +172,15 @@ class Estimator:
         self.seed = seed
         self._sources: "weakref.WeakKeyDictionary[ArticulatedObject, np.ndarray]" = weakref.WeakKeyDictionary()
 
+    def __getstate__(self) -> dict[str, Any]:  # picklable for process pools; the cache is rebuilt
+        state = dict(self.__dict__)
+        state["_sources"] = None
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._sources = weakref.WeakKeyDictionary()
+
     def _source(self, model: ArticulatedObject) -> np.ndarray:
         """Root-part surface samples in the root frame (seeded, cached on the model object); the
         whole object at its prior configuration when the root part has no geometry."""
