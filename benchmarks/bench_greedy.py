@@ -103,10 +103,10 @@ def main() -> None:
     num_points = None if not counts else counts[0] if len(counts) == 1 else tuple(counts)
     out = run(args.split_dir, args.split, args.source_points, args.repeats, num_points=num_points,
               chamfer_mode=args.chamfer_mode, distance=args.distance)
+    print(f"load average (1 min) at the end: {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs\n")
     print("| category | cases | mean rot (deg) | median rot (deg) | max rot (deg) | mean trans (% diag) | median time (ms) "
           "| median of per-case min time (ms) | median CPU time (ms) | median steps | converged |")
     print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
-    print(f"load average (1 min) at the end: {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
     for name, s in out["per_category"].items():
         print(f"| {name} | {s['cases']} | {s['mean_rotation_deg']:.2f} | {s['median_rotation_deg']:.2f} | "
               f"{s['max_rotation_deg']:.2f} | {s['mean_translation_pct']:.2f} | {s['median_time_ms']:.1f} | "

@@ -163,3 +163,20 @@ def test_bad_inputs_raise(pair):
     env.reset(seed=0)
     with pytest.raises(ArtposeError, match="action"):
         env.step(13)
+
+
+def test_split_episodes_sample_root_parts(tmp_path_factory):
+    from artpose.data import make_split
+
+    split_dir = tmp_path_factory.mktemp("split")
+    make_split(split_dir, categories=["drawer"], instances=3, views=1, max_points=256)
+    env = gym.make(ENV_ID, split_dir=split_dir, split="train", num_points=32, max_steps=150)
+    _, info = env.reset(seed=2)
+    assert info["episode"].startswith("drawer_") and info["rotation_error_deg"] <= 30.0 + 1e-9
+    start = info["pose_distance_m"]
+    terminated = truncated = False
+    while not (terminated or truncated):
+        _, _, terminated, truncated, info = env.step(env.unwrapped.expert_action())
+    assert info["pose_distance_m"] < 0.1 * start
+    with pytest.raises(ArtposeError):
+        RegistrationEnv(split_dir=split_dir, split="val")  # no val instance among 3
