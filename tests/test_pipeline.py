@@ -125,3 +125,20 @@ def test_estimate_files_checks_its_outputs(quirks_dir, tmp_path):
         estimate_files(quirks_dir, [tmp_path / "a.npz", tmp_path / "b.npz"], output=tmp_path / "o.json")
     with pytest.raises(ConfigError, match="distinct"):
         estimate_files(quirks_dir, [tmp_path / "x" / "a.npz", tmp_path / "y" / "a.npz"], output_dir=tmp_path)
+
+
+def test_global_mode_with_an_unseen_root_registers_the_whole_object(quirks_model):
+    obs, truth = synthetic_observation(quirks_model, Q, seed=3, drop_parts=(0,))
+    obs.init_root_pose = None
+    registrar = FixedPose(truth.camera_T_link[quirks_model.root_link])
+    seen = {}
+
+    def register(source, target, init=None):
+        seen.update(source=len(source), target=len(target), init=init)
+        return FixedPose.register(registrar, source, target, init)
+
+    registrar.register = register
+    result = Estimator(registrar, GtsamJointSolver(), "global").estimate(quirks_model, obs)
+    assert seen == {"source": 1024, "target": len(obs.points), "init": None}
+    assert result.extras["root"].startswith("registered the whole object")
+    assert result.unobserved_parts == ["base"]
