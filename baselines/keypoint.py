@@ -26,11 +26,11 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from artpose.errors import ConfigError, ObservationError
-from artpose.geometry import NearestNeighbours, make_pose
+from artpose.geometry import NearestNeighbours, make_pose, rotation_error_deg, rotvec_to_matrix
 from artpose.model import ArticulatedObject, JointType
 from artpose.observation import Observation
 from artpose.pipeline import Estimate
-from baselines.dense import joint_offset
+from baselines.dense import KinematicFit, joint_offset
 from baselines.dense_features import (_configure, describe, farthest_point_sampling, feature_matches, kabsch,
                                       model_features, observed_parts)
 
@@ -110,8 +110,9 @@ class KeypointConfig:
     keypoints_per_part: FPS keypoints per part (model and observation); chamfer_points: observed
     points in the chamfer term (matched to the dense model samples; a third of them in the
     screening stages, four times as many in the polish); screen_iterations: rigid ICP steps of
-    the root for every start (global mode); screen_keep: starts that go on to ``screen2_steps``
-    Adam steps on a third of the points; keep: restarts that survive that; steps: Adam steps of
+    the root for every start (global mode); screen_keep: starts that get joint states from a
+    ``joint_grid``-state search per joint and go on to ``screen2_steps`` Adam steps on a third of
+    the points; keep: restarts that survive that; steps: Adam steps of
     the survivors;
     polish_rounds: L-BFGS rounds (15 iterations each, re-associated between) polishing the
     winner; lr: Adam step (radians, object
@@ -123,9 +124,10 @@ class KeypointConfig:
     """
 
     keypoints_per_part: int = 48
-    chamfer_points: int = 300
+    chamfer_points: int = 500
     screen_iterations: int = 12
     screen_keep: int = 12
+    joint_grid: int = 16
     screen2_steps: int = 30
     keep: int = 3
     steps: int = 60
@@ -153,6 +155,21 @@ def _slices(sorted_parts: np.ndarray) -> dict[int, tuple[int, int]]:
     """{part: (start, stop)} of the runs of a sorted part-index array."""
     parts, starts, counts = np.unique(sorted_parts, return_index=True, return_counts=True)
     return {int(p): (int(a), int(a + c)) for p, a, c in zip(parts, starts, counts)}
+
+
+def _distinct_best(costs: np.ndarray, poses: np.ndarray, keep: int, scale: float,
+                   min_angle_deg: float = 15.0, min_shift: float = 0.05) -> np.ndarray:
+    """Indices of the ``keep`` lowest costs among poses (B, 4, 4) that differ from every better
+    one kept by ``min_angle_deg`` or ``min_shift`` x scale (many starts end in the same place;
+    keeping copies would crowd out the other basins)."""
+    chosen: list[int] = []
+    for i in np.argsort(costs, kind="stable"):
+        if all(rotation_error_deg(poses[i], poses[j]) > min_angle_deg
+               or np.linalg.norm(poses[i, :3, 3] - poses[j, :3, 3]) > min_shift * scale for j in chosen):
+            chosen.append(int(i))
+        if len(chosen) == keep:
+            break
+    return np.array(chosen, dtype=np.int64)
 
 
 def start_rotations(seed: int = 0) -> np.ndarray:
@@ -223,15 +240,18 @@ class KeypointEstimator:
             "observed": observed, "obs": obs_all, "obs_part": part_all,
             "kp_part": cat(match_part, (0,)).astype(np.int64), "kp_model": cat(match_model, (0, 3)),
             "kp_obs": cat(match_obs, (0, 3)), "kp_weight": cat(match_weight, (0,)),
-            "samples": features.samples,
+            "samples": features.samples, "normals": features.normals,
         }
 
     # -------------------------------------------------------------- starts
     def _starts(self, model: ArticulatedObject, problem: dict, init: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
         """Root rotations (B, 3, 3) and translations (B, 3) to start from."""
         cfg = self.config
-        obs_centroid = problem["obs"].mean(axis=0)
-        base_points = np.concatenate([m.vertices for m in model.part_mesh_in_base() if not m.is_empty])
+        root_observed = problem["obs"][problem["obs_part"] == 0]
+        obs_centroid = (root_observed if len(root_observed) else problem["obs"]).mean(axis=0)
+        root_vertices = model.parts[0].mesh.vertices
+        base_points = root_vertices if len(root_vertices) else np.concatenate(
+            [m.vertices for m in model.part_mesh_in_base() if not m.is_empty])
         model_centroid = 0.5 * (base_points.min(0) + base_points.max(0))
         if init is not None:
             turns = [np.eye(3)] + [Rotation.from_rotvec(np.radians(25.0) * s * np.eye(3)[a]).as_matrix()
@@ -242,11 +262,12 @@ class KeypointEstimator:
         rotations = list(start_rotations(cfg.seed))
         rotations += self._ransac_rotations(problem, model)
         rotations = np.stack(rotations)
-        # the observed points lie on the near side: put the model's centre half its depth (along
-        # the viewing ray, for each rotation) behind their centroid
+        # the observed root points lie on its near side: put the root's box centre a fifth of its
+        # depth (along the viewing ray, for each rotation) behind their centroid (the fraction
+        # that lands closest on the built-in split: median error 6 % of the diagonal)
         ray = obs_centroid / max(np.linalg.norm(obs_centroid), 1e-12)
         depth = np.einsum("bij,nj,i->bn", rotations, base_points - model_centroid, ray)
-        behind = 0.5 * (depth.max(axis=1) - depth.min(axis=1))
+        behind = 0.2 * (depth.max(axis=1) - depth.min(axis=1))
         translations = obs_centroid[None] + behind[:, None] * ray - rotations @ model_centroid
         return rotations, translations
 
@@ -274,23 +295,35 @@ class KeypointEstimator:
     # -------------------------------------------------------------- optimisation
     def _rigid_screen(self, model: ArticulatedObject, problem: dict, rotations: np.ndarray,
                       translations: np.ndarray, iterations: int) -> tuple[np.ndarray, np.ndarray]:
-        """A few Cauchy-weighted rigid ICP steps of the root part's observed points for every start
-        at once (batched nearest neighbours and Kabsch); returns the moved starts."""
+        """A few Cauchy-weighted point-to-plane ICP steps (Gauss-Newton) of the root part's observed
+        points for every start at once (batched nearest neighbours and 6x6 solves); returns the
+        moved starts."""
         cfg = self.config
         root_points = problem["obs"][problem["obs_part"] == 0]
         if len(root_points) < 3 or not len(problem["samples"][0]):
             return rotations, translations
         rng = np.random.default_rng(cfg.seed)
-        if len(root_points) > cfg.chamfer_points // 2:
-            root_points = root_points[rng.choice(len(root_points), cfg.chamfer_points // 2, replace=False)]
+        n_screen = max(cfg.chamfer_points // 2, 10)
+        if len(root_points) > n_screen:
+            root_points = root_points[rng.choice(len(root_points), n_screen, replace=False)]
         tree = NearestNeighbours(problem["samples"][0])
+        model_normals = problem["normals"][0]
         sigma = cfg.robust_scale * model.diagonal
         poses = make_pose(rotations, translations)
         for _ in range(iterations):
+            # Cauchy-weighted point-to-plane Gauss-Newton step per start, in the camera frame
             local = np.einsum("bji,bmj->bmi", poses[:, :3, :3], root_points[None] - poses[:, None, :3, 3])
             dist, index = tree.query(local)
             weights = 1.0 / (1.0 + (dist / sigma) ** 2)
-            poses = kabsch(tree.points[index], np.broadcast_to(root_points, local.shape), weights)
+            source = np.einsum("bij,bmj->bmi", poses[:, :3, :3], tree.points[index]) + poses[:, None, :3, 3]
+            normal = np.einsum("bij,bmj->bmi", poses[:, :3, :3], model_normals[index])
+            residual = np.einsum("bmi,bmi->bm", normal, source - root_points[None])
+            jacobian = np.concatenate([np.cross(source, normal), normal], axis=-1)  # (B, M, 6)
+            hessian = np.einsum("bmi,bm,bmj->bij", jacobian, weights, jacobian)
+            hessian += 1e-6 * np.trace(hessian, axis1=1, axis2=2)[:, None, None] * np.eye(6)
+            step = -np.linalg.solve(hessian, np.einsum("bmi,bm,bm->bi", jacobian, weights, residual)[..., None])[..., 0]
+            delta = make_pose(rotvec_to_matrix(step[:, :3]), step[:, 3:])
+            poses = delta @ poses
         return poses[:, :3, :3], poses[:, :3, 3]
 
     def _optimise(self, kin: TorchKinematics, problem: dict, rotations: np.ndarray, translations: np.ndarray,
@@ -428,9 +461,15 @@ class KeypointEstimator:
             rot, trans = self._rigid_screen(model, problem, rot, trans, cfg.screen_iterations)
         costs, roots, qs = self._optimise(kin, problem, rot, trans, q_start, 0,
                                           max(cfg.chamfer_points // 3, 10), model)
-        for keep, steps, points in ((cfg.screen_keep, cfg.screen2_steps, max(cfg.chamfer_points // 3, 10)),
+        # the survivors' joint states from a grid per joint (root outwards, chamfer of each child)
+        survivors = _distinct_best(costs, roots, cfg.screen_keep, model.diagonal)
+        fit = KinematicFit(model, problem["observed"], problem["samples"], model.diagonal, cfg.chamfer_points, cfg.seed)
+        roots = roots[survivors]
+        qs = np.stack([fit.solve_joints(root, None, cfg.joint_grid) for root in roots])
+        costs = np.zeros(len(roots))
+        for keep, steps, points in ((len(roots), cfg.screen2_steps, max(cfg.chamfer_points // 3, 10)),
                                     (cfg.keep, cfg.steps, cfg.chamfer_points)):
-            survivors = np.argsort(costs, kind="stable")[:keep]
+            survivors = _distinct_best(costs, roots, keep, model.diagonal)
             costs, roots, qs = self._optimise(kin, problem, roots[survivors, :3, :3], roots[survivors, :3, 3],
                                               qs[survivors], steps, points, model)
         best = int(np.argmin(costs))

@@ -14,8 +14,8 @@ from baselines.dense_features import farthest_point_sampling, synthetic_observat
 from baselines.keypoint import (KeypointConfig, KeypointEstimator, TorchKinematics, cube_rotations,
                                 rotvec_to_matrix_torch)
 
-FAST = dict(keypoints_per_part=24, chamfer_points=150, screen_iterations=6, screen_keep=6, screen2_steps=15,
-            keep=2, steps=30, polish_rounds=2, points_per_part=600)
+FAST = dict(keypoints_per_part=24, chamfer_points=300, screen_iterations=12, screen_keep=6, screen2_steps=15,
+            keep=2, steps=60, polish_rounds=2, points_per_part=600)
 
 
 @pytest.fixture(scope="module")
