@@ -1,6 +1,9 @@
 """Greedy chamfer-descent agent on the root parts of a benchmark split (refine protocol).
 
 Run:  OMP_NUM_THREADS=1 python benchmarks/bench_greedy.py [--split-dir data/builtin] [--split test]
+      OMP_NUM_THREADS=1 python benchmarks/bench_greedy.py --registration-table [--trials 2]
+         (the greedy rows, its exact-KD and two-sided variants and ICP for reference, through
+         benchmarks/bench_registration.py's ``run``, the "Root registration" protocol)
 
 For every case: the source is the root part's mesh sampled with ``--source-points`` points (seeded
 by the case id), the target the observed points labelled with the root part's links (<= 2048 in the
@@ -87,6 +90,28 @@ def summarise(rows: list[dict]) -> dict:
     return {"per_category": {k: stats(v) for k, v in sorted(groups.items())}, "rows": rows}
 
 
+def registration_table(split_dir: str, split: str, source_points: int, trials: int) -> str:
+    """The greedy rows in bench_registration's table (warm/cold/CPU times, success rates)."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from bench_registration import format_markdown, run as run_registration
+
+    from baselines.icp import Open3DICP
+
+    rows = {
+        "greedy": lambda s: GreedyAgent(scale=s),
+        "greedy (distance=exact)": lambda s: GreedyAgent(scale=s, distance="exact"),
+        "greedy (chamfer_mode=two-sided)": lambda s: GreedyAgent(scale=s, chamfer_mode="two-sided"),
+        "icp (reference)": lambda s: Open3DICP("point-to-plane", scale=s),
+    }
+    report = run_registration(split_dir, rows, trials=trials, split=split, source_points=source_points)
+    settings = report["settings"]
+    return (format_markdown(report) + f"\n\n{settings['problems']} problems x {trials} trials, source points "
+            f"{source_points}, load average {settings['load_average_1min_at_end']:.1f} on {settings['cpu_count']} CPUs")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--split-dir", default="data/builtin")
@@ -98,7 +123,12 @@ def main() -> None:
     parser.add_argument("--distance", default="field", help="field (distance-field chamfer) or exact (KD-tree)")
     parser.add_argument("--repeats", type=int, default=1)
     parser.add_argument("--json", default="")
+    parser.add_argument("--registration-table", action="store_true")
+    parser.add_argument("--trials", type=int, default=2)
     args = parser.parse_args()
+    if args.registration_table:
+        print(registration_table(args.split_dir, args.split, args.source_points, args.trials))
+        return
     counts = [int(n) for n in args.num_points.split(",") if n]
     num_points = None if not counts else counts[0] if len(counts) == 1 else tuple(counts)
     out = run(args.split_dir, args.split, args.source_points, args.repeats, num_points=num_points,
