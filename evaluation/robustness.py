@@ -38,12 +38,12 @@ from typing import Any
 
 import numpy as np
 
-from artpose.errors import ArtposeError, ConfigError
+from artpose.errors import ConfigError
 from artpose.geometry import axis_angle_matrix, make_pose
 from artpose.observation import GroundTruth, Observation, atomic_write_bytes, atomic_write_text
 
 __all__ = ["AXES", "AXIS_UNITS", "CLEAN_POINTS", "Perturbation", "clean_render", "perturb", "parse_method",
-           "run_robustness", "summarise", "write_curves", "target_check"]
+           "run_robustness", "summarise", "format_tables", "write_curves", "target_check"]
 
 log = logging.getLogger(__name__)
 
@@ -279,7 +279,7 @@ def _run_task(task: _Task) -> list[dict[str, Any]]:
         name, options = parse_method(task.method)
         runner = _cached(f"method:{task.method}", lambda: get_method(name, **options))
         runner_error = None
-    except ArtposeError as exc:
+    except Exception as exc:  # a method that cannot be built (no checkpoint, a broken import) fails its points
         runner, runner_error = None, exc
     for pert in task.perturbations:
         record: dict[str, Any] = {"method": task.method, "case": task.case_id, "category": task.category,
@@ -454,6 +454,28 @@ def target_check(rows: Sequence[Mapping[str, Any]], method: str = "icp+gtsam", m
             "target": keep, "met": bool(ratio >= keep), "cases": hard["cases"], "measured": True}
 
 
+def format_tables(rows: Sequence[Mapping[str, Any]], metric: str = "part_success_5deg_5cm") -> str:
+    """One markdown table per axis: a row per method, a column per level, ``metric`` in each cell
+    (failed estimates count as failures; '-' where a method has no figure)."""
+    out = []
+    methods = sorted({r["method"] for r in rows})
+    find = {(r["method"], r["axis"], r["level"]): r for r in rows}
+    for axis in [a for a in AXES if any(r["axis"] == a for r in rows)]:
+        levels = sorted({r["level"] for r in rows if r["axis"] == axis})
+        cases = max(r["cases"] for r in rows if r["axis"] == axis)
+        out.append(f"### {axis}: {metric} against {AXIS_UNITS[axis]} ({cases} cases per cell)\n")
+        out.append("| method | " + " | ".join(f"{lv:g}" for lv in levels) + " |")
+        out.append("|---|" + "---:|" * len(levels))
+        for method in methods:
+            cells = [find.get((method, axis, lv)) for lv in levels]
+            if all(c is None for c in cells):
+                continue
+            text = ["-" if c is None else ("failed" if c["failed"] == c["cases"] else f"{c[metric]:.2f}") for c in cells]
+            out.append(f"| {method} | " + " | ".join(text) + " |")
+        out.append("")
+    return "\n".join(out)
+
+
 def write_curves(records: Sequence[Mapping[str, Any]], out_dir: str | Path, img_dir: str | Path | None = None,
                  prefix: str = "robustness_") -> dict[str, Path]:
     """``curves.csv`` and ``summary.json`` in ``out_dir``, one PNG per axis in ``img_dir`` (default
@@ -469,8 +491,9 @@ def write_curves(records: Sequence[Mapping[str, Any]], out_dir: str | Path, img_
     writer = csv.DictWriter(buffer, fieldnames=list(rows[0]) if rows else ["method"], lineterminator="\n")
     writer.writeheader()
     writer.writerows(rows)
-    written = {"csv": out_dir / "curves.csv", "summary": out_dir / "summary.json"}
+    written = {"csv": out_dir / "curves.csv", "summary": out_dir / "summary.json", "tables": out_dir / "tables.md"}
     atomic_write_text(written["csv"], buffer.getvalue())
+    atomic_write_text(written["tables"], format_tables(rows))
     atomic_write_text(written["summary"], json.dumps({"rows": rows, "target": target_check(rows)}, indent=1))
     methods = sorted({r["method"] for r in rows})
     styles = ["-", "--", "-.", ":"]

@@ -114,3 +114,21 @@ def test_summary_target_and_plots(tmp_path):
     written = write_curves(records, tmp_path)
     assert (tmp_path / "curves.csv").read_text().startswith("method,axis,level")
     assert written["combined"].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_robust_weighting_keeps_icp_gtsam_on_20pct_outliers_and_10pct_flips(tmp_path_factory, tmp_path):
+    """The issue's target in small: on the tiny split (one oven and one dishwasher view) icp+gtsam
+    keeps at least 90 % of its clean part success at 20 % outliers + 10 % random label flips,
+    and the same method with its robust parts switched off (no Geman-McClure scale, no
+    relabelling, no ICP kernel) does not: the robust weighting does it, not luck."""
+    from _eval_helpers import tiny_split
+    from evaluation.robustness import run_robustness
+
+    split = tiny_split(tmp_path_factory)
+    plain = "icp+gtsam[kernel_scale=1e9;relabel_margin=0;robust_kernel=none]"
+    records = run_robustness(split, ["icp+gtsam", plain], tmp_path / "run", axes=["combined"], per_category=1)
+    rows = summarise(records)
+    robust, ablated = target_check(rows, "icp+gtsam"), target_check(rows, plain)
+    assert robust["cases"] == 2 and robust["clean"] >= 0.75
+    assert robust["met"], robust
+    assert ablated["perturbed"] < robust["perturbed"] - 0.25, ablated
