@@ -71,7 +71,7 @@ def plot(episodes: dict[str, list[dict]], out: Path) -> None:
         steps = [r["step"] for r in rows]
         axes[0].plot(steps, [1e3 * r["chamfer_m"] for r in rows], label=name)
         axes[1].plot(steps, [r["rotation_error_deg"] for r in rows], label=name)
-    axes[0].set(xlabel="step", ylabel="chamfer distance target-to-source (mm)", yscale="log",
+    axes[0].set(xlabel="step", ylabel="chamfer distance target-to-source (mm)",
                 title="chamfer distance per step")
     axes[1].set(xlabel="step", ylabel="rotation error (deg)", yscale="log", title="rotation error per step")
     for ax in axes:
