@@ -5,12 +5,15 @@ Run:  OMP_NUM_THREADS=1 nice python benchmarks/bench_evaluator.py [--split-dir d
 or, timed by pytest-benchmark (a tiny split it makes itself):
       OMP_NUM_THREADS=1 nice python -m pytest benchmarks/bench_evaluator.py -o python_files=bench_*.py --benchmark-enable
 
-Overhead = (evaluator wall time - sum of the estimates' time_s) / sum of time_s, over a fresh run
-with the in-process backend (workers 1), so nothing runs in parallel and the difference is the
-evaluator: loading observations and ground truth, the protocol, scoring, writing and fsyncing
-results.jsonl, the final sort (the report is written afterwards and is not part of the run). The
-per-record in-worker share (``eval_time_s - time_s``) is printed too; for the process backend
-it is the part that matters. First-use costs (loading a model, building a method) count as overhead.
+Overhead = (evaluator wall time - sum of the estimates' time_s - method set-up) / sum of time_s,
+over a fresh run with the in-process backend (workers 1), so nothing runs in parallel and the
+difference is the evaluator: loading models, observations and ground truth, the protocol,
+scoring, writing results.jsonl, the final sort (the report is written afterwards and is not part
+of the run). Method set-up (``method_setup_s``: building a method once per worker, e.g. loading a
+checkpoint) is the method's cost outside its estimate time and is reported on its own. The
+per-record in-worker share (``eval_time_s - time_s - method_setup_s``) is printed too; for the
+process backend it is the part that matters. ``--run-dir`` gives the same figures for a finished
+run folder (e.g. runs/benchmark).
 """
 from __future__ import annotations
 
@@ -36,16 +39,30 @@ def measure_overhead(cases, methods, out_dir: Path, workers: int = 1) -> dict:
 
     load_plugins()
     run = evaluate(cases, methods, out_dir, workers=workers, backend="process")
-    ok = [r for r in run.records if r["status"] == "ok"]
+    return overhead_of(run.records, run.wall_s, workers, cases=len(cases), methods=list(methods))
+
+
+def overhead_of(records, wall_s: float, workers: int, **info) -> dict:
+    """Overhead figures of a run's records (see the module docstring)."""
+    ok = [r for r in records if r["status"] == "ok"]
     method_s = float(sum(r["time_s"] for r in ok))
-    in_worker = float(sum(r["eval_time_s"] - r["time_s"] for r in ok))
+    setup_s = float(sum(r.get("method_setup_s", 0.0) for r in records))
+    in_worker = float(sum(r["eval_time_s"] - r["time_s"] - r.get("method_setup_s", 0.0) for r in ok))
     return {
-        "cases": len(cases), "methods": list(methods), "records": len(run.records), "failed": len(run.records) - len(ok),
-        "workers": workers, "wall_s": run.wall_s, "method_s": method_s,
-        "overhead_frac": (run.wall_s * workers - method_s) / method_s if workers == 1 else None,
+        **info, "records": len(records), "failed": len(records) - len(ok), "workers": workers, "wall_s": wall_s,
+        "method_s": method_s, "method_setup_s": setup_s,
+        "overhead_frac": (wall_s - method_s - setup_s) / method_s if workers == 1 else None,
         "in_worker_overhead_frac": in_worker / method_s,
-        "per_record_overhead_ms": 1000 * np.median([r["eval_time_s"] - r["time_s"] for r in ok]),
+        "per_record_overhead_ms": 1000 * float(np.median([r["eval_time_s"] - r["time_s"] - r.get("method_setup_s", 0.0)
+                                                          for r in ok])),
     }
+
+
+def overhead_of_run_dir(run_dir: Path, wall_s: float, workers: int) -> dict:
+    """Overhead figures of a finished run folder (``wall_s`` of the evaluation as printed by the CLI)."""
+    from evaluation.evaluator import read_records
+
+    return overhead_of(read_records(Path(run_dir) / "results.jsonl"), wall_s, workers, run=str(run_dir))
 
 
 def _tiny_split(root: Path) -> Path:
@@ -84,7 +101,15 @@ def main() -> None:
     parser.add_argument("--per-category", type=int, default=2)
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--json", type=Path)
+    parser.add_argument("--run-dir", type=Path, help="Figures of an existing run folder instead of a new run "
+                        "(give --wall-s, the evaluation time the CLI printed, and --workers)")
+    parser.add_argument("--wall-s", type=float)
     args = parser.parse_args()
+    if args.run_dir:
+        figures = overhead_of_run_dir(args.run_dir, args.wall_s, args.workers)
+        for key, value in figures.items():
+            print(f"{key:<26} {value:.4f}" if isinstance(value, float) else f"{key:<26} {value}")
+        return
     from artpose.data import load_split
 
     cases = subsample(load_split(args.split_dir), args.per_category)

@@ -130,7 +130,9 @@ def run_task(task: CaseTask) -> dict[str, Any]:
         if seen.init_root_pose is not None:
             record["init_rot_err_deg"] = float(rotation_error_deg(seen.init_root_pose, camera_T_root))
             record["init_trans_err_m"] = float(np.linalg.norm(seen.init_root_pose[:3, 3] - camera_T_root[:3, 3]))
+        t0 = time.perf_counter()
         runner = _runner(task.method, task.method_options)
+        record["method_setup_s"] = time.perf_counter() - t0  # building the method (once per worker): not evaluation work
         seen.check_against(model.link_names)
         t0 = time.perf_counter()
         estimate = runner.estimate(model, seen)

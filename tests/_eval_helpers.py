@@ -107,7 +107,7 @@ def strip_times(records):
     """Records without their time fields (what must be identical between equal runs)."""
     out = []
     for rec in records:
-        rec = {k: v for k, v in rec.items() if k not in ("time_s", "eval_time_s")}
+        rec = {k: v for k, v in rec.items() if k not in ("time_s", "eval_time_s", "method_setup_s")}
         if "estimate" in rec:
             rec["estimate"] = {k: v for k, v in rec["estimate"].items() if k != "time_s"}
         out.append(rec)
