@@ -27,7 +27,7 @@ class DistanceField:
     (metres) covering the points' bounding box plus ``margin`` (metres); at most ``max_cells`` cells
     per axis (the voxel grows to respect it)."""
 
-    def __init__(self, tree: NearestNeighbours, voxel: float, margin: float, block: int = 4, max_cells: int = 256):
+    def __init__(self, tree: NearestNeighbours, voxel: float, margin: float, block: int = 4, max_cells: int = 128):
         if not (np.isfinite(voxel) and voxel > 0 and np.isfinite(margin) and margin >= 0 and block >= 1):
             raise ConfigError(f"DistanceField: expected voxel > 0, margin >= 0, block >= 1, got {voxel}, {margin}, {block}")
         points = tree.points
