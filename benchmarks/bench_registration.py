@@ -26,7 +26,6 @@ import argparse
 import json
 import logging
 import os
-import sys
 import time
 from collections import defaultdict
 from collections.abc import Callable, Iterator
@@ -35,12 +34,10 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from artpose.data import load_split  # noqa: E402
-from artpose.geometry import rotation_error_deg, transform_points  # noqa: E402
-from artpose.registration import GlobalThenLocal, Registrar  # noqa: E402
-from evaluation.protocols import Protocol, case_rng  # noqa: E402
+from artpose.data import load_split
+from artpose.geometry import rotation_error_deg, transform_points
+from artpose.registration import GlobalThenLocal, Registrar
+from evaluation.protocols import Protocol, case_rng
 
 log = logging.getLogger("bench_registration")
 

@@ -239,3 +239,27 @@ def test_source_to_target_direction_registers_but_less_well(pair):
     init_rot = _errors(init, pair.true_target_T_source, pair.source, pair.diagonal)[0]
     assert errors["source-to-target"] < init_rot
     assert errors["target-to-source"] < errors["source-to-target"]
+
+
+def test_root_registration_benchmark_runs_on_a_tiny_split(tmp_path, monkeypatch):
+    """benchmarks/bench_registration.run on a one-instance split: rows, summary and the markdown."""
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    from artpose.data import make_split
+
+    spec = importlib.util.spec_from_file_location(
+        "bench_registration", Path(__file__).resolve().parents[1] / "benchmarks" / "bench_registration.py")
+    bench = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, "bench_registration", bench)  # dataclasses look their module up there
+    spec.loader.exec_module(bench)
+    make_split(tmp_path, categories=["oven"], instances=1, views=1, max_points=512)
+    report = bench.run(tmp_path, {"icp": lambda s: Open3DICP(scale=s)}, trials=2, source_points=1024)
+    rows = report["rows"]
+    assert report["settings"]["problems"] == 1 and len(rows) == 2
+    assert [r["cold"] for r in rows] == [True, False]
+    stats = report["summary"]["icp"]["all"]
+    assert stats["n"] == 2 and 0 <= stats["success_rate"] <= 1
+    assert stats["mean_rotation_deg"] < 10.0  # an oven body from a 30 degree init
+    assert "| icp |" in bench.format_markdown(report)
