@@ -183,7 +183,9 @@ class GtsamJointSolver:
     association_k: candidates per point for the camera-facing association (1: plain nearest).
     relabel_margin: a point joins another part whose model is closer by this fraction of the
         diagonal (0: labels kept as given).
-    flip_candidates: also try the root turned half round about its principal axes.
+    flip_candidates: also try the root turned half round about its principal axes; a candidate
+        is kept when its root points fit within ``flip_fit`` times the given pose's fit plus
+        ``flip_slack`` of the diagonal (mean truncated distance).
     ambiguity, max_contenders: candidates whose scanned cost is within ``ambiguity`` times the
         best (at most ``max_contenders``) each get ``contender_rounds`` rounds, and the one that
         then explains the points best is solved through.
@@ -204,6 +206,8 @@ class GtsamJointSolver:
     association_k: int = 6
     relabel_margin: float = 0.01
     flip_candidates: bool = True
+    flip_fit: float = 1.2
+    flip_slack: float = 0.003
     ambiguity: float = 1.25
     max_contenders: int = 2
     contender_rounds: int = 4
@@ -238,7 +242,7 @@ class GtsamJointSolver:
         for base in bases:
             candidates.append(base)
             candidates.extend(base @ f for f in flips)
-        # keep the flips that fit the observed root about as well as the given poses do
+        # keep the given poses, and the flips that fit the observed root about as well as they do
         root_obs = subsample(observed[0], self.scan_points)
         if len(root_obs) < self.few_points:
             return candidates
@@ -246,8 +250,10 @@ class GtsamJointSolver:
         for c in candidates:
             in_root = root_obs @ invert_pose(c)[:3, :3].T + invert_pose(c)[:3, 3]
             fits.append(float(np.minimum(samples.trees[0].query(in_root)[0], truncate).mean()))
-        best_base = min(fits[i * (len(flips) + 1)] for i in range(len(bases)))
-        return [c for c, f in zip(candidates, fits) if f <= 1.5 * best_base + 0.01 * model.diagonal]
+        stride = len(flips) + 1
+        best_base = min(fits[i * stride] for i in range(len(bases)))
+        return [c for k, (c, f) in enumerate(zip(candidates, fits))
+                if k % stride == 0 or f <= self.flip_fit * best_base + self.flip_slack * model.diagonal]
 
     def _scan_all(self, model, tree, samples, observed_scan, camera_T_root, q, truncate, fine=True,
                   free_space: FreeSpace | None = None):
