@@ -112,6 +112,8 @@ class FPFHRansac:
         elif result.fitness < self.min_fitness:
             converged = False
             message = f"best RANSAC pose explains only {result.fitness:.2f} of the observed points (< {self.min_fitness})"
+        if message:
+            log.debug("%s: %s", self.name, message)
         return make_result(prepared.tree, target, invert_pose(model_T_observed), prepared.scale, start,
                            converged=converged, iterations=0, message=message,
                            extras={"scale_m": prepared.scale, "ransac_fitness": float(result.fitness),

@@ -227,6 +227,8 @@ class Open3DICP:
                 converged = False
                 message = (f"diverged: the final pose fits {chamfers[-1] / chamfers[best]:.2f}x worse (chamfer) "
                            f"than the pose after call {best + 1}, which is returned")
+        if message:
+            log.debug("%s: %s", self.name, message)
         return make_result(prepared.tree, target, answer, prepared.scale, start,
                            converged=converged, iterations=iterations, trajectory=trajectory,
                            message=message, extras={"scale_m": prepared.scale})

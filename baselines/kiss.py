@@ -169,6 +169,8 @@ class KissICPRegistrar:
         converged = stage_done and not message and index == len(self.stages) - 1
         if not converged and not message:
             message = f"last stage did not settle within {self.stages[-1].max_iterations} iterations"
+        if message:
+            log.debug("%s: %s", self.name, message)
         return make_result(prepared.tree, target, as_target_T_source(pose), scale, start,
                            converged=converged, iterations=iterations, trajectory=trajectory,
                            message=message, extras={"scale_m": scale})
