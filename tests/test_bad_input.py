@@ -327,3 +327,21 @@ def test_huge_cloud_is_voxel_downsampled_per_label_with_a_warning(laptop, caplog
         result = artpose.estimate(model, obs, method="icp+gtsam", max_observed_points=5_000)
     assert "voxel-downsampled" in caplog.text
     assert all(np.all(np.isfinite(T)) for T in result.camera_T_link.values())
+
+
+def test_robustness_command_refuses_bad_methods_axes_and_a_folder_in_use(tmp_path_factory, tmp_path, capfd):
+    import os
+
+    from _eval_helpers import tiny_split
+
+    code, err = _run_main(["robustness", "--methods", "icp+gtsm", "--out", str(tmp_path / "r")], capfd)
+    _assert_one_error_line(code, err, "icp+gtsam")
+    code, err = _run_main(["robustness", "--methods", "icp+gtsam", "--axes", "weather", "--out", str(tmp_path / "r")], capfd)
+    _assert_one_error_line(code, err, "depth_noise")
+    busy = tmp_path / "busy"
+    busy.mkdir()
+    (busy / ".lock").write_text(str(os.getpid()))  # a live process holds the folder
+    code, err = _run_main(["robustness", "--methods", "icp+gtsam", "--data", str(tiny_split(tmp_path_factory)),
+                           "--axes", "combined", "--out", str(busy)], capfd)
+    _assert_one_error_line(code, err, "no other run is writing")
+    assert not (busy / "results.jsonl").exists()
