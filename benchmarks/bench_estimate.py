@@ -6,7 +6,8 @@ Run:  OMP_NUM_THREADS=1 python benchmarks/bench_estimate.py [--split-dir data/bu
 For every case and method: the observation with the evaluator's refine init (evaluation.protocols:
 rotation up to 30 degrees, translation up to 5 % of the diagonal, seeded by (seed, case id)), joint
 states unknown; ``artpose.estimate`` timed around ``method.estimate`` only (model loading, imports and
-the method's construction excluded; the first call per method is a warm-up and is not timed), scored
+the method's construction excluded; the first call per method is a warm-up and is not timed; with
+``--repeats N`` a case's time is its best of N calls, as timeit does), scored
 with evaluation.metrics.score_estimate. Prints per method: mean child-part rotation error (degrees),
 mean joint error (revolute degrees; prismatic % of the object diagonal), median and p90 wall time
 (ms) and median CPU time of the process (ms; what a loaded machine does not inflate),
@@ -53,7 +54,7 @@ def run(split_dir: str = "data/builtin", split: str = "test", methods=("icp+gtsa
             metrics = score_estimate(reference, estimate.camera_T_link, estimate.joints, truth, prepared)
             child_rot = [p.rot_err_deg for p in metrics.parts if p.index > 0]
             rows.append({"case": case.id, "category": case.category, "method": method,
-                         "time_s": float(np.median(times)), "cpu_s": float(np.median(cpu)), "points": int(len(prepared.points)),
+                         "time_s": float(np.min(times)), "cpu_s": float(np.min(cpu)), "points": int(len(prepared.points)),
                          "root_rot_deg": metrics.parts[0].rot_err_deg, "child_rot_deg": child_rot})
             for j in metrics.joints:
                 part = metrics.parts[j.part]
