@@ -31,7 +31,7 @@ from scipy.optimize import least_squares
 
 from artpose.errors import ConfigError, ObservationError
 from artpose.geometry import (NearestNeighbours, axis_angle_matrix, batched_chamfer, invert_pose,
-                              make_pose, rotvec_to_matrix, transform_points)
+                              make_pose, rotation_error_deg, rotvec_to_matrix, transform_points)
 from artpose.model import ArticulatedObject, Joint, JointType
 from artpose.observation import Observation
 from artpose.pipeline import Estimate
@@ -53,7 +53,8 @@ class DenseConfig:
     distance in voxels; min_part_points: fewer observed points than this and the part gets no
     rigid fit (it still counts in the joint refinement); joint_grid: joint states tried per joint;
     refine_rounds: re-association rounds of the final least squares; init_radius: refine mode
-    keeps correspondences within this fraction of the diagonal of the init; seed: RANSAC seed.
+    keeps correspondences within this fraction of the diagonal of the init, and root candidates
+    within init_max_angle_deg of it; seed: RANSAC seed.
     """
 
     points_per_part: int = 2000
@@ -65,6 +66,7 @@ class DenseConfig:
     joint_grid: int = 24
     refine_rounds: int = 8
     init_radius: float = 0.35
+    init_max_angle_deg: float = 60.0
     max_points: int = 1500
     seed: int = 0
 
@@ -384,6 +386,10 @@ class DenseEstimator:
             part_T_base = invert_pose(base_T_part[part.index])
             for flip in _half_turns(samples[part.index]):
                 candidates.append(fit.camera_T_part @ flip @ part_T_base)
+        if init is not None:
+            # refine mode: the init is within the protocol's error; far-off fits (flips) are not
+            candidates = [c for c in candidates
+                          if rotation_error_deg(c, init) <= self.config.init_max_angle_deg]
         if not candidates:
             log.warning("dense: no part could be fitted; starting from the observed centroid")
             centre = np.concatenate([o for o in observed if len(o)]).mean(axis=0)

@@ -9,11 +9,15 @@ shape without a trained network:
 2. a differentiable forward kinematics in torch (:class:`TorchKinematics`, vectorised over
    restarts and points) maps root pose (axis-angle + translation) and joint states (limits by a
    sigmoid reparametrisation) to every part's camera pose;
-3. Adam minimises robust (Geman-McClure) keypoint distances plus a Cauchy-robust chamfer of the
-   observed points to their parts' model points, for a batch of restarts at once: in global mode
-   candidate root rotations (the 24 rotations of the cube and rotations from keypoint-match
-   RANSAC), in refine mode the given init and small turns of it; the lowest cost wins and is
-   polished with more points.
+3. starts: in global mode 144 root rotations (the cube's 24, the icosahedron's 60 twice) plus
+   rotations from a seeded RANSAC on the keypoint matches, each placed behind the observed root
+   points; in refine mode the given init and six 25-degree turns of it, each with three joint
+   states; every start gets a few batched point-to-plane ICP steps of the root (numpy);
+4. the best distinct starts get joint states from a grid per joint (root outwards), then Adam
+   minimises robust (Geman-McClure) keypoint distances plus a Cauchy-robust chamfer of the
+   observed points to their parts' model points over root pose and joint states together, for
+   all survivors at once, in two stages of fewer survivors and more points; the lowest cost wins
+   and is polished by L-BFGS on more points.
 """
 from __future__ import annotations
 
