@@ -495,10 +495,11 @@ def write_curves(records: Sequence[Mapping[str, Any]], out_dir: str | Path, img_
     atomic_write_text(written["csv"], buffer.getvalue())
     atomic_write_text(written["tables"], format_tables(rows))
     atomic_write_text(written["summary"], json.dumps({"rows": rows, "target": target_check(rows)}, indent=1))
-    methods = sorted({r["method"] for r in rows})
+    # methods that never produced an estimate (no checkpoint, ...) stay in the tables, not in the plots
+    methods = sorted({r["method"] for r in rows if r["failed"] < r["cases"]})
     styles = ["-", "--", "-.", ":"]
     for axis in [a for a in AXES if any(r["axis"] == a for r in rows)]:
-        fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+        fig, axes = plt.subplots(1, 2, figsize=(13, 4.2))
         for i, method in enumerate(methods):
             line = sorted((r for r in rows if r["method"] == method and r["axis"] == axis), key=lambda r: r["level"])
             if not line:
@@ -516,8 +517,9 @@ def write_curves(records: Sequence[Mapping[str, Any]], out_dir: str | Path, img_
             if axis == "points":
                 ax.set_xscale("log", base=2)
             ax.grid(alpha=0.3)
-        axes[1].legend(fontsize=6, ncol=2, loc="best")
-        fig.suptitle(f"robustness: {axis} ({rows[0]['cases'] if rows else 0} cases per point)")
+        axes[1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0)
+        cases = max(r["cases"] for r in rows if r["axis"] == axis)
+        fig.suptitle(f"robustness: {axis} ({cases} cases per point)")
         fig.tight_layout()
         png = io.BytesIO()
         fig.savefig(png, format="png", dpi=90, metadata={"Software": None})
