@@ -77,6 +77,7 @@ def main() -> None:
     parser.add_argument("--source-points", type=int, default=1024)
     parser.add_argument("--checkpoint", action="append", default=[], help="NAME=PATH (repeatable; default: the shipped one)")
     parser.add_argument("--max-steps", default="", help="comma-separated step budgets (default: the checkpoint's)")
+    parser.add_argument("--level-budget", type=int, default=None, help="moves per level before refining (default: the checkpoint's)")
     parser.add_argument("--greedy", action="store_true", help="add the greedy agent's row")
     parser.add_argument("--estimate", default="", help="also time artpose.estimate with this method")
     parser.add_argument("--categories", default="")
@@ -96,7 +97,7 @@ def main() -> None:
     for name, path in checkpoints:
         for budget in budgets:
             label = name if budget is None else f"{name} (max {budget} steps)"
-            rows = run_rows(lambda diag: ReaperRegistrar(checkpoint=path, max_steps=budget), problems)
+            rows = run_rows(lambda diag: ReaperRegistrar(checkpoint=path, max_steps=budget, level_budget=args.level_budget), problems)
             results[label] = summarise(rows)
     if args.greedy:
         from baselines.greedy import GreedyAgent

@@ -49,6 +49,9 @@ class ReaperConfig:
     # ---- episodes
     max_steps: int = 40
     """step budget of one episode (a step applies one rotation and one translation primitive)."""
+    level_budget: int = 3
+    """moves per magnitude level after which the agent takes stop (refine) itself at inference and
+    evaluation (0 = only when both heads say none); bounds an episode to 8 x this many steps."""
     init_max_angle_deg: float = 30.0
     """initial rotation error of training episodes: uniform in [0, this] degrees."""
     init_max_translation: float = 0.05

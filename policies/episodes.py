@@ -188,8 +188,11 @@ def _moved(ctx: EpisodeContext, pose: np.ndarray) -> np.ndarray:
 def run_episodes(policy: ReaperPolicy, contexts: list[EpisodeContext], inits: list[np.ndarray], max_steps: int,
                  mode: str = "greedy", beta: float = 0.0, rng: np.random.Generator | None = None,
                  record: bool = False, label: bool = False, eta: float = 0.5,
-                 keep_trajectories: bool = False) -> EpisodeResult:
+                 keep_trajectories: bool = False, level_budget: int = 0) -> EpisodeResult:
     """Run one episode per context in lock-step batches.
+
+    ``level_budget`` > 0: after that many moves at one level the agent takes stop (refine) itself,
+    so an episode ends within 8 x level_budget steps even where the network keeps moving.
 
     mode ``greedy``: argmax of each head; ``sample``: sample both heads (PPO rollouts).
     With ``beta`` > 0 the expert acts instead of the policy with that probability (DAgger mixing).
@@ -199,6 +202,7 @@ def run_episodes(policy: ReaperPolicy, contexts: list[EpisodeContext], inits: li
     n = len(contexts)
     states = [RegistrationState(np.asarray(p, dtype=float).copy()) for p in inits]
     taken = [0] * n
+    at_level = [0] * n
     records: list[StepRecord] = []
     trajectories = [[s.target_T_source] for s in states] if keep_trajectories else None
     target = torch.from_numpy(np.stack([c.net_target for c in contexts]))
@@ -213,9 +217,10 @@ def run_episodes(policy: ReaperPolicy, contexts: list[EpisodeContext], inits: li
         active = [i for i in range(n) if not states[i].done]
         if not active:
             break
-        sel = torch.as_tensor(active)
+        everyone = len(active) == n
+        sel = slice(None) if everyone else torch.as_tensor(active)
         source = torch.from_numpy(np.stack([_moved(contexts[i], states[i].target_T_source) for i in active]))
-        idx = [(a[sel], b[sel]) for a, b in source_idx]
+        idx = source_idx if everyone else [(a[sel], b[sel]) for a, b in source_idx]
         feats, _ = policy.encode(source, idx if idx else None)
         levels = torch.as_tensor([states[i].level for i in active])
         residual = None
@@ -239,7 +244,10 @@ def run_episodes(policy: ReaperPolicy, contexts: list[EpisodeContext], inits: li
             action = (int(act_r[j]), int(act_t[j]))
             if beta > 0 and rng.random() < beta:
                 action = labels
+            if level_budget and at_level[i] >= level_budget:
+                action = (NONE, NONE)
             new_state = step_state(ctx, state, *action)
+            at_level[i] = 0 if new_state.level != state.level else at_level[i] + 1
             reward = 0.0
             if ctx.scorer is not None:
                 if action == (NONE, NONE):

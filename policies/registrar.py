@@ -35,6 +35,8 @@ class ReaperRegistrar:
         bounding-box diagonal, as in training).
     seed: seeds the point subsampling, so the same inputs give the same pose.
     threads: torch threads during ``register`` (1 is fastest for this small network).
+    level_budget: moves per level before the agent refines itself (default the checkpoint config's;
+        0 = refine only when the network says none twice).
     inlier_frac: inlier threshold of the reported fitness / RMSE, as a fraction of ``scale``.
     """
 
@@ -42,7 +44,7 @@ class ReaperRegistrar:
 
     def __init__(self, checkpoint: str | Path | None = None, max_steps: int | None = None,
                  num_points: int | None = None, scale: float | None = None, seed: int = 0, threads: int = 1,
-                 inlier_frac: float = 0.02, name: str = "reaper"):
+                 inlier_frac: float = 0.02, level_budget: int | None = None, name: str = "reaper"):
         loaded = load_policy(checkpoint)
         self.policy, self.config = loaded.policy, loaded.config
         self.checkpoint = checkpoint
@@ -52,6 +54,7 @@ class ReaperRegistrar:
             raise ConfigError(f"ReaperRegistrar: expected max_steps >= 1 and num_points > {max(self.config.sa_npoints)}, "
                               f"got {self.max_steps}, {self.num_points}")
         self.scale, self.seed, self.threads = scale, int(seed), int(threads)
+        self.level_budget = int(self.config.level_budget if level_budget is None else level_budget)
         self.inlier_frac = float(inlier_frac)
         self.schedule = MagnitudeSchedule()
         self.name = name
@@ -80,7 +83,8 @@ class ReaperRegistrar:
         threads = torch.get_num_threads()
         torch.set_num_threads(self.threads)
         try:
-            episode = run_episodes(self.policy, [ctx], [init], self.max_steps, keep_trajectories=True)
+            episode = run_episodes(self.policy, [ctx], [init], self.max_steps, keep_trajectories=True,
+                                   level_budget=self.level_budget)
         finally:
             torch.set_num_threads(threads)
         final = episode.final[0]
