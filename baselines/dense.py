@@ -318,9 +318,15 @@ class DenseEstimator:
         _, camera_T_root, q = best
         # 4. joint-constrained refinement on all points
         voxel = min(features.voxels)
+        solved = None
         if self.child_solver is not None:
             solution = self.child_solver.solve(model, observation, camera_T_root, q)
-            camera_T_root, q = solution.camera_T_root, np.asarray(solution.q, dtype=float)
+            solved = solution.camera_T_root, np.asarray(solution.q, dtype=float)
+            if init is not None and rotation_error_deg(solved[0], init) > cfg.init_max_angle_deg:
+                log.info("dense: the child solver left the init's neighbourhood; least squares instead")
+                solved = None
+        if solved is not None:
+            camera_T_root, q = solved
         else:
             camera_T_root, q = fit.refine(camera_T_root, q, cfg.refine_rounds, 2.0 * voxel)
             # a second joint pass catches children the first root guess had misplaced
