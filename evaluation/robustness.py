@@ -271,7 +271,7 @@ def _run_task(task: _Task) -> list[dict[str, Any]]:
 
     model, reference = _cached(task.model_path, lambda: (lambda m: (m, ModelReference(m)))(load_model(task.model_path)))
     truth = GroundTruth.load(task.ground_truth_path)
-    clean_hi = _cached(f"{task.case_id}/{task.seed}", lambda: clean_render(model, truth, task.seed, task.case_id))
+    clean_hi = _cached(f"{task.ground_truth_path}/{task.seed}", lambda: clean_render(model, truth, task.seed, task.case_id))
     records = []
     try:
         from artpose.registry import get_method
