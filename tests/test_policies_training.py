@@ -149,3 +149,12 @@ def test_gauss_newton_row_points_back_to_the_truth(problems):
     assert gn[4] < -0.3 and abs(gn[4]) > max(abs(gn[3]), abs(gn[5]))
     at_truth = residual_inputs(ctx, p.target_T_source, 2, cfg.level_scale, cfg.sa_radius[0])[-1]
     assert abs(at_truth[4]) < abs(gn[4])
+
+
+def test_shipped_checkpoint_loads_and_is_small():
+    from policies.checkpoint import DEFAULT_CHECKPOINT
+
+    assert DEFAULT_CHECKPOINT.is_file(), "the default checkpoint ships in the repository"
+    assert DEFAULT_CHECKPOINT.stat().st_size <= 20 * 2**20
+    ckpt = load_checkpoint(DEFAULT_CHECKPOINT, expect=get_config("default"))
+    assert ckpt.optimizer is None and "artpose train" in ckpt.meta.get("command", "")
