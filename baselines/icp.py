@@ -8,10 +8,16 @@ opposite (full model onto the partial view, normals estimated on the observation
 kept for comparison (docs/benchmarks.md, "Root registration").
 
 Correspondence thresholds and robust-kernel widths shrink over a few stages (fractions of the object
-scale). Each stage is one Open3D call of a fixed number of iterations (relative criteria off), so
-the iteration count is exact; every call's pose goes into the trajectory, and the very last
-iteration runs as a call of its own: the registration has converged when that iteration moved the
-pose less than the tolerance.
+scale). The loop is ours, the solve Open3D's: each iteration pairs every moving point with its
+nearest fixed point within the stage's threshold (a SciPy KD-tree built once per source and cached;
+Open3D's ``registration_icp`` rebuilds its tree on every call, about a fifth of the time), then
+``TransformationEstimationPointToPlane`` (with the stage's robust kernel) or ``...PointToPoint``
+computes the update. A stage ends after its iterations or as soon as one iteration moves the pose
+less than the tolerance; the registration has converged when the very last iteration did. A run
+that has not converged (or whose last stage wandered off, see ``divergence_ratio``) is started again
+from its pose turned by +-``restart_deg`` about the camera axes through the view's centre, and the
+start whose answer fits best (chamfer) is kept: on the built-in test split this took the mean root
+rotation error from 1.12 to 0.87 degrees at no cost to the median time (docs/benchmarks.md).
 """
 from __future__ import annotations
 
@@ -22,9 +28,10 @@ from dataclasses import dataclass
 
 import numpy as np
 import open3d as o3d
+from scipy.spatial import cKDTree
 
 from artpose.errors import ConfigError
-from artpose.geometry import NearestNeighbours, invert_pose
+from artpose.geometry import NearestNeighbours, axis_angle_matrix, invert_pose, make_pose
 from artpose.registration import RegistrationResult, check_clouds
 from baselines._common import SourceCache, make_result, pose_change, resolve_scale
 
@@ -41,8 +48,8 @@ DIRECTIONS = ("target-to-source", "source-to-target")
 @dataclass(frozen=True)
 class IcpStage:
     """One ICP stage: correspondences farther than ``max_distance`` are dropped; ``kernel`` is the
-    robust kernel's width (None: plain least squares); both fractions of the scale; exactly
-    ``max_iterations`` Open3D iterations; ``stride`` > 1 keeps every stride-th point of both clouds
+    robust kernel's width (None: plain least squares); both fractions of the scale; at most
+    ``max_iterations`` iterations (fewer once one moves the pose less than the tolerance); ``stride`` > 1 keeps every stride-th point of both clouds
     (a cheaper coarse stage)."""
 
     max_distance: float
@@ -57,10 +64,33 @@ DEFAULT_STAGES = (IcpStage(0.2, 10), IcpStage(0.1, 10, 0.02), IcpStage(0.05, 10,
 
 
 @dataclass
-class _Prepared:
-    """A source cloud made ready once: Open3D clouds with normals (one per stage stride), KD-tree, scale."""
+class _Fixed:
+    """The cloud ICP moves onto, per stage stride: Open3D cloud (with normals for point-to-plane)
+    and a KD-tree over its points, built once and queried every iteration."""
 
-    clouds: dict[int, o3d.geometry.PointCloud]
+    cloud: o3d.geometry.PointCloud
+    tree: cKDTree
+
+
+@dataclass
+class _Run:
+    """One run of the stages from one start: the pose it answers (target_T_source), every pose it
+    visited (start, then after each stage), iterations, converged, why not, and the answer's
+    chamfer (metres, lower is better)."""
+
+    answer: np.ndarray
+    trajectory: list[np.ndarray]
+    iterations: int
+    converged: bool
+    message: str
+    chamfer: float
+
+
+@dataclass
+class _Prepared:
+    """A source cloud made ready once: the fixed side per stride, KD-tree for the scores, scale."""
+
+    fixed: dict[int, _Fixed] | None
     tree: NearestNeighbours
     scale: float
 
@@ -85,7 +115,7 @@ class Open3DICP:
         None makes every stage plain least squares. Open3D's point-to-point estimation takes no
         kernel, so point-to-point ignores the stages' widths.
     scale: object size in metres (e.g. the model diagonal); None derives it from the source cloud.
-    stages: IcpStage sequence, run in order; ``max_iterations`` caps the total (None: their sum).
+    stages: IcpStage sequence, run in order; ``max_iterations`` caps one run's total (None: their sum).
     tolerance_deg / tolerance: convergence is the last iteration moving the pose less than this
         angle (degrees) and this distance (fraction of the scale).
     max_points: the observed cloud is thinned to at most this many points (even stride), None keeps all.
@@ -93,6 +123,11 @@ class Open3DICP:
         times the best chamfer among the poses after each call, that better pose is returned and the
         result says "diverged" (converged False); the trajectory still lists every pose visited.
         None turns the check off.
+    restart_deg: a run that did not converge (and found correspondences) is repeated from six
+        starts, its pose turned by +-this angle (degrees) about the camera x, y, z axes through
+        the view's centre; the answer with the lowest chamfer is kept, ``extras["restarts"]`` says
+        how many ran and ``iterations`` counts them all. None (or a ``max_iterations`` below the
+        stages' sum: a short run was asked for) turns restarts off.
     """
 
     needs_init = True
@@ -102,7 +137,7 @@ class Open3DICP:
                  max_iterations: int | None = None, tolerance_deg: float = 0.05, tolerance: float = 1e-3,
                  normal_neighbours: int = 20, direction: str = "target-to-source",
                  max_points: int | None = 1024, divergence_ratio: float | None = 1.1,
-                 name: str | None = None):
+                 restart_deg: float | None = 15.0, name: str | None = None):
         if variant not in VARIANTS:
             raise ConfigError(f"variant: expected one of {VARIANTS}, got {variant!r}")
         if robust_kernel not in KERNELS:
@@ -130,6 +165,7 @@ class Open3DICP:
         self.direction = direction
         self.max_points = max_points
         self.divergence_ratio = divergence_ratio
+        self.restart_deg = restart_deg
         self.min_points = 6 if variant == "point-to-plane" else 3
         default = "icp" if variant == "point-to-plane" else "icp-p2p"
         self.name = name or (default + (f"-{robust_kernel}" if robust_kernel and robust_kernel != "tukey" else "")
@@ -138,13 +174,18 @@ class Open3DICP:
 
     # ------------------------------------------------------------------ preparation
     def _prepare(self, source: np.ndarray) -> _Prepared:
-        cloud = _cloud(source)
-        if self.variant == "point-to-plane" and self.direction == "target-to-source":
+        fixed = self._fixed(source, {s.stride for s in self.stages}) if self.direction == "target-to-source" else None
+        return _Prepared(fixed, NearestNeighbours(source), resolve_scale(source, self.scale))
+
+    def _fixed(self, points: np.ndarray, strides: set[int]) -> dict[int, _Fixed]:
+        cloud = _cloud(points)
+        if self.variant == "point-to-plane":
             self._estimate_normals(cloud)  # on the full cloud: strided copies keep its normals
-        clouds = {1: cloud}
-        for stride in {s.stride for s in self.stages} - {1}:
-            clouds[stride] = cloud.select_by_index(np.arange(0, len(source), stride))
-        return _Prepared(clouds, NearestNeighbours(source), resolve_scale(source, self.scale))
+        out = {}
+        for stride in strides:
+            part = cloud if stride == 1 else cloud.select_by_index(np.arange(0, len(points), stride))
+            out[stride] = _Fixed(part, cKDTree(np.asarray(part.points)))
+        return out
 
     def _estimate_normals(self, cloud: o3d.geometry.PointCloud) -> None:
         k = min(self.normal_neighbours, len(cloud.points))
@@ -158,80 +199,108 @@ class Open3DICP:
         loss = _reg.TukeyLoss if self.robust_kernel == "tukey" else _reg.HuberLoss
         return _reg.TransformationEstimationPointToPlane(loss(kernel_width))
 
-    def _plan(self) -> list[tuple[int, IcpStage, int]]:
-        """(stage index, stage, iterations) of each Open3D call within the iteration budget; the
-        last iteration of all is a call of its own, so its motion tells convergence."""
-        calls, left = [], self.max_iterations
-        for index, stage in enumerate(self.stages):
-            n = min(stage.max_iterations, left)
-            if n > 0:
-                calls.append((index, stage, n))
-            left -= n
-        index, stage, n = calls[-1]
-        if n > 1:
-            calls[-1:] = [(index, stage, n - 1), (index, stage, 1)]
-        return calls
-
     @staticmethod
     def _chamfer(tree: NearestNeighbours, target: np.ndarray, target_T_source: np.ndarray) -> float:
         source_T_target = invert_pose(target_T_source)
         return float(tree.query(target @ source_T_target[:3, :3].T + source_T_target[:3, 3])[0].mean())
 
     # ------------------------------------------------------------------ registration
+    def _iterate(self, moving: dict[int, np.ndarray], fixed: dict[int, _Fixed], pose: np.ndarray,
+                 scale: float) -> tuple[np.ndarray, list[np.ndarray], int, str, float, float]:
+        """The stages' iterations from ``pose`` (fixed_T_moving): (pose, pose after each stage,
+        iterations, failure message or "", last iteration's angle (rad) and shift (m))."""
+        trajectory, iterations, message, angle, shift = [], 0, "", np.inf, np.inf
+        left = self.max_iterations
+        for index, stage in enumerate(self.stages):
+            if left <= 0:
+                break
+            points, target = moving[stage.stride], fixed[stage.stride]
+            threshold = stage.max_distance * scale
+            estimation = self._estimation(None if stage.kernel is None else stage.kernel * scale)
+            for _ in range(min(stage.max_iterations, left)):
+                moved = points @ pose[:3, :3].T + pose[:3, 3]
+                dist, idx = target.tree.query(moved, distance_upper_bound=threshold)
+                paired = np.flatnonzero(np.isfinite(dist))
+                if len(paired) < self.min_points:
+                    message = (f"no correspondences within {threshold:.4g} m at stage {index} "
+                               f"({len(paired)} pairs; initial pose too far?)")
+                    break
+                pairs = o3d.utility.Vector2iVector(np.stack([paired, idx[paired]], axis=1).astype(np.int32))
+                delta = np.asarray(estimation.compute_transformation(_cloud(moved), target.cloud, pairs))
+                updated = delta @ pose
+                angle, shift = pose_change(pose, updated)
+                pose, iterations, left = updated, iterations + 1, left - 1
+                if angle < self.tolerance_rad and shift < self.tolerance * scale:
+                    break  # this stage has settled: on to the next (tighter) one
+            if message:
+                break
+            trajectory.append(pose.copy())
+        return pose, trajectory, iterations, message, angle, shift
+
     def register(self, source: np.ndarray, target: np.ndarray,
                  init: np.ndarray | None = None) -> RegistrationResult:
         start = time.perf_counter()
         source, target, target_T_source = check_clouds(source, target, self.min_points, init, needs_init=True)
         prepared = self._cache.get(source)
-        observed = {1: _cloud(_thin(target, self.max_points))}
-        if self.direction == "source-to-target" and self.variant == "point-to-plane":
-            self._estimate_normals(observed[1])
-        for stride in {s.stride for s in self.stages} - {1}:
-            observed[stride] = observed[1].select_by_index(np.arange(0, len(observed[1].points), stride))
+        view = _thin(target, self.max_points)
+        strides = {s.stride for s in self.stages}
+        if self.direction == "target-to-source":  # the view moves onto the model part
+            moving, fixed = {k: view[::k] for k in strides}, prepared.fixed
+        else:  # the model part moves onto the view, whose normals and tree are built per call
+            moving, fixed = {k: source[::k] for k in strides}, self._fixed(view, strides)
+        # 1. the stages from the init
+        run = self._run(moving, fixed, prepared, view, target_T_source)
+        iterations, restarts = run.iterations, 0
+        # 2. a run that did not settle (or wandered off) starts again from its pose turned by
+        #    +-restart_deg about the camera axes through the view's centre; the best fit is kept
+        capped = self.max_iterations < sum(s.max_iterations for s in self.stages)  # a short run was asked for
+        if not run.converged and not run.message.startswith("no correspondences") and self.restart_deg and not capped:
+            for start_pose in self._restarts(run.answer, view.mean(axis=0)):
+                other = self._run(moving, fixed, prepared, view, start_pose)
+                iterations, restarts = iterations + other.iterations, restarts + 1
+                if other.chamfer < run.chamfer:
+                    run = _Run(other.answer, run.trajectory + other.trajectory, other.iterations, other.converged,
+                               other.message, other.chamfer)
+        if run.message:
+            log.debug("%s: %s", self.name, run.message)
+        return make_result(prepared.tree, target, run.answer, prepared.scale, start,
+                           converged=run.converged, iterations=iterations, trajectory=run.trajectory,
+                           message=run.message, extras={"scale_m": prepared.scale, "restarts": restarts})
 
+    def _restarts(self, target_T_source: np.ndarray, centre: np.ndarray) -> list[np.ndarray]:
+        poses = []
+        for axis in np.eye(3):
+            for sign in (1.0, -1.0):
+                turn = make_pose(axis_angle_matrix(axis, sign * np.radians(self.restart_deg)), np.zeros(3))
+                turn[:3, 3] = centre - turn[:3, :3] @ centre
+                poses.append(turn @ target_T_source)
+        return poses
+
+    def _run(self, moving: dict[int, np.ndarray], fixed: dict[int, _Fixed], prepared: _Prepared,
+             view: np.ndarray, target_T_source: np.ndarray) -> "_Run":
+        """The stages from one start (target_T_source), checked for convergence and divergence."""
         def as_target_T_source(p: np.ndarray) -> np.ndarray:
             return invert_pose(p) if self.direction == "target-to-source" else p.copy()
 
         pose = invert_pose(target_T_source) if self.direction == "target-to-source" else target_T_source
-        trajectory = [as_target_T_source(pose)]
-        iterations, message, angle, shift = 0, "", np.inf, np.inf
-        for index, stage, n in self._plan():
-            model, view = prepared.clouds[stage.stride], observed[stage.stride]
-            moving, fixed = (view, model) if self.direction == "target-to-source" else (model, view)
-            threshold = stage.max_distance * prepared.scale
-            kernel = None if stage.kernel is None else stage.kernel * prepared.scale
-            # relative criteria 0: Open3D runs exactly n iterations, so the count is exact
-            result = _reg.registration_icp(moving, fixed, threshold, pose, self._estimation(kernel),
-                                           _reg.ICPConvergenceCriteria(0.0, 0.0, n))
-            if result.fitness == 0.0:
-                message = f"no correspondences within {threshold:.4g} m at stage {index} (initial pose too far?)"
-                break
-            iterations += n
-            angle, shift = pose_change(pose, result.transformation)
-            pose = np.asarray(result.transformation)
-            trajectory.append(as_target_T_source(pose))
+        pose, visited, iterations, message, angle, shift = self._iterate(moving, fixed, pose, prepared.scale)
+        trajectory = [target_T_source.copy()] + [as_target_T_source(p) for p in visited]
         converged = not message and angle < self.tolerance_rad and shift < self.tolerance * prepared.scale
         if not converged and not message:
-            budget = "the iteration budget" if self.max_iterations < sum(s.max_iterations for s in self.stages) else "the stages"
+            budget = "the iteration budget" if iterations >= self.max_iterations else "the stages"
             message = (f"not converged: the last of {iterations} iterations ({budget}) still moved the pose "
                        f"{np.degrees(angle):.3g} deg / {shift:.3g} m")
-        answer = trajectory[-1]
-        if self.divergence_ratio is not None and len(trajectory) > 2:
+        chamfers = [self._chamfer(prepared.tree, view, T) for T in trajectory[1:]] or [np.inf]
+        answer, chamfer = trajectory[-1], chamfers[-1]
+        if self.divergence_ratio is not None and len(chamfers) > 1:
             # a later stage that leaves the plain fit clearly worse than an earlier pose has wandered
             # off (a small view pulled into another minimum): keep the better earlier pose, flagged
-            view = np.asarray(observed[1].points)
-            chamfers = [self._chamfer(prepared.tree, view, T) for T in trajectory[1:]]
             best = int(np.argmin(chamfers))
             if best != len(chamfers) - 1 and chamfers[-1] > self.divergence_ratio * chamfers[best]:
-                answer = trajectory[1 + best]
-                converged = False
+                answer, chamfer, converged = trajectory[1 + best], chamfers[best], False
                 message = (f"diverged: the final pose fits {chamfers[-1] / chamfers[best]:.2f}x worse (chamfer) "
-                           f"than the pose after call {best + 1}, which is returned")
-        if message:
-            log.debug("%s: %s", self.name, message)
-        return make_result(prepared.tree, target, answer, prepared.scale, start,
-                           converged=converged, iterations=iterations, trajectory=trajectory,
-                           message=message, extras={"scale_m": prepared.scale})
+                           f"than the pose after stage {best + 1}, which is returned")
+        return _Run(answer, trajectory, iterations, converged, message, chamfer)
 
     def __repr__(self) -> str:
         return (f"Open3DICP(variant={self.variant!r}, robust_kernel={self.robust_kernel!r}, scale={self.scale}, "

@@ -91,7 +91,9 @@ def test_local_registrars_recover_a_perturbation_of_a_partial_cloud(pair, name, 
 def test_icp_converges_and_says_so_from_a_small_error(pair):
     result = Open3DICP().register(pair.source, pair.target, _init(pair, 3, angle_deg=5.0, frac=0.01))
     assert result.converged and result.message == ""
-    assert result.iterations == sum(s.max_iterations for s in Open3DICP().stages)
+    # every stage stops once an iteration moves the pose less than the tolerance: fewer than the budget
+    assert 0 < result.iterations < sum(s.max_iterations for s in Open3DICP().stages)
+    assert result.extras["restarts"] == 0  # a converged run is not started again
 
 
 @pytest.mark.parametrize("registrar", [Open3DICP(max_iterations=1), Open3DICP("point-to-point", max_iterations=1),
@@ -213,12 +215,12 @@ def test_scale_follows_the_object_size(pair):
 
 
 def test_icp_returns_the_better_earlier_pose_when_a_later_stage_diverges(pair, monkeypatch):
-    registrar = Open3DICP()
+    registrar = Open3DICP(restart_deg=None)
     init = _init(pair, 6)
     honest = registrar.register(pair.source, pair.target, init)
     assert "diverged" not in honest.message
-    # pretend the last call's pose fits 1.5x worse than the pose after the first call
-    fake = iter([1.0, 1.2, 1.3, 1.5])
+    # pretend the last stage's pose fits 1.5x worse than the pose after the first stage
+    fake = iter([1.0, 1.2, 1.5])
     monkeypatch.setattr(Open3DICP, "_chamfer", staticmethod(lambda tree, target, pose: next(fake)))
     result = registrar.register(pair.source, pair.target, init)
     assert not result.converged and "diverged" in result.message
@@ -226,6 +228,22 @@ def test_icp_returns_the_better_earlier_pose_when_a_later_stage_diverges(pair, m
     assert not np.allclose(result.target_T_source, result.trajectory[-1])
     with pytest.raises(ConfigError):
         Open3DICP(divergence_ratio=0.5)
+
+
+def test_icp_starts_again_when_a_run_does_not_settle_and_keeps_the_best_fit(pair):
+    """Stages too short to settle from 30 degrees: six restarts from the pose turned +-restart_deg,
+    the best chamfer kept (never worse than the first run's); a settled run is not restarted."""
+    stages = (IcpStage(0.2, 2), IcpStage(0.05, 2, 0.01))
+    init = _init(pair, 1)
+    once = Open3DICP(stages=stages, restart_deg=None).register(pair.source, pair.target, init)
+    again = Open3DICP(stages=stages, restart_deg=15.0).register(pair.source, pair.target, init)
+    assert not once.converged and once.extras["restarts"] == 0
+    assert again.extras["restarts"] == 6 and again.iterations > once.iterations
+    assert again.chamfer_m <= once.chamfer_m + 1e-12
+    np.testing.assert_allclose(again.trajectory[0], init, atol=1e-12)
+    np.testing.assert_allclose(again.trajectory[-1], again.target_T_source, atol=1e-12)
+    settled = Open3DICP().register(pair.source, pair.target, pair.true_target_T_source)
+    assert settled.converged and settled.extras["restarts"] == 0
 
 
 def test_source_to_target_direction_registers_but_less_well(pair):
