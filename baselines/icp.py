@@ -16,8 +16,7 @@ computes the update. A stage ends after its iterations or as soon as one iterati
 less than the tolerance; the registration has converged when the very last iteration did. A run
 that has not converged (or whose last stage wandered off, see ``divergence_ratio``) is started again
 from its pose turned by +-``restart_deg`` about the camera axes through the view's centre, and the
-start whose answer fits best (chamfer) is kept: on the built-in test split this took the mean root
-rotation error from 1.12 to 0.87 degrees at no cost to the median time (docs/benchmarks.md).
+start whose answer fits best (chamfer) is kept (``restart_deg``, off by default).
 """
 from __future__ import annotations
 
@@ -126,8 +125,11 @@ class Open3DICP:
     restart_deg: a run that did not converge (and found correspondences) is repeated from six
         starts, its pose turned by +-this angle (degrees) about the camera x, y, z axes through
         the view's centre; the answer with the lowest chamfer is kept, ``extras["restarts"]`` says
-        how many ran and ``iterations`` counts them all. None (or a ``max_iterations`` below the
-        stages' sum: a short run was asked for) turns restarts off.
+        how many ran and ``iterations`` counts them all. None (the default) or a ``max_iterations``
+        below the stages' sum (a short run was asked for) turns restarts off. 15 degrees took the
+        standalone root registration's mean error from 1.12 to 0.87 degrees (built-in test split);
+        inside icp+gtsam, whose joint solve searches root candidates itself, they cost time and
+        no accuracy (docs/benchmarks.md, "Root registration"), hence off by default.
     """
 
     needs_init = True
@@ -137,7 +139,7 @@ class Open3DICP:
                  max_iterations: int | None = None, tolerance_deg: float = 0.05, tolerance: float = 1e-3,
                  normal_neighbours: int = 20, direction: str = "target-to-source",
                  max_points: int | None = 1024, divergence_ratio: float | None = 1.1,
-                 restart_deg: float | None = 15.0, name: str | None = None):
+                 restart_deg: float | None = None, name: str | None = None):
         if variant not in VARIANTS:
             raise ConfigError(f"variant: expected one of {VARIANTS}, got {variant!r}")
         if robust_kernel not in KERNELS:
