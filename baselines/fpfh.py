@@ -10,23 +10,27 @@ RANSAC draws per thread, so the same seed gives the same pose at a fixed thread 
 
 Symmetric parts (boxes, plates) have several poses that fit equally well; RANSAC picks one of them,
 which counts as a failure against the ground truth. An optional local Registrar composes through
-:class:`artpose.registration.GlobalThenLocal`.
+:class:`artpose.registration.GlobalThenLocal`. :class:`FPFHHypotheses` goes further: several seeds'
+poses and their 180-degree flips, each refined by ICP, the one kept that fits best while putting
+the fewest model points in space the camera saw through (docs/benchmarks.md, "Root registration").
 """
 from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import open3d as o3d
+from scipy.spatial import cKDTree
 
 from artpose.errors import ConfigError, RegistrationError
-from artpose.geometry import NearestNeighbours, invert_pose
+from artpose.geometry import NearestNeighbours, axis_angle_matrix, invert_pose, make_pose, transform_points
 from artpose.registration import RegistrationResult, check_clouds
 from baselines._common import SourceCache, make_result, resolve_scale
 
-__all__ = ["FPFHRansac"]
+__all__ = ["FPFHRansac", "FPFHHypotheses", "free_space_fraction", "principal_flips"]
 
 log = logging.getLogger(__name__)
 _reg = o3d.pipelines.registration
@@ -90,6 +94,27 @@ class FPFHRansac:
         scale = resolve_scale(source, self.scale)
         return _Prepared(self._features(source, self.voxel * scale, "source"), NearestNeighbours(source), scale)
 
+    def _ransac(self, prepared: _Prepared, observed: _Features, seed: int) -> _reg.RegistrationResult:
+        distance = 1.5 * self.voxel * prepared.scale
+        o3d.utility.random.seed(seed)
+        return _reg.registration_ransac_based_on_feature_matching(
+            observed.cloud, prepared.model.cloud, observed.features, prepared.model.features,
+            self.mutual_filter, distance, _reg.TransformationEstimationPointToPoint(False), 3,
+            [_reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), _reg.CorrespondenceCheckerBasedOnDistance(distance)],
+            _reg.RANSACConvergenceCriteria(self.max_iterations, self.confidence))
+
+    def hypotheses(self, source: np.ndarray, target: np.ndarray, seeds: Sequence[int]) -> list[tuple[np.ndarray, float]]:
+        """The best RANSAC pose of each seed: (target_T_source, RANSAC inlier fraction) per seed,
+        the observed features computed once."""
+        source, target, _ = check_clouds(source, target, self.min_points)
+        prepared = self._cache.get(source)
+        observed = self._features(target, self.voxel * prepared.scale, "target")
+        out = []
+        for seed in seeds:
+            result = self._ransac(prepared, observed, int(seed))
+            out.append((invert_pose(np.asarray(result.transformation)), float(result.fitness)))
+        return out
+
     def register(self, source: np.ndarray, target: np.ndarray,
                  init: np.ndarray | None = None) -> RegistrationResult:
         """``init`` is accepted for the protocol's sake (checked, then ignored: this is global)."""
@@ -98,13 +123,7 @@ class FPFHRansac:
         prepared = self._cache.get(source)
         voxel = self.voxel * prepared.scale
         observed = self._features(target, voxel, "target")
-        distance = 1.5 * voxel
-        o3d.utility.random.seed(self.seed)
-        result = _reg.registration_ransac_based_on_feature_matching(
-            observed.cloud, prepared.model.cloud, observed.features, prepared.model.features,
-            self.mutual_filter, distance, _reg.TransformationEstimationPointToPoint(False), 3,
-            [_reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), _reg.CorrespondenceCheckerBasedOnDistance(distance)],
-            _reg.RANSACConvergenceCriteria(self.max_iterations, self.confidence))
+        result = self._ransac(prepared, observed, self.seed)
         model_T_observed = np.asarray(result.transformation)
         converged, message = True, ""
         if len(result.correspondence_set) == 0:
@@ -121,3 +140,93 @@ class FPFHRansac:
 
     def __repr__(self) -> str:
         return f"FPFHRansac(seed={self.seed}, scale={self.scale}, voxel={self.voxel}, max_iterations={self.max_iterations})"
+
+
+# ---------------------------------------------------------------- several hypotheses, refined and scored
+def principal_flips(target_T_source: np.ndarray, source: np.ndarray) -> list[np.ndarray]:
+    """``target_T_source`` and its three 180-degree turns about the source's principal axes through
+    its centroid: the poses a box, a slab or a frame is confused with."""
+    centre = source.mean(axis=0)
+    _, _, axes = np.linalg.svd(source - centre, full_matrices=False)
+    poses = [target_T_source]
+    for axis in axes:
+        flip = make_pose(axis_angle_matrix(axis, np.pi), np.zeros(3))
+        flip[:3, 3] = centre - flip[:3, :3] @ centre
+        poses.append(target_T_source @ flip)
+    return poses
+
+
+def free_space_fraction(source: np.ndarray, target: np.ndarray, target_T_source: np.ndarray,
+                        margin: float) -> float:
+    """Fraction of the moved source points that lie in space the camera saw through: along
+    (nearly) the ray of an observed point but more than ``margin`` metres nearer the camera than
+    it. The camera sits at the target frame's origin (any viewing axis). A pose that explains the
+    observed points with a model that should have hidden them scores high; lower is better."""
+    moved = transform_points(target_T_source, source)
+    ranges_t = np.linalg.norm(target, axis=1)
+    ranges_m = np.linalg.norm(moved, axis=1)
+    rays = cKDTree(target / ranges_t[:, None])
+    spacing = float(np.median(rays.query(rays.data, k=2)[0][:, 1]))  # angular step between observed rays
+    dist, idx = rays.query(moved / np.maximum(ranges_m, 1e-12)[:, None], distance_upper_bound=2.0 * spacing)
+    on_ray = np.isfinite(dist)
+    in_front = ranges_m[on_ray] < ranges_t[idx[on_ray]] - margin
+    return float(in_front.sum() / len(moved))
+
+
+class FPFHHypotheses:
+    """Global registration from several FPFH + RANSAC hypotheses, each refined locally and scored by
+    its fit and by the free space it would violate.
+
+    Each of ``runs`` RANSAC seeds (seed, seed + 1, ...) gives its best pose; each pose and, with
+    ``flips``, its 180-degree turns about the source's principal axes (symmetric boxes and slabs
+    match those as well as the truth) is refined by ``refiner`` (default: point-to-plane ICP); the
+    answer minimises chamfer / scale + ``free_space_weight`` x :func:`free_space_fraction` (margin
+    ``free_space_margin`` x scale, a quarter of the source points). ``iterations`` counts the
+    refinements' iterations; ``extras`` holds the candidates' scores.
+    """
+
+    needs_init = False
+
+    def __init__(self, seed: int = 0, *, runs: int = 3, flips: bool = True, scale: float | None = None,
+                 voxel: float = 0.05, max_iterations: int = 30_000, refiner=None,
+                 free_space_weight: float = 0.05, free_space_margin: float = 0.02,
+                 name: str = "fpfh-multi+icp"):
+        if runs < 1 or free_space_weight < 0 or free_space_margin <= 0:
+            raise ConfigError(f"runs >= 1, free_space_weight >= 0, free_space_margin > 0 expected, "
+                              f"got {runs}, {free_space_weight}, {free_space_margin}")
+        from baselines.icp import Open3DICP
+
+        self.seed, self.runs, self.flips, self.scale = int(seed), runs, flips, scale
+        self.ransac = FPFHRansac(seed, scale=scale, voxel=voxel, max_iterations=max_iterations)
+        self.refiner = refiner if refiner is not None else Open3DICP(scale=scale)
+        self.free_space_weight, self.free_space_margin = free_space_weight, free_space_margin
+        self.name = name
+
+    def register(self, source: np.ndarray, target: np.ndarray,
+                 init: np.ndarray | None = None) -> RegistrationResult:
+        """``init`` is accepted for the protocol's sake (checked, then ignored: this is global)."""
+        start = time.perf_counter()
+        source, target, _ = check_clouds(source, target, self.ransac.min_points, init)
+        scale = resolve_scale(source, self.scale)
+        starts = []
+        for pose, _ in self.ransac.hypotheses(source, target, range(self.seed, self.seed + self.runs)):
+            starts += principal_flips(pose, source) if self.flips else [pose]
+        sparse = source[::4]
+        best, best_score, scores, iterations = None, np.inf, [], 0
+        for pose in starts:
+            refined = self.refiner.register(source, target, pose)
+            iterations += refined.iterations
+            free = free_space_fraction(sparse, target, refined.target_T_source, self.free_space_margin * scale)
+            score = refined.chamfer_m / scale + self.free_space_weight * free
+            scores.append({"chamfer_m": refined.chamfer_m, "free_space_fraction": free, "score": score})
+            if score < best_score:
+                best, best_score = refined, score
+        chosen = int(np.argmin([c["score"] for c in scores]))
+        best.iterations, best.time_s = iterations, time.perf_counter() - start
+        best.trajectory = [starts[chosen]] + (best.trajectory or [])
+        best.extras.update(candidates=scores, chosen=chosen, scale_m=scale)
+        return best
+
+    def __repr__(self) -> str:
+        return (f"FPFHHypotheses(seed={self.seed}, runs={self.runs}, flips={self.flips}, "
+                f"free_space_weight={self.free_space_weight}, refiner={self.refiner!r})")

@@ -76,7 +76,7 @@ def root_problems(split_dir: str | Path, split: str = "test", source_points: int
 def default_registrars() -> dict[str, Callable[[float | None], Registrar]]:
     """The classical rows: name -> factory(scale). ``-s2t`` rows run the other direction (full model
     moved onto the partial view; for KISS-ICP, the voxel map holds the observation)."""
-    from baselines.fpfh import FPFHRansac
+    from baselines.fpfh import FPFHHypotheses, FPFHRansac
     from baselines.icp import Open3DICP
     from baselines.kiss import KissICPRegistrar
 
@@ -90,6 +90,7 @@ def default_registrars() -> dict[str, Callable[[float | None], Registrar]]:
         "kiss-icp-s2t": lambda s: KissICPRegistrar(scale=s, direction="source-to-target"),
         "fpfh-ransac": lambda s: FPFHRansac(seed=0, scale=s),
         "fpfh-ransac+icp": lambda s: GlobalThenLocal(FPFHRansac(seed=0, scale=s), Open3DICP(scale=s)),
+        "fpfh-multi+icp": lambda s: FPFHHypotheses(seed=0, scale=s),
     }
 
 

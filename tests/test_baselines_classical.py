@@ -281,3 +281,52 @@ def test_root_registration_benchmark_runs_on_a_tiny_split(tmp_path, monkeypatch)
     assert stats["n"] == 2 and 0 <= stats["success_rate"] <= 1
     assert stats["mean_rotation_deg"] < 10.0  # an oven body from a 30 degree init
     assert "| icp |" in bench.format_markdown(report)
+
+
+def test_free_space_fraction_counts_model_points_in_front_of_the_observed_surface():
+    """A wall at 1 m seen by the camera at the origin: a copy of it 0.3 m nearer lies in seen-through
+    space (fraction 1), the wall itself and a copy behind it do not (0), a copy off to the side
+    lies on no observed ray (0)."""
+    from baselines.fpfh import free_space_fraction
+
+    grid = np.stack(np.meshgrid(np.linspace(-0.2, 0.2, 21), np.linspace(-0.2, 0.2, 21)), -1).reshape(-1, 2)
+    wall = np.column_stack([grid, np.ones(len(grid))])
+    def at(depth, shift=0.0):
+        return np.column_stack([(grid + shift) * depth, np.full(len(grid), depth)])
+    assert free_space_fraction(at(0.7), wall, np.eye(4), 0.02) == pytest.approx(1.0)
+    assert free_space_fraction(wall, wall, np.eye(4), 0.02) == 0.0
+    assert free_space_fraction(at(1.3), wall, np.eye(4), 0.02) == 0.0
+    assert free_space_fraction(at(0.7, shift=2.0), wall, np.eye(4), 0.02) == 0.0
+    half = np.vstack([at(0.7)[: len(grid) // 2], wall[len(grid) // 2:]])
+    assert free_space_fraction(half, wall, np.eye(4), 0.02) == pytest.approx((len(grid) // 2) / len(grid))
+
+
+def test_principal_flips_turn_half_round_about_the_centroid(asymmetric_pair):
+    from baselines.fpfh import principal_flips
+
+    source, _, truth, _ = asymmetric_pair
+    poses = principal_flips(truth, source)
+    assert len(poses) == 4 and poses[0] is truth
+    centre = source.mean(axis=0)[None]
+    for pose in poses[1:]:
+        assert rotation_error_deg(pose, truth) == pytest.approx(180.0, abs=1e-6)
+        np.testing.assert_allclose(transform_points(pose, centre), transform_points(truth, centre), atol=1e-9)
+
+
+def test_fpfh_hypotheses_find_an_asymmetric_shape_and_keep_the_best_score(asymmetric_pair):
+    from baselines.fpfh import FPFHHypotheses
+
+    source, target, truth, diagonal = asymmetric_pair
+    registrar = FPFHHypotheses(seed=0, runs=2)
+    assert not registrar.needs_init and isinstance(registrar, Registrar)
+    result = registrar.register(source, target)
+    rot, shift = _errors(result.target_T_source, truth, source, diagonal)
+    assert rot < 2.0 and shift < 0.02
+    scores = [c["score"] for c in result.extras["candidates"]]
+    assert len(scores) == 2 * 4 and result.extras["chosen"] == int(np.argmin(scores))
+    assert result.iterations > 0 and result.time_s > 0
+    # the same seed gives the same pose
+    again = FPFHHypotheses(seed=0, runs=2).register(source, target)
+    np.testing.assert_allclose(again.target_T_source, result.target_T_source, atol=1e-9)
+    with pytest.raises(ConfigError):
+        FPFHHypotheses(runs=0)
