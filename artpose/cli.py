@@ -299,6 +299,7 @@ def train_cmd(
     exclude_category: Optional[list[str]] = typer.Option(None, "--exclude-category", help="Leave a category out (repeatable)."),
     resume: bool = typer.Option(False, "--resume", help="Continue from OUT/checkpoint.pt."),
     export: Optional[Path] = typer.Option(None, "--export", help="Also write the weights-only policy here."),
+    set_fields: Optional[list[str]] = typer.Option(None, "--set", help="FIELD=VALUE override of any ReaperConfig field, VALUE as JSON (repeatable), e.g. --set dagger_rounds=12."),
 ) -> None:
     """Train the ReAPER policy: DAgger imitation (Eq. 1), then PPO (Eq. 2)."""
     import shutil
@@ -308,8 +309,11 @@ def train_cmd(
     from policies.config import get_config
     from policies.training import train
 
+    from policies.config import parse_overrides
+
     cfg = get_config(config, seed=seed, imitation_steps=imitation_steps, rl_steps=rl_steps,
-                     exclude_categories=tuple(exclude_category) if exclude_category else None)
+                     exclude_categories=tuple(exclude_category) if exclude_category else None,
+                     **parse_overrides(set_fields or []))
     bars: dict[str, tqdm] = {}
 
     def progress(phase: str, step: int, total: int, stats: dict) -> None:
@@ -323,7 +327,8 @@ def train_cmd(
 
     command = (f"artpose train --config {config} --out {out} --data {data} --seed {cfg.seed} "
                f"--imitation-steps {cfg.imitation_steps} --rl-steps {cfg.rl_steps}"
-               + "".join(f" --exclude-category {c}" for c in cfg.exclude_categories))
+               + "".join(f" --exclude-category {c}" for c in cfg.exclude_categories)
+               + "".join(f" --set {s}" for s in (set_fields or [])))
     result = train(cfg, data, out, resume=resume, progress=progress,
                    meta={"command": command, "preset": config, "data": str(data)})
     for bar in bars.values():

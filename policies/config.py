@@ -11,7 +11,7 @@ from typing import Any
 
 from artpose.errors import ConfigError
 
-__all__ = ["ReaperConfig", "PRESETS", "get_config", "config_from_dict"]
+__all__ = ["ReaperConfig", "PRESETS", "get_config", "config_from_dict", "parse_overrides"]
 
 
 @dataclass(frozen=True)
@@ -63,10 +63,17 @@ class ReaperConfig:
     """minibatch size (the paper: 32)."""
     lr: float = 2e-3
     """Adam learning rate of imitation learning."""
+    lr_final_frac: float = 1.0
+    """cosine decay of the imitation learning rate from lr to lr x this over imitation_steps
+    (1 = constant)."""
     lambda_r: float = 0.3
     """weight of the rotation cross-entropy in Eq. 1."""
     lambda_t: float = 0.7
     """weight of the translation cross-entropy in Eq. 1."""
+    soft_label_temperature: float = 0.0
+    """0: Eq. 1 on the expert's hard labels. > 0: soft labels, per head softmax of the candidates'
+    gains (pose distance to the truth now minus after the move; none = 0) divided by this x the
+    head's largest |gain| at that state, so near-ties between moves no longer give arbitrary labels."""
     dagger_beta_decay: float = 0.5
     """DAgger mixing: beta (probability the expert acts during data collection) is multiplied by
     this after each round; beta starts at 1 (pure expert)."""
@@ -183,3 +190,21 @@ def get_config(preset: str = "default", **overrides: Any) -> ReaperConfig:
     if unknown:
         raise ConfigError(f"config overrides: unknown fields {unknown}")
     return replace(PRESETS[preset], **{k: v for k, v in overrides.items() if v is not None})
+
+
+def parse_overrides(items) -> dict[str, Any]:
+    """``["field=json", ...]`` (the CLI's ``--set``) -> {field: value}; lists become tuples. A malformed
+    item raises ConfigError; unknown fields are left for :func:`get_config` to reject."""
+    import json
+
+    out: dict[str, Any] = {}
+    for item in items:
+        name, sep, text = str(item).partition("=")
+        if not sep or not name.strip():
+            raise ConfigError(f"--set {item!r}: expected FIELD=VALUE")
+        try:
+            value = json.loads(text)
+        except json.JSONDecodeError:
+            value = text  # a bare string, e.g. --set encoder=pointnet
+        out[name.strip()] = _tuplify(value)
+    return out

@@ -25,7 +25,7 @@ from artpose.geometry import bounding_box_diagonal
 from policies.heads import NONE
 from policies.model import ReaperPolicy
 
-__all__ = ["Problem", "EpisodeContext", "make_context", "expert_labels", "StepRecord", "EpisodeResult",
+__all__ = ["Problem", "EpisodeContext", "make_context", "expert_labels", "expert_soft_labels", "StepRecord", "EpisodeResult",
            "run_episodes", "step_state", "residual_inputs", "estimate_normals", "problems_from_split", "perturbed_inits", "pose_errors"]
 
 
@@ -146,6 +146,22 @@ def expert_labels(ctx: EpisodeContext, state: RegistrationState) -> tuple[int, i
     return (rot if dist[rot] < here else NONE), (trans if dist[6 + trans] < here else NONE)
 
 
+def expert_soft_labels(ctx: EpisodeContext, state: RegistrationState, temperature: float) -> tuple[np.ndarray, np.ndarray]:
+    """Soft labels (7,) per head at ``state``: softmax over [gain of each primitive, 0 for none] /
+    (temperature x the head's largest |gain|), gain = pose distance to the truth now minus after the
+    move (what :func:`expert_labels` takes the argmax of)."""
+    true = ctx.problem.target_T_source
+    pts = ctx.net_source
+    candidates = candidate_poses(state.target_T_source, state.level, ctx.steps, ctx.pivot_source)
+    gain = pose_distance(state.target_T_source, true, pts) - pose_distance(candidates, true, pts)
+    out = []
+    for head in (gain[:6], gain[6:12]):
+        logits = np.append(head, 0.0) / (temperature * max(float(np.abs(head).max()), 1e-12))
+        p = np.exp(logits - logits.max())
+        out.append((p / p.sum()).astype(np.float32))
+    return out[0], out[1]
+
+
 def step_state(ctx: EpisodeContext, state: RegistrationState, rotation: int, translation: int) -> RegistrationState:
     """Apply one policy step (rotation primitive, then translation primitive; both none = stop)."""
     if rotation == NONE and translation == NONE:
@@ -170,6 +186,8 @@ class StepRecord:
     value: float = 0.0
     reward: float = 0.0
     done: bool = False
+    soft: tuple[np.ndarray, np.ndarray] | None = None
+    """soft labels (7,) per head (``soft_temperature`` > 0 in :func:`run_episodes`)."""
 
 
 @dataclass
@@ -188,7 +206,8 @@ def _moved(ctx: EpisodeContext, pose: np.ndarray) -> np.ndarray:
 def run_episodes(policy: ReaperPolicy, contexts: list[EpisodeContext], inits: list[np.ndarray], max_steps: int,
                  mode: str = "greedy", beta: float = 0.0, rng: np.random.Generator | None = None,
                  record: bool = False, label: bool = False, eta: float = 0.5,
-                 keep_trajectories: bool = False, level_budget: int = 0) -> EpisodeResult:
+                 keep_trajectories: bool = False, level_budget: int = 0,
+                 soft_temperature: float = 0.0) -> EpisodeResult:
     """Run one episode per context in lock-step batches.
 
     ``level_budget`` > 0: after that many moves at one level the agent takes stop (refine) itself,
@@ -196,7 +215,8 @@ def run_episodes(policy: ReaperPolicy, contexts: list[EpisodeContext], inits: li
 
     mode ``greedy``: argmax of each head; ``sample``: sample both heads (PPO rollouts).
     With ``beta`` > 0 the expert acts instead of the policy with that probability (DAgger mixing).
-    ``label`` adds the expert's labels to the records; rewards (Eq. 2, ``eta``) need scorers.
+    ``label`` adds the expert's labels to the records (and soft labels when ``soft_temperature`` > 0);
+    rewards (Eq. 2, ``eta``) need scorers.
     """
     rng = rng or np.random.default_rng(0)
     n = len(contexts)
@@ -258,8 +278,9 @@ def run_episodes(policy: ReaperPolicy, contexts: list[EpisodeContext], inits: li
                     chamfer[i] = cd
             taken[i] += 1
             if record:
+                soft = expert_soft_labels(ctx, state, soft_temperature) if (label and soft_temperature > 0) else None
                 records.append(StepRecord(i, state.target_T_source, state.level, action, labels, float(logp[j]),
-                                          float(values[j]), reward, new_state.done))
+                                          float(values[j]), reward, new_state.done, soft))
             states[i] = new_state
             if trajectories is not None and action != (NONE, NONE):
                 trajectories[i].append(new_state.target_T_source)

@@ -59,6 +59,7 @@ class PolicyHeads(nn.Module):
 def imitation_loss(rotation_logits: torch.Tensor, translation_logits: torch.Tensor,
                    rotation_labels: torch.Tensor, translation_labels: torch.Tensor,
                    lambda_r: float = 0.3, lambda_t: float = 0.7) -> torch.Tensor:
-    """Eq. 1: lambda_r * CE(rotation) + lambda_t * CE(translation), averaged over the batch."""
+    """Eq. 1: lambda_r * CE(rotation) + lambda_t * CE(translation), averaged over the batch. Labels are
+    class ids (B,) or soft labels (B, 7) (probabilities)."""
     return (lambda_r * F.cross_entropy(rotation_logits, rotation_labels)
             + lambda_t * F.cross_entropy(translation_logits, translation_labels))

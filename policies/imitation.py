@@ -37,8 +37,9 @@ class LabelledStates:
     def add_episodes(self, contexts: list[EpisodeContext], records) -> None:
         offset = len(self.contexts)
         self.contexts.extend(contexts)
-        for r in records:
-            self.rows.append((offset + r.episode, r.pose, r.level, r.label[0], r.label[1]))
+        for r in records:  # soft labels (arrays) replace the hard ones when the records have them
+            a, b = r.soft if r.soft is not None else r.label
+            self.rows.append((offset + r.episode, r.pose, r.level, a, b))
         if len(self.rows) > self.capacity:
             self.rows = self.rows[-self.capacity:]
             used = {row[0] for row in self.rows}
@@ -55,8 +56,8 @@ class LabelledStates:
         rows = [self.rows[i] for i in picks]
         contexts = [self.contexts[r[0]] for r in rows]
         inputs = batch_inputs(contexts, [r[1] for r in rows], [r[2] for r in rows], self.config)
-        labels_r = torch.as_tensor([r[3] for r in rows])
-        labels_t = torch.as_tensor([r[4] for r in rows])
+        labels_r = torch.as_tensor(np.stack([r[3] for r in rows]))  # (B,) class ids or (B, 7) soft labels
+        labels_t = torch.as_tensor(np.stack([r[4] for r in rows]))
         return inputs, labels_r, labels_t
 
 
@@ -88,7 +89,8 @@ def collect_round(policy: ReaperPolicy, problems: list[Problem], config: ReaperC
     contexts = [make_context(p, config.num_points, rng) for p in chosen]
     inits = perturbed_inits(chosen, rng, config.init_max_angle_deg, config.init_max_translation)
     policy.eval()
-    result = run_episodes(policy, contexts, inits, config.max_steps, beta=beta, rng=rng, record=True, label=True)
+    result = run_episodes(policy, contexts, inits, config.max_steps, beta=beta, rng=rng, record=True, label=True,
+                          soft_temperature=config.soft_label_temperature)
     return contexts, result.records
 
 
@@ -104,6 +106,8 @@ def imitation_step(policy: ReaperPolicy, optimizer: torch.optim.Optimizer, buffe
     loss.backward()
     optimizer.step()
     with torch.no_grad():
-        acc_r = (out.rotation_logits.argmax(-1) == labels_r).float().mean().item()
-        acc_t = (out.translation_logits.argmax(-1) == labels_t).float().mean().item()
+        hard_r = labels_r.argmax(-1) if labels_r.ndim == 2 else labels_r
+        hard_t = labels_t.argmax(-1) if labels_t.ndim == 2 else labels_t
+        acc_r = (out.rotation_logits.argmax(-1) == hard_r).float().mean().item()
+        acc_t = (out.translation_logits.argmax(-1) == hard_t).float().mean().item()
     return {"imitation/loss": float(loss.item()), "imitation/acc_rotation": acc_r, "imitation/acc_translation": acc_t}

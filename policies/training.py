@@ -58,6 +58,12 @@ def evaluate_policy(policy: ReaperPolicy, problems: list[Problem], config: Reape
             "eval/trans_mean_frac": float(trans.mean()), "eval/steps_mean": float(np.mean(result.steps_taken))}
 
 
+def imitation_lr(config: ReaperConfig, step: int) -> float:
+    """Learning rate of imitation step ``step``: cosine from lr to lr x lr_final_frac."""
+    frac = min(1.0, step / max(1, config.imitation_steps))
+    return config.lr * (config.lr_final_frac + (1.0 - config.lr_final_frac) * 0.5 * (1.0 + math.cos(math.pi * frac)))
+
+
 def export_policy(checkpoint: str | Path, out: str | Path) -> Path:
     """A weights-only copy (no optimizer state) of a checkpoint: the file that ships."""
     ckpt = load_checkpoint(checkpoint)
@@ -151,6 +157,9 @@ def train(config: ReaperConfig, data_dir: str | Path, out_dir: str | Path, resum
             buffer.add_episodes(contexts, records)
         round_end = min(total, (round_index + 1) * per_round)
         while step < round_end:
+            if config.lr_final_frac != 1.0:
+                for group in optimizer.param_groups:
+                    group["lr"] = imitation_lr(config, step)
             stats = imitation_step(policy, optimizer, buffer, config, rng)
             step += 1
             if step % 10 == 0 or step == round_end:

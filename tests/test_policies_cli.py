@@ -24,7 +24,7 @@ def test_train_writes_checkpoint_curves_and_resumes(split_dir, tmp_path):
 
     out = tmp_path / "run"
     args = ["train", "--config", "tiny", "--data", str(split_dir), "--out", str(out), "--imitation-steps", "12",
-            "--rl-steps", "1", "--export", str(tmp_path / "ship.pt")]
+            "--rl-steps", "1", "--set", "lr_final_frac=0.5", "--export", str(tmp_path / "ship.pt")]
     result = CliRunner().invoke(app, args)
     assert result.exit_code == 0, result.output
     for name in ("checkpoint.pt", "policy.pt", "curves.csv", "curves.png"):
@@ -35,6 +35,7 @@ def test_train_writes_checkpoint_curves_and_resumes(split_dir, tmp_path):
     assert ckpt.optimizer is not None and ckpt.phase == "rl" and ckpt.step == 1
     shipped = load_checkpoint(tmp_path / "ship.pt")
     assert shipped.optimizer is None and "artpose train" in shipped.meta["command"]
+    assert shipped.config.lr_final_frac == 0.5 and "--set lr_final_frac=0.5" in shipped.meta["command"]
     # resume with one more PPO iteration continues from the saved state
     again = CliRunner().invoke(app, [*args[:-2], "--rl-steps", "2", "--resume"])
     assert again.exit_code == 0, again.output

@@ -158,3 +158,44 @@ def test_shipped_checkpoint_loads_and_is_small():
     assert DEFAULT_CHECKPOINT.stat().st_size <= 20 * 2**20
     ckpt = load_checkpoint(DEFAULT_CHECKPOINT, expect=get_config("default"))
     assert ckpt.optimizer is None and "artpose train" in ckpt.meta.get("command", "")
+
+
+def test_soft_labels_peak_on_the_expert_label_and_train(problems):
+    from artpose.actions import RegistrationState
+    from policies.episodes import expert_soft_labels
+
+    p = problems[0]
+    ctx = make_context(p, 64, np.random.default_rng(0))
+    shifted = p.target_T_source.copy()
+    shifted[0, 3] -= 0.1 * p.diagonal
+    state = RegistrationState(shifted)
+    soft_r, soft_t = expert_soft_labels(ctx, state, 0.25)
+    assert soft_t.shape == (7,) and np.isclose(soft_t.sum(), 1.0) and np.isclose(soft_r.sum(), 1.0)
+    assert int(np.argmax(soft_t)) == expert_labels(ctx, state)[1] == 0
+    sharper = expert_soft_labels(ctx, state, 0.05)[1]
+    assert sharper.max() > soft_t.max()  # lower temperature -> closer to the hard label
+    cfg = get_config("tiny", soft_label_temperature=0.25)
+    policy = ReaperPolicy(cfg)
+    rng = np.random.default_rng(0)
+    buffer = LabelledStates(1000, cfg)
+    buffer.add_episodes(*collect_round(policy, problems, cfg, 1.0, rng, 2))
+    _, labels_r, labels_t = buffer.sample(8, rng)
+    assert labels_t.shape == (8, 7) and torch.allclose(labels_t.sum(-1), torch.ones(8))
+    stats = imitation_step(policy, torch.optim.Adam(policy.parameters(), lr=1e-3), buffer, cfg, rng)
+    assert np.isfinite(stats["imitation/loss"])
+
+
+def test_lr_schedule_and_overrides():
+    from policies.config import parse_overrides
+    from policies.training import imitation_lr
+
+    cfg = get_config("default", lr_final_frac=0.1, imitation_steps=100)
+    assert imitation_lr(cfg, 0) == pytest.approx(cfg.lr)
+    assert imitation_lr(cfg, 100) == pytest.approx(0.1 * cfg.lr)
+    assert cfg.lr > imitation_lr(cfg, 50) > 0.1 * cfg.lr
+    got = get_config("default", **parse_overrides(["dagger_rounds=12", "sa_npoints=[16,4]", "encoder=pointnet"]))
+    assert (got.dagger_rounds, got.sa_npoints, got.encoder) == (12, (16, 4), "pointnet")
+    with pytest.raises(ConfigError):
+        parse_overrides(["dagger_rounds"])
+    with pytest.raises(ConfigError):
+        get_config("default", **parse_overrides(["no_such_field=1"]))
