@@ -330,3 +330,24 @@ def test_fpfh_hypotheses_find_an_asymmetric_shape_and_keep_the_best_score(asymme
     np.testing.assert_allclose(again.target_T_source, result.target_T_source, atol=1e-9)
     with pytest.raises(ConfigError):
         FPFHHypotheses(runs=0)
+
+
+def test_icp_root_accuracy_on_a_small_generated_split(tmp_path, monkeypatch):
+    """Regression guard of point-to-plane ICP on real rendered views (4 categories, 8 views, 3 inits
+    of up to 30 deg / 5 % each): measured mean 0.71 deg, p90 2.9 deg, every run within 5 deg / 5 %."""
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    from artpose.data import make_split
+
+    spec = importlib.util.spec_from_file_location(
+        "bench_registration", Path(__file__).resolve().parents[1] / "benchmarks" / "bench_registration.py")
+    bench = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, "bench_registration", bench)
+    spec.loader.exec_module(bench)
+    make_split(tmp_path, categories=["laptop", "drawer", "eyeglasses", "dishwasher"], instances=1, views=2, max_points=1024)
+    stats = bench.run(tmp_path, {"icp": lambda s: Open3DICP(scale=s)}, trials=3)["summary"]["icp"]["all"]
+    assert stats["n"] == 24
+    assert stats["mean_rotation_deg"] < 1.2 and stats["p90_rotation_deg"] < 4.0
+    assert stats["success_rate"] >= 0.95
