@@ -83,6 +83,7 @@ def default_registrars() -> dict[str, Callable[[float | None], Registrar]]:
     return {
         "icp": lambda s: Open3DICP("point-to-plane", scale=s),
         "icp-restarts": lambda s: Open3DICP("point-to-plane", scale=s, restart_deg=15.0),
+        "icp-restarts-512": lambda s: Open3DICP("point-to-plane", scale=s, restart_deg=15.0, max_points=512),
         "icp-plain": lambda s: Open3DICP("point-to-plane", None, scale=s),
         "icp-p2p": lambda s: Open3DICP("point-to-point", scale=s),
         "icp-s2t": lambda s: Open3DICP("point-to-plane", scale=s, direction="source-to-target"),
