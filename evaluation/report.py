@@ -185,6 +185,8 @@ def write_report(out_dir: str | Path, records: Sequence[Mapping[str, Any]], *, w
         files.append(plot_accuracy_vs_time(summary, out_dir / "accuracy_vs_time.png"))
         lines.append("![accuracy against time](accuracy_vs_time.png)\n")
     if pictures and worst_k > 0:
+        for stale in (out_dir / "worst").glob("*.png"):  # pictures of an earlier report of this folder
+            stale.unlink()
         drawn = _render_worst(out_dir, records, worst_k)
         lines.append("## Worst cases per method (largest root rotation error)\n")
         lines.append("Black: observed points; colours: the model posed by the estimate, a colour per part; "
