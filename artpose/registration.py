@@ -95,7 +95,12 @@ def alignment_scores(source_tree: NearestNeighbours, target: np.ndarray, target_
 
 
 class GlobalThenLocal:
-    """A global registrar's pose refined by a local one; iterations and times add up."""
+    """A global registrar's pose refined by a local one; iterations and times add up.
+
+    Given an ``init`` as well (the refine protocol), the local stage also runs from the init and
+    the refined pose with the lower ``chamfer_m`` wins, so a global stage fooled by a symmetric
+    part cannot throw away a good initial guess.
+    """
 
     needs_init = False
 
@@ -110,10 +115,18 @@ class GlobalThenLocal:
         coarse = self.global_registrar.register(source, target, init)
         fine = self.local_registrar.register(source, target, coarse.target_T_source)
         fine.iterations += coarse.iterations
-        fine.time_s = time.perf_counter() - start
         fine.trajectory = [coarse.target_T_source] + (fine.trajectory or [])
         if not coarse.converged:
             fine.message = f"global stage: {coarse.message}; " + fine.message
+        fine.extras["start"] = "global"
+        if init is not None:
+            from_init = self.local_registrar.register(source, target, init)
+            if from_init.chamfer_m <= fine.chamfer_m:
+                from_init.iterations += fine.iterations
+                from_init.extras["start"] = "init"
+                from_init.extras["global_chamfer_m"] = fine.chamfer_m
+                fine = from_init
+        fine.time_s = time.perf_counter() - start
         return fine
 
     def __repr__(self) -> str:
