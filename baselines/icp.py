@@ -307,4 +307,4 @@ class Open3DICP:
     def __repr__(self) -> str:
         return (f"Open3DICP(variant={self.variant!r}, robust_kernel={self.robust_kernel!r}, scale={self.scale}, "
                 f"stages={[(s.max_distance, s.max_iterations, s.kernel) for s in self.stages]}, "
-                f"direction={self.direction!r})")
+                f"direction={self.direction!r}, max_points={self.max_points}, restart_deg={self.restart_deg})")
