@@ -2,7 +2,7 @@
 
 Run:  OMP_NUM_THREADS=1 python benchmarks/bench_reaper.py [--split-dir data/builtin] [--split test]
           [--checkpoint NAME=PATH ...] [--max-steps 40,20,10] [--greedy] [--estimate reaper+gtsam]
-          [--categories a,b] [--json out.json]
+          [--categories a,b] [--seeds 0,1,2] [--json out.json]
 
 Every row gets the same inputs per case: the root part's mesh sampled with ``--source-points``
 points (1024, what artpose.pipeline.Estimator gives a root registrar; seeded by the case id), the
@@ -78,9 +78,13 @@ def main() -> None:
     parser.add_argument("--checkpoint", action="append", default=[], help="NAME=PATH (repeatable; default: the shipped one)")
     parser.add_argument("--max-steps", default="", help="comma-separated step budgets (default: the checkpoint's)")
     parser.add_argument("--level-budget", type=int, default=None, help="moves per level before refining (default: the checkpoint's)")
+    parser.add_argument("--num-points", type=int, default=None, help="points per cloud given to the network (default: the checkpoint's)")
+    parser.add_argument("--residual-points", type=int, default=None, help="target points of the residual branch (default: the checkpoint's; 0: num_points)")
     parser.add_argument("--greedy", action="store_true", help="add the greedy agent's row")
     parser.add_argument("--estimate", default="", help="also time artpose.estimate with this method")
     parser.add_argument("--categories", default="")
+    parser.add_argument("--seeds", default="0", help="comma-separated protocol seeds: each case once per seed "
+                        "(another refine init and source sample), for less noisy means on small splits")
     parser.add_argument("--json", default="")
     args = parser.parse_args()
     import torch
@@ -89,7 +93,8 @@ def main() -> None:
     from policies.registrar import ReaperRegistrar
 
     categories = [c for c in args.categories.split(",") if c] or None
-    problems = [p for p in root_problems(args.split_dir, args.split, args.source_points)
+    seeds = [int(x) for x in args.seeds.split(",") if x]
+    problems = [p for seed in seeds for p in root_problems(args.split_dir, args.split, args.source_points, seed=seed)
                 if categories is None or p[0].category in categories]
     checkpoints = [c.split("=", 1) for c in args.checkpoint] or [["reaper", None]]
     budgets = [int(b) for b in args.max_steps.split(",") if b] or [None]
@@ -97,13 +102,14 @@ def main() -> None:
     for name, path in checkpoints:
         for budget in budgets:
             label = name if budget is None else f"{name} (max {budget} steps)"
-            rows = run_rows(lambda diag: ReaperRegistrar(checkpoint=path, max_steps=budget, level_budget=args.level_budget), problems)
+            rows = run_rows(lambda diag: ReaperRegistrar(checkpoint=path, max_steps=budget, level_budget=args.level_budget,
+                                                         num_points=args.num_points, residual_points=args.residual_points), problems)
             results[label] = summarise(rows)
     if args.greedy:
         from baselines.greedy import GreedyAgent
 
         results["greedy"] = summarise(run_rows(lambda diag: GreedyAgent(scale=diag), problems))
-    print(f"cases: {len(problems)} ({args.split} split of {args.split_dir}"
+    print(f"cases: {len(problems)} ({args.split} split of {args.split_dir}, protocol seeds {args.seeds}"
           f"{', categories ' + ','.join(categories) if categories else ''})\n")
     print("| method | mean rot (deg) | median rot (deg) | max rot (deg) | mean trans (% diag) | median time (ms) "
           "| median CPU (ms) | median steps | converged |")

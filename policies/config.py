@@ -41,6 +41,10 @@ class ReaperConfig:
     level_scale: tuple[float, ...] = (0.032, 0.016, 0.008, 0.004, 0.002, 0.001, 0.0005, 0.00025)
     """zoom of the residual offsets per level (normalised units): the MDP's translation step
     fractions (artpose.actions.MagnitudeSchedule.translation_frac)."""
+    residual_points: int = 0
+    """target points of the residual branch (point-to-plane residuals, Gauss-Newton row) when more
+    than num_points, drawn with repetition if the target has fewer; 0 = the encoder's num_points.
+    Not part of the architecture: the registrar may use another count than training did."""
     head_hidden: int = 256
     """hidden width of the state MLP shared by the rotation, translation and value heads."""
     num_levels: int = 8

@@ -68,6 +68,9 @@ class EpisodeContext:
     source_idx: list | None = None
     """the encoder's sampling/grouping indices of net_source (batch of 1), set by the first episode."""
     target_idx: list | None = None
+    residual_target: np.ndarray | None = None
+    """normalised target points of the residual branch when it uses more than the encoder's
+    (``residual_points`` of :func:`make_context`); None = net_target."""
 
 
 def estimate_normals(points: np.ndarray, k: int = 12) -> tuple[cKDTree, np.ndarray]:
@@ -82,8 +85,10 @@ def estimate_normals(points: np.ndarray, k: int = 12) -> tuple[cKDTree, np.ndarr
 def make_context(problem: Problem, num_points: int, rng: np.random.Generator,
                  schedule: MagnitudeSchedule = MagnitudeSchedule(), with_scorer: bool = False,
                  scorer_points: int = 512, dense_points: int = 1024,
-                 dense: tuple[cKDTree, np.ndarray] | None = None) -> EpisodeContext:
-    """``dense`` (tree, normals) of the problem's source may be passed in to reuse it."""
+                 dense: tuple[cKDTree, np.ndarray] | None = None, residual_points: int = 0) -> EpisodeContext:
+    """``dense`` (tree, normals) of the problem's source may be passed in to reuse it.
+    ``residual_points`` > num_points: the residual branch uses that many target points (repeated
+    when the target has fewer) instead of the encoder's; drawn last, so other draws do not change."""
     source = subsample(problem.source, num_points, rng, replace_if_short=True)
     target = subsample(problem.target, num_points, rng, replace_if_short=True)
     centre = problem.target.mean(axis=0)
@@ -93,8 +98,12 @@ def make_context(problem: Problem, num_points: int, rng: np.random.Generator,
     scorer = None
     if with_scorer:
         scorer = ChamferScorer(subsample(problem.source, scorer_points, rng), subsample(problem.target, scorer_points, rng))
+    residual_target = None
+    if residual_points > num_points:
+        residual_target = subsample(problem.target, residual_points, rng, replace_if_short=True)
+        residual_target = ((residual_target - centre) / problem.diagonal).astype(np.float32)
     return EpisodeContext(problem, schedule.scaled(problem.diagonal), problem.source.mean(axis=0), source, net_target,
-                          centre, dense[0], dense[1], scorer)
+                          centre, dense[0], dense[1], scorer, residual_target=residual_target)
 
 
 def residual_inputs(ctx: EpisodeContext, pose: np.ndarray, level: int, level_scale, radius: float,
@@ -111,15 +120,16 @@ def residual_inputs(ctx: EpisodeContext, pose: np.ndarray, level: int, level_sca
     """
     rotation, translation = pose[:3, :3], pose[:3, 3]
     diag = ctx.problem.diagonal
-    target_cam = ctx.net_target.astype(float) * diag + ctx.centre
+    net_target = ctx.net_target if ctx.residual_target is None else ctx.residual_target
+    target_cam = net_target.astype(float) * diag + ctx.centre
     target_src = (target_cam - translation) @ rotation  # into the source frame
     dist, nearest = ctx.dense_tree.query(target_src)
     normals = ctx.dense_normals[nearest] @ rotation.T  # camera frame
     matched = ((ctx.dense_tree.data[nearest] @ rotation.T + translation) - ctx.centre) / diag
-    r = np.einsum("ij,ij->i", matched - ctx.net_target, normals)
+    r = np.einsum("ij,ij->i", matched - net_target, normals)
     plane = r[:, None] * normals
     centroid = ((rotation @ ctx.pivot_source + translation) - ctx.centre) / diag
-    lever = ctx.net_target - centroid
+    lever = net_target - centroid
     zoom = 2.0 * float(level_scale[level])
     torque = np.cross(lever, plane)
     rows = np.concatenate([lever, plane / radius, np.tanh(plane / zoom), np.tanh(torque / (0.3 * zoom)),

@@ -11,7 +11,7 @@ from typing import Any
 
 __all__ = ["register", "make_reaper"]
 
-_REGISTRAR_OPTIONS = ("checkpoint", "max_steps", "num_points", "seed", "threads", "scale", "level_budget")
+_REGISTRAR_OPTIONS = ("checkpoint", "max_steps", "num_points", "seed", "threads", "scale", "level_budget", "residual_points")
 
 
 def make_reaper(solver: str = "gtsam", name: str | None = None, **options: Any):

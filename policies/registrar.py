@@ -38,13 +38,16 @@ class ReaperRegistrar:
     level_budget: moves per level before the agent refines itself (default the checkpoint config's;
         0 = refine only when the network says none twice).
     inlier_frac: inlier threshold of the reported fitness / RMSE, as a fraction of ``scale``.
+    residual_points: target points of the residual branch (point-to-plane residuals and the
+        Gauss-Newton row) when more than num_points (default the checkpoint config's; 0 = num_points).
     """
 
     needs_init = True
 
     def __init__(self, checkpoint: str | Path | None = None, max_steps: int | None = None,
                  num_points: int | None = None, scale: float | None = None, seed: int = 0, threads: int = 1,
-                 inlier_frac: float = 0.02, level_budget: int | None = None, name: str = "reaper"):
+                 inlier_frac: float = 0.02, level_budget: int | None = None, name: str = "reaper",
+                 residual_points: int | None = None):
         loaded = load_policy(checkpoint)
         self.policy, self.config = loaded.policy, loaded.config
         self.checkpoint = checkpoint
@@ -56,6 +59,7 @@ class ReaperRegistrar:
         self.scale, self.seed, self.threads = scale, int(seed), int(threads)
         self.level_budget = int(self.config.level_budget if level_budget is None else level_budget)
         self.inlier_frac = float(inlier_frac)
+        self.residual_points = int(self.config.residual_points if residual_points is None else residual_points)
         self.schedule = MagnitudeSchedule()
         self.name = name
         self._dense: dict[tuple, tuple[np.ndarray, tuple]] = {}
@@ -79,7 +83,7 @@ class ReaperRegistrar:
         diagonal = float(self.scale) if self.scale else max(bounding_box_diagonal(source), 1e-9)
         problem = Problem(source, target, None, diagonal=diagonal)
         ctx = make_context(problem, self.num_points, np.random.default_rng(self.seed), self.schedule,
-                           dense=self._dense_source(source))
+                           dense=self._dense_source(source), residual_points=self.residual_points)
         threads = torch.get_num_threads()
         torch.set_num_threads(self.threads)
         try:

@@ -199,3 +199,19 @@ def test_lr_schedule_and_overrides():
         parse_overrides(["dagger_rounds"])
     with pytest.raises(ConfigError):
         get_config("default", **parse_overrides(["no_such_field=1"]))
+
+
+def test_residual_points_widen_only_the_residual_branch(problems):
+    p = problems[0]
+    base = make_context(p, 64, np.random.default_rng(0))
+    wide = make_context(p, 64, np.random.default_rng(0), residual_points=200)
+    assert np.array_equal(base.net_target, wide.net_target) and np.array_equal(base.net_source, wide.net_source)
+    assert base.residual_target is None and wide.residual_target.shape == (200, 3)
+    from policies.episodes import residual_inputs
+
+    cfg = get_config("tiny")
+    assert residual_inputs(base, p.target_T_source, 0, cfg.level_scale, 0.15).shape == (65, 13)
+    rows = residual_inputs(wide, p.target_T_source, 0, cfg.level_scale, 0.15)
+    assert rows.shape == (201, 13)
+    # at the true pose the zoomed point-to-plane residuals are small for most points
+    assert np.median(np.abs(rows[:-1, 12])) < 0.5
