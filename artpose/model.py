@@ -60,20 +60,29 @@ class Mesh:
             np.concatenate([m.faces + o for m, o in zip(meshes, offsets)]).astype(np.int64),
         )
 
-    def sample(self, n: int, rng: np.random.Generator) -> np.ndarray:
-        """n points uniformly over the surface (area-weighted triangles, uniform barycentrics)."""
+    def sample_with_normals(self, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """n points uniformly over the surface (area-weighted triangles, uniform barycentrics) and
+        the unit normals of their triangles (sign as the mesh winds them); (0, 3) arrays for an
+        empty or zero-area mesh."""
         if self.is_empty or n <= 0:
-            return np.zeros((0, 3))
+            return np.zeros((0, 3)), np.zeros((0, 3))
         areas = self.triangle_areas
         total = areas.sum()
         if total <= 0:
-            return np.zeros((0, 3))
+            return np.zeros((0, 3)), np.zeros((0, 3))
         tri = rng.choice(len(areas), size=n, p=areas / total)
         u, v = rng.random(n), rng.random(n)
         flip = u + v > 1.0
         u[flip], v[flip] = 1.0 - u[flip], 1.0 - v[flip]
         corners = self.vertices[self.faces[tri]]
-        return corners[:, 0] + u[:, None] * (corners[:, 1] - corners[:, 0]) + v[:, None] * (corners[:, 2] - corners[:, 0])
+        e1, e2 = corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]
+        normals = np.cross(e1, e2)
+        normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+        return corners[:, 0] + u[:, None] * e1 + v[:, None] * e2, normals
+
+    def sample(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        """n points uniformly over the surface (see :meth:`sample_with_normals`)."""
+        return self.sample_with_normals(n, rng)[0]
 
     def __repr__(self) -> str:
         return f"Mesh(vertices={len(self.vertices)}, faces={len(self.faces)})"

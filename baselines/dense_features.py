@@ -17,12 +17,12 @@ from scipy.spatial import cKDTree
 
 from artpose.errors import ObservationError, RegistrationError
 from artpose.geometry import bounding_box_diagonal
-from artpose.model import ArticulatedObject, Mesh
+from artpose.model import ArticulatedObject
 from artpose.observation import Observation
 
 __all__ = ["PartCloud", "part_voxel", "describe", "model_features", "clear_feature_cache", "observed_parts",
            "feature_matches", "farthest_point_sampling", "kabsch", "ransac_rigid", "RansacFit",
-           "synthetic_observation", "sample_with_normals"]
+           "synthetic_observation"]
 
 log = logging.getLogger(__name__)
 
@@ -96,23 +96,6 @@ def describe(points: np.ndarray, voxel: float, viewpoint: np.ndarray | None = No
     return PartCloud(down.copy(), normals, np.asarray(fpfh.data).T.copy())
 
 
-def sample_with_normals(mesh: Mesh, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """n points uniformly over a mesh (area-weighted triangles) with their triangles' unit normals
-    (sign as the mesh winds them; used in point-to-plane residuals only)."""
-    if mesh.is_empty or n <= 0 or mesh.triangle_areas.sum() <= 0:
-        return np.zeros((0, 3)), np.zeros((0, 3))
-    areas = mesh.triangle_areas
-    tri = rng.choice(len(areas), size=n, p=areas / areas.sum())
-    u, v = rng.random(n), rng.random(n)
-    flip = u + v > 1.0
-    u[flip], v[flip] = 1.0 - u[flip], 1.0 - v[flip]
-    corners = mesh.vertices[mesh.faces[tri]]
-    e1, e2 = corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]
-    normals = np.cross(e1, e2)
-    normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
-    return corners[:, 0] + u[:, None] * e1 + v[:, None] * e2, normals
-
-
 @dataclass
 class ModelFeatures:
     """Per part (in part order): its dense surface sample in the part frame (metres) with unit
@@ -138,7 +121,7 @@ def model_features(model: ArticulatedObject, points_per_part: int = 2000, seed: 
     rng = np.random.default_rng(seed)
     samples, clouds, voxels, normals = [], [], [], []
     for part in model.parts:
-        pts, nrm = sample_with_normals(part.mesh, points_per_part, rng)
+        pts, nrm = part.mesh.sample_with_normals(points_per_part, rng)
         part_diag = bounding_box_diagonal(pts) if len(pts) else 0.0
         voxel = part_voxel(model.diagonal, part_diag, divisions)
         clouds.append(describe(pts, voxel) if len(pts) else PartCloud(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 33))))

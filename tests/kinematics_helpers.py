@@ -5,7 +5,6 @@ from __future__ import annotations
 import numpy as np
 
 from artpose.geometry import make_pose, perturb_pose, rotvec_to_matrix, transform_points
-from artpose.kinematics.samples import _sample_with_normals
 from artpose.observation import GroundTruth, Observation
 
 
@@ -30,7 +29,7 @@ def synthetic_observation(model, q, seed=0, n_per_part=300, noise=0.002, camera_
     for p, part in enumerate(model.parts):
         if p in drop_parts:
             continue
-        x, n = _sample_with_normals(part.mesh, n_per_part, rng)
+        x, n = part.mesh.sample_with_normals(n_per_part, rng)
         if not len(x):
             continue
         camera_T_part = camera_T_base @ base_T_part[p]

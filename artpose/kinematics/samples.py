@@ -8,29 +8,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from artpose.geometry import NearestNeighbours
-from artpose.model import ArticulatedObject, Mesh
+from artpose.model import ArticulatedObject
 from artpose.observation import Observation
 
 __all__ = ["PartSamples", "part_samples", "observed_by_part", "subsample"]
-
-
-def _sample_with_normals(mesh: Mesh, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """n area-weighted surface points (N, 3) and the unit normals of their triangles (N, 3)."""
-    if mesh.is_empty or n <= 0:
-        return np.zeros((0, 3)), np.zeros((0, 3))
-    areas = mesh.triangle_areas
-    if areas.sum() <= 0:
-        return np.zeros((0, 3)), np.zeros((0, 3))
-    tri = rng.choice(len(areas), size=n, p=areas / areas.sum())
-    u, v = rng.random(n), rng.random(n)
-    flip = u + v > 1.0
-    u[flip], v[flip] = 1.0 - u[flip], 1.0 - v[flip]
-    corners = mesh.vertices[mesh.faces[tri]]
-    e1, e2 = corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]
-    points = corners[:, 0] + u[:, None] * e1 + v[:, None] * e2
-    normals = np.cross(e1, e2)
-    normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
-    return points, normals
 
 
 @dataclass
@@ -57,7 +38,7 @@ def part_samples(model: ArticulatedObject, n_per_part: int = 1500, seed: int = 0
         rng = np.random.default_rng(seed)
         points, normals, trees = [], [], []
         for part in model.parts:
-            p, n = _sample_with_normals(part.mesh, n_per_part, rng)
+            p, n = part.mesh.sample_with_normals(n_per_part, rng)
             points.append(p)
             normals.append(n)
             trees.append(NearestNeighbours(p) if len(p) else None)
