@@ -2,11 +2,11 @@
 methods registered under names starting with ``test-``."""
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from artpose.data import Case
 from artpose.geometry import make_pose, random_rotation, transform_points
 from artpose.model import ArticulatedObject
 from artpose.observation import GroundTruth, Observation
@@ -14,15 +14,8 @@ from artpose.pipeline import Estimate
 from artpose.registry import register_method
 
 
-@dataclass(frozen=True)
-class SimpleCase:
-    id: str
-    split: str
-    category: str
-    instance: str
-    model_path: Path
-    observation_path: Path
-    ground_truth_path: Path
+# the evaluator's own case type, so tests exercise what real splits give it
+SimpleCase = Case
 
 
 def make_cases(model: ArticulatedObject, model_path: Path, out_dir: Path, n: int = 3, seed: int = 0,
