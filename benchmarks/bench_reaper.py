@@ -51,7 +51,7 @@ def run_rows(registrar_factory, problems) -> list[dict]:
     return rows
 
 
-def estimate_times(method: str, split_dir: str, split: str, categories, checkpoint=None) -> dict:
+def estimate_times(method: str, split_dir: str, split: str, categories, checkpoint=None, residual_points=None) -> dict:
     import artpose
     from artpose.data import load_split
     from artpose.observation import Observation
@@ -60,6 +60,8 @@ def estimate_times(method: str, split_dir: str, split: str, categories, checkpoi
     protocol = Protocol("refine")
     times = []
     options = {"checkpoint": checkpoint} if checkpoint else {}
+    if residual_points is not None:
+        options["residual_points"] = residual_points
     for case in load_split(split_dir, split=split, categories=categories):
         model, obs, truth = case.load_model(), case.load_observation(), case.load_ground_truth()
         init = protocol.initial_root_pose(case.id, np.asarray(truth.camera_T_link[model.root_part.frame_link]),
@@ -130,7 +132,7 @@ def main() -> None:
             line += f" {g['mean_rotation_deg']:.2f} | {g['mean_translation_pct']:.2f} |"
         print(line)
     if args.estimate:
-        est = estimate_times(args.estimate, args.split_dir, args.split, categories, checkpoints[0][1])
+        est = estimate_times(args.estimate, args.split_dir, args.split, categories, checkpoints[0][1], args.residual_points)
         results["estimate"] = est
         print(f"\nartpose.estimate {est['method']}: median {est['median_ms']:.1f} ms, mean {est['mean_ms']:.1f} ms, "
               f"p90 {est['p90_ms']:.1f} ms over {est['cases']} cases")
