@@ -81,7 +81,7 @@ def main() -> None:
     parser.add_argument("--max-steps", default="", help="comma-separated step budgets (default: the checkpoint's)")
     parser.add_argument("--level-budget", type=int, default=None, help="moves per level before refining (default: the checkpoint's)")
     parser.add_argument("--num-points", type=int, default=None, help="points per cloud given to the network (default: the checkpoint's)")
-    parser.add_argument("--residual-points", type=int, default=None, help="target points of the residual branch (default: the checkpoint's; 0: num_points)")
+    parser.add_argument("--residual-points", type=int, default=None, help="target points of the residual branch (default: the registrar's, 0 = num_points)")
     parser.add_argument("--greedy", action="store_true", help="add the greedy agent's row")
     parser.add_argument("--estimate", default="", help="also time artpose.estimate with this method")
     parser.add_argument("--categories", default="")

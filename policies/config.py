@@ -44,7 +44,8 @@ class ReaperConfig:
     residual_points: int = 0
     """target points of the residual branch (point-to-plane residuals, Gauss-Newton row) when more
     than num_points, drawn with repetition if the target has fewer; 0 = the encoder's num_points.
-    Not part of the architecture: the registrar may use another count than training did."""
+    Not part of the architecture; used in training only: ReaperRegistrar takes its own
+    (``residual_points``, default 0)."""
     head_hidden: int = 256
     """hidden width of the state MLP shared by the rotation, translation and value heads."""
     num_levels: int = 8

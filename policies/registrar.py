@@ -39,7 +39,9 @@ class ReaperRegistrar:
         0 = refine only when the network says none twice).
     inlier_frac: inlier threshold of the reported fitness / RMSE, as a fraction of ``scale``.
     residual_points: target points of the residual branch (point-to-plane residuals and the
-        Gauss-Newton row) when more than num_points (default the checkpoint config's; 0 = num_points).
+        Gauss-Newton row) when more than num_points; default 0 = num_points, also for checkpoints
+        trained with more (the shipped one: 512), which is faster (~12 ms per estimate) at about the
+        same accuracy (docs/reaper.md).
     """
 
     needs_init = True
@@ -47,7 +49,7 @@ class ReaperRegistrar:
     def __init__(self, checkpoint: str | Path | None = None, max_steps: int | None = None,
                  num_points: int | None = None, scale: float | None = None, seed: int = 0, threads: int = 1,
                  inlier_frac: float = 0.02, level_budget: int | None = None, name: str = "reaper",
-                 residual_points: int | None = None):
+                 residual_points: int = 0):
         loaded = load_policy(checkpoint)
         self.policy, self.config = loaded.policy, loaded.config
         self.checkpoint = checkpoint
@@ -59,7 +61,7 @@ class ReaperRegistrar:
         self.scale, self.seed, self.threads = scale, int(seed), int(threads)
         self.level_budget = int(self.config.level_budget if level_budget is None else level_budget)
         self.inlier_frac = float(inlier_frac)
-        self.residual_points = int(self.config.residual_points if residual_points is None else residual_points)
+        self.residual_points = int(residual_points or 0)
         self.schedule = MagnitudeSchedule()
         self.name = name
         self._dense: dict[tuple, tuple[np.ndarray, tuple]] = {}
