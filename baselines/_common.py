@@ -6,7 +6,9 @@ same registrar works on a 0.15 m pair of eyeglasses and a 1 m cabinet.
 """
 from __future__ import annotations
 
+import atexit
 import time
+import weakref
 import zlib
 from collections import OrderedDict
 from collections.abc import Callable
@@ -49,6 +51,7 @@ class SourceCache:
         self._build = build
         self._size = size
         self._entries: OrderedDict[tuple, tuple[np.ndarray, Any]] = OrderedDict()
+        _LIVE_CACHES.add(self)
 
     def get(self, source: np.ndarray) -> Any:
         source = np.ascontiguousarray(source, dtype=np.float64)
@@ -65,6 +68,21 @@ class SourceCache:
 
     def __len__(self) -> int:
         return len(self._entries)
+
+    def clear(self) -> None:
+        self._entries.clear()
+
+
+# Open3D objects (KNN indices, tensors) still held when the interpreter shuts down outlive Open3D's
+# own memory manager, which then reports them as leaks and makes the process exit with status 1.
+# Emptying every live cache at exit frees them while Open3D is still there.
+_LIVE_CACHES: "weakref.WeakSet[SourceCache]" = weakref.WeakSet()
+
+
+@atexit.register
+def _clear_caches_at_exit() -> None:
+    for cache in list(_LIVE_CACHES):
+        cache.clear()
 
 
 def pose_change(a_T_b: np.ndarray, a_T_c: np.ndarray) -> tuple[float, float]:

@@ -62,3 +62,4 @@ def test_check_clouds_rejects_bad_input(pair):
         check_clouds(source, target, needs_init=True)
     with pytest.raises(RegistrationError, match="rigid"):
         check_clouds(source, target, init=np.ones((4, 4)))
+
