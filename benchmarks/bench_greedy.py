@@ -46,6 +46,20 @@ def root_problems(split_dir: str, split: str, source_points: int, min_target: in
         yield case, source, target, camera_T_root, model.diagonal, init
 
 
+def problem_row(case, source, target, truth, diagonal, init, result, times, cpu) -> dict:
+    """One benchmark row: errors of ``result`` against ``truth`` and the wall / CPU seconds of its runs."""
+    centre = source.mean(axis=0)[None]
+    return {
+        "case": case.id, "category": case.category, "target_points": len(target),
+        "init_rotation_deg": float(rotation_error_deg(init, truth)),
+        "rotation_deg": float(rotation_error_deg(result.target_T_source, truth)),
+        "translation_frac": float(np.linalg.norm(transform_points(result.target_T_source, centre)
+                                                 - transform_points(truth, centre)) / diagonal),
+        "time_ms": 1e3 * float(np.median(times)), "time_min_ms": 1e3 * float(np.min(times)),
+        "cpu_ms": 1e3 * float(np.median(cpu)), "steps": result.iterations, "converged": result.converged,
+    }
+
+
 def run(split_dir: str = "data/builtin", split: str = "test", source_points: int = 4096, repeats: int = 1,
         **agent_options) -> dict:
     rows = []
@@ -57,16 +71,7 @@ def run(split_dir: str = "data/builtin", split: str = "test", source_points: int
             result = agent.register(source, target, init)
             times.append(time.perf_counter() - start)
             cpu.append(time.process_time() - cpu_start)
-        centre = source.mean(axis=0)[None]
-        rows.append({
-            "case": case.id, "category": case.category, "target_points": len(target),
-            "init_rotation_deg": float(rotation_error_deg(init, truth)),
-            "rotation_deg": float(rotation_error_deg(result.target_T_source, truth)),
-            "translation_frac": float(np.linalg.norm(transform_points(result.target_T_source, centre)
-                                                     - transform_points(truth, centre)) / diagonal),
-            "time_ms": 1e3 * float(np.median(times)), "time_min_ms": 1e3 * float(np.min(times)),
-            "cpu_ms": 1e3 * float(np.median(cpu)), "steps": result.iterations, "converged": result.converged,
-        })
+        rows.append(problem_row(case, source, target, truth, diagonal, init, result, times, cpu))
     return summarise(rows)
 
 

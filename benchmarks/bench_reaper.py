@@ -26,28 +26,17 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_greedy import root_problems, summarise  # noqa: E402  (same cases, same summary as the greedy bench)
+from bench_greedy import problem_row, root_problems, summarise  # noqa: E402  (same cases, same summary as the greedy bench)
 
 
 def run_rows(registrar_factory, problems) -> list[dict]:
-    from artpose.geometry import rotation_error_deg, transform_points
-
     rows = []
     for case, source, target, truth, diagonal, init in problems:
         registrar = registrar_factory(diagonal)
         start, cpu_start = time.perf_counter(), time.process_time()
         result = registrar.register(source, target, init)
         elapsed, cpu = time.perf_counter() - start, time.process_time() - cpu_start
-        centre = source.mean(axis=0)[None]
-        rows.append({
-            "case": case.id, "category": case.category, "target_points": len(target),
-            "init_rotation_deg": float(rotation_error_deg(init, truth)),
-            "rotation_deg": float(rotation_error_deg(result.target_T_source, truth)),
-            "translation_frac": float(np.linalg.norm(transform_points(result.target_T_source, centre)
-                                                     - transform_points(truth, centre)) / diagonal),
-            "time_ms": 1e3 * elapsed, "time_min_ms": 1e3 * elapsed, "cpu_ms": 1e3 * cpu,
-            "steps": result.iterations, "converged": result.converged,
-        })
+        rows.append(problem_row(case, source, target, truth, diagonal, init, result, [elapsed], [cpu]))
     return rows
 
 
