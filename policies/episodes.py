@@ -23,7 +23,7 @@ from artpose.actions import (STOP, ChamferScorer, MagnitudeSchedule, Registratio
                              candidate_poses, pose_distance, subsample)
 from artpose.geometry import bounding_box_diagonal
 from policies.heads import NONE
-from policies.model import ReaperPolicy
+from policies.model import PolicyOutput, ReaperPolicy
 
 __all__ = ["Problem", "EpisodeContext", "make_context", "expert_labels", "expert_soft_labels", "StepRecord", "EpisodeResult",
            "run_episodes", "step_state", "residual_inputs", "estimate_normals", "problems_from_split", "perturbed_inits", "pose_errors"]
@@ -71,6 +71,8 @@ class EpisodeContext:
     residual_target: np.ndarray | None = None
     """normalised target points of the residual branch when it uses more than the encoder's
     (``residual_points`` of :func:`make_context`); None = net_target."""
+    residual_target_cam: np.ndarray | None = None
+    """the residual branch's target points in the camera frame (metres), cached by :func:`residual_inputs`."""
 
 
 def estimate_normals(points: np.ndarray, k: int = 12) -> tuple[cKDTree, np.ndarray]:
@@ -106,6 +108,13 @@ def make_context(problem: Problem, num_points: int, rng: np.random.Generator,
                           centre, dense[0], dense[1], scorer, residual_target=residual_target)
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross product of (N, 3) arrays: the same arithmetic as np.cross without its axis handling."""
+    a0, a1, a2 = a[:, 0], a[:, 1], a[:, 2]
+    b0, b1, b2 = b[:, 0], b[:, 1], b[:, 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=1)
+
+
 def residual_inputs(ctx: EpisodeContext, pose: np.ndarray, level: int, level_scale, radius: float,
                     damping: float = 1e-3) -> np.ndarray:
     """Inputs (M + 1, 13) of the residual branch at ``pose``, normalised camera-frame units.
@@ -121,7 +130,9 @@ def residual_inputs(ctx: EpisodeContext, pose: np.ndarray, level: int, level_sca
     rotation, translation = pose[:3, :3], pose[:3, 3]
     diag = ctx.problem.diagonal
     net_target = ctx.net_target if ctx.residual_target is None else ctx.residual_target
-    target_cam = net_target.astype(float) * diag + ctx.centre
+    if ctx.residual_target_cam is None:  # constant over the episode
+        ctx.residual_target_cam = net_target.astype(float) * diag + ctx.centre
+    target_cam = ctx.residual_target_cam
     target_src = (target_cam - translation) @ rotation  # into the source frame
     dist, nearest = ctx.dense_tree.query(target_src)
     normals = ctx.dense_normals[nearest] @ rotation.T  # camera frame
@@ -131,11 +142,11 @@ def residual_inputs(ctx: EpisodeContext, pose: np.ndarray, level: int, level_sca
     centroid = ((rotation @ ctx.pivot_source + translation) - ctx.centre) / diag
     lever = net_target - centroid
     zoom = 2.0 * float(level_scale[level])
-    torque = np.cross(lever, plane)
+    torque = _cross(lever, plane)
     rows = np.concatenate([lever, plane / radius, np.tanh(plane / zoom), np.tanh(torque / (0.3 * zoom)),
                            np.tanh(r / zoom)[:, None]], axis=1)
     # damped, robustly weighted Gauss-Newton step: J = [(x - c) x n, n], J d = -r
-    jac = np.concatenate([np.cross(matched - centroid, normals), normals], axis=1)
+    jac = np.concatenate([_cross(matched - centroid, normals), normals], axis=1)
     weight = 1.0 / (1.0 + (dist / diag / (4 * zoom + 0.01)) ** 2)
     jtj = (jac * weight[:, None]).T @ jac / len(r) + damping * np.eye(6)
     step = -np.linalg.solve(jtj, (jac * weight[:, None]).T @ r / len(r))
@@ -217,7 +228,7 @@ def run_episodes(policy: ReaperPolicy, contexts: list[EpisodeContext], inits: li
                  mode: str = "greedy", beta: float = 0.0, rng: np.random.Generator | None = None,
                  record: bool = False, label: bool = False, eta: float = 0.5,
                  keep_trajectories: bool = False, level_budget: int = 0,
-                 soft_temperature: float = 0.0) -> EpisodeResult:
+                 soft_temperature: float = 0.0, step_fn=None) -> EpisodeResult:
     """Run one episode per context in lock-step batches.
 
     ``level_budget`` > 0: after that many moves at one level the agent takes stop (refine) itself,
@@ -227,7 +238,11 @@ def run_episodes(policy: ReaperPolicy, contexts: list[EpisodeContext], inits: li
     With ``beta`` > 0 the expert acts instead of the policy with that probability (DAgger mixing).
     ``label`` adds the expert's labels to the records (and soft labels when ``soft_temperature`` > 0);
     rewards (Eq. 2, ``eta``) need scorers.
+    ``step_fn`` (greedy mode without records only): a :class:`policies.inference.GreedyStep` of
+    ``policy`` that computes the heads' logits of a step instead of the eager modules.
     """
+    if step_fn is not None and (mode != "greedy" or record):
+        raise ValueError("run_episodes: step_fn is for greedy episodes without records (it has no value head)")
     rng = rng or np.random.default_rng(0)
     n = len(contexts)
     states = [RegistrationState(np.asarray(p, dtype=float).copy()) for p in inits]
@@ -251,14 +266,18 @@ def run_episodes(policy: ReaperPolicy, contexts: list[EpisodeContext], inits: li
         sel = slice(None) if everyone else torch.as_tensor(active)
         source = torch.from_numpy(np.stack([_moved(contexts[i], states[i].target_T_source) for i in active]))
         idx = source_idx if everyone else [(a[sel], b[sel]) for a, b in source_idx]
-        feats, _ = policy.encode(source, idx if idx else None)
         levels = torch.as_tensor([states[i].level for i in active])
         residual = None
         if policy.config.residual:
             residual = torch.from_numpy(np.stack([
                 residual_inputs(contexts[i], states[i].target_T_source, states[i].level, policy.config.level_scale,
                                 policy.coarse_radius) for i in active]))
-        out = policy.heads_from_features(feats, target_features[sel], levels, residual)
+        if step_fn is not None:
+            rotation_logits, translation_logits = step_fn(source, idx if idx else None, target_features[sel], levels, residual)
+            out = PolicyOutput(rotation_logits, translation_logits, torch.zeros(len(active)))
+        else:
+            feats, _ = policy.encode(source, idx if idx else None)
+            out = policy.heads_from_features(feats, target_features[sel], levels, residual)
         if mode == "sample":
             dist_r = torch.distributions.Categorical(logits=out.rotation_logits)
             dist_t = torch.distributions.Categorical(logits=out.translation_logits)

@@ -51,9 +51,11 @@ class PolicyHeads(nn.Module):
         self.translation = nn.Linear(hidden, NUM_HEAD_ACTIONS)
         self.value = nn.Sequential(nn.Linear(state_dim, hidden), nn.ReLU(), nn.Linear(hidden, 1))
 
-    def forward(self, state: torch.Tensor):
+    def forward(self, state: torch.Tensor, with_value: bool = True):
+        """``with_value=False`` skips the value head (greedy inference) and returns None for it."""
         h = self.trunk(state)
-        return self.rotation(h), self.translation(h), self.value(state).squeeze(-1)
+        value = self.value(state).squeeze(-1) if with_value else None
+        return self.rotation(h), self.translation(h), value
 
 
 def imitation_loss(rotation_logits: torch.Tensor, translation_logits: torch.Tensor,

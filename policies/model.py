@@ -28,7 +28,7 @@ __all__ = ["PolicyOutput", "ReaperPolicy"]
 class PolicyOutput:
     rotation_logits: torch.Tensor
     translation_logits: torch.Tensor
-    value: torch.Tensor
+    value: torch.Tensor | None
 
 
 class ReaperPolicy(nn.Module):
@@ -58,7 +58,9 @@ class ReaperPolicy(nn.Module):
         return self.encoder(xyz, idx)
 
     def heads_from_features(self, source_features: torch.Tensor, target_features: torch.Tensor,
-                            level: torch.Tensor, residual: torch.Tensor | None = None) -> PolicyOutput:
+                            level: torch.Tensor, residual: torch.Tensor | None = None,
+                            with_value: bool = True) -> PolicyOutput:
+        """Logits of both heads (and the value unless ``with_value=False``: then ``value`` is None)."""
         level = level.long().clamp(0, self.config.num_levels - 1)
         onehot = F.one_hot(level, self.config.num_levels).to(source_features.dtype)
         parts = [self.norm(torch.cat([source_features, target_features], dim=-1)), onehot]
@@ -66,7 +68,7 @@ class ReaperPolicy(nn.Module):
             h = self.residual(residual[:, :-1])
             gn = residual[:, -1]
             parts += [self.residual_norm(torch.cat([h.max(dim=1).values, h.mean(dim=1)], dim=-1)), gn]
-        rotation, translation, value = self.heads(torch.cat(parts, dim=-1))
+        rotation, translation, value = self.heads(torch.cat(parts, dim=-1), with_value)
         if self.config.residual:
             direct = self.direct(torch.cat([gn, onehot, (gn[:, :, None] * onehot[:, None, :]).flatten(1)], dim=-1))
             rotation, translation = rotation + direct[:, :7], translation + direct[:, 7:]

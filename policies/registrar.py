@@ -20,6 +20,7 @@ from artpose.geometry import NearestNeighbours, bounding_box_diagonal
 from artpose.registration import RegistrationResult, alignment_scores, check_clouds
 from policies.checkpoint import load_policy
 from policies.episodes import Problem, estimate_normals, make_context, run_episodes
+from policies.inference import GreedyStep
 
 __all__ = ["ReaperRegistrar"]
 
@@ -42,6 +43,8 @@ class ReaperRegistrar:
         Gauss-Newton row) when more than num_points; default 0 = num_points, also for checkpoints
         trained with more (the shipped one: 512), which is faster (~12 ms per estimate) at about the
         same accuracy (docs/reaper.md).
+    trace: run each policy step as a traced TorchScript graph (:mod:`policies.inference`; same
+        logits as the eager network, ~1/3 less time per step); False runs the eager modules.
     """
 
     needs_init = True
@@ -49,7 +52,7 @@ class ReaperRegistrar:
     def __init__(self, checkpoint: str | Path | None = None, max_steps: int | None = None,
                  num_points: int | None = None, scale: float | None = None, seed: int = 0, threads: int = 1,
                  inlier_frac: float = 0.02, level_budget: int | None = None, name: str = "reaper",
-                 residual_points: int = 0):
+                 residual_points: int = 0, trace: bool = True):
         loaded = load_policy(checkpoint)
         self.policy, self.config = loaded.policy, loaded.config
         self.checkpoint = checkpoint
@@ -65,6 +68,7 @@ class ReaperRegistrar:
         self.schedule = MagnitudeSchedule()
         self.name = name
         self._dense: dict[tuple, tuple[np.ndarray, tuple]] = {}
+        self._step = GreedyStep(self.policy, trace=trace)
 
     def _dense_source(self, source: np.ndarray):
         """(KD-tree, normals) of the residual branch's dense source, kept for the last 8 sources."""
@@ -90,7 +94,7 @@ class ReaperRegistrar:
         torch.set_num_threads(self.threads)
         try:
             episode = run_episodes(self.policy, [ctx], [init], self.max_steps, keep_trajectories=True,
-                                   level_budget=self.level_budget)
+                                   level_budget=self.level_budget, step_fn=self._step)
         finally:
             torch.set_num_threads(threads)
         final = episode.final[0]

@@ -1,0 +1,58 @@
+"""The traced greedy step (policies.inference) against the eager network."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from artpose.mdp import demo_pair
+from policies.config import get_config
+from policies.episodes import Problem, make_context, perturbed_inits, run_episodes
+from policies.inference import GreedyStep
+from policies.model import ReaperPolicy
+
+
+@pytest.mark.parametrize("preset,residual", [("tiny", True), ("tiny", False), ("pointnet", True)])
+def test_traced_step_gives_the_eager_logits_and_skips_the_value_head(preset, residual):
+    torch.manual_seed(0)
+    config = get_config(preset, residual=residual, num_points=64) if preset == "tiny" else get_config(preset)
+    policy = ReaperPolicy(config).eval()
+    n = config.num_points
+    rng = torch.Generator().manual_seed(1)
+    source, target = torch.rand(1, n, 3, generator=rng), torch.rand(1, n, 3, generator=rng)
+    level = torch.tensor([2])
+    res = torch.rand(1, n + 1, 13, generator=rng) if residual else None
+    step = GreedyStep(policy)
+    with torch.inference_mode():
+        target_features, _ = policy.encode(target)
+        _, idx = policy.encode(source)
+        eager = policy.heads_from_features(policy.encode(source, idx or None)[0], target_features, level, res)
+        for _ in range(2):  # traced once, then reused
+            rotation, translation = step(source, idx or None, target_features, level, res)
+            assert torch.equal(rotation, eager.rotation_logits) and torch.equal(translation, eager.translation_logits)
+        assert step.trace and len(step._graphs) == 1
+        assert policy.heads_from_features(policy.encode(source, idx or None)[0], target_features, level, res,
+                                          with_value=False).value is None
+
+
+def test_traced_episodes_take_the_eager_actions():
+    torch.manual_seed(0)
+    config = get_config("tiny")
+    policy = ReaperPolicy(config).eval()
+    problems = []
+    for seed in range(3):
+        d = demo_pair(seed, num_source=512, num_target=256)
+        problems.append(Problem(d.source, d.target, d.true_target_T_source, object_diagonal=d.diagonal))
+    inits = perturbed_inits(problems, np.random.default_rng(5), 25.0, 0.05)
+
+    def episodes(step_fn):
+        contexts = [make_context(p, config.num_points, np.random.default_rng(i)) for i, p in enumerate(problems)]
+        return run_episodes(policy, contexts, inits, 12, level_budget=2, step_fn=step_fn)
+
+    eager, traced = episodes(None), episodes(GreedyStep(policy))
+    assert eager.steps_taken == traced.steps_taken and sum(eager.steps_taken) > 3
+    for a, b in zip(eager.final, traced.final):
+        assert np.array_equal(a.target_T_source, b.target_T_source) and a.level == b.level
+    with pytest.raises(ValueError, match="greedy episodes"):
+        run_episodes(policy, [make_context(problems[0], config.num_points, np.random.default_rng(0))], inits[:1], 3,
+                     mode="sample", step_fn=GreedyStep(policy))
