@@ -5,12 +5,15 @@ At batch size 1 the network is small enough that PyTorch's per-module Python ove
 than the arithmetic; tracing the step removes most of it (about 1.0 -> 0.65 ms per step on this
 2-core CPU). The traced graph runs the same ATen operations on the same weights (it is not frozen
 or fused), so its logits equal the eager module's exactly and episodes take the same actions.
-Graphs are traced once per input shape and keep referencing the module's parameters.
+Graphs are traced once per input shape and keep referencing the module's parameters;
+:meth:`GreedyStep.for_policy` shares them between every registrar of one (cached) policy, so the
+tracing (~0.1 s) is paid once per process and input shape, not per registrar.
 """
 from __future__ import annotations
 
 import logging
 import warnings
+import weakref
 
 import torch
 from torch import nn
@@ -48,6 +51,14 @@ class GreedyStep:
         self.trace = trace
         self._graphs: dict[tuple, torch.jit.ScriptModule] = {}
 
+    @classmethod
+    def for_policy(cls, policy: ReaperPolicy) -> "GreedyStep":
+        """The traced step shared by every user of ``policy`` (kept while the policy lives)."""
+        step = _SHARED.get(policy)
+        if step is None:
+            step = _SHARED[policy] = cls(policy)
+        return step
+
     def __call__(self, source: torch.Tensor, idx: list | None, target_features: torch.Tensor,
                  level: torch.Tensor, residual: torch.Tensor | None):
         flat = [t for pair in (idx or []) for t in pair]
@@ -69,3 +80,6 @@ class GreedyStep:
                 return self.module(*args)
             self._graphs[key] = graph
         return graph(*args)
+
+
+_SHARED: "weakref.WeakKeyDictionary[ReaperPolicy, GreedyStep]" = weakref.WeakKeyDictionary()

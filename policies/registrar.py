@@ -68,7 +68,7 @@ class ReaperRegistrar:
         self.schedule = MagnitudeSchedule()
         self.name = name
         self._dense: dict[tuple, tuple[np.ndarray, tuple]] = {}
-        self._step = GreedyStep(self.policy, trace=trace)
+        self._step = GreedyStep.for_policy(self.policy) if trace else GreedyStep(self.policy, trace=False)
 
     def _dense_source(self, source: np.ndarray):
         """(KD-tree, normals) of the residual branch's dense source, kept for the last 8 sources."""
