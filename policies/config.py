@@ -109,6 +109,9 @@ class ReaperConfig:
     """weight of the value loss."""
     entropy_coef: float = 0.005
     """weight of the entropy bonus."""
+    rl_level_budget: bool = False
+    """PPO rollouts also refine after ``level_budget`` moves per level, as the registrar does; those
+    forced stops are transitions of the environment and are left out of the policy loss."""
     bc_coef: float = 0.5
     """weight of an Eq.-1 imitation term kept in the PPO loss so fine-tuning does not forget the
     expert (0 disables it)."""

@@ -209,6 +209,8 @@ class StepRecord:
     done: bool = False
     soft: tuple[np.ndarray, np.ndarray] | None = None
     """soft labels (7,) per head (``soft_temperature`` > 0 in :func:`run_episodes`)."""
+    forced: bool = False
+    """the stop was the level budget's, not the policy's (its ``log_prob`` is of the overridden action)."""
 
 
 @dataclass
@@ -293,7 +295,8 @@ def run_episodes(policy: ReaperPolicy, contexts: list[EpisodeContext], inits: li
             action = (int(act_r[j]), int(act_t[j]))
             if beta > 0 and rng.random() < beta:
                 action = labels
-            if level_budget and at_level[i] >= level_budget:
+            forced = bool(level_budget and at_level[i] >= level_budget)
+            if forced:
                 action = (NONE, NONE)
             new_state = step_state(ctx, state, *action)
             at_level[i] = 0 if new_state.level != state.level else at_level[i] + 1
@@ -309,7 +312,7 @@ def run_episodes(policy: ReaperPolicy, contexts: list[EpisodeContext], inits: li
             if record:
                 soft = expert_soft_labels(ctx, state, soft_temperature) if (label and soft_temperature > 0) else None
                 records.append(StepRecord(i, state.target_T_source, state.level, action, labels, float(logp[j]),
-                                          float(values[j]), reward, new_state.done, soft))
+                                          float(values[j]), reward, new_state.done, soft, forced))
             states[i] = new_state
             if trajectories is not None and action != (NONE, NONE):
                 trajectories[i].append(new_state.target_T_source)

@@ -41,7 +41,9 @@ def ppo_iteration(policy: ReaperPolicy, optimizer: torch.optim.Optimizer, proble
     inits = perturbed_inits(chosen, rng, config.init_max_angle_deg, config.init_max_translation)
     policy.eval()
     result = run_episodes(policy, contexts, inits, config.max_steps, mode="sample", rng=rng, record=True,
-                          label=config.bc_coef > 0, eta=config.eta)
+                          label=config.bc_coef > 0, eta=config.eta,
+                          level_budget=config.level_budget if config.rl_level_budget else 0,
+                          soft_temperature=config.soft_label_temperature if config.bc_coef > 0 else 0.0)
     records = result.records
     adv = np.zeros(len(records))
     ret = np.zeros(len(records))
@@ -61,8 +63,9 @@ def ppo_iteration(policy: ReaperPolicy, optimizer: torch.optim.Optimizer, proble
              "rl/episode_return": float(sum(r.reward for r in records) / len(contexts))}
     policy.train()
     losses = []
+    trainable = np.array([i for i, r in enumerate(records) if not r.forced], dtype=int)
     for _ in range(config.rl_epochs):
-        order = rng.permutation(len(records))
+        order = rng.permutation(trainable) if len(trainable) < len(records) else rng.permutation(len(records))
         for start in range(0, len(order), config.batch_size):
             mb = order[start:start + config.batch_size]
             inputs = batch_inputs([contexts[records[i].episode] for i in mb], [records[i].pose for i in mb],
@@ -77,8 +80,12 @@ def ppo_iteration(policy: ReaperPolicy, optimizer: torch.optim.Optimizer, proble
             entropy = (dist_r.entropy() + dist_t.entropy()).mean()
             loss = -surrogate.mean() + config.value_coef * value_loss - config.entropy_coef * entropy
             if config.bc_coef > 0:
-                labels_r = torch.as_tensor([records[i].label[0] for i in mb])
-                labels_t = torch.as_tensor([records[i].label[1] for i in mb])
+                if records[mb[0]].soft is not None:  # soft labels (the imitation phase's Eq. 1 targets)
+                    labels_r = torch.as_tensor(np.stack([records[i].soft[0] for i in mb]))
+                    labels_t = torch.as_tensor(np.stack([records[i].soft[1] for i in mb]))
+                else:
+                    labels_r = torch.as_tensor([records[i].label[0] for i in mb])
+                    labels_t = torch.as_tensor([records[i].label[1] for i in mb])
                 loss = loss + config.bc_coef * imitation_loss(out.rotation_logits, out.translation_logits, labels_r,
                                                               labels_t, config.lambda_r, config.lambda_t)
             optimizer.zero_grad()

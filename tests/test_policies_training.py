@@ -215,3 +215,27 @@ def test_residual_points_widen_only_the_residual_branch(problems):
     assert rows.shape == (201, 13)
     # at the true pose the zoomed point-to-plane residuals are small for most points
     assert np.median(np.abs(rows[:-1, 12])) < 0.5
+
+
+@pytest.mark.parametrize("level_budget", [False, True])
+def test_ppo_iteration_updates_the_policy_and_skips_forced_stops(problems, level_budget):
+    from policies.rl import gae, ppo_iteration
+
+    cfg = get_config("tiny", rl_episodes=4, max_steps=10, level_budget=1, rl_level_budget=level_budget,
+                     soft_label_temperature=0.25)
+    torch.manual_seed(0)
+    policy = ReaperPolicy(cfg)
+    before = [p.detach().clone() for p in policy.parameters()]
+    optimizer = torch.optim.Adam(policy.parameters(), lr=cfg.rl_lr)
+    stats = ppo_iteration(policy, optimizer, problems, cfg, np.random.default_rng(0))
+    assert all(np.isfinite(v) for v in stats.values()) and stats["rl/entropy"] > 0
+    assert any(not torch.equal(a, b) for a, b in zip(before, policy.parameters()))
+    contexts = [make_context(p, cfg.num_points, np.random.default_rng(i), with_scorer=True) for i, p in enumerate(problems)]
+    inits = perturbed_inits(problems, np.random.default_rng(1), 20.0, 0.03)
+    result = run_episodes(policy.eval(), contexts, inits, 10, mode="sample", rng=np.random.default_rng(2), record=True,
+                          level_budget=1 if level_budget else 0)
+    forced = [r for r in result.records if r.forced]
+    assert bool(forced) == level_budget and all(r.action == (NONE, NONE) for r in forced)
+    assert all(r.reward in (-cfg.eta, cfg.eta) for r in result.records)
+    adv, ret = gae(np.array([1.0, -1.0, 1.0]), np.zeros(3), np.array([False, False, True]), 0.5, 1.0)
+    assert np.allclose(adv, [1.0 - 0.5 + 0.25, -1.0 + 0.5, 1.0]) and np.allclose(ret, adv)
