@@ -79,6 +79,12 @@ class ReaperConfig:
     """0: Eq. 1 on the expert's hard labels. > 0: soft labels, per head softmax of the candidates'
     gains (pose distance to the truth now minus after the move; none = 0) divided by this x the
     head's largest |gain| at that state, so near-ties between moves no longer give arbitrary labels."""
+    expert: str = "truth"
+    """who labels the imitation data: 'truth' (the paper's: the move nearest the true pose) or
+    'chamfer' (the move that lowers the target-to-source chamfer most, what the greedy agent does;
+    only what the observation shows) from level ``chamfer_expert_from_level`` on, truth before."""
+    chamfer_expert_from_level: int = 0
+    """first magnitude level labelled by the chamfer expert when ``expert`` is 'chamfer'."""
     dagger_beta_decay: float = 0.5
     """DAgger mixing: beta (probability the expert acts during data collection) is multiplied by
     this after each round; beta starts at 1 (pure expert)."""
@@ -125,9 +131,17 @@ class ReaperConfig:
     exclude_categories: tuple[str, ...] = ()
     """categories left out of training (for the held-out-category experiment)."""
 
+    @property
+    def chamfer_expert_from(self) -> int | None:
+        """First level the chamfer expert labels (None: the truth expert labels every level)."""
+        return self.chamfer_expert_from_level if self.expert == "chamfer" else None
+
     def __post_init__(self) -> None:
         if self.encoder not in ("pointnet2", "pointnet"):
             raise ConfigError(f"encoder: expected 'pointnet2' or 'pointnet', got {self.encoder!r}")
+        if self.expert not in ("truth", "chamfer") or not 0 <= self.chamfer_expert_from_level < self.num_levels:
+            raise ConfigError(f"expert: expected 'truth' or 'chamfer' and 0 <= chamfer_expert_from_level < {self.num_levels}, "
+                              f"got {self.expert!r}, {self.chamfer_expert_from_level}")
         n = len(self.sa_npoints)
         if not (len(self.sa_radius) == len(self.sa_nsample) == len(self.sa_mlps) == n):
             raise ConfigError("sa_npoints, sa_radius, sa_nsample, sa_mlps: expected one entry per level, "

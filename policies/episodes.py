@@ -71,6 +71,8 @@ class EpisodeContext:
     residual_target: np.ndarray | None = None
     """normalised target points of the residual branch when it uses more than the encoder's
     (``residual_points`` of :func:`make_context`); None = net_target."""
+    chamfer_expert_from: int | None = None
+    """levels from which the expert labels by chamfer instead of by the true pose (None: never)."""
     residual_target_cam: np.ndarray | None = None
     """the residual branch's target points in the camera frame (metres), cached by :func:`residual_inputs`."""
 
@@ -87,8 +89,10 @@ def estimate_normals(points: np.ndarray, k: int = 12) -> tuple[cKDTree, np.ndarr
 def make_context(problem: Problem, num_points: int, rng: np.random.Generator,
                  schedule: MagnitudeSchedule = MagnitudeSchedule(), with_scorer: bool = False,
                  scorer_points: int = 512, dense_points: int = 1024,
-                 dense: tuple[cKDTree, np.ndarray] | None = None, residual_points: int = 0) -> EpisodeContext:
+                 dense: tuple[cKDTree, np.ndarray] | None = None, residual_points: int = 0,
+                 chamfer_expert_from: int | None = None) -> EpisodeContext:
     """``dense`` (tree, normals) of the problem's source may be passed in to reuse it.
+    ``chamfer_expert_from``: the expert labels by chamfer from this level on (adds the scorer).
     ``residual_points`` > num_points: the residual branch uses that many target points (repeated
     when the target has fewer) instead of the encoder's; drawn last, so other draws do not change."""
     source = subsample(problem.source, num_points, rng, replace_if_short=True)
@@ -98,14 +102,15 @@ def make_context(problem: Problem, num_points: int, rng: np.random.Generator,
     if dense is None:
         dense = estimate_normals(subsample(problem.source, dense_points, rng))
     scorer = None
-    if with_scorer:
+    if with_scorer or chamfer_expert_from is not None:
         scorer = ChamferScorer(subsample(problem.source, scorer_points, rng), subsample(problem.target, scorer_points, rng))
     residual_target = None
     if residual_points > num_points:
         residual_target = subsample(problem.target, residual_points, rng, replace_if_short=True)
         residual_target = ((residual_target - centre) / problem.diagonal).astype(np.float32)
     return EpisodeContext(problem, schedule.scaled(problem.diagonal), problem.source.mean(axis=0), source, net_target,
-                          centre, dense[0], dense[1], scorer, residual_target=residual_target)
+                          centre, dense[0], dense[1], scorer, residual_target=residual_target,
+                          chamfer_expert_from=chamfer_expert_from)
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -155,8 +160,26 @@ def residual_inputs(ctx: EpisodeContext, pose: np.ndarray, level: int, level_sca
     return np.concatenate([rows, gn[None]], axis=0).astype(np.float32)
 
 
+def _chamfer_gains(ctx: EpisodeContext, state: RegistrationState) -> np.ndarray:
+    """(12,) drop of the target-to-source chamfer (the scorer's) of each candidate move."""
+    candidates = candidate_poses(state.target_T_source, state.level, ctx.steps, ctx.pivot_source)
+    return ctx.scorer(state.target_T_source) - ctx.scorer(candidates)
+
+
+def _uses_chamfer(ctx: EpisodeContext, state: RegistrationState) -> bool:
+    return ctx.chamfer_expert_from is not None and state.level >= ctx.chamfer_expert_from
+
+
 def expert_labels(ctx: EpisodeContext, state: RegistrationState) -> tuple[int, int]:
-    """(rotation label, translation label) of the expert at ``state`` (head indices, NONE = 6)."""
+    """(rotation label, translation label) of the expert at ``state`` (head indices, NONE = 6).
+
+    The truth expert (default) labels the primitive whose candidate pose is nearest the true pose;
+    from level ``ctx.chamfer_expert_from`` on, the chamfer expert labels the one that lowers the
+    target-to-source chamfer most (what the greedy agent would do), none when no move lowers it."""
+    if _uses_chamfer(ctx, state):
+        gain = _chamfer_gains(ctx, state)
+        rot, trans = int(np.argmax(gain[:6])), int(np.argmax(gain[6:]))
+        return (rot if gain[rot] > 0 else NONE), (trans if gain[6 + trans] > 0 else NONE)
     true = ctx.problem.target_T_source
     pts = ctx.net_source
     candidates = candidate_poses(state.target_T_source, state.level, ctx.steps, ctx.pivot_source)
@@ -170,11 +193,14 @@ def expert_labels(ctx: EpisodeContext, state: RegistrationState) -> tuple[int, i
 def expert_soft_labels(ctx: EpisodeContext, state: RegistrationState, temperature: float) -> tuple[np.ndarray, np.ndarray]:
     """Soft labels (7,) per head at ``state``: softmax over [gain of each primitive, 0 for none] /
     (temperature x the head's largest |gain|), gain = pose distance to the truth now minus after the
-    move (what :func:`expert_labels` takes the argmax of)."""
-    true = ctx.problem.target_T_source
-    pts = ctx.net_source
-    candidates = candidate_poses(state.target_T_source, state.level, ctx.steps, ctx.pivot_source)
-    gain = pose_distance(state.target_T_source, true, pts) - pose_distance(candidates, true, pts)
+    move (what :func:`expert_labels` takes the argmax of), or the drop of the chamfer for the chamfer expert."""
+    if _uses_chamfer(ctx, state):
+        gain = _chamfer_gains(ctx, state)
+    else:
+        true = ctx.problem.target_T_source
+        pts = ctx.net_source
+        candidates = candidate_poses(state.target_T_source, state.level, ctx.steps, ctx.pivot_source)
+        gain = pose_distance(state.target_T_source, true, pts) - pose_distance(candidates, true, pts)
     out = []
     for head in (gain[:6], gain[6:12]):
         logits = np.append(head, 0.0) / (temperature * max(float(np.abs(head).max()), 1e-12))

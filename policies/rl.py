@@ -37,7 +37,8 @@ def ppo_iteration(policy: ReaperPolicy, optimizer: torch.optim.Optimizer, proble
     """One PPO iteration: rollouts, GAE, ``rl_epochs`` passes of minibatches. Returns scalars."""
     picks = rng.integers(len(problems), size=config.rl_episodes)
     chosen = [problems[i] for i in picks]
-    contexts = [make_context(p, config.num_points, rng, with_scorer=True, residual_points=config.residual_points) for p in chosen]
+    contexts = [make_context(p, config.num_points, rng, with_scorer=True, residual_points=config.residual_points,
+                             chamfer_expert_from=config.chamfer_expert_from) for p in chosen]
     inits = perturbed_inits(chosen, rng, config.init_max_angle_deg, config.init_max_translation)
     policy.eval()
     result = run_episodes(policy, contexts, inits, config.max_steps, mode="sample", rng=rng, record=True,

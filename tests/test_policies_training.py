@@ -239,3 +239,26 @@ def test_ppo_iteration_updates_the_policy_and_skips_forced_stops(problems, level
     assert all(r.reward in (-cfg.eta, cfg.eta) for r in result.records)
     adv, ret = gae(np.array([1.0, -1.0, 1.0]), np.zeros(3), np.array([False, False, True]), 0.5, 1.0)
     assert np.allclose(adv, [1.0 - 0.5 + 0.25, -1.0 + 0.5, 1.0]) and np.allclose(ret, adv)
+
+
+def test_chamfer_expert_labels_the_move_that_lowers_the_chamfer_most(problems):
+    from artpose.actions import RegistrationState, candidate_poses
+    from policies.episodes import expert_soft_labels
+
+    p = problems[0]
+    ctx = make_context(p, 64, np.random.default_rng(0), chamfer_expert_from=2)
+    assert ctx.scorer is not None
+    shifted = p.target_T_source.copy()
+    shifted[0, 3] -= 0.1 * p.diagonal
+    coarse, fine = RegistrationState(shifted, level=0), RegistrationState(shifted, level=2)
+    assert expert_labels(ctx, coarse) == expert_labels(make_context(p, 64, np.random.default_rng(0)), coarse)
+    rot, trans = expert_labels(ctx, fine)
+    gain = ctx.scorer(shifted) - ctx.scorer(candidate_poses(shifted, 2, ctx.steps, ctx.pivot_source))
+    assert trans == int(np.argmax(gain[6:])) == 0 and gain[6] > 0
+    assert rot == (int(np.argmax(gain[:6])) if gain[:6].max() > 0 else NONE)
+    soft_r, soft_t = expert_soft_labels(ctx, fine, 0.25)
+    assert int(np.argmax(soft_t)) == 0 and np.isclose(soft_r.sum(), 1.0)
+    with pytest.raises(ConfigError, match="expert"):
+        get_config("tiny", expert="oracle")
+    assert get_config("tiny").chamfer_expert_from is None
+    assert get_config("tiny", expert="chamfer", chamfer_expert_from_level=3).chamfer_expert_from == 3
