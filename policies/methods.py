@@ -1,7 +1,7 @@
 """Registers the learned methods: ``reaper`` (= ``reaper+gtsam``), ``reaper+gtsam``, ``reaper+energy``.
 
 Entry point ``artpose.methods`` -> :func:`register`. Factories import lazily, so listing methods
-does not load torch. Options: ``checkpoint``, ``max_steps``, ``num_points``, ``seed`` go to the
+does not load torch. Options: ``checkpoint``, ``max_steps``, ``num_points``, ``seed``, ``ensemble``, ... go to the
 :class:`~policies.registrar.ReaperRegistrar`; the rest to the child solver.
 """
 from __future__ import annotations
@@ -11,7 +11,8 @@ from typing import Any
 
 __all__ = ["register", "make_reaper"]
 
-_REGISTRAR_OPTIONS = ("checkpoint", "max_steps", "num_points", "seed", "threads", "scale", "level_budget", "residual_points")
+_REGISTRAR_OPTIONS = ("checkpoint", "max_steps", "num_points", "seed", "threads", "scale", "level_budget", "residual_points",
+                      "ensemble", "trace")
 
 
 def make_reaper(solver: str = "gtsam", name: str | None = None, **options: Any):

@@ -22,7 +22,18 @@ from policies.checkpoint import load_policy
 from policies.episodes import Problem, estimate_normals, make_context, run_episodes
 from policies.inference import GreedyStep
 
-__all__ = ["ReaperRegistrar"]
+__all__ = ["ReaperRegistrar", "mean_pose"]
+
+
+def mean_pose(poses: list[np.ndarray]) -> np.ndarray:
+    """Mean of rigid poses: the rotation nearest the mean rotation matrix (chordal L2 mean, by SVD)
+    and the mean translation."""
+    stack = np.asarray(poses, dtype=float)
+    u, _, vt = np.linalg.svd(stack[:, :3, :3].mean(axis=0))
+    pose = np.eye(4)
+    pose[:3, :3] = u @ np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))]) @ vt
+    pose[:3, 3] = stack[:, :3, 3].mean(axis=0)
+    return pose
 
 
 class ReaperRegistrar:
@@ -45,6 +56,10 @@ class ReaperRegistrar:
         same accuracy (docs/reaper.md).
     trace: run each policy step as a traced TorchScript graph (:mod:`policies.inference`; same
         logits as the eager network, ~1/3 less time per step); False runs the eager modules.
+    ensemble: episodes run side by side (one batched network call per step), each on its own
+        subsample of the source and target (seeds ``seed``, ``seed + 1``, ...); the result is their
+        mean pose (chordal L2 mean of the rotations, mean translation). 1 = one episode, the
+        policy's own answer; 3 is more accurate (docs/reaper.md) at about twice the time.
     """
 
     needs_init = True
@@ -52,7 +67,7 @@ class ReaperRegistrar:
     def __init__(self, checkpoint: str | Path | None = None, max_steps: int | None = None,
                  num_points: int | None = None, scale: float | None = None, seed: int = 0, threads: int = 1,
                  inlier_frac: float = 0.02, level_budget: int | None = None, name: str = "reaper",
-                 residual_points: int = 0, trace: bool = True):
+                 residual_points: int = 0, trace: bool = True, ensemble: int = 1):
         loaded = load_policy(checkpoint)
         self.policy, self.config = loaded.policy, loaded.config
         self.checkpoint = checkpoint
@@ -65,6 +80,9 @@ class ReaperRegistrar:
         self.level_budget = int(self.config.level_budget if level_budget is None else level_budget)
         self.inlier_frac = float(inlier_frac)
         self.residual_points = int(residual_points or 0)
+        self.ensemble = int(ensemble)
+        if self.ensemble < 1:
+            raise ConfigError(f"ReaperRegistrar: expected ensemble >= 1 episodes, got {ensemble}")
         self.schedule = MagnitudeSchedule()
         self.name = name
         self._dense: dict[tuple, tuple[np.ndarray, tuple]] = {}
@@ -88,24 +106,30 @@ class ReaperRegistrar:
         source, target, init = check_clouds(source, target, min_points=3, init=init, needs_init=True)
         diagonal = float(self.scale) if self.scale else max(bounding_box_diagonal(source), 1e-9)
         problem = Problem(source, target, None, diagonal=diagonal)
-        ctx = make_context(problem, self.num_points, np.random.default_rng(self.seed), self.schedule,
-                           dense=self._dense_source(source), residual_points=self.residual_points)
+        dense = self._dense_source(source)
+        contexts = [make_context(problem, self.num_points, np.random.default_rng(self.seed + k), self.schedule,
+                                 dense=dense, residual_points=self.residual_points) for k in range(self.ensemble)]
         threads = torch.get_num_threads()
         torch.set_num_threads(self.threads)
         try:
-            episode = run_episodes(self.policy, [ctx], [init], self.max_steps, keep_trajectories=True,
+            episode = run_episodes(self.policy, contexts, [init] * self.ensemble, self.max_steps, keep_trajectories=True,
                                    level_budget=self.level_budget, step_fn=self._step)
         finally:
             torch.set_num_threads(threads)
-        final = episode.final[0]
-        pose = final.target_T_source
-        chamfer, rmse, fitness = alignment_scores(NearestNeighbours(ctx.net_source), target, pose,
+        finals = episode.final
+        pose = finals[0].target_T_source if self.ensemble == 1 else mean_pose([f.target_T_source for f in finals])
+        chamfer, rmse, fitness = alignment_scores(NearestNeighbours(contexts[0].net_source), target, pose,
                                                   self.inlier_frac * diagonal)
-        message = "" if final.done else f"step budget of {self.max_steps} policy steps spent at level {final.level}"
-        return RegistrationResult(pose, final.done, episode.steps_taken[0], chamfer, rmse, fitness,
-                                  time.perf_counter() - start, episode.trajectories[0], message,
-                                  {"final_level": final.level, "mdp_actions": final.step})
+        undone = [k for k, f in enumerate(finals) if not f.done]
+        message = (f"step budget of {self.max_steps} policy steps spent at level "
+                   f"{', '.join(str(finals[k].level) for k in undone)}" if undone else "")
+        trajectory = episode.trajectories[0] + ([pose] if self.ensemble > 1 else [])
+        extras = {"final_level": finals[0].level, "mdp_actions": finals[0].step}
+        if self.ensemble > 1:
+            extras["episode_poses"] = [f.target_T_source for f in finals]
+        return RegistrationResult(pose, not undone, max(episode.steps_taken), chamfer, rmse, fitness,
+                                  time.perf_counter() - start, trajectory, message, extras)
 
     def __repr__(self) -> str:
         return (f"ReaperRegistrar(encoder={self.config.encoder!r}, max_steps={self.max_steps}, "
-                f"num_points={self.num_points}, checkpoint={str(self.checkpoint or 'default')!r})")
+                f"num_points={self.num_points}, ensemble={self.ensemble}, checkpoint={str(self.checkpoint or 'default')!r})")

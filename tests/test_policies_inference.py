@@ -57,3 +57,34 @@ def test_traced_episodes_take_the_eager_actions():
     with pytest.raises(ValueError, match="greedy episodes"):
         run_episodes(policy, [make_context(problems[0], config.num_points, np.random.default_rng(0))], inits[:1], 3,
                      mode="sample", step_fn=GreedyStep(policy))
+
+
+def test_mean_pose_averages_rotations_and_translations():
+    from artpose.geometry import axis_angle_matrix, is_rigid
+    from policies.registrar import mean_pose
+
+    a, b = np.eye(4), np.eye(4)
+    a[:3, :3], b[:3, :3] = axis_angle_matrix([0, 0, 1], 0.2), axis_angle_matrix([0, 0, 1], -0.2)
+    a[:3, 3], b[:3, 3] = [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]
+    mean = mean_pose([a, b])
+    assert is_rigid(mean, 1e-9) and np.allclose(mean[:3, :3], np.eye(3)) and np.allclose(mean[:3, 3], [0.5, 0.5, 0.0])
+    assert np.allclose(mean_pose([a, a, a]), a)
+
+
+def test_ensemble_registrar_averages_its_episodes(tmp_path):
+    from artpose.errors import ConfigError
+    from artpose.geometry import is_rigid
+    from policies.checkpoint import save_checkpoint
+    from policies.registrar import ReaperRegistrar, mean_pose
+
+    torch.manual_seed(0)
+    path = save_checkpoint(tmp_path / "tiny.pt", ReaperPolicy(get_config("tiny")))
+    d = demo_pair(0, num_source=512, num_target=256)
+    init = perturbed_inits([Problem(d.source, d.target, d.true_target_T_source)], np.random.default_rng(3), 15.0, 0.03)[0]
+    single = ReaperRegistrar(checkpoint=path, max_steps=12).register(d.source, d.target, init)
+    three = ReaperRegistrar(checkpoint=path, max_steps=12, ensemble=3).register(d.source, d.target, init)
+    poses = three.extras["episode_poses"]
+    assert len(poses) == 3 and all(is_rigid(p, 1e-6) for p in poses) and is_rigid(single.target_T_source, 1e-6)
+    assert np.allclose(three.target_T_source, mean_pose(poses)) and is_rigid(three.target_T_source, 1e-6)
+    with pytest.raises(ConfigError, match="ensemble"):
+        ReaperRegistrar(checkpoint=path, ensemble=0)
