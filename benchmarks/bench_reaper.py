@@ -2,7 +2,7 @@
 
 Run:  OMP_NUM_THREADS=1 python benchmarks/bench_reaper.py [--split-dir data/builtin] [--split test]
           [--checkpoint NAME=PATH ...] [--max-steps 40,20,10] [--greedy] [--estimate reaper+gtsam]
-          [--categories a,b] [--seeds 0,1,2] [--json out.json]
+          [--categories a,b] [--seeds 0,1,2] [--ensemble 1,3] [--json out.json]
 
 Every row gets the same inputs per case: the root part's mesh sampled with ``--source-points``
 points (1024, what artpose.pipeline.Estimator gives a root registrar; seeded by the case id), the
@@ -40,7 +40,8 @@ def run_rows(registrar_factory, problems) -> list[dict]:
     return rows
 
 
-def estimate_times(method: str, split_dir: str, split: str, categories, checkpoint=None, residual_points=None) -> dict:
+def estimate_times(method: str, split_dir: str, split: str, categories, checkpoint=None, residual_points=None,
+                   ensemble: int = 1) -> dict:
     import artpose
     from artpose.data import load_split
     from artpose.observation import Observation
@@ -51,6 +52,8 @@ def estimate_times(method: str, split_dir: str, split: str, categories, checkpoi
     options = {"checkpoint": checkpoint} if checkpoint else {}
     if residual_points is not None:
         options["residual_points"] = residual_points
+    if ensemble > 1:
+        options["ensemble"] = ensemble
     for case in load_split(split_dir, split=split, categories=categories):
         model, obs, truth = case.load_model(), case.load_observation(), case.load_ground_truth()
         init = protocol.initial_root_pose(case.id, np.asarray(truth.camera_T_link[model.root_part.frame_link]),
@@ -71,6 +74,7 @@ def main() -> None:
     parser.add_argument("--level-budget", type=int, default=None, help="moves per level before refining (default: the checkpoint's)")
     parser.add_argument("--num-points", type=int, default=None, help="points per cloud given to the network (default: the checkpoint's)")
     parser.add_argument("--residual-points", type=int, default=None, help="target points of the residual branch (default: the registrar's, 0 = num_points)")
+    parser.add_argument("--ensemble", default="1", help="comma-separated ensemble sizes (episodes averaged per registration)")
     parser.add_argument("--greedy", action="store_true", help="add the greedy agent's row")
     parser.add_argument("--estimate", default="", help="also time artpose.estimate with this method")
     parser.add_argument("--categories", default="")
@@ -90,12 +94,16 @@ def main() -> None:
     checkpoints = [c.split("=", 1) for c in args.checkpoint] or [["reaper", None]]
     budgets = [int(b) for b in args.max_steps.split(",") if b] or [None]
     results = {}
+    ensembles = [int(k) for k in args.ensemble.split(",") if k]
     for name, path in checkpoints:
         for budget in budgets:
-            label = name if budget is None else f"{name} (max {budget} steps)"
-            rows = run_rows(lambda diag: ReaperRegistrar(checkpoint=path, max_steps=budget, level_budget=args.level_budget,
-                                                         num_points=args.num_points, residual_points=args.residual_points), problems)
-            results[label] = summarise(rows)
+            for k in ensembles:
+                label = name if budget is None else f"{name} (max {budget} steps)"
+                label += f", ensemble {k}" if k > 1 else ""
+                rows = run_rows(lambda diag: ReaperRegistrar(checkpoint=path, max_steps=budget, level_budget=args.level_budget,
+                                                             num_points=args.num_points, residual_points=args.residual_points,
+                                                             ensemble=k), problems)
+                results[label] = summarise(rows)
     if args.greedy:
         from baselines.greedy import GreedyAgent
 
@@ -121,10 +129,11 @@ def main() -> None:
             line += f" {g['mean_rotation_deg']:.2f} | {g['mean_translation_pct']:.2f} |"
         print(line)
     if args.estimate:
-        est = estimate_times(args.estimate, args.split_dir, args.split, categories, checkpoints[0][1], args.residual_points)
-        results["estimate"] = est
-        print(f"\nartpose.estimate {est['method']}: median {est['median_ms']:.1f} ms, mean {est['mean_ms']:.1f} ms, "
-              f"p90 {est['p90_ms']:.1f} ms over {est['cases']} cases")
+        for k in ensembles:
+            est = estimate_times(args.estimate, args.split_dir, args.split, categories, checkpoints[0][1], args.residual_points, k)
+            results[f"estimate, ensemble {k}"] = est
+            print(f"\nartpose.estimate {est['method']} (ensemble {k}): median {est['median_ms']:.1f} ms, mean {est['mean_ms']:.1f} ms, "
+                  f"p90 {est['p90_ms']:.1f} ms over {est['cases']} cases")
     print(f"\nload average (1 min) at the end: {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=1))

@@ -179,6 +179,9 @@ def train(config: ReaperConfig, data_dir: str | Path, out_dir: str | Path, resum
     # 4. PPO from the imitation policy, reward of Eq. 2
     while step < config.rl_steps:
         rng = np.random.default_rng([config.seed, 2, step])
+        # the rollouts sample actions with torch's generator: seeded per iteration, so a resumed
+        # run repeats an uninterrupted one
+        torch.manual_seed(int(np.random.default_rng([config.seed, 3, step]).integers(2**62)))
         stats = ppo_iteration(policy, optimizer, problems, config, rng)
         step += 1
         row = {"phase": "rl", "step": total + step, **stats}

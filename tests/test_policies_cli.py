@@ -5,6 +5,7 @@ import csv
 
 import numpy as np
 import pytest
+import torch
 from typer.testing import CliRunner
 
 from artpose.cli import app
@@ -39,7 +40,15 @@ def test_train_writes_checkpoint_curves_and_resumes(split_dir, tmp_path):
     # resume with one more PPO iteration continues from the saved state
     again = CliRunner().invoke(app, [*args[:-2], "--rl-steps", "2", "--resume"])
     assert again.exit_code == 0, again.output
-    assert load_checkpoint(out / "checkpoint.pt").step == 2
+    resumed = load_checkpoint(out / "checkpoint.pt")
+    assert resumed.step == 2
+    # ... and ends with the weights of an uninterrupted run (PPO's sampling is seeded per iteration)
+    whole = tmp_path / "whole"
+    args_whole = [a if a != str(out) else str(whole) for a in args[:-2]]
+    assert CliRunner().invoke(app, [*args_whole, "--rl-steps", "2"]).exit_code == 0
+    uninterrupted = load_checkpoint(whole / "checkpoint.pt")
+    for name, tensor in uninterrupted.policy.state_dict().items():
+        assert torch.equal(tensor, resumed.policy.state_dict()[name]), name
 
 
 def test_train_rejects_an_unknown_preset(tmp_path):
