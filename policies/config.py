@@ -80,9 +80,11 @@ class ReaperConfig:
     gains (pose distance to the truth now minus after the move; none = 0) divided by this x the
     head's largest |gain| at that state, so near-ties between moves no longer give arbitrary labels."""
     expert: str = "truth"
-    """who labels the imitation data: 'truth' (the paper's: the move nearest the true pose) or
-    'chamfer' (the move that lowers the target-to-source chamfer most, what the greedy agent does;
-    only what the observation shows) from level ``chamfer_expert_from_level`` on, truth before."""
+    """who labels the imitation data: 'truth' (the paper's: the move nearest the true pose, by mean
+    point displacement), 'plane' (the truth too, but measuring only the displacement of the source
+    points near the observation along their normals, i.e. what a partial view can show) or
+    'chamfer' (the move that lowers the target-to-source chamfer most, what the greedy agent does)
+    from level ``chamfer_expert_from_level`` on, truth before."""
     chamfer_expert_from_level: int = 0
     """first magnitude level labelled by the chamfer expert when ``expert`` is 'chamfer'."""
     dagger_beta_decay: float = 0.5
@@ -139,8 +141,8 @@ class ReaperConfig:
     def __post_init__(self) -> None:
         if self.encoder not in ("pointnet2", "pointnet"):
             raise ConfigError(f"encoder: expected 'pointnet2' or 'pointnet', got {self.encoder!r}")
-        if self.expert not in ("truth", "chamfer") or not 0 <= self.chamfer_expert_from_level < self.num_levels:
-            raise ConfigError(f"expert: expected 'truth' or 'chamfer' and 0 <= chamfer_expert_from_level < {self.num_levels}, "
+        if self.expert not in ("truth", "plane", "chamfer") or not 0 <= self.chamfer_expert_from_level < self.num_levels:
+            raise ConfigError(f"expert: expected 'truth', 'plane' or 'chamfer' and 0 <= chamfer_expert_from_level < {self.num_levels}, "
                               f"got {self.expert!r}, {self.chamfer_expert_from_level}")
         n = len(self.sa_npoints)
         if not (len(self.sa_radius) == len(self.sa_nsample) == len(self.sa_mlps) == n):

@@ -73,6 +73,9 @@ class EpisodeContext:
     (``residual_points`` of :func:`make_context`); None = net_target."""
     chamfer_expert_from: int | None = None
     """levels from which the expert labels by chamfer instead of by the true pose (None: never)."""
+    plane_points: np.ndarray | None = None
+    """source-frame points (near the observation at the true pose) and their normals, (M, 2, 3):
+    the 'plane' truth expert measures only their displacement along the normals."""
     residual_target_cam: np.ndarray | None = None
     """the residual branch's target points in the camera frame (metres), cached by :func:`residual_inputs`."""
 
@@ -90,7 +93,7 @@ def make_context(problem: Problem, num_points: int, rng: np.random.Generator,
                  schedule: MagnitudeSchedule = MagnitudeSchedule(), with_scorer: bool = False,
                  scorer_points: int = 512, dense_points: int = 1024,
                  dense: tuple[cKDTree, np.ndarray] | None = None, residual_points: int = 0,
-                 chamfer_expert_from: int | None = None) -> EpisodeContext:
+                 chamfer_expert_from: int | None = None, plane_expert: bool = False) -> EpisodeContext:
     """``dense`` (tree, normals) of the problem's source may be passed in to reuse it.
     ``chamfer_expert_from``: the expert labels by chamfer from this level on (adds the scorer).
     ``residual_points`` > num_points: the residual branch uses that many target points (repeated
@@ -108,9 +111,18 @@ def make_context(problem: Problem, num_points: int, rng: np.random.Generator,
     if residual_points > num_points:
         residual_target = subsample(problem.target, residual_points, rng, replace_if_short=True)
         residual_target = ((residual_target - centre) / problem.diagonal).astype(np.float32)
+    plane_points = None
+    if plane_expert and problem.target_T_source is not None:
+        true = problem.target_T_source
+        near, _ = cKDTree(problem.target).query(source @ true[:3, :3].T + true[:3, 3])
+        visible = near < 0.02 * problem.diagonal
+        if visible.sum() < 8:
+            visible[:] = True
+        _, nearest = dense[0].query(source[visible])
+        plane_points = np.stack([source[visible], dense[1][nearest]], axis=1)
     return EpisodeContext(problem, schedule.scaled(problem.diagonal), problem.source.mean(axis=0), source, net_target,
                           centre, dense[0], dense[1], scorer, residual_target=residual_target,
-                          chamfer_expert_from=chamfer_expert_from)
+                          chamfer_expert_from=chamfer_expert_from, plane_points=plane_points)
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -166,6 +178,20 @@ def _chamfer_gains(ctx: EpisodeContext, state: RegistrationState) -> np.ndarray:
     return ctx.scorer(state.target_T_source) - ctx.scorer(candidates)
 
 
+def _plane_distance(ctx: EpisodeContext, poses: np.ndarray) -> np.ndarray | float:
+    """Mean |normal . displacement| of the visible source points between ``poses`` and the truth
+    (what a partial view can show: sliding along a surface is left out)."""
+    poses = np.asarray(poses, dtype=float)
+    single = poses.ndim == 2
+    poses = poses.reshape(-1, 4, 4)
+    true = ctx.problem.target_T_source
+    points, normals = ctx.plane_points[:, 0], ctx.plane_points[:, 1] @ true[:3, :3].T
+    diff = poses - true[None]
+    disp = np.einsum("kij,nj->kni", diff[:, :3, :3], points) + diff[:, None, :3, 3]
+    out = np.abs(np.einsum("kni,ni->kn", disp, normals)).mean(axis=-1)
+    return float(out[0]) if single else out
+
+
 def _uses_chamfer(ctx: EpisodeContext, state: RegistrationState) -> bool:
     return ctx.chamfer_expert_from is not None and state.level >= ctx.chamfer_expert_from
 
@@ -183,8 +209,11 @@ def expert_labels(ctx: EpisodeContext, state: RegistrationState) -> tuple[int, i
     true = ctx.problem.target_T_source
     pts = ctx.net_source
     candidates = candidate_poses(state.target_T_source, state.level, ctx.steps, ctx.pivot_source)
-    dist = pose_distance(candidates, true, pts)
-    here = pose_distance(state.target_T_source, true, pts)
+    if ctx.plane_points is not None:
+        dist, here = _plane_distance(ctx, candidates), _plane_distance(ctx, state.target_T_source)
+    else:
+        dist = pose_distance(candidates, true, pts)
+        here = pose_distance(state.target_T_source, true, pts)
     rot = int(np.argmin(dist[:6]))
     trans = int(np.argmin(dist[6:]))
     return (rot if dist[rot] < here else NONE), (trans if dist[6 + trans] < here else NONE)
@@ -196,6 +225,9 @@ def expert_soft_labels(ctx: EpisodeContext, state: RegistrationState, temperatur
     move (what :func:`expert_labels` takes the argmax of), or the drop of the chamfer for the chamfer expert."""
     if _uses_chamfer(ctx, state):
         gain = _chamfer_gains(ctx, state)
+    elif ctx.plane_points is not None:
+        candidates = candidate_poses(state.target_T_source, state.level, ctx.steps, ctx.pivot_source)
+        gain = _plane_distance(ctx, state.target_T_source) - _plane_distance(ctx, candidates)
     else:
         true = ctx.problem.target_T_source
         pts = ctx.net_source

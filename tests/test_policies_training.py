@@ -262,3 +262,29 @@ def test_chamfer_expert_labels_the_move_that_lowers_the_chamfer_most(problems):
         get_config("tiny", expert="oracle")
     assert get_config("tiny").chamfer_expert_from is None
     assert get_config("tiny", expert="chamfer", chamfer_expert_from_level=3).chamfer_expert_from == 3
+
+
+def test_plane_expert_ignores_sliding_along_the_surface(problems):
+    from artpose.actions import RegistrationState
+    from policies.episodes import _plane_distance
+
+    p = problems[0]
+    ctx = make_context(p, 64, np.random.default_rng(0), plane_expert=True)
+    assert ctx.plane_points is not None and ctx.plane_points.shape[1:] == (2, 3)
+    assert np.allclose(np.linalg.norm(ctx.plane_points[:, 1], axis=1), 1.0)
+    assert _plane_distance(ctx, p.target_T_source) == 0.0
+    shifted = p.target_T_source.copy()
+    shifted[0, 3] -= 0.1 * p.diagonal
+    assert _plane_distance(ctx, shifted) > 0
+    # one visible point with normal +z (source frame): sliding along its plane costs nothing,
+    # moving along the normal costs the distance moved
+    ctx.plane_points = np.array([[[0.1, 0.2, 0.3], [0.0, 0.0, 1.0]]])
+    normal = p.target_T_source[:3, :3] @ np.array([0.0, 0.0, 1.0])
+    tangent = p.target_T_source[:3, :3] @ np.array([0.6, 0.8, 0.0])
+    for direction, expected in ((tangent, 0.0), (normal, 0.05)):
+        moved = p.target_T_source.copy()
+        moved[:3, 3] += 0.05 * direction
+        assert np.isclose(_plane_distance(ctx, moved), expected, atol=1e-12)
+    ctx = make_context(p, 64, np.random.default_rng(0), plane_expert=True)
+    assert expert_labels(ctx, RegistrationState(p.target_T_source.copy())) == (NONE, NONE)
+    assert get_config("tiny", expert="plane").expert == "plane"
