@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from artpose.actions import MagnitudeSchedule, subsample
+from artpose.actions import ChamferScorer, MagnitudeSchedule, subsample
 from artpose.errors import ConfigError
 from artpose.geometry import NearestNeighbours, bounding_box_diagonal
 from artpose.registration import RegistrationResult, alignment_scores, check_clouds
@@ -57,9 +57,10 @@ class ReaperRegistrar:
     trace: run each policy step as a traced TorchScript graph (:mod:`policies.inference`; same
         logits as the eager network, ~1/3 less time per step); False runs the eager modules.
     ensemble: episodes run side by side (one batched network call per step), each on its own
-        subsample of the source and target (seeds ``seed``, ``seed + 1``, ...); the result is their
-        mean pose (chordal L2 mean of the rotations, mean translation). 1 = one episode, the
-        policy's own answer; 3 is more accurate (docs/reaper.md) at about twice the time.
+        subsample of the source and target (seeds ``seed``, ``seed + 1``, ...). The result is the
+        hypothesis of lowest target-to-source chamfer (all given points) among the K final poses
+        and their mean pose (chordal L2 mean of the rotations, mean translation). 1 = one episode,
+        the policy's own answer; 3 is more accurate (docs/reaper.md) at about twice the time.
     """
 
     needs_init = True
@@ -117,16 +118,21 @@ class ReaperRegistrar:
         finally:
             torch.set_num_threads(threads)
         finals = episode.final
-        pose = finals[0].target_T_source if self.ensemble == 1 else mean_pose([f.target_T_source for f in finals])
+        pose, extras = finals[0].target_T_source, {"final_level": finals[0].level, "mdp_actions": finals[0].step}
+        if self.ensemble > 1:
+            members = [f.target_T_source for f in finals]
+            candidates = np.stack([*members, mean_pose(members)])
+            scores = ChamferScorer(source, target)(candidates)
+            chosen = int(np.argmin(scores))
+            pose = candidates[chosen]
+            extras.update({"episode_poses": members, "hypothesis_chamfers": scores.tolist(),
+                           "chosen": "mean" if chosen == len(members) else f"episode {chosen}"})
         chamfer, rmse, fitness = alignment_scores(NearestNeighbours(contexts[0].net_source), target, pose,
                                                   self.inlier_frac * diagonal)
         undone = [k for k, f in enumerate(finals) if not f.done]
         message = (f"step budget of {self.max_steps} policy steps spent at level "
                    f"{', '.join(str(finals[k].level) for k in undone)}" if undone else "")
         trajectory = episode.trajectories[0] + ([pose] if self.ensemble > 1 else [])
-        extras = {"final_level": finals[0].level, "mdp_actions": finals[0].step}
-        if self.ensemble > 1:
-            extras["episode_poses"] = [f.target_T_source for f in finals]
         return RegistrationResult(pose, not undone, max(episode.steps_taken), chamfer, rmse, fitness,
                                   time.perf_counter() - start, trajectory, message, extras)
 

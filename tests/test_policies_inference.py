@@ -72,6 +72,7 @@ def test_mean_pose_averages_rotations_and_translations():
 
 
 def test_ensemble_registrar_averages_its_episodes(tmp_path):
+    from artpose.actions import ChamferScorer
     from artpose.errors import ConfigError
     from artpose.geometry import is_rigid
     from policies.checkpoint import save_checkpoint
@@ -85,6 +86,9 @@ def test_ensemble_registrar_averages_its_episodes(tmp_path):
     three = ReaperRegistrar(checkpoint=path, max_steps=12, ensemble=3).register(d.source, d.target, init)
     poses = three.extras["episode_poses"]
     assert len(poses) == 3 and all(is_rigid(p, 1e-6) for p in poses) and is_rigid(single.target_T_source, 1e-6)
-    assert np.allclose(three.target_T_source, mean_pose(poses)) and is_rigid(three.target_T_source, 1e-6)
+    candidates = np.stack([*poses, mean_pose(poses)])
+    scores = ChamferScorer(d.source, d.target)(candidates)
+    assert np.allclose(three.target_T_source, candidates[int(np.argmin(scores))]) and is_rigid(three.target_T_source, 1e-6)
+    assert np.allclose(three.extras["hypothesis_chamfers"], scores) and three.extras["chosen"]
     with pytest.raises(ConfigError, match="ensemble"):
         ReaperRegistrar(checkpoint=path, ensemble=0)
