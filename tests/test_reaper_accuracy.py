@@ -1,0 +1,66 @@
+"""Accuracy regression of the shipped ReAPER checkpoint on objects no training run has seen.
+
+Root part, refine protocol, one instance of each of the 7 categories drawn with seed 7 (the
+built-in benchmark and training use seed 0) x 2 views x protocol seeds 0-2 = 42 registrations.
+The figures the checks compare with were measured with the shipped checkpoint when this test was
+written (``MEASURED``); each may rise by max(0.5 deg, 25 %) (rotation) or max(0.25 %, 25 %) of the
+object diagonal (translation), the tolerances of ``evaluation.regression``.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from artpose.geometry import rotation_error_deg, transform_points
+
+MEASURED = {  # (mean root rotation error deg, mean centroid translation error % of the diagonal)
+    1: (2.010, 1.095),  # measured 2026-12-13, shipped checkpoint, default registrar
+    3: (1.524, 0.836),  # ensemble=3
+}
+
+
+def _allowed(value: float, absolute: float) -> float:
+    return value + max(absolute, 0.25 * value)
+
+
+@pytest.fixture(scope="module")
+def problems(tmp_path_factory):
+    from artpose.data import load_split, make_split
+    from evaluation.protocols import Protocol, case_rng
+
+    out = tmp_path_factory.mktemp("unseen")
+    make_split(out, None, instances=1, views=2, seed=7)
+    rows = []
+    for seed in range(3):
+        protocol = Protocol("refine", seed=seed)
+        for case in load_split(out, split=None):
+            model, observation, truth = case.load_model(), case.load_observation(), case.load_ground_truth()
+            root = model.root_part
+            labels = [observation.link_names.index(n) for n in root.links if n in observation.link_names]
+            target = observation.points[np.isin(observation.labels, labels)]
+            if len(target) < 16:
+                continue
+            camera_T_root = np.asarray(truth.camera_T_link[root.frame_link])
+            source = root.mesh.sample(1024, case_rng(seed + 1, case.id))
+            init = protocol.initial_root_pose(case.id, camera_T_root, model.diagonal)
+            rows.append((source, target, camera_T_root, model.diagonal, init))
+    return rows
+
+
+@pytest.mark.parametrize("ensemble", [1, 3])
+def test_shipped_reaper_root_accuracy_holds(problems, ensemble):
+    from policies.registrar import ReaperRegistrar
+
+    registrar = ReaperRegistrar(ensemble=ensemble)
+    rot, trans = [], []
+    for source, target, truth, diagonal, init in problems:
+        pose = registrar.register(source, target, init).target_T_source
+        centre = source.mean(axis=0)[None]
+        rot.append(float(rotation_error_deg(pose, truth)))
+        trans.append(100 * float(np.linalg.norm(transform_points(pose, centre) - transform_points(truth, centre))) / diagonal)
+    mean_rot, mean_trans = float(np.mean(rot)), float(np.mean(trans))
+    print(f"ensemble {ensemble}: {len(rot)} registrations, mean rotation {mean_rot:.3f} deg, translation {mean_trans:.3f} %")
+    expected_rot, expected_trans = MEASURED[ensemble]
+    assert len(rot) >= 36
+    assert mean_rot <= _allowed(expected_rot, 0.5), f"mean root rotation {mean_rot:.2f} deg, measured {expected_rot:.2f}"
+    assert mean_trans <= _allowed(expected_trans, 0.25), f"mean translation {mean_trans:.2f} %, measured {expected_trans:.2f}"
