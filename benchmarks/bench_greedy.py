@@ -24,26 +24,9 @@ from collections import defaultdict
 
 import numpy as np
 
-from artpose.data import load_split
 from artpose.geometry import rotation_error_deg, transform_points
 from baselines.greedy import GreedyAgent
-from evaluation.protocols import Protocol, case_rng
-
-
-def root_problems(split_dir: str, split: str, source_points: int, min_target: int = 16, seed: int = 0):
-    """(case, source, target, camera_T_root, diagonal, init) of every case with enough root points."""
-    protocol = Protocol("refine", seed=seed)
-    for case in load_split(split_dir, split=split):
-        model, observation, truth = case.load_model(), case.load_observation(), case.load_ground_truth()
-        root = model.root_part
-        labels = [observation.link_names.index(n) for n in root.links if n in observation.link_names]
-        target = observation.points[np.isin(observation.labels, labels)]
-        if len(target) < min_target:
-            continue
-        source = root.mesh.sample(source_points, case_rng(seed + 1, case.id))
-        camera_T_root = np.asarray(truth.camera_T_link[root.frame_link])
-        init = protocol.initial_root_pose(case.id, camera_T_root, model.diagonal)
-        yield case, source, target, camera_T_root, model.diagonal, init
+from evaluation.protocols import root_problems
 
 
 def problem_row(case, source, target, truth, diagonal, init, result, times, cpu) -> dict:

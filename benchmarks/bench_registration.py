@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import logging
 import os
 import time
 from collections import defaultdict
@@ -34,12 +33,11 @@ from pathlib import Path
 
 import numpy as np
 
-from artpose.data import load_split
 from artpose.geometry import rotation_error_deg, transform_points
 from artpose.registration import GlobalThenLocal, Registrar
-from evaluation.protocols import Protocol, case_rng
+from evaluation.protocols import Protocol
+from evaluation.protocols import root_problems as protocol_root_problems
 
-log = logging.getLogger("bench_registration")
 
 SUCCESS_DEG = 5.0
 SUCCESS_FRAC = 0.05
@@ -59,18 +57,11 @@ class RootProblem:
 
 def root_problems(split_dir: str | Path, split: str = "test", source_points: int = 4096, seed: int = 0,
                   min_target: int = 16) -> Iterator[RootProblem]:
-    """The root-part problem of every case with at least ``min_target`` observed root points."""
-    for case in load_split(split_dir, split=split):
-        model, observation, truth = case.load_model(), case.load_observation(), case.load_ground_truth()
-        root = model.root_part
-        labels = [observation.link_names.index(n) for n in root.links if n in observation.link_names]
-        target = observation.points[np.isin(observation.labels, labels)]
-        if len(target) < min_target:
-            log.info("case %s: %d observed root points, skipped", case.id, len(target))
-            continue
-        source = root.mesh.sample(source_points, case_rng(seed + 1, case.id))
-        yield RootProblem(case.id, case.category, source, target,
-                          np.asarray(truth.camera_T_link[root.frame_link], dtype=float), model.diagonal)
+    """The root-part problem of every case with at least ``min_target`` observed root points
+    (``evaluation.protocols.root_problems`` without the init)."""
+    for case, source, target, camera_T_root, diagonal, _ in protocol_root_problems(split_dir, split, source_points,
+                                                                                 min_target, seed):
+        yield RootProblem(case.id, case.category, source, target, camera_T_root, diagonal)
 
 
 def default_registrars() -> dict[str, Callable[[float | None], Registrar]]:

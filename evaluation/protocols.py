@@ -18,7 +18,7 @@ from artpose.errors import ConfigError
 from artpose.geometry import perturb_pose
 from artpose.observation import Observation
 
-__all__ = ["Protocol", "PROTOCOLS", "case_rng", "parse_protocols"]
+__all__ = ["Protocol", "PROTOCOLS", "case_rng", "parse_protocols", "root_problems"]
 
 PROTOCOLS = ("refine", "global")
 
@@ -76,3 +76,24 @@ def parse_protocols(text: str) -> list[str]:
     if bad or not names:
         raise ConfigError(f"--protocol {text!r}: expected refine, global, both or a comma list of them")
     return names
+
+
+def root_problems(split_dir, split: str | None = "test", source_points: int = 1024, min_target: int = 16, seed: int = 0):
+    """Root-part registration problems of a benchmark split under the refine protocol: yields
+    (case, source, target, camera_T_root, object diagonal, init) for every case with at least
+    ``min_target`` observed root points. source = the root part's mesh sampled with
+    ``source_points`` points (seeded by (seed + 1, case id)), target = the observed points labelled
+    with the root part's links, init = ``Protocol("refine", seed)``'s initial root pose."""
+    from artpose.data import load_split
+
+    protocol = Protocol("refine", seed=seed)
+    for case in load_split(split_dir, split=split):
+        model, observation, truth = case.load_model(), case.load_observation(), case.load_ground_truth()
+        root = model.root_part
+        labels = [observation.link_names.index(n) for n in root.links if n in observation.link_names]
+        target = observation.points[np.isin(observation.labels, labels)]
+        if len(target) < min_target:
+            continue
+        source = root.mesh.sample(source_points, case_rng(seed + 1, case.id))
+        camera_T_root = np.asarray(truth.camera_T_link[root.frame_link], dtype=float)
+        yield case, source, target, camera_T_root, model.diagonal, protocol.initial_root_pose(case.id, camera_T_root, model.diagonal)

@@ -143,23 +143,14 @@ def test_accuracy_regression_on_a_small_procedural_split(tmp_path_factory):
     """Root parts of one instance per category, two views each, refine-protocol inits (<= 30 deg,
     <= 5 % of the diagonal). Measured when written: 14 cases, mean 0.81 deg, median 0.84 deg, worst
     2.0 deg; the built-in test split gives mean 0.96 deg (docs/benchmarks.md)."""
-    from artpose.data import load_split, make_split
-    from evaluation.protocols import Protocol, case_rng
+    from artpose.data import make_split
+    from evaluation.protocols import root_problems
 
     split_dir = tmp_path_factory.mktemp("regression_split")
     make_split(split_dir, instances=1, views=2, seed=0)
     errors = []
-    for case in load_split(split_dir, split="test"):
-        model, observation, truth = case.load_model(), case.load_observation(), case.load_ground_truth()
-        root = model.root_part
-        labels = [observation.link_names.index(n) for n in root.links if n in observation.link_names]
-        target = observation.points[np.isin(observation.labels, labels)]
-        if len(target) < 16:
-            continue
-        source = root.mesh.sample(2048, case_rng(1, case.id))
-        camera_T_root = np.asarray(truth.camera_T_link[root.frame_link])
-        init = Protocol("refine").initial_root_pose(case.id, camera_T_root, model.diagonal)
-        result = GreedyAgent(scale=model.diagonal).register(source, target, init)
+    for _, source, target, camera_T_root, diagonal, init in root_problems(split_dir, "test", source_points=2048):
+        result = GreedyAgent(scale=diagonal).register(source, target, init)
         errors.append(rotation_error_deg(result.target_T_source, camera_T_root))
     assert len(errors) >= 10
     assert np.mean(errors) < 2.0 and np.median(errors) < 1.5, np.round(errors, 2)

@@ -25,25 +25,15 @@ def _allowed(value: float, absolute: float) -> float:
 
 @pytest.fixture(scope="module")
 def problems(tmp_path_factory):
-    from artpose.data import load_split, make_split
-    from evaluation.protocols import Protocol, case_rng
+    from artpose.data import make_split
+    from evaluation.protocols import root_problems
 
     out = tmp_path_factory.mktemp("unseen")
     make_split(out, None, instances=1, views=2, seed=7)
     rows = []
     for seed in range(3):
-        protocol = Protocol("refine", seed=seed)
-        for case in load_split(out, split=None):
-            model, observation, truth = case.load_model(), case.load_observation(), case.load_ground_truth()
-            root = model.root_part
-            labels = [observation.link_names.index(n) for n in root.links if n in observation.link_names]
-            target = observation.points[np.isin(observation.labels, labels)]
-            if len(target) < 16:
-                continue
-            camera_T_root = np.asarray(truth.camera_T_link[root.frame_link])
-            source = root.mesh.sample(1024, case_rng(seed + 1, case.id))
-            init = protocol.initial_root_pose(case.id, camera_T_root, model.diagonal)
-            rows.append((source, target, camera_T_root, model.diagonal, init))
+        for _, source, target, camera_T_root, diagonal, init in root_problems(out, None, source_points=1024, seed=seed):
+            rows.append((source, target, camera_T_root, diagonal, init))
     return rows
 
 
