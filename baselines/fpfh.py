@@ -5,8 +5,10 @@ Both clouds are voxel down-sampled (voxel a fraction of the object scale), norma
 checkers, keeps the pose with most inliers. As in ICP here, the observed cloud is moved onto the
 full model part (every observed point has a counterpart there, so the inlier fraction of the right
 pose is near 1) and the pose is inverted. The model side (down-sampled cloud, features, KD-tree) is
-computed once per source and cached. Runs are seeded (``o3d.utility.random.seed``); Open3D's
-RANSAC draws per thread, so the same seed gives the same pose at a fixed thread count.
+computed once per source and cached. Runs are seeded (``o3d.utility.random.seed``). Open3D's
+RANSAC shares its iterations out between threads as they come free, so with more than one thread
+the pose depends on the machine's load (measured: the same seed gave different poses beside other
+busy processes); RANSAC therefore runs on ``threads`` (default 1) Open3D threads, which repeats.
 
 Symmetric parts (boxes, plates) have several poses that fit equally well; RANSAC picks one of them,
 which counts as a failure against the ground truth. An optional local Registrar composes through
@@ -59,13 +61,15 @@ class FPFHRansac:
     (``extras["ransac_max_iterations"]`` holds the budget).
     min_fitness: a best pose whose inlier fraction (observed points within the inlier distance of
         the model) is below this is reported as not converged.
+    threads: Open3D threads of the RANSAC step (1: the same seed gives the same pose on a loaded
+        machine; more threads are faster alone but not repeatable; 0 = Open3D's default).
     """
 
     needs_init = False
 
     def __init__(self, seed: int = 0, *, scale: float | None = None, voxel: float = 0.05,
                  max_iterations: int = 100_000, confidence: float = 0.999, min_fitness: float = 0.3,
-                 mutual_filter: bool = False, name: str = "fpfh-ransac"):
+                 mutual_filter: bool = False, name: str = "fpfh-ransac", threads: int = 1):
         if voxel <= 0 or max_iterations < 1 or not 0 < confidence <= 1:
             raise ConfigError(f"voxel > 0, max_iterations >= 1, 0 < confidence <= 1 expected, "
                               f"got {voxel}, {max_iterations}, {confidence}")
@@ -77,6 +81,7 @@ class FPFHRansac:
         self.min_fitness = min_fitness
         self.mutual_filter = mutual_filter
         self.name = name
+        self.threads = int(threads)
         self.min_points = 10
         self._cache = SourceCache(self._prepare)
 
@@ -96,12 +101,18 @@ class FPFHRansac:
 
     def _ransac(self, prepared: _Prepared, observed: _Features, seed: int) -> _reg.RegistrationResult:
         distance = 1.5 * self.voxel * prepared.scale
-        o3d.utility.random.seed(seed)
-        return _reg.registration_ransac_based_on_feature_matching(
-            observed.cloud, prepared.model.cloud, observed.features, prepared.model.features,
-            self.mutual_filter, distance, _reg.TransformationEstimationPointToPoint(False), 3,
-            [_reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), _reg.CorrespondenceCheckerBasedOnDistance(distance)],
-            _reg.RANSACConvergenceCriteria(self.max_iterations, self.confidence))
+        previous = o3d.utility.get_max_threads()
+        if self.threads:
+            o3d.utility.set_max_threads(self.threads)
+        try:
+            o3d.utility.random.seed(seed)
+            return _reg.registration_ransac_based_on_feature_matching(
+                observed.cloud, prepared.model.cloud, observed.features, prepared.model.features,
+                self.mutual_filter, distance, _reg.TransformationEstimationPointToPoint(False), 3,
+                [_reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), _reg.CorrespondenceCheckerBasedOnDistance(distance)],
+                _reg.RANSACConvergenceCriteria(self.max_iterations, self.confidence))
+        finally:
+            o3d.utility.set_max_threads(previous)
 
     def hypotheses(self, source: np.ndarray, target: np.ndarray, seeds: Sequence[int]) -> list[tuple[np.ndarray, float]]:
         """The best RANSAC pose of each seed: (target_T_source, RANSAC inlier fraction) per seed,

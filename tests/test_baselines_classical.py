@@ -351,3 +351,24 @@ def test_icp_root_accuracy_on_a_small_generated_split(tmp_path, monkeypatch):
     assert stats["n"] == 24
     assert stats["mean_rotation_deg"] < 1.2 and stats["p90_rotation_deg"] < 4.0
     assert stats["success_rate"] >= 0.95
+
+
+def test_fpfh_ransac_runs_on_one_open3d_thread_and_restores_the_setting(pair, monkeypatch):
+    """More RANSAC threads give load-dependent poses (Open3D shares iterations out dynamically)."""
+    import open3d as o3d
+
+    from baselines import fpfh
+
+    seen = []
+    real = fpfh._reg.registration_ransac_based_on_feature_matching
+
+    def spy(*args, **kwargs):
+        seen.append(o3d.utility.get_max_threads())
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(fpfh._reg, "registration_ransac_based_on_feature_matching", spy)
+    before = o3d.utility.get_max_threads()
+    first = FPFHRansac(seed=3).register(pair.source, pair.target)
+    again = FPFHRansac(seed=3).register(pair.source, pair.target)
+    assert seen == [1, 1] and o3d.utility.get_max_threads() == before
+    assert np.array_equal(first.target_T_source, again.target_T_source)
