@@ -192,6 +192,16 @@ def _plane_distance(ctx: EpisodeContext, poses: np.ndarray) -> np.ndarray | floa
     return float(out[0]) if single else out
 
 
+def _truth_distances(ctx: EpisodeContext, state: RegistrationState) -> tuple[np.ndarray, float]:
+    """Distances to the true pose of the 12 candidate moves and of ``state`` itself: the mean point
+    displacement of the source, or for the 'plane' expert the normal displacement of its visible points."""
+    candidates = candidate_poses(state.target_T_source, state.level, ctx.steps, ctx.pivot_source)
+    if ctx.plane_points is not None:
+        return _plane_distance(ctx, candidates), _plane_distance(ctx, state.target_T_source)
+    true, points = ctx.problem.target_T_source, ctx.net_source
+    return pose_distance(candidates, true, points), pose_distance(state.target_T_source, true, points)
+
+
 def _uses_chamfer(ctx: EpisodeContext, state: RegistrationState) -> bool:
     return ctx.chamfer_expert_from is not None and state.level >= ctx.chamfer_expert_from
 
@@ -206,14 +216,7 @@ def expert_labels(ctx: EpisodeContext, state: RegistrationState) -> tuple[int, i
         gain = _chamfer_gains(ctx, state)
         rot, trans = int(np.argmax(gain[:6])), int(np.argmax(gain[6:]))
         return (rot if gain[rot] > 0 else NONE), (trans if gain[6 + trans] > 0 else NONE)
-    true = ctx.problem.target_T_source
-    pts = ctx.net_source
-    candidates = candidate_poses(state.target_T_source, state.level, ctx.steps, ctx.pivot_source)
-    if ctx.plane_points is not None:
-        dist, here = _plane_distance(ctx, candidates), _plane_distance(ctx, state.target_T_source)
-    else:
-        dist = pose_distance(candidates, true, pts)
-        here = pose_distance(state.target_T_source, true, pts)
+    dist, here = _truth_distances(ctx, state)
     rot = int(np.argmin(dist[:6]))
     trans = int(np.argmin(dist[6:]))
     return (rot if dist[rot] < here else NONE), (trans if dist[6 + trans] < here else NONE)
@@ -225,14 +228,9 @@ def expert_soft_labels(ctx: EpisodeContext, state: RegistrationState, temperatur
     move (what :func:`expert_labels` takes the argmax of), or the drop of the chamfer for the chamfer expert."""
     if _uses_chamfer(ctx, state):
         gain = _chamfer_gains(ctx, state)
-    elif ctx.plane_points is not None:
-        candidates = candidate_poses(state.target_T_source, state.level, ctx.steps, ctx.pivot_source)
-        gain = _plane_distance(ctx, state.target_T_source) - _plane_distance(ctx, candidates)
     else:
-        true = ctx.problem.target_T_source
-        pts = ctx.net_source
-        candidates = candidate_poses(state.target_T_source, state.level, ctx.steps, ctx.pivot_source)
-        gain = pose_distance(state.target_T_source, true, pts) - pose_distance(candidates, true, pts)
+        dist, here = _truth_distances(ctx, state)
+        gain = here - dist
     out = []
     for head in (gain[:6], gain[6:12]):
         logits = np.append(head, 0.0) / (temperature * max(float(np.abs(head).max()), 1e-12))
