@@ -16,7 +16,7 @@ import torch
 
 from artpose.actions import ChamferScorer, MagnitudeSchedule, subsample
 from artpose.errors import ConfigError
-from artpose.geometry import NearestNeighbours, bounding_box_diagonal
+from artpose.geometry import NearestNeighbours, bounding_box_diagonal, project_to_rigid
 from artpose.registration import RegistrationResult, alignment_scores, check_clouds
 from policies.checkpoint import load_policy
 from policies.episodes import Problem, estimate_normals, make_context, run_episodes
@@ -28,12 +28,7 @@ __all__ = ["ReaperRegistrar", "mean_pose"]
 def mean_pose(poses: list[np.ndarray]) -> np.ndarray:
     """Mean of rigid poses: the rotation nearest the mean rotation matrix (chordal L2 mean, by SVD)
     and the mean translation."""
-    stack = np.asarray(poses, dtype=float)
-    u, _, vt = np.linalg.svd(stack[:, :3, :3].mean(axis=0))
-    pose = np.eye(4)
-    pose[:3, :3] = u @ np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))]) @ vt
-    pose[:3, 3] = stack[:, :3, 3].mean(axis=0)
-    return pose
+    return project_to_rigid(np.asarray(poses, dtype=float).mean(axis=0))
 
 
 class ReaperRegistrar:
@@ -55,7 +50,8 @@ class ReaperRegistrar:
         trained with more (the shipped one: 512), which is faster (~12 ms per estimate) at about the
         same accuracy (docs/reaper.md).
     trace: run each policy step as a traced TorchScript graph (:mod:`policies.inference`; same
-        logits as the eager network, ~1/3 less time per step); False runs the eager modules.
+        logits as the eager network, ~1/3 less time in the network, ~13 % less per registration);
+        False runs the eager modules.
     ensemble: episodes run side by side (one batched network call per step), each on its own
         subsample of the source and target (seeds ``seed``, ``seed + 1``, ...). The result is the
         hypothesis of lowest target-to-source chamfer (all given points) among the K final poses
