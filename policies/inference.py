@@ -42,7 +42,7 @@ class GreedyStep:
     """``step(source, idx, target_features, level, residual) -> (rotation_logits, translation_logits)``.
 
     ``trace=False`` (or a failed trace) runs the eager module instead. Use under
-    ``torch.inference_mode()`` / ``no_grad``, with ``policy.eval()``.
+    ``torch.inference_mode()`` / ``no_grad``; building one puts ``policy`` in eval mode.
     """
 
     def __init__(self, policy: ReaperPolicy, trace: bool = True):
@@ -53,7 +53,9 @@ class GreedyStep:
 
     @classmethod
     def for_policy(cls, policy: ReaperPolicy) -> "GreedyStep":
-        """The traced step shared by every user of ``policy`` (kept while the policy lives)."""
+        """The traced step shared by every user of ``policy``. The entry holds the policy itself, so
+        a policy that got one stays in memory (as :func:`policies.checkpoint.load_policy`'s cache
+        keeps loaded checkpoints anyway)."""
         step = _SHARED.get(policy)
         if step is None:
             step = _SHARED[policy] = cls(policy)
