@@ -67,7 +67,7 @@ def ppo_iteration(policy: ReaperPolicy, optimizer: torch.optim.Optimizer, proble
     losses = []
     trainable = np.array([i for i, r in enumerate(records) if not r.forced], dtype=int)
     for _ in range(config.rl_epochs):
-        order = rng.permutation(trainable) if len(trainable) < len(records) else rng.permutation(len(records))
+        order = rng.permutation(trainable)  # = rng.permutation(len(records)) when nothing was forced
         for start in range(0, len(order), config.batch_size):
             mb = order[start:start + config.batch_size]
             inputs = batch_inputs([contexts[records[i].episode] for i in mb], [records[i].pose for i in mb],
