@@ -5,7 +5,8 @@ Run:  OMP_NUM_THREADS=1 python benchmarks/bench_reaper.py [--split-dir data/buil
           [--categories a,b] [--seeds 0,1,2] [--ensemble 1,3] [--json out.json]
 
 Every row gets the same inputs per case: the root part's mesh sampled with ``--source-points``
-points (1024, what artpose.pipeline.Estimator gives a root registrar; seeded by the case id), the
+points (4096, what artpose.pipeline.Estimator gives the reaper methods' root registrar, and
+the greedy agent's own max_source_points; seeded by the case id), the
 observed points labelled with the root part's links, and the evaluator's refine init (rotation up
 to 30 degrees, translation up to 5 % of the object diagonal, seeded by (seed, case id)). The greedy
 agent gets the object diagonal as its scale (as in bench_greedy.py); ReAPER normalises by the
@@ -68,12 +69,13 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--split-dir", default="data/builtin")
     parser.add_argument("--split", default="test")
-    parser.add_argument("--source-points", type=int, default=1024)
+    parser.add_argument("--source-points", type=int, default=4096)
     parser.add_argument("--checkpoint", action="append", default=[], help="NAME=PATH (repeatable; default: the shipped one)")
     parser.add_argument("--max-steps", default="", help="comma-separated step budgets (default: the checkpoint's)")
     parser.add_argument("--level-budget", type=int, default=None, help="moves per level before refining (default: the checkpoint's)")
     parser.add_argument("--num-points", type=int, default=None, help="points per cloud given to the network (default: the checkpoint's)")
     parser.add_argument("--residual-points", type=int, default=None, help="target points of the residual branch (default: the registrar's, 0 = num_points)")
+    parser.add_argument("--dense-points", type=int, default=None, help="source points of the residual branch's dense copy (default: the registrar's)")
     parser.add_argument("--ensemble", default="1", help="comma-separated ensemble sizes (episodes averaged per registration)")
     parser.add_argument("--greedy", action="store_true", help="add the greedy agent's row")
     parser.add_argument("--estimate", default="", help="also time artpose.estimate with this method")
@@ -94,6 +96,7 @@ def main() -> None:
     checkpoints = [c.split("=", 1) for c in args.checkpoint] or [["reaper", None]]
     budgets = [int(b) for b in args.max_steps.split(",") if b] or [None]
     results = {}
+    dense = {} if args.dense_points is None else {"dense_points": args.dense_points}
     ensembles = [int(k) for k in args.ensemble.split(",") if k]
     for name, path in checkpoints:
         for budget in budgets:
@@ -102,7 +105,7 @@ def main() -> None:
                 label += f", ensemble {k}" if k > 1 else ""
                 rows = run_rows(lambda diag: ReaperRegistrar(checkpoint=path, max_steps=budget, level_budget=args.level_budget,
                                                              num_points=args.num_points, residual_points=args.residual_points,
-                                                             ensemble=k), problems)
+                                                             ensemble=k, **dense), problems)
                 results[label] = summarise(rows)
     if args.greedy:
         from baselines.greedy import GreedyAgent

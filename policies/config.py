@@ -44,8 +44,14 @@ class ReaperConfig:
     residual_points: int = 0
     """target points of the residual branch (point-to-plane residuals, Gauss-Newton row) when more
     than num_points, drawn with repetition if the target has fewer; 0 = the encoder's num_points.
-    Not part of the architecture; used in training only: ReaperRegistrar takes its own
-    (``residual_points``, default 0)."""
+    Not part of the architecture: ReaperRegistrar uses this value unless given its own
+    (``residual_points``)."""
+    dense_points: int = 1024
+    """source points of the residual branch's dense copy in training (its points and PCA normals
+    give the point-to-plane residuals); training problems sample the root mesh with
+    max(1024, dense_points) points. Not part of the architecture: ReaperRegistrar takes its own
+    (``dense_points``). With 1024 the point-to-plane objective is biased by the sampling (its
+    fixed point lies ~1.3 deg from the truth on box-like parts, docs/reaper.md)."""
     head_hidden: int = 256
     """hidden width of the state MLP shared by the rotation, translation and value heads."""
     num_levels: int = 8
@@ -152,8 +158,9 @@ class ReaperConfig:
             raise ConfigError(f"sa_npoints: expected decreasing counts below num_points={self.num_points}, got {self.sa_npoints}")
         if len(self.level_scale) != self.num_levels:
             raise ConfigError(f"level_scale: expected {self.num_levels} values (one per level), got {len(self.level_scale)}")
-        if self.num_points < 8 or self.max_steps < 1 or self.batch_size < 1:
-            raise ConfigError("num_points >= 8, max_steps >= 1 and batch_size >= 1 expected")
+        if self.num_points < 8 or self.max_steps < 1 or self.batch_size < 1 or self.dense_points < 16:
+            raise ConfigError("num_points >= 8, max_steps >= 1, batch_size >= 1 and dense_points >= 16 expected, "
+                              f"got {self.num_points}, {self.max_steps}, {self.batch_size}, {self.dense_points}")
 
     @property
     def feature_dim(self) -> int:

@@ -26,7 +26,7 @@ from policies.heads import NONE
 from policies.model import PolicyOutput, ReaperPolicy
 
 __all__ = ["Problem", "EpisodeContext", "make_context", "expert_labels", "expert_soft_labels", "StepRecord", "EpisodeResult",
-           "run_episodes", "step_state", "residual_inputs", "estimate_normals", "problems_from_split", "perturbed_inits", "pose_errors"]
+           "run_episodes", "step_state", "residual_inputs", "estimate_normals", "LazyNormals", "problems_from_split", "perturbed_inits", "pose_errors"]
 
 
 @dataclass
@@ -63,7 +63,7 @@ class EpisodeContext:
     net_target: np.ndarray
     centre: np.ndarray
     dense_tree: cKDTree
-    dense_normals: np.ndarray
+    dense_normals: "LazyNormals | np.ndarray"
     scorer: ChamferScorer | None = None
     source_idx: list | None = None
     """the encoder's sampling/grouping indices of net_source (batch of 1), set by the first episode."""
@@ -80,13 +80,45 @@ class EpisodeContext:
     """the residual branch's target points in the camera frame (metres), cached by :func:`residual_inputs`."""
 
 
-def estimate_normals(points: np.ndarray, k: int = 12) -> tuple[cKDTree, np.ndarray]:
-    """A KD-tree over ``points`` and unit normals (unoriented) from the PCA of k neighbours."""
+class LazyNormals:
+    """Unit normals (unoriented) of a KD-tree's points from the PCA of their k nearest neighbours,
+    each computed the first time it is read: ``normals[idx]`` equals the same rows of computing
+    them all at once (:meth:`all`). An episode reads the normals of the source points nearest the
+    observation only (about a fifth of a 4096-point source), so most are never computed."""
+
+    def __init__(self, tree: cKDTree, k: int = 12):
+        self.tree, self.k = tree, min(int(k), tree.n)
+        self._normals = np.zeros((tree.n, 3))
+        self._known = np.zeros(tree.n, dtype=bool)
+
+    def __len__(self) -> int:
+        return self.tree.n
+
+    def __getitem__(self, idx) -> np.ndarray:
+        idx = np.asarray(idx)
+        unknown = ~self._known[idx]
+        if unknown.any():
+            self._compute(np.unique(idx[unknown]))
+        return self._normals[idx]
+
+    def _compute(self, rows: np.ndarray) -> None:
+        points = self.tree.data
+        _, nbr = self.tree.query(points[rows], k=self.k)
+        nbrs = points[nbr] - points[nbr].mean(axis=1, keepdims=True)
+        _, vecs = np.linalg.eigh(np.einsum("nki,nkj->nij", nbrs, nbrs))
+        self._normals[rows] = vecs[:, :, 0]
+        self._known[rows] = True
+
+    def all(self) -> np.ndarray:
+        """(N, 3) normals of every point."""
+        return self[np.arange(self.tree.n)]
+
+
+def estimate_normals(points: np.ndarray, k: int = 12) -> tuple[cKDTree, LazyNormals]:
+    """A KD-tree over ``points`` and their unit normals (unoriented) from the PCA of k neighbours,
+    computed on first read (:class:`LazyNormals`)."""
     tree = cKDTree(points)
-    _, idx = tree.query(points, k=min(k, len(points)))
-    nbrs = points[idx] - points[idx].mean(axis=1, keepdims=True)
-    _, vecs = np.linalg.eigh(np.einsum("nki,nkj->nij", nbrs, nbrs))
-    return tree, vecs[:, :, 0]
+    return tree, LazyNormals(tree, k)
 
 
 def make_context(problem: Problem, num_points: int, rng: np.random.Generator,

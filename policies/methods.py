@@ -1,8 +1,8 @@
 """Registers the learned methods: ``reaper`` (= ``reaper+gtsam``), ``reaper+gtsam``, ``reaper+energy``.
 
 Entry point ``artpose.methods`` -> :func:`register`. Factories import lazily, so listing methods
-does not load torch. Options: ``checkpoint``, ``max_steps``, ``num_points``, ``seed``, ``ensemble``, ... go to the
-:class:`~policies.registrar.ReaperRegistrar`; the rest to the child solver.
+does not load torch. Options: ``checkpoint``, ``max_steps``, ``num_points``, ``seed``, ``ensemble``, ``dense_points``, ... go to the
+:class:`~policies.registrar.ReaperRegistrar`, ``root_points`` to the Estimator; the rest to the child solver.
 """
 from __future__ import annotations
 
@@ -12,7 +12,12 @@ from typing import Any
 __all__ = ["register", "make_reaper"]
 
 _REGISTRAR_OPTIONS = ("checkpoint", "max_steps", "num_points", "seed", "threads", "scale", "level_budget", "residual_points",
-                      "ensemble", "trace")
+                      "ensemble", "trace", "dense_points")
+
+
+ROOT_POINTS = 4096
+"""root-part model samples the Estimator gives the policy (the other methods get 1024): the
+residual branch's point-to-plane residuals need a dense source (docs/reaper.md, "Dense source")."""
 
 
 def make_reaper(solver: str = "gtsam", name: str | None = None, **options: Any):
@@ -22,8 +27,9 @@ def make_reaper(solver: str = "gtsam", name: str | None = None, **options: Any):
     from policies.registrar import ReaperRegistrar
 
     registrar = ReaperRegistrar(**{k: options.pop(k) for k in _REGISTRAR_OPTIONS if k in options})
+    root_points = int(options.pop("root_points", ROOT_POINTS))
     child = GtsamJointSolver(**options) if solver == "gtsam" else EnergySolver(**options)
-    return Estimator(registrar, child, name or f"reaper+{solver}")
+    return Estimator(registrar, child, name or f"reaper+{solver}", root_points=root_points)
 
 
 def register() -> None:

@@ -46,9 +46,8 @@ class ReaperRegistrar:
         0 = refine only when the network says none twice).
     inlier_frac: inlier threshold of the reported fitness / RMSE, as a fraction of ``scale``.
     residual_points: target points of the residual branch (point-to-plane residuals and the
-        Gauss-Newton row) when more than num_points; default 0 = num_points, also for checkpoints
-        trained with more (the shipped one: 512), which is faster (~12 ms per estimate) at about the
-        same accuracy (docs/reaper.md).
+        Gauss-Newton row) when more than num_points; default (None) the checkpoint's training value
+        (the shipped one: 512); 0 = num_points, faster but less accurate (docs/reaper.md).
     trace: run each policy step as a traced TorchScript graph (:mod:`policies.inference`; same
         logits as the eager network, ~1/3 less time in the network, ~13 % less per registration);
         False runs the eager modules.
@@ -57,6 +56,10 @@ class ReaperRegistrar:
         hypothesis of lowest target-to-source chamfer (all given points) among the K final poses
         and their mean pose (chordal L2 mean of the rotations, mean translation). 1 = one episode,
         the policy's own answer; 3 is more accurate (docs/reaper.md) at about twice the time.
+    dense_points: source points (at most: a seeded subsample of the given source) of the residual
+        branch's dense copy, whose points and PCA normals give the point-to-plane residuals. The
+        denser, the less biased those residuals: give the registrar >= 4096 source points (the
+        ``reaper*`` methods do); with 1024 the shipped policy is ~0.5-1 deg worse (docs/reaper.md).
     """
 
     needs_init = True
@@ -64,7 +67,8 @@ class ReaperRegistrar:
     def __init__(self, checkpoint: str | Path | None = None, max_steps: int | None = None,
                  num_points: int | None = None, scale: float | None = None, seed: int = 0, threads: int = 1,
                  inlier_frac: float = 0.02, level_budget: int | None = None, name: str = "reaper",
-                 residual_points: int = 0, trace: bool = True, ensemble: int = 1):
+                 residual_points: int | None = None, trace: bool = True, ensemble: int = 1,
+                 dense_points: int = 4096):
         loaded = load_policy(checkpoint)
         self.policy, self.config = loaded.policy, loaded.config
         self.checkpoint = checkpoint
@@ -76,10 +80,13 @@ class ReaperRegistrar:
         self.scale, self.seed, self.threads = scale, int(seed), int(threads)
         self.level_budget = int(self.config.level_budget if level_budget is None else level_budget)
         self.inlier_frac = float(inlier_frac)
-        self.residual_points = int(residual_points or 0)
+        self.residual_points = int(self.config.residual_points if residual_points is None else residual_points)
         self.ensemble = int(ensemble)
         if self.ensemble < 1:
             raise ConfigError(f"ReaperRegistrar: expected ensemble >= 1 episodes, got {ensemble}")
+        self.dense_points = int(dense_points)
+        if self.dense_points < 16:
+            raise ConfigError(f"ReaperRegistrar: expected dense_points >= 16, got {dense_points}")
         self.schedule = MagnitudeSchedule()
         self.name = name
         self._dense: dict[tuple, tuple[np.ndarray, tuple]] = {}
@@ -90,7 +97,7 @@ class ReaperRegistrar:
         key = (source.shape, zlib.crc32(np.ascontiguousarray(source).view(np.uint8)))
         hit = self._dense.get(key)
         if hit is None or not np.array_equal(hit[0], source):
-            dense = estimate_normals(subsample(source, 1024, np.random.default_rng(self.seed)))
+            dense = estimate_normals(subsample(source, self.dense_points, np.random.default_rng(self.seed)))
             self._dense.pop(key, None)
             self._dense[key] = hit = (source.copy(), dense)
             while len(self._dense) > 8:

@@ -49,7 +49,8 @@ def evaluate_policy(policy: ReaperPolicy, problems: list[Problem], config: Reape
                     max_steps: int | None = None) -> dict[str, float]:
     """Mean / median root errors of greedy episodes from refine-protocol inits (fixed by ``seed``)."""
     rng = np.random.default_rng(seed)
-    contexts = [make_context(p, config.num_points, rng, residual_points=config.residual_points) for p in problems]
+    contexts = [make_context(p, config.num_points, rng, residual_points=config.residual_points,
+                             dense_points=config.dense_points) for p in problems]
     inits = perturbed_inits(problems, rng, config.init_max_angle_deg, config.init_max_translation)
     result = run_episodes(policy.eval(), contexts, inits, max_steps or config.max_steps,
                           level_budget=config.level_budget)
@@ -113,11 +114,12 @@ def train(config: ReaperConfig, data_dir: str | Path, out_dir: str | Path, resum
     # 1. data: root-part problems of the train split, a few val problems for the curves
     if problems is None:
         problems = problems_from_split(data_dir, "train", exclude_categories=config.exclude_categories,
-                                       limit=config.num_train_cases)
+                                       num_source=max(1024, config.dense_points), limit=config.num_train_cases)
     if not problems:
         raise DataError(f"{data_dir}: expected train cases with observed root parts, found none")
     if val_problems is None:
-        val_problems = problems_from_split(data_dir, "val", exclude_categories=config.exclude_categories, limit=48)
+        val_problems = problems_from_split(data_dir, "val", exclude_categories=config.exclude_categories,
+                                          num_source=max(1024, config.dense_points), limit=48)
     val_problems = val_problems or problems[:16]
     log.info("training on %d problems, evaluating on %d", len(problems), len(val_problems))
 

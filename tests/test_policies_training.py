@@ -288,3 +288,47 @@ def test_plane_expert_ignores_sliding_along_the_surface(problems):
     ctx = make_context(p, 64, np.random.default_rng(0), plane_expert=True)
     assert expert_labels(ctx, RegistrationState(p.target_T_source.copy())) == (NONE, NONE)
     assert get_config("tiny", expert="plane").expert == "plane"
+
+
+def test_lazy_normals_equal_the_normals_computed_all_at_once():
+    from scipy.spatial import cKDTree
+
+    from policies.episodes import estimate_normals
+
+    points = demo_pair(4, num_source=700, num_target=64).source
+    tree = cKDTree(points)
+    _, idx = tree.query(points, k=12)
+    nbrs = points[idx] - points[idx].mean(axis=1, keepdims=True)
+    eager = np.linalg.eigh(np.einsum("nki,nkj->nij", nbrs, nbrs))[1][:, :, 0]
+    _, normals = estimate_normals(points)
+    rng = np.random.default_rng(0)
+    for _ in range(4):  # read in pieces, with repeats, as an episode does
+        rows = rng.integers(len(points), size=200)
+        assert np.array_equal(normals[rows], eager[rows])
+    assert 0 < normals._known.sum() < len(points)  # only what was read was computed
+    assert np.array_equal(normals.all(), eager)
+    assert np.allclose(np.linalg.norm(eager, axis=1), 1.0)
+
+
+def test_dense_points_subsample_the_registrars_source_and_are_checked(tmp_path, problems):
+    from policies.registrar import ReaperRegistrar
+
+    path = save_checkpoint(tmp_path / "tiny.pt", ReaperPolicy(get_config("tiny")))
+    with pytest.raises(ConfigError, match="dense_points"):
+        ReaperRegistrar(checkpoint=path, dense_points=4)
+    with pytest.raises(ConfigError, match="dense_points"):
+        get_config("tiny", dense_points=8)
+    p = problems[0]
+    sparse = ReaperRegistrar(checkpoint=path, max_steps=4, dense_points=128)
+    sparse.register(p.source, p.target, p.target_T_source)
+    assert [len(dense[0].data) for _, dense in sparse._dense.values()] == [128]
+    full = ReaperRegistrar(checkpoint=path, max_steps=4)  # default 4096: all 512 points of this source
+    full.register(p.source, p.target, p.target_T_source)
+    assert [len(dense[0].data) for _, dense in full._dense.values()] == [len(p.source)]
+
+
+def test_reaper_methods_give_the_policy_a_dense_root_source():
+    from policies.methods import ROOT_POINTS, make_reaper
+
+    assert make_reaper("energy").root_points == ROOT_POINTS == 4096
+    assert make_reaper("gtsam", root_points=2048).root_points == 2048
