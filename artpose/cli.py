@@ -166,7 +166,7 @@ def _eval_threads() -> None:
 @app.command("evaluate")
 def evaluate_cmd(
     split_dir: Path = typer.Argument(..., help="A benchmark folder (manifest.json), e.g. data/builtin."),
-    methods: str = typer.Option(..., "--methods", help="Comma-separated method names (`artpose methods`)."),
+    methods: str = typer.Option(..., "--methods", help="Comma-separated method names (`artpose methods`), or variants NAME[key=value;...], e.g. reaper[ensemble=3]."),
     protocol: str = typer.Option("refine", "--protocol", help="refine, global or both."),
     name: Optional[str] = typer.Option(None, "--name", help="Run name: writes runs/NAME (default: the split folder's name)."),
     out: Optional[Path] = typer.Option(None, "--out", help="Run folder (overrides --name)."),
@@ -207,7 +207,7 @@ def evaluate_cmd(
 @app.command("benchmark")
 def benchmark_cmd(
     preset: str = typer.Option("default", "--preset", help="default (a few cases per category, ~5 min on 2 cores) or full."),
-    methods: Optional[str] = typer.Option(None, "--methods", help="Comma-separated methods (default: every registered one)."),
+    methods: Optional[str] = typer.Option(None, "--methods", help="Comma-separated methods or variants NAME[key=value;...] (default: every registered one)."),
     protocol: str = typer.Option("both", "--protocol", help="refine, global or both."),
     data: Path = typer.Option(Path("data/builtin"), "--data", help="Benchmark folder; made with defaults when missing."),
     out: Path = typer.Option(Path("runs/benchmark"), "--out", help="Run folder (resumed when it holds a run)."),

@@ -14,9 +14,9 @@ from dataclasses import dataclass
 from importlib.metadata import entry_points
 from typing import Any
 
-from artpose.errors import MethodNotFoundError
+from artpose.errors import ConfigError, MethodNotFoundError
 
-__all__ = ["MethodSpec", "register_method", "get_method", "method_spec", "list_methods", "load_plugins"]
+__all__ = ["MethodSpec", "register_method", "get_method", "method_spec", "list_methods", "load_plugins", "parse_method"]
 
 log = logging.getLogger(__name__)
 
@@ -76,3 +76,32 @@ def method_spec(name: str) -> MethodSpec:
 def get_method(name: str, **options: Any) -> Any:
     """Build the method registered under ``name``."""
     return method_spec(name).factory(**options)
+
+
+def parse_method(spec: str) -> tuple[str, dict[str, Any]]:
+    """``name`` or ``name[key=value;key=value]`` (a variant: options given to the method's
+    factory, e.g. ``icp+gtsam[kernel_scale=1e9;robust_kernel=none]`` or ``reaper[ensemble=3]``)
+    -> (name, options). Values are numbers, true/false, none, or text."""
+    spec = spec.strip()
+    if not spec.endswith("]") or "[" not in spec:
+        if "[" in spec or "]" in spec:
+            raise ConfigError(f"method {spec!r}: expected NAME or NAME[key=value;...]")
+        return spec, {}
+    name, _, body = spec[:-1].partition("[")
+    options: dict[str, Any] = {}
+    for item in filter(None, (x.strip() for x in body.split(";"))):
+        key, eq, text = item.partition("=")
+        if not eq or not key.strip():
+            raise ConfigError(f"method {spec!r}: expected key=value options, got {item!r}")
+        low = text.strip().lower()
+        if low in ("none", "null"):
+            value: Any = None
+        elif low in ("true", "false"):
+            value = low == "true"
+        else:
+            try:
+                value = int(text) if text.strip().lstrip("-").isdigit() else float(text)
+            except ValueError:
+                value = text.strip()
+        options[key.strip()] = value
+    return name.strip(), options

@@ -93,10 +93,11 @@ def _runner(name: str, options: tuple) -> Any:
     with the same error instead of trying again each time."""
     key = (name, options)
     if key not in _RUNNERS:
-        from artpose.registry import get_method
+        from artpose.registry import get_method, parse_method
 
         try:
-            _RUNNERS[key] = get_method(name, **dict(options))
+            base, own = parse_method(name)  # a variant name[key=value;...] carries its own options
+            _RUNNERS[key] = get_method(base, **{**dict(options), **own})
         except Exception as exc:  # noqa: BLE001 - re-raised below, for this case and the next ones
             _RUNNERS[key] = exc
     runner = _RUNNERS[key]
@@ -357,10 +358,13 @@ def _case_field(case: Any, name: str) -> str:
 def build_tasks(cases: Iterable[Any], methods: Sequence[str], protocols: Sequence[Protocol],
                 method_options: Mapping[str, Any] | None = None) -> tuple[list[CaseTask], list[str]]:
     """One task per (protocol, case, method); methods without global mode are left out of the
-    global protocol (returned as 'method/protocol' strings)."""
-    from artpose.registry import method_spec
+    global protocol (returned as 'method/protocol' strings). A method may be a variant
+    ``name[key=value;...]`` (:func:`artpose.registry.parse_method`): its options go to its factory
+    over ``method_options``, and its records keep the whole spec as their method."""
+    from artpose.registry import method_spec, parse_method
 
-    specs = {m: method_spec(m) for m in methods}  # unknown names fail here, before any work
+    # unknown names and malformed variants (name[key=value;...]) fail here, before any work
+    specs = {m: method_spec(parse_method(m)[0]) for m in methods}
     options = tuple(sorted((method_options or {}).items()))
     cases = sorted(cases, key=lambda c: (_case_field(c, "model_path"), _case_field(c, "id")))
     tasks, skipped = [], []

@@ -41,6 +41,7 @@ import numpy as np
 from artpose.errors import ConfigError
 from artpose.geometry import axis_angle_matrix, make_pose
 from artpose.observation import GroundTruth, Observation, atomic_write_bytes, atomic_write_text
+from artpose.registry import parse_method
 
 __all__ = ["AXES", "AXIS_UNITS", "CLEAN_POINTS", "Perturbation", "clean_render", "perturb", "parse_method",
            "run_robustness", "summarise", "format_tables", "write_curves", "target_check"]
@@ -301,35 +302,6 @@ def _run_task(task: _Task) -> list[dict[str, Any]]:
 
 
 # ---------------------------------------------------------------------------------------- the run
-def parse_method(spec: str) -> tuple[str, dict[str, Any]]:
-    """``name`` or ``name[key=value;key=value]`` (an ablation: options given to the method's
-    factory, e.g. ``icp+gtsam[kernel_scale=1e9;robust_kernel=none]``) -> (name, options). Values
-    are numbers, true/false, none, or text."""
-    spec = spec.strip()
-    if not spec.endswith("]") or "[" not in spec:
-        if "[" in spec or "]" in spec:
-            raise ConfigError(f"method {spec!r}: expected NAME or NAME[key=value;...]")
-        return spec, {}
-    name, _, body = spec[:-1].partition("[")
-    options: dict[str, Any] = {}
-    for item in filter(None, (x.strip() for x in body.split(";"))):
-        key, eq, text = item.partition("=")
-        if not eq or not key.strip():
-            raise ConfigError(f"method {spec!r}: expected key=value options, got {item!r}")
-        low = text.strip().lower()
-        if low in ("none", "null"):
-            value: Any = None
-        elif low in ("true", "false"):
-            value = low == "true"
-        else:
-            try:
-                value = int(text) if text.strip().lstrip("-").isdigit() else float(text)
-            except ValueError:
-                value = text.strip()
-        options[key.strip()] = value
-    return name.strip(), options
-
-
 def _key(record: Mapping[str, Any]) -> tuple[str, str, str, float]:
     return (record["method"], record["case"], record["axis"], float(record["level"]))
 

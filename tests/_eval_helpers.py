@@ -57,6 +57,21 @@ class InitMethod:
                         model.joint_dict(model.zero_configuration()))
 
 
+class ShiftedInitMethod(InitMethod):
+    """The init moved by ``shift`` metres along the camera's x axis (a method with an option)."""
+
+    name = "test-shift"
+
+    def __init__(self, shift: float = 0.0):
+        self.shift = float(shift)
+
+    def estimate(self, model, observation):
+        est = super().estimate(model, observation)
+        for pose in est.camera_T_link.values():
+            pose[0, 3] += self.shift
+        return est
+
+
 class RaisingMethod:
     name = "test-raise"
 
@@ -78,6 +93,7 @@ class CentroidMethod:
 def register_test_methods() -> None:
     register_method("test-init", InitMethod, "returns the init (tests)")
     register_method("test-raise", RaisingMethod, "always raises (tests)")
+    register_method("test-shift", ShiftedInitMethod, "the init shifted along x by the option shift (tests)")
     register_method("test-centroid", CentroidMethod, "centroid, identity rotation (tests)", global_mode=True)
 
 

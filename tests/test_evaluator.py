@@ -33,6 +33,21 @@ def test_records_score_the_method_and_failures_are_recorded(cases, tmp_path):
     assert len(lines) == 6 and all(json.loads(line)["case"] for line in lines)
 
 
+def test_method_variants_carry_their_own_options(cases, tmp_path):
+    run = evaluate(cases, ["test-shift", "test-shift[shift=0.25]"], tmp_path / "run", workers=2, method_options={"shift": 0.5})
+    by = {(r["method"], r["case"]): r for r in run.records}
+    assert {m for m, _ in by} == {"test-shift", "test-shift[shift=0.25]"}
+    for case in {c for _, c in by}:
+        plain = by[("test-shift", case)]["estimate"]["camera_T_link"]["base"]
+        variant = by[("test-shift[shift=0.25]", case)]["estimate"]["camera_T_link"]["base"]
+        assert plain[0][3] - variant[0][3] == pytest.approx(0.25)  # the variant's own option wins over method_options
+    with pytest.raises(ConfigError, match="key=value"):
+        evaluate(cases, ["test-shift[shift]"], tmp_path / "bad", workers=1)
+    with pytest.raises(MethodNotFoundError):
+        evaluate(cases, ["test-shfit[shift=1]"], tmp_path / "bad2", workers=1)
+    assert not (tmp_path / "bad" / RESULTS_FILE).exists()
+
+
 def test_same_seed_same_results_whatever_the_backend(cases, tmp_path):
     serial = evaluate(cases, ["test-init", "test-centroid"], tmp_path / "a", workers=1, seed=3)
     pooled = evaluate(cases, ["test-init", "test-centroid"], tmp_path / "b", workers=2, backend="process", seed=3)
