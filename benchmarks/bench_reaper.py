@@ -5,8 +5,8 @@ Run:  OMP_NUM_THREADS=1 python benchmarks/bench_reaper.py [--split-dir data/buil
           [--categories a,b] [--seeds 0,1,2] [--ensemble 1,3] [--json out.json]
 
 Every row gets the same inputs per case: the root part's mesh sampled with ``--source-points``
-points (4096, what artpose.pipeline.Estimator gives the reaper methods' root registrar, and
-the greedy agent's own max_source_points; seeded by the case id), the
+points (8192, what artpose.pipeline.Estimator gives the reaper methods' root registrar; the greedy
+agent keeps at most its max_source_points of them, 4096; seeded by the case id), the
 observed points labelled with the root part's links, and the evaluator's refine init (rotation up
 to 30 degrees, translation up to 5 % of the object diagonal, seeded by (seed, case id)). The greedy
 agent gets the object diagonal as its scale (as in bench_greedy.py); ReAPER normalises by the
@@ -69,7 +69,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--split-dir", default="data/builtin")
     parser.add_argument("--split", default="test")
-    parser.add_argument("--source-points", type=int, default=4096)
+    parser.add_argument("--source-points", type=int, default=8192)
     parser.add_argument("--checkpoint", action="append", default=[], help="NAME=PATH (repeatable; default: the shipped one)")
     parser.add_argument("--max-steps", default="", help="comma-separated step budgets (default: the checkpoint's)")
     parser.add_argument("--level-budget", type=int, default=None, help="moves per level before refining (default: the checkpoint's)")

@@ -15,7 +15,7 @@ _REGISTRAR_OPTIONS = ("checkpoint", "max_steps", "num_points", "seed", "threads"
                       "ensemble", "trace", "dense_points")
 
 
-ROOT_POINTS = 4096
+ROOT_POINTS = 8192
 """root-part model samples the Estimator gives the policy (the other methods get 1024): the
 residual branch's point-to-plane residuals need a dense source (docs/reaper.md, "Dense source")."""
 

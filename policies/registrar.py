@@ -58,8 +58,9 @@ class ReaperRegistrar:
         the policy's own answer; 3 is more accurate (docs/reaper.md) at about twice the time.
     dense_points: source points (at most: a seeded subsample of the given source) of the residual
         branch's dense copy, whose points and PCA normals give the point-to-plane residuals. The
-        denser, the less biased those residuals: give the registrar >= 4096 source points (the
-        ``reaper*`` methods do); with 1024 the shipped policy is ~0.5-1 deg worse (docs/reaper.md).
+        denser, the less biased those residuals: give the registrar 8192 source points (the
+        ``reaper*`` methods do); with 4096 the shipped policy is ~0.15 deg worse, with 1024 ~1 deg
+        (docs/reaper.md, "Dense source").
     """
 
     needs_init = True
@@ -68,7 +69,7 @@ class ReaperRegistrar:
                  num_points: int | None = None, scale: float | None = None, seed: int = 0, threads: int = 1,
                  inlier_frac: float = 0.02, level_budget: int | None = None, name: str = "reaper",
                  residual_points: int | None = None, trace: bool = True, ensemble: int = 1,
-                 dense_points: int = 4096):
+                 dense_points: int = 8192):
         loaded = load_policy(checkpoint)
         self.policy, self.config = loaded.policy, loaded.config
         self.checkpoint = checkpoint

@@ -322,7 +322,7 @@ def test_dense_points_subsample_the_registrars_source_and_are_checked(tmp_path, 
     sparse = ReaperRegistrar(checkpoint=path, max_steps=4, dense_points=128)
     sparse.register(p.source, p.target, p.target_T_source)
     assert [len(dense[0].data) for _, dense in sparse._dense.values()] == [128]
-    full = ReaperRegistrar(checkpoint=path, max_steps=4)  # default 4096: all 512 points of this source
+    full = ReaperRegistrar(checkpoint=path, max_steps=4)  # default 8192: all 512 points of this source
     full.register(p.source, p.target, p.target_T_source)
     assert [len(dense[0].data) for _, dense in full._dense.values()] == [len(p.source)]
 
@@ -330,5 +330,5 @@ def test_dense_points_subsample_the_registrars_source_and_are_checked(tmp_path, 
 def test_reaper_methods_give_the_policy_a_dense_root_source():
     from policies.methods import ROOT_POINTS, make_reaper
 
-    assert make_reaper("energy").root_points == ROOT_POINTS == 4096
+    assert make_reaper("energy").root_points == ROOT_POINTS == 8192
     assert make_reaper("gtsam", root_points=2048).root_points == 2048

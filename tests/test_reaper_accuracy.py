@@ -2,7 +2,7 @@
 
 Root part, refine protocol, one instance of each of the 7 categories drawn with seed 7 (the
 built-in benchmark and training use seed 0) x 2 views x protocol seeds 0-2 = 42 registrations,
-4096 source points (what the ``reaper*`` methods give the registrar).
+8192 source points (what the ``reaper*`` methods give the registrar).
 The figures the checks compare with were measured with the shipped checkpoint when this test was
 written (``MEASURED``); each may rise by max(0.5 deg, 25 %) (rotation) or max(0.25 %, 25 %) of the
 object diagonal (translation), the tolerances of ``evaluation.regression``.
@@ -15,8 +15,8 @@ import pytest
 from artpose.geometry import rotation_error_deg, transform_points
 
 MEASURED = {  # (mean root rotation error deg, mean centroid translation error % of the diagonal)
-    1: (0.873, 0.673),  # measured 2026-12-13 20:10 UTC, shipped checkpoint (dense-source recipe), default registrar
-    3: (0.781, 0.508),  # ensemble=3
+    1: (0.843, 0.594),  # measured 2026-12-13 20:20 UTC, shipped checkpoint (dense-source recipe), default registrar
+    3: (0.521, 0.402),  # ensemble=3
 }
 
 
@@ -33,7 +33,7 @@ def problems(tmp_path_factory):
     make_split(out, None, instances=1, views=2, seed=7)
     rows = []
     for seed in range(3):
-        for _, source, target, camera_T_root, diagonal, init in root_problems(out, None, source_points=4096, seed=seed):
+        for _, source, target, camera_T_root, diagonal, init in root_problems(out, None, source_points=8192, seed=seed):
             rows.append((source, target, camera_T_root, diagonal, init))
     return rows
 
