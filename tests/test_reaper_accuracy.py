@@ -15,7 +15,7 @@ import pytest
 from artpose.geometry import rotation_error_deg, transform_points
 
 MEASURED = {  # (mean root rotation error deg, mean centroid translation error % of the diagonal)
-    1: (0.843, 0.594),  # measured 2026-12-13 20:20 UTC, shipped checkpoint (dense-source recipe), default registrar
+    1: (0.843, 0.594),  # measured 2026-12-13 20:13 UTC, shipped checkpoint (dense-source recipe), default registrar
     3: (0.521, 0.402),  # ensemble=3
 }
 
