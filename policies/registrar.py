@@ -24,6 +24,9 @@ from policies.inference import GreedyStep
 
 __all__ = ["ReaperRegistrar", "mean_pose"]
 
+_DENSE_SOURCES: dict[tuple, tuple[np.ndarray, tuple]] = {}
+"""the dense sources of :meth:`ReaperRegistrar._dense_source`, oldest first."""
+
 
 def mean_pose(poses: list[np.ndarray]) -> np.ndarray:
     """Mean of rigid poses: the rotation nearest the mean rotation matrix (chordal L2 mean, by SVD)
@@ -90,19 +93,21 @@ class ReaperRegistrar:
             raise ConfigError(f"ReaperRegistrar: expected dense_points >= 16, got {dense_points}")
         self.schedule = MagnitudeSchedule()
         self.name = name
-        self._dense: dict[tuple, tuple[np.ndarray, tuple]] = {}
         self._step = GreedyStep.for_policy(self.policy) if trace else GreedyStep(self.policy, trace=False)
 
     def _dense_source(self, source: np.ndarray):
-        """(KD-tree, normals) of the residual branch's dense source, kept for the last 8 sources."""
-        key = (source.shape, zlib.crc32(np.ascontiguousarray(source).view(np.uint8)))
-        hit = self._dense.get(key)
+        """(KD-tree, lazy normals) of the residual branch's dense source. Shared by every registrar
+        of the process (by source bytes, subsample size and seed; the last 16 sources), so later
+        registrations of the same model's samples, e.g. one ``artpose.estimate`` call per
+        observation, skip the tree and reuse the normals computed so far."""
+        key = (source.shape, zlib.crc32(np.ascontiguousarray(source).view(np.uint8)), self.dense_points, self.seed)
+        hit = _DENSE_SOURCES.get(key)
         if hit is None or not np.array_equal(hit[0], source):
             dense = estimate_normals(subsample(source, self.dense_points, np.random.default_rng(self.seed)))
-            self._dense.pop(key, None)
-            self._dense[key] = hit = (source.copy(), dense)
-            while len(self._dense) > 8:
-                self._dense.pop(next(iter(self._dense)))
+            _DENSE_SOURCES.pop(key, None)
+            _DENSE_SOURCES[key] = hit = (source.copy(), dense)
+            while len(_DENSE_SOURCES) > 16:
+                _DENSE_SOURCES.pop(next(iter(_DENSE_SOURCES)))
         return hit[1]
 
     def register(self, source: np.ndarray, target: np.ndarray,

@@ -321,10 +321,13 @@ def test_dense_points_subsample_the_registrars_source_and_are_checked(tmp_path, 
     p = problems[0]
     sparse = ReaperRegistrar(checkpoint=path, max_steps=4, dense_points=128)
     sparse.register(p.source, p.target, p.target_T_source)
-    assert [len(dense[0].data) for _, dense in sparse._dense.values()] == [128]
+    assert len(sparse._dense_source(p.source)[0].data) == 128
     full = ReaperRegistrar(checkpoint=path, max_steps=4)  # default 8192: all 512 points of this source
     full.register(p.source, p.target, p.target_T_source)
-    assert [len(dense[0].data) for _, dense in full._dense.values()] == [len(p.source)]
+    tree, normals = full._dense_source(p.source)
+    assert len(tree.data) == len(p.source) and normals._known.any()
+    again = ReaperRegistrar(checkpoint=path, max_steps=4)  # another registrar reuses the same source's tree and normals
+    assert again._dense_source(p.source.copy())[1] is normals
 
 
 def test_reaper_methods_give_the_policy_a_dense_root_source():
