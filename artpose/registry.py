@@ -74,8 +74,10 @@ def method_spec(name: str) -> MethodSpec:
 
 
 def get_method(name: str, **options: Any) -> Any:
-    """Build the method registered under ``name``."""
-    return method_spec(name).factory(**options)
+    """Build the method registered under ``name``, or a variant ``name[key=value;...]`` whose own
+    options (:func:`parse_method`) win over ``options``."""
+    base, own = parse_method(name)
+    return method_spec(base).factory(**{**options, **own})
 
 
 def parse_method(spec: str) -> tuple[str, dict[str, Any]]:

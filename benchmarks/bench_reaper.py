@@ -1,7 +1,7 @@
 """ReAPER on the root parts of a benchmark split (refine protocol), against the greedy agent.
 
 Run:  OMP_NUM_THREADS=1 python benchmarks/bench_reaper.py [--split-dir data/builtin] [--split test]
-          [--checkpoint NAME=PATH ...] [--max-steps 40,20,10] [--greedy] [--estimate reaper+gtsam]
+          [--checkpoint NAME=PATH ...] [--max-steps 40,20,10] [--greedy] [--estimate reaper+gtsam,icp+gtsam]
           [--categories a,b] [--seeds 0,1,2] [--ensemble 1,3] [--json out.json]
 
 Every row gets the same inputs per case: the root part's mesh sampled with ``--source-points``
@@ -41,28 +41,29 @@ def run_rows(registrar_factory, problems) -> list[dict]:
     return rows
 
 
-def estimate_times(method: str, split_dir: str, split: str, categories, checkpoint=None, residual_points=None,
-                   ensemble: int = 1) -> dict:
+def estimate_times(methods: list[tuple[str, str, dict]], split_dir: str, split: str, categories, passes: int = 1) -> dict:
+    """Median ``artpose.estimate`` time of each (label, method, options), interleaved case by case
+    (every method estimates case 1, then case 2, ...), so a change of machine speed during the run
+    hits them alike. Each call gets a freshly loaded model, as a new process would."""
     import artpose
     from artpose.data import load_split
     from artpose.observation import Observation
     from evaluation.protocols import Protocol
 
     protocol = Protocol("refine")
-    times = []
-    options = {"checkpoint": checkpoint} if checkpoint else {}
-    if residual_points is not None:
-        options["residual_points"] = residual_points
-    if ensemble > 1:
-        options["ensemble"] = ensemble
-    for case in load_split(split_dir, split=split, categories=categories):
-        model, obs, truth = case.load_model(), case.load_observation(), case.load_ground_truth()
-        init = protocol.initial_root_pose(case.id, np.asarray(truth.camera_T_link[model.root_part.frame_link]),
-                                          model.diagonal)
-        est = artpose.estimate(model, Observation(obs.points, obs.labels, obs.link_names, init), method=method, **options)
-        times.append(est.time_s)
-    return {"method": method, "cases": len(times), "median_ms": 1e3 * float(np.median(times)),
-            "mean_ms": 1e3 * float(np.mean(times)), "p90_ms": 1e3 * float(np.percentile(times, 90))}
+    times: dict[str, list[float]] = {label: [] for label, _, _ in methods}
+    cases = list(load_split(split_dir, split=split, categories=categories))
+    for _ in range(passes):
+        for case in cases:
+            obs, truth = case.load_observation(), case.load_ground_truth()
+            for label, method, options in methods:
+                model = case.load_model()
+                init = protocol.initial_root_pose(case.id, np.asarray(truth.camera_T_link[model.root_part.frame_link]),
+                                                  model.diagonal)
+                est = artpose.estimate(model, Observation(obs.points, obs.labels, obs.link_names, init), method=method, **options)
+                times[label].append(est.time_s)
+    return {label: {"cases": len(t), "median_ms": 1e3 * float(np.median(t)), "mean_ms": 1e3 * float(np.mean(t)),
+                    "p90_ms": 1e3 * float(np.percentile(t, 90))} for label, t in times.items()}
 
 
 def main() -> None:
@@ -78,7 +79,9 @@ def main() -> None:
     parser.add_argument("--dense-points", type=int, default=None, help="source points of the residual branch's dense copy (default: the registrar's)")
     parser.add_argument("--ensemble", default="1", help="comma-separated ensemble sizes (episodes averaged per registration)")
     parser.add_argument("--greedy", action="store_true", help="add the greedy agent's row")
-    parser.add_argument("--estimate", default="", help="also time artpose.estimate with this method")
+    parser.add_argument("--estimate", default="", help="also time artpose.estimate with these comma-separated methods or "
+                        "variants NAME[key=value;...], interleaved case by case (reaper ones once per --ensemble)")
+    parser.add_argument("--estimate-passes", type=int, default=1, help="passes over the cases for --estimate")
     parser.add_argument("--categories", default="")
     parser.add_argument("--seeds", default="0", help="comma-separated protocol seeds: each case once per seed "
                         "(another refine init and source sample), for less noisy means on small splits")
@@ -132,11 +135,24 @@ def main() -> None:
             line += f" {g['mean_rotation_deg']:.2f} | {g['mean_translation_pct']:.2f} |"
         print(line)
     if args.estimate:
-        for k in ensembles:
-            est = estimate_times(args.estimate, args.split_dir, args.split, categories, checkpoints[0][1], args.residual_points, k)
-            results[f"estimate, ensemble {k}"] = est
-            print(f"\nartpose.estimate {est['method']} (ensemble {k}): median {est['median_ms']:.1f} ms, mean {est['mean_ms']:.1f} ms, "
-                  f"p90 {est['p90_ms']:.1f} ms over {est['cases']} cases")
+        from artpose.registry import parse_method
+
+        variants = []
+        for spec in [m for m in args.estimate.split(",") if m.strip()]:
+            name, options = parse_method(spec)
+            if name.startswith("reaper"):
+                options = {**({"checkpoint": checkpoints[0][1]} if checkpoints[0][1] else {}),
+                           **({"residual_points": args.residual_points} if args.residual_points is not None else {}), **options}
+                for k in ensembles:
+                    variants.append((f"{spec}, ensemble {k}" if k > 1 else spec, name, {**options, **({"ensemble": k} if k > 1 else {})}))
+            else:
+                variants.append((spec, name, options))
+        est = estimate_times(variants, args.split_dir, args.split, categories, args.estimate_passes)
+        print()
+        for label, e in est.items():
+            results[f"estimate {label}"] = e
+            print(f"artpose.estimate {label}: median {e['median_ms']:.1f} ms, mean {e['mean_ms']:.1f} ms, "
+                  f"p90 {e['p90_ms']:.1f} ms over {e['cases']} calls")
     print(f"\nload average (1 min) at the end: {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=1))

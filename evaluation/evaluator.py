@@ -93,11 +93,10 @@ def _runner(name: str, options: tuple) -> Any:
     with the same error instead of trying again each time."""
     key = (name, options)
     if key not in _RUNNERS:
-        from artpose.registry import get_method, parse_method
+        from artpose.registry import get_method
 
-        try:
-            base, own = parse_method(name)  # a variant name[key=value;...] carries its own options
-            _RUNNERS[key] = get_method(base, **{**dict(options), **own})
+        try:  # a variant name[key=value;...] brings its own options (artpose.registry.get_method)
+            _RUNNERS[key] = get_method(name, **dict(options))
         except Exception as exc:  # noqa: BLE001 - re-raised below, for this case and the next ones
             _RUNNERS[key] = exc
     runner = _RUNNERS[key]

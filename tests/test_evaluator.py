@@ -46,6 +46,10 @@ def test_method_variants_carry_their_own_options(cases, tmp_path):
     with pytest.raises(MethodNotFoundError):
         evaluate(cases, ["test-shfit[shift=1]"], tmp_path / "bad2", workers=1)
     assert not (tmp_path / "bad" / RESULTS_FILE).exists()
+    from artpose.registry import get_method
+
+    assert get_method("test-shift[shift=0.25]", shift=1.0).shift == 0.25  # artpose.estimate takes variants too
+    assert get_method("test-shift", shift=1.0).shift == 1.0
 
 
 def test_same_seed_same_results_whatever_the_backend(cases, tmp_path):
