@@ -79,6 +79,8 @@ def main() -> None:
     parser.add_argument("--dense-points", type=int, default=None, help="source points of the residual branch's dense copy (default: the registrar's)")
     parser.add_argument("--ensemble", default="1", help="comma-separated ensemble sizes (episodes averaged per registration)")
     parser.add_argument("--greedy", action="store_true", help="add the greedy agent's row")
+    parser.add_argument("--interleave", action="store_true", help="run the rows case by case in turn (for timings on a "
+                        "machine whose speed drifts) instead of row after row")
     parser.add_argument("--estimate", default="", help="also time artpose.estimate with these comma-separated methods or "
                         "variants NAME[key=value;...], interleaved case by case (reaper ones once per --ensemble)")
     parser.add_argument("--estimate-passes", type=int, default=1, help="passes over the cases for --estimate")
@@ -98,22 +100,29 @@ def main() -> None:
                 if categories is None or p[0].category in categories]
     checkpoints = [c.split("=", 1) for c in args.checkpoint] or [["reaper", None]]
     budgets = [int(b) for b in args.max_steps.split(",") if b] or [None]
-    results = {}
     dense = {} if args.dense_points is None else {"dense_points": args.dense_points}
     ensembles = [int(k) for k in args.ensemble.split(",") if k]
+    factories = {}
     for name, path in checkpoints:
         for budget in budgets:
             for k in ensembles:
                 label = name if budget is None else f"{name} (max {budget} steps)"
                 label += f", ensemble {k}" if k > 1 else ""
-                rows = run_rows(lambda diag: ReaperRegistrar(checkpoint=path, max_steps=budget, level_budget=args.level_budget,
-                                                             num_points=args.num_points, residual_points=args.residual_points,
-                                                             ensemble=k, **dense), problems)
-                results[label] = summarise(rows)
+                factories[label] = (lambda path=path, budget=budget, k=k: lambda diag: ReaperRegistrar(
+                    checkpoint=path, max_steps=budget, level_budget=args.level_budget, num_points=args.num_points,
+                    residual_points=args.residual_points, ensemble=k, **dense))()
     if args.greedy:
         from baselines.greedy import GreedyAgent
 
-        results["greedy"] = summarise(run_rows(lambda diag: GreedyAgent(scale=diag), problems))
+        factories["greedy"] = lambda diag: GreedyAgent(scale=diag)
+    if args.interleave:  # case by case, every row in turn: a drift of the machine's speed hits all rows alike
+        rows = {label: [] for label in factories}
+        for problem in problems:
+            for label, factory in factories.items():
+                rows[label] += run_rows(factory, [problem])
+        results = {label: summarise(r) for label, r in rows.items()}
+    else:
+        results = {label: summarise(run_rows(factory, problems)) for label, factory in factories.items()}
     print(f"cases: {len(problems)} ({args.split} split of {args.split_dir}, protocol seeds {args.seeds}"
           f"{', categories ' + ','.join(categories) if categories else ''})\n")
     print("| method | mean rot (deg) | median rot (deg) | max rot (deg) | mean trans (% diag) | median time (ms) "
