@@ -79,6 +79,8 @@ def main() -> None:
     parser.add_argument("--dense-points", type=int, default=None, help="source points of the residual branch's dense copy (default: the registrar's)")
     parser.add_argument("--ensemble", default="1", help="comma-separated ensemble sizes (episodes averaged per registration)")
     parser.add_argument("--greedy", action="store_true", help="add the greedy agent's row")
+    parser.add_argument("--greedy-source-points", type=int, default=None,
+                        help="the greedy agent's max_source_points (default its own, 4096)")
     parser.add_argument("--interleave", action="store_true", help="run the rows case by case in turn (for timings on a "
                         "machine whose speed drifts) instead of row after row")
     parser.add_argument("--estimate", default="", help="also time artpose.estimate with these comma-separated methods or "
@@ -114,7 +116,8 @@ def main() -> None:
     if args.greedy:
         from baselines.greedy import GreedyAgent
 
-        factories["greedy"] = lambda diag: GreedyAgent(scale=diag)
+        greedy_options = {} if args.greedy_source_points is None else {"max_source_points": args.greedy_source_points}
+        factories["greedy"] = lambda diag: GreedyAgent(scale=diag, **greedy_options)
     if args.interleave:  # case by case, every row in turn: a drift of the machine's speed hits all rows alike
         rows = {label: [] for label in factories}
         for problem in problems:
