@@ -22,6 +22,7 @@ import json
 import os
 import sys
 import time
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -104,15 +105,17 @@ def main() -> None:
     budgets = [int(b) for b in args.max_steps.split(",") if b] or [None]
     dense = {} if args.dense_points is None else {"dense_points": args.dense_points}
     ensembles = [int(k) for k in args.ensemble.split(",") if k]
+    def reaper(path, budget, k, diagonal):  # a fresh registrar per case, as run_rows expects
+        return ReaperRegistrar(checkpoint=path, max_steps=budget, level_budget=args.level_budget, num_points=args.num_points,
+                               residual_points=args.residual_points, ensemble=k, **dense)
+
     factories = {}
     for name, path in checkpoints:
         for budget in budgets:
             for k in ensembles:
                 label = name if budget is None else f"{name} (max {budget} steps)"
                 label += f", ensemble {k}" if k > 1 else ""
-                factories[label] = (lambda path=path, budget=budget, k=k: lambda diag: ReaperRegistrar(
-                    checkpoint=path, max_steps=budget, level_budget=args.level_budget, num_points=args.num_points,
-                    residual_points=args.residual_points, ensemble=k, **dense))()
+                factories[label] = partial(reaper, path, budget, k)
     if args.greedy:
         from baselines.greedy import GreedyAgent
 

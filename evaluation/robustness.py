@@ -277,8 +277,7 @@ def _run_task(task: _Task) -> list[dict[str, Any]]:
     try:
         from artpose.registry import get_method
 
-        name, options = parse_method(task.method)
-        runner = _cached(f"method:{task.method}", lambda: get_method(name, **options))
+        runner = _cached(f"method:{task.method}", lambda: get_method(task.method))  # a variant brings its options
         runner_error = None
     except Exception as exc:  # a method that cannot be built (no checkpoint, a broken import) fails its points
         runner, runner_error = None, exc
