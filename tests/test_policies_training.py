@@ -335,3 +335,5 @@ def test_reaper_methods_give_the_policy_a_dense_root_source():
 
     assert make_reaper("energy").root_points == ROOT_POINTS == 8192
     assert make_reaper("gtsam", root_points=2048).root_points == 2048
+    with pytest.raises(ConfigError, match="root_points"):
+        make_reaper("gtsam", root_points=0)
