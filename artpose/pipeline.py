@@ -166,7 +166,11 @@ class Estimator:
         self.root_registrar = root_registrar
         self.child_solver = child_solver
         self.name = name or f"{getattr(root_registrar, 'name', 'root')}+{getattr(child_solver, 'name', 'children')}"
-        self.root_points = root_points
+        if int(root_points) < 16:
+            from artpose.errors import ConfigError
+
+            raise ConfigError(f"root_points: expected >= 16 root-part samples, got {root_points}")
+        self.root_points = int(root_points)
         self.min_root_points = min_root_points
         self.max_root_target = max_root_target
         self.seed = seed

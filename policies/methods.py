@@ -27,11 +27,7 @@ def make_reaper(solver: str = "gtsam", name: str | None = None, **options: Any):
     from policies.registrar import ReaperRegistrar
 
     registrar = ReaperRegistrar(**{k: options.pop(k) for k in _REGISTRAR_OPTIONS if k in options})
-    root_points = int(options.pop("root_points", ROOT_POINTS))
-    if root_points < 16:
-        from artpose.errors import ConfigError
-
-        raise ConfigError(f"root_points: expected >= 16 root-part samples, got {root_points}")
+    root_points = options.pop("root_points", ROOT_POINTS)
     child = GtsamJointSolver(**options) if solver == "gtsam" else EnergySolver(**options)
     return Estimator(registrar, child, name or f"reaper+{solver}", root_points=root_points)
 
