@@ -16,7 +16,7 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
-__all__ = ["farthest_point_sample", "ball_query", "gather_points", "shared_mlp", "SetAbstraction",
+__all__ = ["farthest_point_sample", "ball_query", "gather_points", "shared_mlp", "max_pool", "SetAbstraction",
            "PointNet2Encoder", "PointNetEncoder", "make_encoder"]
 
 
@@ -64,6 +64,13 @@ def ball_query(xyz: torch.Tensor, centres: torch.Tensor, radius: float, nsample:
     return idx
 
 
+def max_pool(x: torch.Tensor, dim: int) -> torch.Tensor:
+    """Max over ``dim``. Without autograd it is ``amax`` (about 3x faster here: no argmax indices);
+    with it, ``max(dim).values``, whose gradient goes to one element of a tie (ball-query groups
+    repeat points), so training stays bit-for-bit what it was. Both give the same values."""
+    return x.amax(dim) if not torch.is_grad_enabled() else x.max(dim=dim).values
+
+
 def shared_mlp(widths: Sequence[int], last_relu: bool = True) -> nn.Sequential:
     """Linear + ReLU layers applied to the last dimension (a 'shared' MLP over points)."""
     layers: list[nn.Module] = []
@@ -98,7 +105,7 @@ class SetAbstraction(nn.Module):
         grouped = (gather_points(xyz, group_idx) - centres[:, :, None, :]) / self.radius
         if features is not None:
             grouped = torch.cat([grouped, gather_points(features, group_idx)], dim=-1)
-        return centres, self.mlp(grouped).max(dim=2).values, idx
+        return centres, max_pool(self.mlp(grouped), 2), idx
 
 
 class PointNet2Encoder(nn.Module):
@@ -124,7 +131,7 @@ class PointNet2Encoder(nn.Module):
         for i, level in enumerate(self.levels):
             xyz, features, level_idx = level(xyz, features, None if idx is None else idx[i])
             out_idx.append(level_idx)
-        pooled = self.global_mlp(torch.cat([xyz, features], dim=-1)).max(dim=1).values
+        pooled = max_pool(self.global_mlp(torch.cat([xyz, features], dim=-1)), 1)
         return pooled, out_idx
 
 
@@ -138,7 +145,7 @@ class PointNetEncoder(nn.Module):
         self.out_dim = global_mlp[-1]
 
     def forward(self, xyz: torch.Tensor, idx: list | None = None):
-        return self.global_mlp(self.point_mlp(xyz).max(dim=1).values), []
+        return self.global_mlp(max_pool(self.point_mlp(xyz), 1)), []
 
 
 def make_encoder(config) -> nn.Module:

@@ -78,6 +78,8 @@ class EpisodeContext:
     the 'plane' truth expert measures only their displacement along the normals."""
     residual_target_cam: np.ndarray | None = None
     """the residual branch's target points in the camera frame (metres), cached by :func:`residual_inputs`."""
+    residual_geometry: tuple | None = None
+    """(pose, its nearest-neighbour geometry) of the last :func:`residual_inputs` call, for reuse at the same pose."""
 
 
 class LazyNormals:
@@ -164,18 +166,13 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=1)
 
 
-def residual_inputs(ctx: EpisodeContext, pose: np.ndarray, level: int, level_scale, radius: float,
-                    damping: float = 1e-3) -> np.ndarray:
-    """Inputs (M + 1, 13) of the residual branch at ``pose``, normalised camera-frame units.
-
-    Rows 0..M-1, per target point y with nearest dense source point x (normal n): lever arm y - c
-    (c the moved source centroid), the point-to-plane residual vector r n (r = n.(x - y)) in coarse
-    units (/ radius) and zoomed by the level's step s (tanh(r n / 2s)), the zoomed torque
-    tanh((y - c) x r n / 0.6s) and tanh(r / 2s).
-    Row M: the damped Gauss-Newton step of the point-to-plane residuals (rotation about c, radians;
-    translation) zoomed, tanh(step / s) for translation and tanh(angle / s_rot) for rotation, then the
-    same unzoomed (x 10), and a 1: what one linearised ICP step would do, in units of this level's moves.
-    """
+def _residual_geometry(ctx: EpisodeContext, pose: np.ndarray) -> tuple:
+    """The pose-dependent part of :func:`residual_inputs`: the nearest dense source point of every
+    residual target point and what follows from it alone. Cached in ``ctx`` for the last pose, so a
+    stop step (pose unchanged, only the level moves on) skips the KD-tree query."""
+    cached = ctx.residual_geometry
+    if cached is not None and np.array_equal(cached[0], pose):
+        return cached[1]
     rotation, translation = pose[:3, :3], pose[:3, 3]
     diag = ctx.problem.diagonal
     net_target = ctx.net_target if ctx.residual_target is None else ctx.residual_target
@@ -190,13 +187,31 @@ def residual_inputs(ctx: EpisodeContext, pose: np.ndarray, level: int, level_sca
     plane = r[:, None] * normals
     centroid = ((rotation @ ctx.pivot_source + translation) - ctx.centre) / diag
     lever = net_target - centroid
-    zoom = 2.0 * float(level_scale[level])
     torque = _cross(lever, plane)
+    jac = np.concatenate([_cross(matched - centroid, normals), normals], axis=1)
+    geometry = (dist / diag, r, plane, lever, torque, jac)
+    ctx.residual_geometry = (pose.copy(), geometry)
+    return geometry
+
+
+def residual_inputs(ctx: EpisodeContext, pose: np.ndarray, level: int, level_scale, radius: float,
+                    damping: float = 1e-3) -> np.ndarray:
+    """Inputs (M + 1, 13) of the residual branch at ``pose``, normalised camera-frame units.
+
+    Rows 0..M-1, per target point y with nearest dense source point x (normal n): lever arm y - c
+    (c the moved source centroid), the point-to-plane residual vector r n (r = n.(x - y)) in coarse
+    units (/ radius) and zoomed by the level's step s (tanh(r n / 2s)), the zoomed torque
+    tanh((y - c) x r n / 0.6s) and tanh(r / 2s).
+    Row M: the damped Gauss-Newton step of the point-to-plane residuals (rotation about c, radians;
+    translation) zoomed, tanh(step / s) for translation and tanh(angle / s_rot) for rotation, then the
+    same unzoomed (x 10), and a 1: what one linearised ICP step would do, in units of this level's moves.
+    """
+    dist, r, plane, lever, torque, jac = _residual_geometry(ctx, pose)
+    zoom = 2.0 * float(level_scale[level])
     rows = np.concatenate([lever, plane / radius, np.tanh(plane / zoom), np.tanh(torque / (0.3 * zoom)),
                            np.tanh(r / zoom)[:, None]], axis=1)
     # damped, robustly weighted Gauss-Newton step: J = [(x - c) x n, n], J d = -r
-    jac = np.concatenate([_cross(matched - centroid, normals), normals], axis=1)
-    weight = 1.0 / (1.0 + (dist / diag / (4 * zoom + 0.01)) ** 2)
+    weight = 1.0 / (1.0 + (dist / (4 * zoom + 0.01)) ** 2)
     jtj = (jac * weight[:, None]).T @ jac / len(r) + damping * np.eye(6)
     step = -np.linalg.solve(jtj, (jac * weight[:, None]).T @ r / len(r))
     rot_step = np.radians(float(ctx.steps.rotation_rad[level]) * 180 / np.pi)
@@ -348,13 +363,18 @@ def run_episodes(policy: ReaperPolicy, contexts: list[EpisodeContext], inits: li
         c.source_idx = [(a[i:i + 1], b[i:i + 1]) for a, b in source_idx]
         c.target_idx = [(a[i:i + 1], b[i:i + 1]) for a, b in target_idx]
     chamfer = [c.scorer(s.target_T_source) if c.scorer is not None else 0.0 for c, s in zip(contexts, states)]
+    encoded: tuple[list, list, torch.Tensor] | None = None  # (active, their poses, source features) of step_fn's last encoding
     for _ in range(max_steps):
         active = [i for i in range(n) if not states[i].done]
         if not active:
             break
         everyone = len(active) == n
         sel = slice(None) if everyone else torch.as_tensor(active)
-        source = torch.from_numpy(np.stack([_moved(contexts[i], states[i].target_T_source) for i in active]))
+        poses = [states[i].target_T_source for i in active]
+        reuse = (step_fn is not None and encoded is not None and encoded[0] == active
+                 and all(np.array_equal(a, b) for a, b in zip(encoded[1], poses)))
+        if not reuse:
+            source = torch.from_numpy(np.stack([_moved(contexts[i], pose) for i, pose in zip(active, poses)]))
         idx = source_idx if everyone else [(a[sel], b[sel]) for a, b in source_idx]
         levels = torch.as_tensor([states[i].level for i in active])
         residual = None
@@ -362,8 +382,10 @@ def run_episodes(policy: ReaperPolicy, contexts: list[EpisodeContext], inits: li
             residual = torch.from_numpy(np.stack([
                 residual_inputs(contexts[i], states[i].target_T_source, states[i].level, policy.config.level_scale,
                                 policy.coarse_radius) for i in active]))
-        if step_fn is not None:
-            rotation_logits, translation_logits = step_fn(source, idx if idx else None, target_features[sel], levels, residual)
+        if step_fn is not None:  # a stop leaves every pose as it was: only the level (and the residual zoom) changes
+            if not reuse:
+                encoded = (active, [pose.copy() for pose in poses], step_fn.encode(source, idx if idx else None))
+            rotation_logits, translation_logits = step_fn.heads(encoded[2], target_features[sel], levels, residual)
             out = PolicyOutput(rotation_logits, translation_logits, torch.zeros(len(active)))
         else:
             feats, _ = policy.encode(source, idx if idx else None)

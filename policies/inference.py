@@ -25,31 +25,76 @@ __all__ = ["GreedyStep"]
 log = logging.getLogger(__name__)
 
 
-class _StepModule(nn.Module):
+class _EncodeModule(nn.Module):
+    def __init__(self, policy: ReaperPolicy):
+        super().__init__()
+        self.policy = policy
+
+    def forward(self, source, *flat_idx):
+        idx = [(flat_idx[i], flat_idx[i + 1]) for i in range(0, len(flat_idx), 2)] or None
+        return self.policy.encode(source, idx)[0]
+
+
+class _HeadsModule(nn.Module):
     def __init__(self, policy: ReaperPolicy, with_residual: bool):
         super().__init__()
         self.policy, self.with_residual = policy, with_residual
 
-    def forward(self, source, target_features, level, residual, *flat_idx):
-        idx = [(flat_idx[i], flat_idx[i + 1]) for i in range(0, len(flat_idx), 2)] or None
-        features, _ = self.policy.encode(source, idx)
-        out = self.policy.heads_from_features(features, target_features, level,
+    def forward(self, source_features, target_features, level, residual):
+        out = self.policy.heads_from_features(source_features, target_features, level,
                                               residual if self.with_residual else None, with_value=False)
         return out.rotation_logits, out.translation_logits
 
 
-class GreedyStep:
-    """``step(source, idx, target_features, level, residual) -> (rotation_logits, translation_logits)``.
+class _Traced:
+    """A module run as traced graphs, one per input shape (eagerly when tracing is off or fails)."""
 
-    ``trace=False`` (or a failed trace) runs the eager module instead. Use under
+    def __init__(self, module: nn.Module, trace: bool):
+        self.module, self.trace = module.eval(), trace
+        self.graphs: dict[tuple, torch.jit.ScriptModule] = {}
+
+    def __call__(self, *args):
+        if not self.trace:
+            return self.module(*args)
+        key = tuple(tuple(a.shape) for a in args)
+        graph = self.graphs.get(key)
+        if graph is None:
+            try:
+                with torch.no_grad(), warnings.catch_warnings():
+                    warnings.simplefilter("ignore")  # TracerWarnings about constants
+                    graph = torch.jit.trace(self.module, args, check_trace=False)
+            except Exception as err:  # noqa: BLE001 - tracing is an optimisation only
+                log.warning("tracing the policy step failed (%s); running it eagerly", err)
+                self.trace = False
+                return self.module(*args)
+            self.graphs[key] = graph
+        return graph(*args)
+
+
+class GreedyStep:
+    """``step(source, idx, target_features, level, residual) -> (rotation_logits, translation_logits)``,
+    also in two halves: ``encode(source, idx)`` (the moved source's embedding) and
+    ``heads(source_features, target_features, level, residual)``, so that a step at an unchanged
+    pose (after a stop, only the level moves on) reuses the embedding. Both halves are traced
+    separately; together they run the same operations as the eager network, with the same logits.
+
+    ``trace=False`` (or a failed trace) runs the eager modules instead. Use under
     ``torch.inference_mode()`` / ``no_grad``; building one puts ``policy`` in eval mode.
     """
 
     def __init__(self, policy: ReaperPolicy, trace: bool = True):
         self.policy = policy
-        self.module = _StepModule(policy, bool(policy.config.residual)).eval()
-        self.trace = trace
-        self._graphs: dict[tuple, torch.jit.ScriptModule] = {}
+        self._encode = _Traced(_EncodeModule(policy), trace)
+        self._heads = _Traced(_HeadsModule(policy, bool(policy.config.residual)), trace)
+
+    @property
+    def trace(self) -> bool:
+        return self._encode.trace and self._heads.trace
+
+    @property
+    def _graphs(self) -> dict:
+        return {**{("encode", *k): g for k, g in self._encode.graphs.items()},
+                **{("heads", *k): g for k, g in self._heads.graphs.items()}}
 
     @classmethod
     def for_policy(cls, policy: ReaperPolicy) -> "GreedyStep":
@@ -61,27 +106,18 @@ class GreedyStep:
             step = _SHARED[policy] = cls(policy)
         return step
 
+    def encode(self, source: torch.Tensor, idx: list | None) -> torch.Tensor:
+        return self._encode(source, *[t for pair in (idx or []) for t in pair])
+
+    def heads(self, source_features: torch.Tensor, target_features: torch.Tensor, level: torch.Tensor,
+              residual: torch.Tensor | None):
+        if residual is None:
+            residual = source_features.new_zeros(1)
+        return self._heads(source_features, target_features, level, residual)
+
     def __call__(self, source: torch.Tensor, idx: list | None, target_features: torch.Tensor,
                  level: torch.Tensor, residual: torch.Tensor | None):
-        flat = [t for pair in (idx or []) for t in pair]
-        if residual is None:
-            residual = source.new_zeros(1)
-        args = (source, target_features, level, residual, *flat)
-        if not self.trace:
-            return self.module(*args)
-        key = tuple(tuple(a.shape) for a in args)
-        graph = self._graphs.get(key)
-        if graph is None:
-            try:
-                with torch.no_grad(), warnings.catch_warnings():
-                    warnings.simplefilter("ignore")  # TracerWarnings about constants
-                    graph = torch.jit.trace(self.module, args, check_trace=False)
-            except Exception as err:  # noqa: BLE001 - tracing is an optimisation only
-                log.warning("tracing the policy step failed (%s); running it eagerly", err)
-                self.trace = False
-                return self.module(*args)
-            self._graphs[key] = graph
-        return graph(*args)
+        return self.heads(self.encode(source, idx), target_features, level, residual)
 
 
 _SHARED: "weakref.WeakKeyDictionary[ReaperPolicy, GreedyStep]" = weakref.WeakKeyDictionary()

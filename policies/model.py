@@ -18,7 +18,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from policies.config import ReaperConfig
-from policies.encoder import make_encoder, shared_mlp
+from policies.encoder import make_encoder, max_pool, shared_mlp
 from policies.heads import PolicyHeads
 
 __all__ = ["PolicyOutput", "ReaperPolicy"]
@@ -67,7 +67,7 @@ class ReaperPolicy(nn.Module):
         if self.config.residual:
             h = self.residual(residual[:, :-1])
             gn = residual[:, -1]
-            parts += [self.residual_norm(torch.cat([h.max(dim=1).values, h.mean(dim=1)], dim=-1)), gn]
+            parts += [self.residual_norm(torch.cat([max_pool(h, 1), h.mean(dim=1)], dim=-1)), gn]
         rotation, translation, value = self.heads(torch.cat(parts, dim=-1), with_value)
         if self.config.residual:
             direct = self.direct(torch.cat([gn, onehot, (gn[:, :, None] * onehot[:, None, :]).flatten(1)], dim=-1))

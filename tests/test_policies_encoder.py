@@ -88,3 +88,17 @@ def test_pointnet2_cached_indices_reproduce_a_rigidly_moved_cloud():
     fresh, _ = enc(moved)
     cached, _ = enc(moved, idx)
     assert torch.allclose(fresh, cached)
+
+
+def test_max_pool_is_amax_without_autograd_and_max_with_it():
+    from policies.encoder import max_pool
+
+    x = torch.tensor([[[1.0, 5.0], [3.0, 5.0], [3.0, -1.0]]], requires_grad=True)  # ties in both columns
+    pooled = max_pool(x, 1)
+    assert torch.equal(pooled, torch.tensor([[3.0, 5.0]]))
+    pooled.sum().backward()
+    assert x.grad.sum() == 2 and (x.grad > 0).sum() == 2  # max: each column's gradient to one element
+    with torch.no_grad():
+        assert torch.equal(max_pool(x, 1), pooled)
+    with torch.inference_mode():
+        assert torch.equal(max_pool(x.detach(), 1), pooled.detach())

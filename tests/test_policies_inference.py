@@ -30,7 +30,7 @@ def test_traced_step_gives_the_eager_logits_and_skips_the_value_head(preset, res
         for _ in range(2):  # traced once, then reused
             rotation, translation = step(source, idx or None, target_features, level, res)
             assert torch.equal(rotation, eager.rotation_logits) and torch.equal(translation, eager.translation_logits)
-        assert step.trace and len(step._graphs) == 1
+        assert step.trace and len(step._graphs) == 2  # one encoder graph, one heads graph
         assert GreedyStep.for_policy(policy) is GreedyStep.for_policy(policy)
         assert policy.heads_from_features(policy.encode(source, idx or None)[0], target_features, level, res,
                                           with_value=False).value is None
@@ -50,8 +50,24 @@ def test_traced_episodes_take_the_eager_actions():
         contexts = [make_context(p, config.num_points, np.random.default_rng(i)) for i, p in enumerate(problems)]
         return run_episodes(policy, contexts, inits, 12, level_budget=2, step_fn=step_fn)
 
+    class Counting(GreedyStep):
+        calls = {"encode": 0, "heads": 0}
+
+        def encode(self, *args):
+            self.calls["encode"] += 1
+            return super().encode(*args)
+
+        def heads(self, *args):
+            self.calls["heads"] += 1
+            return super().heads(*args)
+
     eager, traced = episodes(None), episodes(GreedyStep(policy))
     assert eager.steps_taken == traced.steps_taken and sum(eager.steps_taken) > 3
+    # alone, an episode's step after a stop (pose unchanged) reuses the source embedding
+    context = make_context(problems[0], config.num_points, np.random.default_rng(0))
+    alone = run_episodes(policy, [context], inits[:1], 12, level_budget=2, step_fn=Counting(policy))
+    assert np.array_equal(alone.final[0].target_T_source, eager.final[0].target_T_source)
+    assert 0 < Counting.calls["encode"] < Counting.calls["heads"] == alone.steps_taken[0]
     for a, b in zip(eager.final, traced.final):
         assert np.array_equal(a.target_T_source, b.target_T_source) and a.level == b.level
     with pytest.raises(ValueError, match="greedy episodes"):

@@ -337,3 +337,25 @@ def test_reaper_methods_give_the_policy_a_dense_root_source():
     assert make_reaper("gtsam", root_points=2048).root_points == 2048
     with pytest.raises(ConfigError, match="root_points"):
         make_reaper("gtsam", root_points=0)
+
+
+def test_residual_inputs_at_a_repeated_pose_reuse_the_query_and_match_a_fresh_context(problems):
+    from policies.episodes import residual_inputs
+
+    p = problems[0]
+    cfg = get_config("default")
+    shifted = p.target_T_source.copy()
+    shifted[0, 3] += 0.02 * p.diagonal
+    cached = make_context(p, 128, np.random.default_rng(0), residual_points=256)
+    first = residual_inputs(cached, shifted, 1, cfg.level_scale, 0.15)
+    geometry = cached.residual_geometry[1]
+    for level in (1, 2, 5):  # a stop: the same pose at the next levels
+        again = residual_inputs(cached, shifted, level, cfg.level_scale, 0.15)
+        assert cached.residual_geometry[1] is geometry  # no new KD-tree query
+        fresh = make_context(p, 128, np.random.default_rng(0), residual_points=256)
+        assert np.array_equal(again, residual_inputs(fresh, shifted, level, cfg.level_scale, 0.15))
+    assert not np.array_equal(first, again)  # the zoom follows the level
+    moved = shifted.copy()
+    moved[1, 3] += 0.01 * p.diagonal
+    residual_inputs(cached, moved, 5, cfg.level_scale, 0.15)
+    assert cached.residual_geometry[1] is not geometry and np.array_equal(cached.residual_geometry[0], moved)
