@@ -328,6 +328,44 @@ def _moved(ctx: EpisodeContext, pose: np.ndarray) -> np.ndarray:
     return ((ctx.net_source @ pose[:3, :3].T + pose[:3, 3] - ctx.centre) / ctx.problem.diagonal).astype(np.float32)
 
 
+def _act(policy, contexts, states, net, n, source_idx, target_features, mode, step_fn, encoded_cache):
+    """One batched network call for the episodes ``net``: (rotation, translation, value, log-prob) per
+    episode. With ``step_fn``, a call at the same episodes and poses as its last (a stop moved only
+    the level) reuses the source embedding held in ``encoded_cache[0]``."""
+    everyone = len(net) == n
+    sel = slice(None) if everyone else torch.as_tensor(net)
+    poses = [states[i].target_T_source for i in net]
+    encoded = encoded_cache[0]
+    reuse = (step_fn is not None and encoded is not None and encoded[0] == net
+             and all(np.array_equal(a, b) for a, b in zip(encoded[1], poses)))
+    if not reuse:
+        source = torch.from_numpy(np.stack([_moved(contexts[i], pose) for i, pose in zip(net, poses)]))
+    idx = source_idx if everyone else [(a[sel], b[sel]) for a, b in source_idx]
+    levels = torch.as_tensor([states[i].level for i in net])
+    residual = None
+    if policy.config.residual:
+        residual = torch.from_numpy(np.stack([
+            residual_inputs(contexts[i], states[i].target_T_source, states[i].level, policy.config.level_scale,
+                            policy.coarse_radius) for i in net]))
+    if step_fn is not None:  # a stop leaves every pose as it was: only the level (and the residual zoom) changes
+        if not reuse:
+            encoded = encoded_cache[0] = (net, [pose.copy() for pose in poses], step_fn.encode(source, idx if idx else None))
+        rotation_logits, translation_logits = step_fn.heads(encoded[2], target_features[sel], levels, residual)
+        out = PolicyOutput(rotation_logits, translation_logits, torch.zeros(len(net)))
+    else:
+        feats, _ = policy.encode(source, idx if idx else None)
+        out = policy.heads_from_features(feats, target_features[sel], levels, residual)
+    if mode == "sample":
+        dist_r = torch.distributions.Categorical(logits=out.rotation_logits)
+        dist_t = torch.distributions.Categorical(logits=out.translation_logits)
+        act_r, act_t = dist_r.sample(), dist_t.sample()
+        logp = (dist_r.log_prob(act_r) + dist_t.log_prob(act_t)).numpy()
+    else:
+        act_r, act_t = out.rotation_logits.argmax(-1), out.translation_logits.argmax(-1)
+        logp = np.zeros(len(net))
+    return act_r.numpy(), act_t.numpy(), out.value.numpy(), logp
+
+
 @torch.inference_mode()
 def run_episodes(policy: ReaperPolicy, contexts: list[EpisodeContext], inits: list[np.ndarray], max_steps: int,
                  mode: str = "greedy", beta: float = 0.0, rng: np.random.Generator | None = None,
@@ -363,46 +401,24 @@ def run_episodes(policy: ReaperPolicy, contexts: list[EpisodeContext], inits: li
         c.source_idx = [(a[i:i + 1], b[i:i + 1]) for a, b in source_idx]
         c.target_idx = [(a[i:i + 1], b[i:i + 1]) for a, b in target_idx]
     chamfer = [c.scorer(s.target_T_source) if c.scorer is not None else 0.0 for c, s in zip(contexts, states)]
-    encoded: tuple[list, list, torch.Tensor] | None = None  # (active, their poses, source features) of step_fn's last encoding
+    encoded_cache: list = [None]  # (episodes, their poses, source features) of step_fn's last encoding
+    # greedy inference skips the network where the level budget forces the stop anyway
+    skip_forced = step_fn is not None and bool(level_budget) and beta == 0 and not label
     for _ in range(max_steps):
         active = [i for i in range(n) if not states[i].done]
         if not active:
             break
-        everyone = len(active) == n
-        sel = slice(None) if everyone else torch.as_tensor(active)
-        poses = [states[i].target_T_source for i in active]
-        reuse = (step_fn is not None and encoded is not None and encoded[0] == active
-                 and all(np.array_equal(a, b) for a, b in zip(encoded[1], poses)))
-        if not reuse:
-            source = torch.from_numpy(np.stack([_moved(contexts[i], pose) for i, pose in zip(active, poses)]))
-        idx = source_idx if everyone else [(a[sel], b[sel]) for a, b in source_idx]
-        levels = torch.as_tensor([states[i].level for i in active])
-        residual = None
-        if policy.config.residual:
-            residual = torch.from_numpy(np.stack([
-                residual_inputs(contexts[i], states[i].target_T_source, states[i].level, policy.config.level_scale,
-                                policy.coarse_radius) for i in active]))
-        if step_fn is not None:  # a stop leaves every pose as it was: only the level (and the residual zoom) changes
-            if not reuse:
-                encoded = (active, [pose.copy() for pose in poses], step_fn.encode(source, idx if idx else None))
-            rotation_logits, translation_logits = step_fn.heads(encoded[2], target_features[sel], levels, residual)
-            out = PolicyOutput(rotation_logits, translation_logits, torch.zeros(len(active)))
-        else:
-            feats, _ = policy.encode(source, idx if idx else None)
-            out = policy.heads_from_features(feats, target_features[sel], levels, residual)
-        if mode == "sample":
-            dist_r = torch.distributions.Categorical(logits=out.rotation_logits)
-            dist_t = torch.distributions.Categorical(logits=out.translation_logits)
-            act_r, act_t = dist_r.sample(), dist_t.sample()
-            logp = (dist_r.log_prob(act_r) + dist_t.log_prob(act_t)).numpy()
-        else:
-            act_r, act_t = out.rotation_logits.argmax(-1), out.translation_logits.argmax(-1)
-            logp = np.zeros(len(active))
-        act_r, act_t, values = act_r.numpy(), act_t.numpy(), out.value.numpy()
-        for j, i in enumerate(active):
+        net = [i for i in active if not (skip_forced and at_level[i] >= level_budget)]
+        position = {i: j for j, i in enumerate(net)}
+        act_r = act_t = values = logp = np.zeros(0)
+        if net:
+            act_r, act_t, values, logp = _act(policy, contexts, states, net, n, source_idx, target_features, mode,
+                                              step_fn, encoded_cache)
+        for i in active:
+            j = position.get(i)
             ctx, state = contexts[i], states[i]
             labels = expert_labels(ctx, state) if (label or beta > 0) else None
-            action = (int(act_r[j]), int(act_t[j]))
+            action = (int(act_r[j]), int(act_t[j])) if j is not None else (NONE, NONE)
             if beta > 0 and rng.random() < beta:
                 action = labels
             forced = bool(level_budget and at_level[i] >= level_budget)

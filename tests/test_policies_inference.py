@@ -63,11 +63,17 @@ def test_traced_episodes_take_the_eager_actions():
 
     eager, traced = episodes(None), episodes(GreedyStep(policy))
     assert eager.steps_taken == traced.steps_taken and sum(eager.steps_taken) > 3
-    # alone, an episode's step after a stop (pose unchanged) reuses the source embedding
+    # alone, an episode's step after a stop (pose unchanged) reuses the source embedding, and a stop
+    # the level budget forces calls no network at all
     context = make_context(problems[0], config.num_points, np.random.default_rng(0))
     alone = run_episodes(policy, [context], inits[:1], 12, level_budget=2, step_fn=Counting(policy))
+    recorded = run_episodes(policy, [make_context(problems[0], config.num_points, np.random.default_rng(0))], inits[:1],
+                            12, level_budget=2, record=True)
     assert np.array_equal(alone.final[0].target_T_source, eager.final[0].target_T_source)
-    assert 0 < Counting.calls["encode"] < Counting.calls["heads"] == alone.steps_taken[0]
+    assert np.array_equal(recorded.final[0].target_T_source, eager.final[0].target_T_source)
+    forced = sum(r.forced for r in recorded.records)
+    assert forced > 0 and len(recorded.records) == alone.steps_taken[0]
+    assert 0 < Counting.calls["encode"] < Counting.calls["heads"] == alone.steps_taken[0] - forced
     for a, b in zip(eager.final, traced.final):
         assert np.array_equal(a.target_T_source, b.target_T_source) and a.level == b.level
     with pytest.raises(ValueError, match="greedy episodes"):
