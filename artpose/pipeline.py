@@ -174,7 +174,7 @@ class Estimator:
         self.min_root_points = min_root_points
         self.max_root_target = max_root_target
         self.seed = seed
-        self._sources: "weakref.WeakKeyDictionary[ArticulatedObject, np.ndarray]" = weakref.WeakKeyDictionary()
+        self._sources: "weakref.WeakKeyDictionary[ArticulatedObject, tuple]" = weakref.WeakKeyDictionary()
 
     def __getstate__(self) -> dict[str, Any]:  # picklable for process pools; the cache is rebuilt
         state = dict(self.__dict__)
@@ -185,13 +185,12 @@ class Estimator:
         self.__dict__.update(state)
         self._sources = weakref.WeakKeyDictionary()
 
-    def _source(self, model: ArticulatedObject) -> np.ndarray:
-        """Root-part surface samples in the root frame (seeded, cached on the model object); the
-        whole object at its prior configuration when the root part has no geometry."""
+    def _source(self, model: ArticulatedObject) -> tuple[np.ndarray, np.ndarray]:
+        """Root-part surface samples in the root frame and their triangles' unit normals (seeded,
+        cached on the model object)."""
         if model not in self._sources:
             rng = np.random.default_rng(self.seed)
-            points = model.root_part.mesh.sample(self.root_points, rng)
-            self._sources[model] = points
+            self._sources[model] = model.root_part.mesh.sample_with_normals(self.root_points, rng)
         return self._sources[model]
 
     def _whole_source(self, model: ArticulatedObject) -> np.ndarray:
@@ -213,21 +212,24 @@ class Estimator:
                 f"method {self.name!r} refines an initial root pose, and the observation has no init_root_pose; "
                 f"give one, or use a global method ({', '.join(global_names) or 'none registered'})")
         root_observed = observed_by_part(model, observation)[0]
-        source = self._source(model)
+        source, normals = self._source(model)
         info: dict[str, Any] = {"root_observed_points": int(len(root_observed))}
         if len(root_observed) < self.min_root_points or len(source) == 0:
             if init is not None:
                 info["root"] = "kept the init: too few root points to register"
                 return init, info
             # global mode with an unseen root: place the whole object, the joint solve does the rest
-            source, target = self._whole_source(model), observation.points
+            source, normals, target = self._whole_source(model), None, observation.points
             info["root"] = "registered the whole object: too few root points"
         else:
             from artpose.kinematics.samples import subsample
 
             target = subsample(root_observed, self.max_root_target)  # the joint solve refines the root anyway
         try:
-            result = self.root_registrar.register(source, target, init)
+            if normals is not None and getattr(self.root_registrar, "uses_source_normals", False):
+                result = self.root_registrar.register(source, target, init, source_normals=normals)
+            else:
+                result = self.root_registrar.register(source, target, init)
         except RegistrationError as exc:
             if init is None:
                 raise

@@ -5,7 +5,8 @@ Run:  OMP_NUM_THREADS=1 python benchmarks/bench_reaper.py [--split-dir data/buil
           [--categories a,b] [--seeds 0,1,2] [--ensemble 1,3] [--json out.json]
 
 Every row gets the same inputs per case: the root part's mesh sampled with ``--source-points``
-points (8192, what artpose.pipeline.Estimator gives the reaper methods' root registrar; the greedy
+points and their triangles' normals (8192, what artpose.pipeline.Estimator gives the reaper
+methods' root registrar, which uses the normals when its policy was trained with them); the greedy
 agent keeps at most its max_source_points of them, 4096; seeded by the case id), the
 observed points labelled with the root part's links, and the evaluator's refine init (rotation up
 to 30 degrees, translation up to 5 % of the object diagonal, seeded by (seed, case id)). The greedy
@@ -28,15 +29,21 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_greedy import problem_row, root_problems, summarise  # noqa: E402  (same cases, same summary as the greedy bench)
+from bench_greedy import problem_row, summarise  # noqa: E402  (same summary as the greedy bench)
+from evaluation.protocols import root_problems  # noqa: E402  (the same cases)
 
 
-def run_rows(registrar_factory, problems) -> list[dict]:
+def run_rows(registrar_factory, problems, give_normals: bool = True) -> list[dict]:
+    """Problems carry the source normals (``root_problems(..., with_normals=True)``); a registrar
+    that takes them (``uses_source_normals``, as the Estimator gives them) gets them, unless
+    ``give_normals`` is False (a bare point cloud)."""
     rows = []
-    for case, source, target, truth, diagonal, init in problems:
+    for case, source, target, truth, diagonal, init, normals in problems:
         registrar = registrar_factory(diagonal)
+        takes = give_normals and getattr(registrar, "uses_source_normals", False)
+        extra = {"source_normals": normals} if takes else {}
         start, cpu_start = time.perf_counter(), time.process_time()
-        result = registrar.register(source, target, init)
+        result = registrar.register(source, target, init, **extra)
         elapsed, cpu = time.perf_counter() - start, time.process_time() - cpu_start
         rows.append(problem_row(case, source, target, truth, diagonal, init, result, [elapsed], [cpu]))
     return rows
@@ -87,6 +94,8 @@ def main() -> None:
     parser.add_argument("--estimate", default="", help="also time artpose.estimate with these comma-separated methods or "
                         "variants NAME[key=value;...], interleaved case by case (reaper ones once per --ensemble)")
     parser.add_argument("--estimate-passes", type=int, default=1, help="passes over the cases for --estimate")
+    parser.add_argument("--no-normals", action="store_true", help="give ReAPER the source points only, as a bare "
+                        "point cloud (a policy trained with mesh normals then estimates PCA normals)")
     parser.add_argument("--categories", default="")
     parser.add_argument("--seeds", default="0", help="comma-separated protocol seeds: each case once per seed "
                         "(another refine init and source sample), for less noisy means on small splits")
@@ -99,7 +108,8 @@ def main() -> None:
 
     categories = [c for c in args.categories.split(",") if c] or None
     seeds = [int(x) for x in args.seeds.split(",") if x]
-    problems = [p for seed in seeds for p in root_problems(args.split_dir, args.split, args.source_points, seed=seed)
+    problems = [p for seed in seeds for p in root_problems(args.split_dir, args.split, args.source_points, seed=seed,
+                                                           with_normals=True)
                 if categories is None or p[0].category in categories]
     checkpoints = [c.split("=", 1) for c in args.checkpoint] or [["reaper", None]]
     budgets = [int(b) for b in args.max_steps.split(",") if b] or [None]
@@ -125,10 +135,10 @@ def main() -> None:
         rows = {label: [] for label in factories}
         for problem in problems:
             for label, factory in factories.items():
-                rows[label] += run_rows(factory, [problem])
+                rows[label] += run_rows(factory, [problem], not args.no_normals)
         results = {label: summarise(r) for label, r in rows.items()}
     else:
-        results = {label: summarise(run_rows(factory, problems)) for label, factory in factories.items()}
+        results = {label: summarise(run_rows(factory, problems, not args.no_normals)) for label, factory in factories.items()}
     print(f"cases: {len(problems)} ({args.split} split of {args.split_dir}, protocol seeds {args.seeds}"
           f"{', categories ' + ','.join(categories) if categories else ''})\n")
     print("| method | mean rot (deg) | median rot (deg) | max rot (deg) | mean trans (% diag) | median time (ms) "

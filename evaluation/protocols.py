@@ -78,12 +78,14 @@ def parse_protocols(text: str) -> list[str]:
     return names
 
 
-def root_problems(split_dir, split: str | None = "test", source_points: int = 1024, min_target: int = 16, seed: int = 0):
+def root_problems(split_dir, split: str | None = "test", source_points: int = 1024, min_target: int = 16, seed: int = 0,
+                  with_normals: bool = False):
     """Root-part registration problems of a benchmark split under the refine protocol: yields
     (case, source, target, camera_T_root, object diagonal, init) for every case with at least
     ``min_target`` observed root points. source = the root part's mesh sampled with
     ``source_points`` points (seeded by (seed + 1, case id)), target = the observed points labelled
-    with the root part's links, init = ``Protocol("refine", seed)``'s initial root pose."""
+    with the root part's links, init = ``Protocol("refine", seed)``'s initial root pose.
+    ``with_normals``: a seventh item, the source points' unit normals (their triangles')."""
     from artpose.data import load_split
 
     protocol = Protocol("refine", seed=seed)
@@ -94,6 +96,8 @@ def root_problems(split_dir, split: str | None = "test", source_points: int = 10
         target = observation.points[np.isin(observation.labels, labels)]
         if len(target) < min_target:
             continue
-        source = root.mesh.sample(source_points, case_rng(seed + 1, case.id))
+        source, normals = root.mesh.sample_with_normals(source_points, case_rng(seed + 1, case.id))
         camera_T_root = np.asarray(truth.camera_T_link[root.frame_link], dtype=float)
-        yield case, source, target, camera_T_root, model.diagonal, protocol.initial_root_pose(case.id, camera_T_root, model.diagonal)
+        problem = (case, source, target, camera_T_root, model.diagonal,
+                   protocol.initial_root_pose(case.id, camera_T_root, model.diagonal))
+        yield (*problem, normals) if with_normals else problem

@@ -22,12 +22,15 @@ from artpose.observation import atomic_write_bytes
 from policies.config import ReaperConfig, config_from_dict
 from policies.model import ReaperPolicy
 
-__all__ = ["FORMAT", "CHECKPOINT_VERSION", "DEFAULT_CHECKPOINT", "Checkpoint", "save_checkpoint",
+__all__ = ["FORMAT", "CHECKPOINT_VERSION", "DEFAULT_CHECKPOINT", "POINT_CLOUD_CHECKPOINT", "Checkpoint", "save_checkpoint",
            "load_checkpoint", "load_policy"]
 
 FORMAT = "artpose-reaper"
 CHECKPOINT_VERSION = 1
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "reaper-default.pt"
+"""the shipped policy, trained with mesh normals (config ``normals="mesh"``)."""
+POINT_CLOUD_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "reaper-pca.pt"
+"""the shipped policy for bare point clouds (no source normals), trained with PCA normals."""
 
 
 @dataclass

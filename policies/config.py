@@ -52,6 +52,12 @@ class ReaperConfig:
     max(1024, dense_points) points. Not part of the architecture: ReaperRegistrar takes its own
     (``dense_points``). With 1024 the point-to-plane objective is biased by the sampling (its
     fixed point lies ~1.3 deg from the truth on box-like parts, docs/reaper.md)."""
+    normals: str = "pca"
+    """normals of the residual branch's dense copy: "pca" (of each point's 12 nearest source
+    points: what a bare point cloud allows) or "mesh" (the sampled triangles' own normals: exact,
+    no neighbour search). Training problems carry mesh normals; at inference the Estimator passes
+    the root samples' normals to the registrar (``source_normals``), which falls back to PCA
+    normals when it gets none. Not part of the architecture."""
     head_hidden: int = 256
     """hidden width of the state MLP shared by the rotation, translation and value heads."""
     num_levels: int = 8
@@ -147,6 +153,8 @@ class ReaperConfig:
     def __post_init__(self) -> None:
         if self.encoder not in ("pointnet2", "pointnet"):
             raise ConfigError(f"encoder: expected 'pointnet2' or 'pointnet', got {self.encoder!r}")
+        if self.normals not in ("pca", "mesh"):
+            raise ConfigError(f"normals: expected 'pca' or 'mesh', got {self.normals!r}")
         if self.expert not in ("truth", "plane", "chamfer") or not 0 <= self.chamfer_expert_from_level < self.num_levels:
             raise ConfigError(f"expert: expected 'truth', 'plane' or 'chamfer' and 0 <= chamfer_expert_from_level < {self.num_levels}, "
                               f"got {self.expert!r}, {self.chamfer_expert_from_level}")

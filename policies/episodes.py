@@ -26,7 +26,7 @@ from policies.heads import NONE
 from policies.model import PolicyOutput, ReaperPolicy
 
 __all__ = ["Problem", "EpisodeContext", "make_context", "expert_labels", "expert_soft_labels", "StepRecord", "EpisodeResult",
-           "run_episodes", "step_state", "residual_inputs", "estimate_normals", "LazyNormals", "problems_from_split", "perturbed_inits", "pose_errors"]
+           "run_episodes", "step_state", "residual_inputs", "estimate_normals", "dense_copy", "LazyNormals", "problems_from_split", "perturbed_inits", "pose_errors"]
 
 
 @dataclass
@@ -42,6 +42,8 @@ class Problem:
     object_diagonal: float = 0.0
     name: str = ""
     category: str = ""
+    source_normals: np.ndarray | None = None
+    """unit normals (N, 3) of the source points (their mesh triangles'), or None."""
 
     def __post_init__(self) -> None:
         if not self.diagonal:
@@ -123,12 +125,25 @@ def estimate_normals(points: np.ndarray, k: int = 12) -> tuple[cKDTree, LazyNorm
     return tree, LazyNormals(tree, k)
 
 
+def dense_copy(source: np.ndarray, n: int, rng: np.random.Generator,
+               normals: np.ndarray | None = None) -> tuple[cKDTree, "LazyNormals | np.ndarray"]:
+    """The residual branch's dense copy of ``source``: at most ``n`` of its points (drawn by ``rng``
+    as :func:`artpose.actions.subsample` draws them), in a KD-tree, with their given ``normals``
+    (N, 3), or PCA normals (:func:`estimate_normals`) when None."""
+    rows = np.sort(rng.choice(len(source), size=n, replace=False)) if len(source) > n else np.arange(len(source))
+    if normals is None:
+        return estimate_normals(source[rows])
+    return cKDTree(source[rows]), np.asarray(normals, dtype=float)[rows]
+
+
 def make_context(problem: Problem, num_points: int, rng: np.random.Generator,
                  schedule: MagnitudeSchedule = MagnitudeSchedule(), with_scorer: bool = False,
                  scorer_points: int = 512, dense_points: int = 1024,
                  dense: tuple[cKDTree, np.ndarray] | None = None, residual_points: int = 0,
-                 chamfer_expert_from: int | None = None, plane_expert: bool = False) -> EpisodeContext:
-    """``dense`` (tree, normals) of the problem's source may be passed in to reuse it.
+                 chamfer_expert_from: int | None = None, plane_expert: bool = False,
+                 mesh_normals: bool = False) -> EpisodeContext:
+    """``dense`` (tree, normals) of the problem's source may be passed in to reuse it; otherwise it
+    is made here, with the problem's ``source_normals`` when ``mesh_normals`` (and it has them).
     ``chamfer_expert_from``: the expert labels by chamfer from this level on (adds the scorer).
     ``residual_points`` > num_points: the residual branch uses that many target points (repeated
     when the target has fewer) instead of the encoder's; drawn last, so other draws do not change."""
@@ -137,7 +152,7 @@ def make_context(problem: Problem, num_points: int, rng: np.random.Generator,
     centre = problem.target.mean(axis=0)
     net_target = ((target - centre) / problem.diagonal).astype(np.float32)
     if dense is None:
-        dense = estimate_normals(subsample(problem.source, dense_points, rng))
+        dense = dense_copy(problem.source, dense_points, rng, problem.source_normals if mesh_normals else None)
     scorer = None
     if with_scorer or chamfer_expert_from is not None:
         scorer = ChamferScorer(subsample(problem.source, scorer_points, rng), subsample(problem.target, scorer_points, rng))
@@ -459,13 +474,14 @@ def problems_from_split(split_dir, split: str = "train", categories=None, exclud
         observation = case.load_observation()
         truth = case.load_ground_truth()
         root = model.root_part
-        source = root.mesh.sample(num_source, np.random.default_rng(index))
+        source, normals = root.mesh.sample_with_normals(num_source, np.random.default_rng(index))
         labels = [observation.link_names.index(n) for n in root.links if n in observation.link_names]
         target = observation.points[np.isin(observation.labels, labels)]
         if len(source) == 0 or len(target) < min_target:
             continue
         problems.append(Problem(source, target, np.asarray(truth.camera_T_link[root.frame_link], dtype=float),
-                                object_diagonal=model.diagonal, name=case.id, category=case.category))
+                                object_diagonal=model.diagonal, name=case.id, category=case.category,
+                                source_normals=normals))
         if limit and len(problems) >= limit:
             break
     return problems

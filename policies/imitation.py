@@ -87,7 +87,7 @@ def collect_round(policy: ReaperPolicy, problems: list[Problem], config: ReaperC
     picks = rng.integers(len(problems), size=num_episodes)
     chosen = [problems[i] for i in picks]
     contexts = [make_context(p, config.num_points, rng, residual_points=config.residual_points,
-                             dense_points=config.dense_points,
+                             dense_points=config.dense_points, mesh_normals=config.normals == "mesh",
                              chamfer_expert_from=config.chamfer_expert_from,
                              plane_expert=config.expert == "plane") for p in chosen]
     inits = perturbed_inits(chosen, rng, config.init_max_angle_deg, config.init_max_translation)

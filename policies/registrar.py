@@ -14,18 +14,18 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from artpose.actions import ChamferScorer, MagnitudeSchedule, subsample
-from artpose.errors import ConfigError
+from artpose.actions import ChamferScorer, MagnitudeSchedule
+from artpose.errors import ConfigError, RegistrationError
 from artpose.geometry import NearestNeighbours, bounding_box_diagonal, project_to_rigid
 from artpose.registration import RegistrationResult, alignment_scores, check_clouds
-from policies.checkpoint import load_policy
-from policies.episodes import Problem, estimate_normals, make_context, run_episodes
+from policies.checkpoint import POINT_CLOUD_CHECKPOINT, load_policy
+from policies.episodes import Problem, dense_copy, make_context, run_episodes
 from policies.inference import GreedyStep
 
 __all__ = ["ReaperRegistrar", "mean_pose"]
 
-_DENSE_SOURCES: dict[tuple, tuple[np.ndarray, tuple]] = {}
-"""the dense sources of :meth:`ReaperRegistrar._dense_source`, oldest first."""
+_DENSE_SOURCES: dict[tuple, tuple[np.ndarray, np.ndarray | None, tuple]] = {}
+"""(source, normals, dense copy) of :meth:`ReaperRegistrar._dense_source`, oldest first."""
 
 
 def mean_pose(poses: list[np.ndarray]) -> np.ndarray:
@@ -59,20 +59,26 @@ class ReaperRegistrar:
         hypothesis of lowest target-to-source chamfer (all given points) among the K final poses
         and their mean pose (chordal L2 mean of the rotations, mean translation). 1 = one episode,
         the policy's own answer; 3 is more accurate (docs/reaper.md) at about twice the time.
+    point_cloud_checkpoint: the policy of calls without ``source_normals`` when the main one was
+        trained with mesh normals. "auto" (default): the shipped ``reaper-pca.pt`` (trained with
+        PCA normals) when ``checkpoint`` is the shipped default, otherwise none; None: the main
+        policy with PCA normals, which it was not trained with (docs/reaper.md, "Mesh normals").
     dense_points: source points (at most: a seeded subsample of the given source) of the residual
-        branch's dense copy, whose points and PCA normals give the point-to-plane residuals. The
+        branch's dense copy, whose points and normals give the point-to-plane residuals. The
         denser, the less biased those residuals: give the registrar 8192 source points (the
         ``reaper*`` methods do); with 4096 the shipped policy is ~0.15 deg worse, with 1024 ~1 deg
         (docs/reaper.md, "Dense source").
     """
 
     needs_init = True
+    uses_source_normals = True
+    """the Estimator passes the root samples' mesh normals (``register(..., source_normals=)``)."""
 
     def __init__(self, checkpoint: str | Path | None = None, max_steps: int | None = None,
                  num_points: int | None = None, scale: float | None = None, seed: int = 0, threads: int = 1,
                  inlier_frac: float = 0.02, level_budget: int | None = None, name: str = "reaper",
                  residual_points: int | None = None, trace: bool = True, ensemble: int = 1,
-                 dense_points: int = 8192):
+                 dense_points: int = 8192, point_cloud_checkpoint: str | Path | None = "auto"):
         loaded = load_policy(checkpoint)
         self.policy, self.config = loaded.policy, loaded.config
         self.checkpoint = checkpoint
@@ -94,29 +100,61 @@ class ReaperRegistrar:
         self.schedule = MagnitudeSchedule()
         self.name = name
         self._step = GreedyStep.for_policy(self.policy) if trace else GreedyStep(self.policy, trace=False)
+        if point_cloud_checkpoint == "auto":
+            point_cloud_checkpoint = POINT_CLOUD_CHECKPOINT if checkpoint is None else None
+        self._point_cloud = None
+        if point_cloud_checkpoint is not None and self.config.normals == "mesh":
+            self._point_cloud = ReaperRegistrar(
+                point_cloud_checkpoint, max_steps=max_steps, num_points=num_points, scale=scale, seed=seed, threads=threads,
+                inlier_frac=inlier_frac, level_budget=level_budget, name=name, residual_points=residual_points,
+                trace=trace, ensemble=ensemble, dense_points=dense_points, point_cloud_checkpoint=None)
 
-    def _dense_source(self, source: np.ndarray):
-        """(KD-tree, lazy normals) of the residual branch's dense source. Shared by every registrar
-        of the process (by source bytes, subsample size and seed; the last 16 sources), so later
-        registrations of the same model's samples, e.g. one ``artpose.estimate`` call per
-        observation, skip the tree and reuse the normals computed so far."""
-        key = (source.shape, zlib.crc32(np.ascontiguousarray(source).view(np.uint8)), self.dense_points, self.seed)
+    def _dense_source(self, source: np.ndarray, normals: np.ndarray | None = None):
+        """(KD-tree, normals) of the residual branch's dense source (:func:`policies.episodes.dense_copy`):
+        the given ``normals``' rows, or PCA normals computed as they are read. Shared by every
+        registrar of the process (by source and normals bytes, subsample size and seed; the last
+        16 sources), so later registrations of the same model's samples, e.g. one
+        ``artpose.estimate`` call per observation, skip the tree and reuse the normals computed so far."""
+        def crc(a):
+            return None if a is None else zlib.crc32(np.ascontiguousarray(a).view(np.uint8))
+
+        key = (source.shape, crc(source), crc(normals), self.dense_points, self.seed)
         hit = _DENSE_SOURCES.get(key)
-        if hit is None or not np.array_equal(hit[0], source):
-            dense = estimate_normals(subsample(source, self.dense_points, np.random.default_rng(self.seed)))
+        if hit is None or not np.array_equal(hit[0], source) or (normals is not None and not np.array_equal(hit[1], normals)):
+            dense = dense_copy(source, self.dense_points, np.random.default_rng(self.seed), normals)
             _DENSE_SOURCES.pop(key, None)
-            _DENSE_SOURCES[key] = hit = (source.copy(), dense)
+            _DENSE_SOURCES[key] = hit = (source.copy(), None if normals is None else normals.copy(), dense)
             while len(_DENSE_SOURCES) > 16:
                 _DENSE_SOURCES.pop(next(iter(_DENSE_SOURCES)))
-        return hit[1]
+        return hit[2]
 
-    def register(self, source: np.ndarray, target: np.ndarray,
-                 init: np.ndarray | None = None) -> RegistrationResult:
+    def _check_normals(self, source: np.ndarray, normals) -> np.ndarray | None:
+        """The given source normals if this policy takes them (config ``normals="mesh"``), else None."""
+        if normals is None or self.config.normals != "mesh":
+            return None
+        normals = np.asarray(normals, dtype=float)
+        if normals.shape != source.shape or not np.all(np.isfinite(normals)):
+            raise RegistrationError(f"source_normals: expected finite normals of shape {source.shape} (one per "
+                                    f"source point), got shape {normals.shape}")
+        length = np.linalg.norm(normals, axis=1)
+        if np.any(np.abs(length - 1.0) > 1e-3):
+            raise RegistrationError("source_normals: expected unit vectors, found lengths from "
+                                    f"{length.min():.3g} to {length.max():.3g}")
+        return normals
+
+    def register(self, source: np.ndarray, target: np.ndarray, init: np.ndarray | None = None,
+                 source_normals: np.ndarray | None = None) -> RegistrationResult:
+        """``source_normals`` (N, 3): unit normals of the source points (the mesh triangles' ones),
+        used by a policy trained with them (config ``normals="mesh"``). Without them the
+        ``point_cloud_checkpoint`` registers, or else the residual branch estimates PCA normals."""
+        if source_normals is None and self._point_cloud is not None:
+            return self._point_cloud.register(source, target, init)
         start = time.perf_counter()
         source, target, init = check_clouds(source, target, min_points=3, init=init, needs_init=True)
+        normals = self._check_normals(source, source_normals)
         diagonal = float(self.scale) if self.scale else max(bounding_box_diagonal(source), 1e-9)
         problem = Problem(source, target, None, diagonal=diagonal)
-        dense = self._dense_source(source)
+        dense = self._dense_source(source, normals)
         contexts = [make_context(problem, self.num_points, np.random.default_rng(self.seed + k), self.schedule,
                                  dense=dense, residual_points=self.residual_points) for k in range(self.ensemble)]
         threads = torch.get_num_threads()
@@ -147,4 +185,5 @@ class ReaperRegistrar:
 
     def __repr__(self) -> str:
         return (f"ReaperRegistrar(encoder={self.config.encoder!r}, max_steps={self.max_steps}, "
-                f"num_points={self.num_points}, ensemble={self.ensemble}, checkpoint={str(self.checkpoint or 'default')!r})")
+                f"num_points={self.num_points}, ensemble={self.ensemble}, checkpoint={str(self.checkpoint or 'default')!r}, "
+                f"normals={self.config.normals!r})")

@@ -38,7 +38,7 @@ def ppo_iteration(policy: ReaperPolicy, optimizer: torch.optim.Optimizer, proble
     picks = rng.integers(len(problems), size=config.rl_episodes)
     chosen = [problems[i] for i in picks]
     contexts = [make_context(p, config.num_points, rng, with_scorer=True, residual_points=config.residual_points,
-                             dense_points=config.dense_points,
+                             dense_points=config.dense_points, mesh_normals=config.normals == "mesh",
                              chamfer_expert_from=config.chamfer_expert_from,
                              plane_expert=config.expert == "plane") for p in chosen]
     inits = perturbed_inits(chosen, rng, config.init_max_angle_deg, config.init_max_translation)

@@ -50,7 +50,7 @@ def evaluate_policy(policy: ReaperPolicy, problems: list[Problem], config: Reape
     """Mean / median root errors of greedy episodes from refine-protocol inits (fixed by ``seed``)."""
     rng = np.random.default_rng(seed)
     contexts = [make_context(p, config.num_points, rng, residual_points=config.residual_points,
-                             dense_points=config.dense_points) for p in problems]
+                             dense_points=config.dense_points, mesh_normals=config.normals == "mesh") for p in problems]
     inits = perturbed_inits(problems, rng, config.init_max_angle_deg, config.init_max_translation)
     result = run_episodes(policy.eval(), contexts, inits, max_steps or config.max_steps,
                           level_budget=config.level_budget)

@@ -142,3 +142,21 @@ def test_global_mode_with_an_unseen_root_registers_the_whole_object(quirks_model
     assert seen == {"source": 1024, "target": len(obs.points), "init": None}
     assert result.extras["root"].startswith("registered the whole object")
     assert result.unobserved_parts == ["base"]
+
+
+def test_estimator_gives_the_root_samples_normals_to_a_registrar_that_takes_them(quirks_model):
+    class TakesNormals(KeepInit):
+        uses_source_normals = True
+
+        def register(self, source, target, init=None, source_normals=None):
+            self.got = (source, source_normals)
+            return super().register(source, target, init)
+
+    obs, _ = synthetic_observation(quirks_model, Q, seed=1, init_error=(np.radians(2), 0.005))
+    registrar, plain = TakesNormals(), KeepInit()
+    Estimator(registrar, EnergySolver(), "stand-in", root_points=64).estimate(quirks_model, obs)
+    Estimator(plain, EnergySolver(), "plain", root_points=64).estimate(quirks_model, obs)  # takes no normals: still works
+    source, normals = registrar.got
+    points, expected = quirks_model.root_part.mesh.sample_with_normals(64, np.random.default_rng(0))
+    assert np.array_equal(source, points) and np.array_equal(normals, expected)
+    assert np.allclose(np.linalg.norm(normals, axis=1), 1.0) and plain.calls == 1

@@ -359,3 +359,64 @@ def test_residual_inputs_at_a_repeated_pose_reuse_the_query_and_match_a_fresh_co
     moved[1, 3] += 0.01 * p.diagonal
     residual_inputs(cached, moved, 5, cfg.level_scale, 0.15)
     assert cached.residual_geometry[1] is not geometry and np.array_equal(cached.residual_geometry[0], moved)
+
+
+def test_dense_copy_takes_given_normals_at_the_rows_subsample_draws(problems):
+    from artpose.actions import subsample
+    from policies.episodes import dense_copy, estimate_normals
+
+    p = problems[0]
+    normals = np.random.default_rng(1).normal(size=p.source.shape)
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    tree, given = dense_copy(p.source, 100, np.random.default_rng(7), normals)
+    points = subsample(p.source, 100, np.random.default_rng(7))
+    assert np.array_equal(tree.data, points)
+    rows = [int(np.flatnonzero((p.source == x).all(axis=1))[0]) for x in points]
+    assert np.array_equal(given, normals[rows])
+    pca_tree, pca = dense_copy(p.source, 100, np.random.default_rng(7))
+    assert np.array_equal(pca_tree.data, points) and np.array_equal(pca.all(), estimate_normals(points)[1].all())
+    all_tree, all_given = dense_copy(p.source, 10**6, np.random.default_rng(7), normals)  # fewer points than asked: all
+    assert np.array_equal(all_tree.data, p.source) and np.array_equal(all_given, normals)
+
+
+def test_registrar_uses_source_normals_only_when_its_policy_was_trained_with_them(tmp_path):
+    from artpose.errors import RegistrationError
+    from policies.registrar import _DENSE_SOURCES, ReaperRegistrar
+
+    d = demo_pair(2, num_source=512, num_target=256)
+    normals = np.random.default_rng(0).normal(size=d.source.shape)
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)  # deliberately wrong normals: they must change the result
+    init = perturbed_inits([Problem(d.source, d.target, d.true_target_T_source)], np.random.default_rng(3), 10.0, 0.02)[0]
+    results = {}
+    for kind in ("pca", "mesh"):
+        torch.manual_seed(0)  # the same weights
+        path = save_checkpoint(tmp_path / f"{kind}.pt", ReaperPolicy(get_config("tiny", normals=kind)))
+        registrar = ReaperRegistrar(checkpoint=path, max_steps=8, dense_points=256)
+        results[kind] = [registrar.register(d.source, d.target, init, source_normals=n).target_T_source
+                         for n in (None, normals)]
+    with pytest.raises(RegistrationError, match="source_normals"):
+        registrar.register(d.source, d.target, init, source_normals=normals[:10])
+    assert np.array_equal(results["pca"][0], results["pca"][1])  # ignored
+    assert np.array_equal(results["mesh"][0], results["pca"][0])  # none given: PCA normals, same weights
+    cached = [entry for entry in _DENSE_SOURCES.values() if entry[1] is not None]
+    assert any(np.array_equal(entry[1], normals) for entry in cached)
+    with pytest.raises(RegistrationError, match="unit"):
+        ReaperRegistrar(checkpoint=tmp_path / "mesh.pt", max_steps=8).register(d.source, d.target, init,
+                                                                              source_normals=2 * normals)
+    with pytest.raises(ConfigError, match="normals"):
+        get_config("tiny", normals="faces")
+
+
+def test_default_registrar_hands_bare_point_clouds_to_the_point_cloud_checkpoint():
+    from policies.checkpoint import POINT_CLOUD_CHECKPOINT, load_policy
+    from policies.registrar import ReaperRegistrar
+
+    assert POINT_CLOUD_CHECKPOINT.is_file() and POINT_CLOUD_CHECKPOINT.stat().st_size <= 20 * 2**20
+    assert load_policy(None).config.normals == "mesh" and load_policy(POINT_CLOUD_CHECKPOINT).config.normals == "pca"
+    d = demo_pair(1, num_source=2048, num_target=400)
+    init = perturbed_inits([Problem(d.source, d.target, d.true_target_T_source)], np.random.default_rng(2), 10.0, 0.02)[0]
+    default, pca = ReaperRegistrar(max_steps=10), ReaperRegistrar(checkpoint=POINT_CLOUD_CHECKPOINT, max_steps=10)
+    bare = default.register(d.source, d.target, init)
+    assert np.array_equal(bare.target_T_source, pca.register(d.source, d.target, init).target_T_source)
+    alone = ReaperRegistrar(max_steps=10, point_cloud_checkpoint=None).register(d.source, d.target, init)
+    assert not np.array_equal(alone.target_T_source, bare.target_T_source)  # the mesh policy's own answer

@@ -2,7 +2,9 @@
 
 Root part, refine protocol, one instance of each of the 7 categories drawn with seed 7 (the
 built-in benchmark and training use seed 0) x 2 views x protocol seeds 0-2 = 42 registrations,
-8192 source points (what the ``reaper*`` methods give the registrar).
+8192 source points with their mesh normals (what the ``reaper*`` methods give the registrar), and
+the same points alone (a bare point cloud: the registrar hands it to the shipped point-cloud
+checkpoint, trained with PCA normals).
 The figures the checks compare with were measured with the shipped checkpoint when this test was
 written (``MEASURED``); each may rise by max(0.5 deg, 25 %) (rotation) or max(0.25 %, 25 %) of the
 object diagonal (translation), the tolerances of ``evaluation.regression``.
@@ -14,9 +16,10 @@ import pytest
 
 from artpose.geometry import rotation_error_deg, transform_points
 
-MEASURED = {  # (mean root rotation error deg, mean centroid translation error % of the diagonal)
-    1: (0.843, 0.594),  # measured 2026-12-13 20:13 UTC, shipped checkpoint (dense-source recipe), default registrar
-    3: (0.521, 0.402),  # ensemble=3
+MEASURED = {  # (ensemble, mesh normals given): (mean root rotation error deg, mean centroid translation error % diagonal)
+    (1, True): (0.424, 0.287),  # measured 2026-12-13 21:56 UTC, shipped checkpoint (mesh-normals recipe), default registrar
+    (3, True): (0.307, 0.224),  # ensemble=3
+    (1, False): (0.843, 0.594),  # no normals given: the point-cloud checkpoint reaper-pca.pt (measured 20:13 UTC, when it was the default)
 }
 
 
@@ -33,25 +36,27 @@ def problems(tmp_path_factory):
     make_split(out, None, instances=1, views=2, seed=7)
     rows = []
     for seed in range(3):
-        for _, source, target, camera_T_root, diagonal, init in root_problems(out, None, source_points=8192, seed=seed):
-            rows.append((source, target, camera_T_root, diagonal, init))
+        for _, source, target, camera_T_root, diagonal, init, normals in root_problems(out, None, source_points=8192,
+                                                                                       seed=seed, with_normals=True):
+            rows.append((source, target, camera_T_root, diagonal, init, normals))
     return rows
 
 
-@pytest.mark.parametrize("ensemble", [1, 3])
-def test_shipped_reaper_root_accuracy_holds(problems, ensemble):
+@pytest.mark.parametrize("ensemble,with_normals", [(1, True), (3, True), (1, False)])
+def test_shipped_reaper_root_accuracy_holds(problems, ensemble, with_normals):
     from policies.registrar import ReaperRegistrar
 
     registrar = ReaperRegistrar(ensemble=ensemble)
     rot, trans = [], []
-    for source, target, truth, diagonal, init in problems:
-        pose = registrar.register(source, target, init).target_T_source
+    for source, target, truth, diagonal, init, normals in problems:
+        pose = registrar.register(source, target, init, source_normals=normals if with_normals else None).target_T_source
         centre = source.mean(axis=0)[None]
         rot.append(float(rotation_error_deg(pose, truth)))
         trans.append(100 * float(np.linalg.norm(transform_points(pose, centre) - transform_points(truth, centre))) / diagonal)
     mean_rot, mean_trans = float(np.mean(rot)), float(np.mean(trans))
-    print(f"ensemble {ensemble}: {len(rot)} registrations, mean rotation {mean_rot:.3f} deg, translation {mean_trans:.3f} %")
-    expected_rot, expected_trans = MEASURED[ensemble]
+    print(f"ensemble {ensemble}, normals {with_normals}: {len(rot)} registrations, mean rotation {mean_rot:.3f} deg, "
+          f"translation {mean_trans:.3f} %")
+    expected_rot, expected_trans = MEASURED[ensemble, with_normals]
     assert len(rot) >= 36
     assert mean_rot <= _allowed(expected_rot, 0.5), f"mean root rotation {mean_rot:.2f} deg, measured {expected_rot:.2f}"
     assert mean_trans <= _allowed(expected_trans, 0.25), f"mean translation {mean_trans:.2f} %, measured {expected_trans:.2f}"
