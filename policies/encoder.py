@@ -125,6 +125,15 @@ class PointNet2Encoder(nn.Module):
         self.global_mlp = shared_mlp([channels + 3, *global_mlp])
         self.out_dim = global_mlp[-1]
 
+    def indices(self, xyz: torch.Tensor) -> list:
+        """The sampling and grouping indices ``forward`` would return, without the MLPs."""
+        out = []
+        for level in self.levels:
+            centre_idx, group_idx = level.indices(xyz)
+            out.append((centre_idx, group_idx))
+            xyz = gather_points(xyz, centre_idx)
+        return out
+
     def forward(self, xyz: torch.Tensor, idx: list | None = None):
         features = None
         out_idx = []
@@ -143,6 +152,9 @@ class PointNetEncoder(nn.Module):
         self.point_mlp = shared_mlp([3, *widths])
         self.global_mlp = shared_mlp([widths[-1], *global_mlp])
         self.out_dim = global_mlp[-1]
+
+    def indices(self, xyz: torch.Tensor) -> list:
+        return []
 
     def forward(self, xyz: torch.Tensor, idx: list | None = None):
         return self.global_mlp(max_pool(self.point_mlp(xyz), 1)), []

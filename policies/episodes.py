@@ -411,7 +411,7 @@ def run_episodes(policy: ReaperPolicy, contexts: list[EpisodeContext], inits: li
     target = torch.from_numpy(np.stack([c.net_target for c in contexts]))
     target_features, target_idx = policy.encode(target)
     source0 = torch.from_numpy(np.stack([_moved(c, s.target_T_source) for c, s in zip(contexts, states)]))
-    _, source_idx = policy.encode(source0)
+    source_idx = policy.encoder.indices(source0)  # FPS / ball query only: the features come each step
     for i, c in enumerate(contexts):  # kept so training batches skip FPS and ball query
         c.source_idx = [(a[i:i + 1], b[i:i + 1]) for a, b in source_idx]
         c.target_idx = [(a[i:i + 1], b[i:i + 1]) for a, b in target_idx]

@@ -102,3 +102,13 @@ def test_max_pool_is_amax_without_autograd_and_max_with_it():
         assert torch.equal(max_pool(x, 1), pooled)
     with torch.inference_mode():
         assert torch.equal(max_pool(x.detach(), 1), pooled.detach())
+
+
+def test_encoder_indices_are_forwards_without_the_mlps():
+    torch.manual_seed(0)
+    xyz = torch.rand(2, 64, 3)
+    for preset in ("tiny", "pointnet"):
+        encoder = ReaperPolicy(get_config(preset, num_points=64)).encoder
+        _, idx = encoder(xyz)
+        got = encoder.indices(xyz)
+        assert len(got) == len(idx) and all(torch.equal(a, c) and torch.equal(b, d) for (a, b), (c, d) in zip(got, idx))
