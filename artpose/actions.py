@@ -29,7 +29,7 @@ from artpose.geometry import NearestNeighbours, axis_angle_matrix, batched_chamf
 __all__ = [
     "ACTION_NAMES", "NUM_ACTIONS", "NUM_MOVES", "STOP", "ROTATION_ACTIONS", "TRANSLATION_ACTIONS",
     "CHAMFER_MODES", "MagnitudeSchedule", "StepSizes", "RegistrationState", "action_delta",
-    "candidate_poses", "apply_action", "ChamferScorer", "pose_distance", "subsample", "encode_observation",
+    "candidate_poses", "apply_action", "ChamferScorer", "pose_distance", "subsample", "subsample_rows", "encode_observation",
 ]
 
 ACTION_NAMES: tuple[str, ...] = (
@@ -187,15 +187,21 @@ def apply_action(state: RegistrationState, action: int, steps: StepSizes,
     return replace(state, target_T_source=pose, step=state.step + 1)
 
 
+def subsample_rows(count: int, n: int, rng: np.random.Generator, replace_if_short: bool = False) -> np.ndarray:
+    """The rows :func:`subsample` keeps of ``count`` points (sorted when drawn without replacement)."""
+    if count > n:
+        return np.sort(rng.choice(count, size=n, replace=False))
+    if replace_if_short and count < n:
+        return np.concatenate([np.arange(count), rng.choice(count, size=n - count, replace=True)])
+    return np.arange(count)
+
+
 def subsample(points: np.ndarray, n: int, rng: np.random.Generator, replace_if_short: bool = False) -> np.ndarray:
     """``n`` rows of ``points`` drawn by ``rng`` without replacement; all of them when there are at
     most ``n`` (or exactly ``n`` drawn with replacement when ``replace_if_short``)."""
-    if len(points) > n:
-        return points[np.sort(rng.choice(len(points), size=n, replace=False))]
-    if replace_if_short and len(points) < n:
-        extra = rng.choice(len(points), size=n - len(points), replace=True)
-        return np.concatenate([points, points[extra]])
-    return points
+    if len(points) <= n and not (replace_if_short and len(points) < n):
+        return points
+    return points[subsample_rows(len(points), n, rng, replace_if_short)]
 
 
 class ChamferScorer:

@@ -20,7 +20,7 @@ import torch
 from scipy.spatial import cKDTree
 
 from artpose.actions import (STOP, ChamferScorer, MagnitudeSchedule, RegistrationState, StepSizes, apply_action,
-                             candidate_poses, pose_distance, subsample)
+                             candidate_poses, pose_distance, subsample, subsample_rows)
 from artpose.geometry import bounding_box_diagonal
 from policies.heads import NONE
 from policies.model import PolicyOutput, ReaperPolicy
@@ -130,7 +130,7 @@ def dense_copy(source: np.ndarray, n: int, rng: np.random.Generator,
     """The residual branch's dense copy of ``source``: at most ``n`` of its points (drawn by ``rng``
     as :func:`artpose.actions.subsample` draws them), in a KD-tree, with their given ``normals``
     (N, 3), or PCA normals (:func:`estimate_normals`) when None."""
-    rows = np.sort(rng.choice(len(source), size=n, replace=False)) if len(source) > n else np.arange(len(source))
+    rows = subsample_rows(len(source), n, rng)
     if normals is None:
         return estimate_normals(source[rows])
     return cKDTree(source[rows]), np.asarray(normals, dtype=float)[rows]

@@ -102,12 +102,13 @@ class ReaperRegistrar:
         self._step = GreedyStep.for_policy(self.policy) if trace else GreedyStep(self.policy, trace=False)
         if point_cloud_checkpoint == "auto":
             point_cloud_checkpoint = POINT_CLOUD_CHECKPOINT if checkpoint is None else None
-        self._point_cloud = None
+        self._point_cloud_args = None  # (checkpoint, options) of the bare-point-cloud registrar, made on first use
         if point_cloud_checkpoint is not None and self.config.normals == "mesh":
-            self._point_cloud = ReaperRegistrar(
-                point_cloud_checkpoint, max_steps=max_steps, num_points=num_points, scale=scale, seed=seed, threads=threads,
+            self._point_cloud_args = (point_cloud_checkpoint, dict(
+                max_steps=max_steps, num_points=num_points, scale=scale, seed=seed, threads=threads,
                 inlier_frac=inlier_frac, level_budget=level_budget, name=name, residual_points=residual_points,
-                trace=trace, ensemble=ensemble, dense_points=dense_points, point_cloud_checkpoint=None)
+                trace=trace, ensemble=ensemble, dense_points=dense_points, point_cloud_checkpoint=None))
+        self._point_cloud: ReaperRegistrar | None = None
 
     def _dense_source(self, source: np.ndarray, normals: np.ndarray | None = None):
         """(KD-tree, normals) of the residual branch's dense source (:func:`policies.episodes.dense_copy`):
@@ -147,7 +148,10 @@ class ReaperRegistrar:
         """``source_normals`` (N, 3): unit normals of the source points (the mesh triangles' ones),
         used by a policy trained with them (config ``normals="mesh"``). Without them the
         ``point_cloud_checkpoint`` registers, or else the residual branch estimates PCA normals."""
-        if source_normals is None and self._point_cloud is not None:
+        if source_normals is None and self._point_cloud_args is not None:
+            if self._point_cloud is None:
+                path, options = self._point_cloud_args
+                self._point_cloud = ReaperRegistrar(path, **options)
             return self._point_cloud.register(source, target, init)
         start = time.perf_counter()
         source, target, init = check_clouds(source, target, min_points=3, init=init, needs_init=True)

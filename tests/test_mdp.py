@@ -180,3 +180,14 @@ def test_split_episodes_sample_root_parts(tmp_path_factory):
     assert info["pose_distance_m"] < 0.1 * start
     with pytest.raises(ArtposeError):
         RegistrationEnv(split_dir=split_dir, split="val")  # no val instance among 3
+
+
+@pytest.mark.parametrize("count,n,short", [(50, 20, False), (20, 50, True), (20, 50, False), (30, 30, True)])
+def test_subsample_keeps_the_rows_subsample_rows_draws(count, n, short):
+    from artpose.actions import subsample, subsample_rows
+
+    points = np.random.default_rng(0).normal(size=(count, 3))
+    rows = subsample_rows(count, n, np.random.default_rng(4), short)
+    got = subsample(points, n, np.random.default_rng(4), short)
+    assert np.array_equal(got, points[rows]) and len(got) == (n if short or count > n else count)
+    assert count <= n or (np.all(np.diff(rows) > 0) and len(set(rows)) == n)
