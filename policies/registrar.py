@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from artpose.actions import ChamferScorer, MagnitudeSchedule
-from artpose.errors import ConfigError, RegistrationError
+from artpose.errors import CheckpointError, ConfigError, RegistrationError
 from artpose.geometry import NearestNeighbours, bounding_box_diagonal, project_to_rigid
 from artpose.registration import RegistrationResult, alignment_scores, check_clouds
 from policies.checkpoint import POINT_CLOUD_CHECKPOINT, load_policy
@@ -104,6 +104,8 @@ class ReaperRegistrar:
             point_cloud_checkpoint = POINT_CLOUD_CHECKPOINT if checkpoint is None else None
         self._point_cloud_args = None  # (checkpoint, options) of the bare-point-cloud registrar, made on first use
         if point_cloud_checkpoint is not None and self.config.normals == "mesh":
+            if not Path(point_cloud_checkpoint).is_file():
+                raise CheckpointError(f"point_cloud_checkpoint: expected a ReAPER checkpoint file, got {point_cloud_checkpoint}")
             self._point_cloud_args = (point_cloud_checkpoint, dict(
                 max_steps=max_steps, num_points=num_points, scale=scale, seed=seed, threads=threads,
                 inlier_frac=inlier_frac, level_budget=level_budget, name=name, residual_points=residual_points,

@@ -420,3 +420,5 @@ def test_default_registrar_hands_bare_point_clouds_to_the_point_cloud_checkpoint
     assert np.array_equal(bare.target_T_source, pca.register(d.source, d.target, init).target_T_source)
     alone = ReaperRegistrar(max_steps=10, point_cloud_checkpoint=None).register(d.source, d.target, init)
     assert not np.array_equal(alone.target_T_source, bare.target_T_source)  # the mesh policy's own answer
+    with pytest.raises(CheckpointError, match="point_cloud_checkpoint"):
+        ReaperRegistrar(point_cloud_checkpoint="no/such/file.pt")
