@@ -47,8 +47,8 @@ class ReaperConfig:
     Not part of the architecture: ReaperRegistrar uses this value unless given its own
     (``residual_points``)."""
     dense_points: int = 1024
-    """source points of the residual branch's dense copy in training (its points and PCA normals
-    give the point-to-plane residuals); training problems sample the root mesh with
+    """source points of the residual branch's dense copy in training (its points and normals give
+    the point-to-plane residuals); training problems sample the root mesh with
     max(1024, dense_points) points. Not part of the architecture: ReaperRegistrar takes its own
     (``dense_points``). With 1024 the point-to-plane objective is biased by the sampling (its
     fixed point lies ~1.3 deg from the truth on box-like parts, docs/reaper.md)."""
@@ -56,8 +56,9 @@ class ReaperConfig:
     """normals of the residual branch's dense copy: "pca" (of each point's 12 nearest source
     points: what a bare point cloud allows) or "mesh" (the sampled triangles' own normals: exact,
     no neighbour search). Training problems carry mesh normals; at inference the Estimator passes
-    the root samples' normals to the registrar (``source_normals``), which falls back to PCA
-    normals when it gets none. Not part of the architecture."""
+    the root samples' normals to the registrar (``source_normals``); without them it hands the
+    clouds to the point-cloud checkpoint (``point_cloud_checkpoint``), or estimates PCA normals.
+    Not part of the architecture."""
     head_hidden: int = 256
     """hidden width of the state MLP shared by the rotation, translation and value heads."""
     num_levels: int = 8

@@ -360,8 +360,8 @@ def _act(policy, contexts, states, net, n, source_idx, target_features, mode, st
     residual = None
     if policy.config.residual:
         residual = torch.from_numpy(np.stack([
-            residual_inputs(contexts[i], states[i].target_T_source, states[i].level, policy.config.level_scale,
-                            policy.coarse_radius) for i in net]))
+            residual_inputs(contexts[i], pose, states[i].level, policy.config.level_scale, policy.coarse_radius)
+            for i, pose in zip(net, poses)]))
     if step_fn is not None:  # a stop leaves every pose as it was: only the level (and the residual zoom) changes
         if not reuse:
             encoded = encoded_cache[0] = (net, [pose.copy() for pose in poses], step_fn.encode(source, idx if idx else None))

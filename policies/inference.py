@@ -91,11 +91,6 @@ class GreedyStep:
     def trace(self) -> bool:
         return self._encode.trace and self._heads.trace
 
-    @property
-    def _graphs(self) -> dict:
-        return {**{("encode", *k): g for k, g in self._encode.graphs.items()},
-                **{("heads", *k): g for k, g in self._heads.graphs.items()}}
-
     @classmethod
     def for_policy(cls, policy: ReaperPolicy) -> "GreedyStep":
         """The traced step shared by every user of ``policy``. The entry holds the policy itself, so

@@ -30,7 +30,7 @@ def test_traced_step_gives_the_eager_logits_and_skips_the_value_head(preset, res
         for _ in range(2):  # traced once, then reused
             rotation, translation = step(source, idx or None, target_features, level, res)
             assert torch.equal(rotation, eager.rotation_logits) and torch.equal(translation, eager.translation_logits)
-        assert step.trace and len(step._graphs) == 2  # one encoder graph, one heads graph
+        assert step.trace and len(step._encode.graphs) == len(step._heads.graphs) == 1
         assert GreedyStep.for_policy(policy) is GreedyStep.for_policy(policy)
         assert policy.heads_from_features(policy.encode(source, idx or None)[0], target_features, level, res,
                                           with_value=False).value is None
