@@ -7,7 +7,12 @@ than the arithmetic; tracing the step removes most of it (about 1.0 -> 0.65 ms p
 or fused), so its logits equal the eager module's exactly and episodes take the same actions.
 Graphs are traced once per input shape and keep referencing the module's parameters;
 :meth:`GreedyStep.for_policy` shares them between every registrar of one (cached) policy, so the
-tracing (~0.1 s) is paid once per process and input shape, not per registrar.
+tracing is paid once per process and input shape, not per registrar.
+
+Tracing both graphs costs ~0.14 s and saves ~5 ms per registration (~40 graph calls), so it pays
+only after ~28 registrations. A shape is therefore run eagerly for its first ``trace_after`` calls
+(:data:`TRACE_AFTER`, 2-3 registrations) and traced then: a process that makes one estimate (the
+``artpose estimate`` command) does not trace, a benchmark traces in its third registration or so.
 """
 from __future__ import annotations
 
@@ -20,9 +25,12 @@ from torch import nn
 
 from policies.model import ReaperPolicy
 
-__all__ = ["GreedyStep"]
+__all__ = ["GreedyStep", "TRACE_AFTER"]
 
 log = logging.getLogger(__name__)
+
+TRACE_AFTER = 100
+"""eager calls of an input shape before it is traced (~40 per registration)."""
 
 
 class _EncodeModule(nn.Module):
@@ -47,11 +55,13 @@ class _HeadsModule(nn.Module):
 
 
 class _Traced:
-    """A module run as traced graphs, one per input shape (eagerly when tracing is off or fails)."""
+    """A module run as traced graphs, one per input shape, each traced at its ``after + 1``-th call
+    (eagerly before, and when tracing is off or fails)."""
 
-    def __init__(self, module: nn.Module, trace: bool):
-        self.module, self.trace = module.eval(), trace
+    def __init__(self, module: nn.Module, trace: bool, after: int = 0):
+        self.module, self.trace, self.after = module.eval(), trace, int(after)
         self.graphs: dict[tuple, torch.jit.ScriptModule] = {}
+        self.calls: dict[tuple, int] = {}  # eager calls so far of the shapes not traced yet
 
     def __call__(self, *args):
         if not self.trace:
@@ -59,6 +69,10 @@ class _Traced:
         key = tuple(tuple(a.shape) for a in args)
         graph = self.graphs.get(key)
         if graph is None:
+            calls = self.calls.get(key, 0)
+            if calls < self.after:
+                self.calls[key] = calls + 1
+                return self.module(*args)
             try:
                 with torch.no_grad(), warnings.catch_warnings():
                     warnings.simplefilter("ignore")  # TracerWarnings about constants
@@ -68,6 +82,7 @@ class _Traced:
                 self.trace = False
                 return self.module(*args)
             self.graphs[key] = graph
+            self.calls.pop(key, None)
         return graph(*args)
 
 
@@ -78,14 +93,15 @@ class GreedyStep:
     pose (after a stop, only the level moves on) reuses the embedding. Both halves are traced
     separately; together they run the same operations as the eager network, with the same logits.
 
-    ``trace=False`` (or a failed trace) runs the eager modules instead. Use under
-    ``torch.inference_mode()`` / ``no_grad``; building one puts ``policy`` in eval mode.
+    ``trace=False`` (or a failed trace) runs the eager modules instead; ``trace_after``: eager calls
+    of an input shape before it is traced (0: at once). Use under ``torch.inference_mode()`` /
+    ``no_grad``; building one puts ``policy`` in eval mode.
     """
 
-    def __init__(self, policy: ReaperPolicy, trace: bool = True):
+    def __init__(self, policy: ReaperPolicy, trace: bool = True, trace_after: int = TRACE_AFTER):
         self.policy = policy
-        self._encode = _Traced(_EncodeModule(policy), trace)
-        self._heads = _Traced(_HeadsModule(policy, bool(policy.config.residual)), trace)
+        self._encode = _Traced(_EncodeModule(policy), trace, trace_after)
+        self._heads = _Traced(_HeadsModule(policy, bool(policy.config.residual)), trace, trace_after)
 
     @property
     def trace(self) -> bool:

@@ -52,8 +52,9 @@ class ReaperRegistrar:
         Gauss-Newton row) when more than num_points; default (None) the checkpoint's training value
         (the shipped one: 512); 0 = num_points, faster but less accurate (docs/reaper.md).
     trace: run each policy step as a traced TorchScript graph (:mod:`policies.inference`; same
-        logits as the eager network, ~1/3 less time in the network, ~13 % less per registration);
-        False runs the eager modules.
+        logits as the eager network, ~1/3 less time in the network, ~11 % less per registration),
+        from the third registration of the process or so on (the first ones run eagerly, so a single
+        estimate does not pay the ~0.14 s of tracing); False runs the eager modules throughout.
     ensemble: episodes run side by side (one batched network call per step), each on its own
         subsample of the source and target (seeds ``seed``, ``seed + 1``, ...). The result is the
         hypothesis of lowest target-to-source chamfer (all given points) among the K final poses

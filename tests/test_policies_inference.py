@@ -22,15 +22,16 @@ def test_traced_step_gives_the_eager_logits_and_skips_the_value_head(preset, res
     source, target = torch.rand(1, n, 3, generator=rng), torch.rand(1, n, 3, generator=rng)
     level = torch.tensor([2])
     res = torch.rand(1, n + 1, 13, generator=rng) if residual else None
-    step = GreedyStep(policy)
+    step = GreedyStep(policy, trace_after=2)
     with torch.inference_mode():
         target_features, _ = policy.encode(target)
         _, idx = policy.encode(source)
         eager = policy.heads_from_features(policy.encode(source, idx or None)[0], target_features, level, res)
-        for _ in range(2):  # traced once, then reused
+        for call in range(4):  # eager twice, then traced once and reused
             rotation, translation = step(source, idx or None, target_features, level, res)
             assert torch.equal(rotation, eager.rotation_logits) and torch.equal(translation, eager.translation_logits)
-        assert step.trace and len(step._encode.graphs) == len(step._heads.graphs) == 1
+            assert len(step._encode.graphs) == len(step._heads.graphs) == (call >= 2)
+        assert step.trace and not step._encode.calls and not step._heads.calls
         assert GreedyStep.for_policy(policy) is GreedyStep.for_policy(policy)
         assert policy.heads_from_features(policy.encode(source, idx or None)[0], target_features, level, res,
                                           with_value=False).value is None
@@ -61,7 +62,7 @@ def test_traced_episodes_take_the_eager_actions():
             self.calls["heads"] += 1
             return super().heads(*args)
 
-    eager, traced = episodes(None), episodes(GreedyStep(policy))
+    eager, traced = episodes(None), episodes(GreedyStep(policy, trace_after=0))
     assert eager.steps_taken == traced.steps_taken and sum(eager.steps_taken) > 3
     # alone, an episode's step after a stop (pose unchanged) reuses the source embedding, and a stop
     # the level budget forces calls no network at all
@@ -74,8 +75,11 @@ def test_traced_episodes_take_the_eager_actions():
     forced = sum(r.forced for r in recorded.records)
     assert forced > 0 and len(recorded.records) == alone.steps_taken[0]
     assert 0 < Counting.calls["encode"] < Counting.calls["heads"] == alone.steps_taken[0] - forced
-    for a, b in zip(eager.final, traced.final):
+    midway = GreedyStep(policy, trace_after=5)  # eager for 5 calls per shape, traced mid-episode
+    for a, b, c in zip(eager.final, traced.final, episodes(midway).final):
         assert np.array_equal(a.target_T_source, b.target_T_source) and a.level == b.level
+        assert np.array_equal(a.target_T_source, c.target_T_source) and a.level == c.level
+    assert midway._encode.graphs and midway._heads.graphs
     with pytest.raises(ValueError, match="greedy episodes"):
         run_episodes(policy, [make_context(problems[0], config.num_points, np.random.default_rng(0))], inits[:1], 3,
                      mode="sample", step_fn=GreedyStep(policy))
