@@ -107,6 +107,10 @@ class ReaperConfig:
     """data-collection rounds spread evenly over the imitation steps."""
     episodes_per_round: int = 64
     """episodes rolled out (and expert-labelled at every visited state) per DAgger round."""
+    dagger_level_budget: bool = False
+    """DAgger rollouts also refine after ``level_budget`` moves per level, as the registrar does, so
+    the student is taught the states that follow its forced stops (every visited state keeps the
+    expert's label, forced stops included)."""
     buffer_size: int = 40000
     """most recent labelled states kept for imitation minibatches."""
     # ---- reinforcement learning (paper 3.2, Eq. 2), PPO

@@ -93,7 +93,8 @@ def collect_round(policy: ReaperPolicy, problems: list[Problem], config: ReaperC
     inits = perturbed_inits(chosen, rng, config.init_max_angle_deg, config.init_max_translation)
     policy.eval()
     result = run_episodes(policy, contexts, inits, config.max_steps, beta=beta, rng=rng, record=True, label=True,
-                          soft_temperature=config.soft_label_temperature)
+                          soft_temperature=config.soft_label_temperature,
+                          level_budget=config.level_budget if config.dagger_level_budget else 0)
     return contexts, result.records
 
 

@@ -86,6 +86,23 @@ def test_a_few_seconds_of_imitation_lower_the_loss(problems):
     assert loss_now() < 0.8 * before
 
 
+@pytest.mark.parametrize("dagger_level_budget", [False, True])
+def test_dagger_rollouts_refine_after_the_level_budget_only_when_asked(problems, dagger_level_budget):
+    torch.manual_seed(0)
+    cfg = get_config("tiny", level_budget=1, max_steps=12, dagger_level_budget=dagger_level_budget)
+    contexts, records = collect_round(ReaperPolicy(cfg), problems, cfg, 1.0, np.random.default_rng(0), 4)
+    forced = [r for r in records if r.forced]
+    if not dagger_level_budget:
+        assert not forced
+        return
+    assert forced and all(r.action == (6, 6) for r in forced)  # the stop replaced the expert's move
+    assert all(r.label is not None for r in forced)  # and the state keeps the expert's label for training
+    # no episode moves twice at one level
+    for episode in {r.episode for r in records}:
+        levels = [r.level for r in records if r.episode == episode and r.action != (6, 6)]
+        assert all(levels.count(lv) <= 1 for lv in set(levels))
+
+
 def test_checkpoint_round_trip_and_wrong_version_or_architecture(tmp_path):
     cfg = get_config("tiny")
     policy = ReaperPolicy(cfg)
