@@ -1,12 +1,14 @@
 """How biased is the residual branch's point-to-plane objective by the density of the source?
 
 Run:  OMP_NUM_THREADS=1 python benchmarks/bench_plane_bias.py [--split-dir data/builtin] [--split test]
-          [--dense 1024,4096] [--iterations 30]
+          [--dense 1024,4096] [--iterations 30] [--normals pca,mesh]
 
 For every root-part problem of the split (refine protocol cases, the root mesh sampled with the
 largest ``--dense`` count, seeded by the case id) and each dense count: a seeded subsample of the
-source with PCA normals (``policies.episodes.estimate_normals``, what the policy's residual branch
-uses), and all observed root points as the target. Starting AT the true pose it runs Gauss-Newton
+source with PCA normals (``policies.episodes.estimate_normals``, what the residual branch of a
+policy trained with ``normals="pca"`` uses) or, with ``--normals mesh``, the normals of the mesh
+triangles the points were sampled on (``normals="mesh"``, the shipped policy's), and all observed
+root points as the target. Starting AT the true pose it runs Gauss-Newton
 on the point-to-plane residuals of target points to their nearest source point (robust weight of
 scale 1 % of the source diagonal, as at the policy's finest levels). Printed: the rotation of one
 step from the truth (what the policy's Gauss-Newton row says at the truth) and where
@@ -22,16 +24,18 @@ from collections import defaultdict
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from artpose.actions import subsample
+from artpose.actions import subsample_rows
 from artpose.geometry import bounding_box_diagonal, rotation_error_deg
 from evaluation.protocols import root_problems
+from artpose.geometry import NearestNeighbours
 from policies.episodes import estimate_normals
 
 
 def gauss_newton(source: np.ndarray, target: np.ndarray, pose: np.ndarray, iterations: int,
-                 weight_scale: float = 0.01) -> np.ndarray:
-    """``iterations`` point-to-plane Gauss-Newton steps (rotation about the moved source centroid)."""
-    tree, normals = estimate_normals(source)
+                 weight_scale: float = 0.01, normals: np.ndarray | None = None) -> np.ndarray:
+    """``iterations`` point-to-plane Gauss-Newton steps (rotation about the moved source centroid),
+    with the given source ``normals`` or PCA ones."""
+    tree, normals = estimate_normals(source) if normals is None else (NearestNeighbours(source), normals)
     pivot, scale = source.mean(axis=0), weight_scale * bounding_box_diagonal(source)
     pose = pose.copy()
     for _ in range(iterations):
@@ -56,25 +60,33 @@ def main() -> None:
     parser.add_argument("--split", default="test")
     parser.add_argument("--dense", default="1024,4096", help="comma-separated source point counts")
     parser.add_argument("--iterations", type=int, default=30)
+    parser.add_argument("--normals", default="pca", help="comma-separated: pca (estimated) and/or mesh (the triangles')")
     args = parser.parse_args()
     counts = [int(c) for c in args.dense.split(",") if c]
-    rows: dict[int, dict[str, list[tuple[float, float]]]] = {c: defaultdict(list) for c in counts}
-    for case, source, target, truth, _, _ in root_problems(args.split_dir, args.split, max(counts)):
-        for count in counts:
-            dense = subsample(source, count, np.random.default_rng(0))
-            one = gauss_newton(dense, target, truth, 1)
-            fixed = gauss_newton(dense, target, truth, args.iterations)
+    kinds = [k for k in args.normals.split(",") if k]
+    if not kinds or set(kinds) - {"pca", "mesh"}:
+        parser.error(f"--normals: expected pca, mesh or both, got {args.normals!r}")
+    settings = [(c, k) for k in kinds for c in counts]
+    rows: dict[tuple, dict[str, list[tuple[float, float]]]] = {s: defaultdict(list) for s in settings}
+    for case, source, target, truth, _, _, mesh_normals in root_problems(args.split_dir, args.split, max(counts),
+                                                                          with_normals=True):
+        for count, kind in settings:
+            rows_kept = subsample_rows(len(source), count, np.random.default_rng(0))  # subsample()'s draw
+            dense = source[rows_kept]
+            normals = mesh_normals[rows_kept] if kind == "mesh" else None
+            one = gauss_newton(dense, target, truth, 1, normals=normals)
+            fixed = gauss_newton(dense, target, truth, args.iterations, normals=normals)
             for key in ("all", case.category):
-                rows[count][key].append((float(rotation_error_deg(one, truth)), float(rotation_error_deg(fixed, truth))))
-    categories = list(rows[counts[0]])
-    print(f"{args.split} split, {len(rows[counts[0]]['all'])} root parts; rotation (deg) from the truth after one "
+                rows[count, kind][key].append((float(rotation_error_deg(one, truth)), float(rotation_error_deg(fixed, truth))))
+    categories = list(rows[settings[0]])
+    print(f"{args.split} split, {len(rows[settings[0]]['all'])} root parts; rotation (deg) from the truth after one "
           f"point-to-plane Gauss-Newton step / after {args.iterations} steps\n")
-    print("| dense source points | " + " | ".join(categories) + " |")
-    print("|---:|" + "---:|" * len(categories))
-    for count in counts:
-        cells = [f"{np.mean([a for a, _ in rows[count][c]]):.2f} / {np.mean([b for _, b in rows[count][c]]):.2f}"
+    print("| dense source points | normals | " + " | ".join(categories) + " |")
+    print("|---:|---|" + "---:|" * len(categories))
+    for count, kind in settings:
+        cells = [f"{np.mean([a for a, _ in rows[count, kind][c]]):.2f} / {np.mean([b for _, b in rows[count, kind][c]]):.2f}"
                  for c in categories]
-        print(f"| {count} | " + " | ".join(cells) + " |")
+        print(f"| {count} | {kind} | " + " | ".join(cells) + " |")
 
 
 if __name__ == "__main__":
