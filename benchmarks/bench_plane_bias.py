@@ -25,9 +25,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from artpose.actions import subsample_rows
-from artpose.geometry import bounding_box_diagonal, rotation_error_deg
+from artpose.geometry import NearestNeighbours, bounding_box_diagonal, rotation_error_deg
 from evaluation.protocols import root_problems
-from artpose.geometry import NearestNeighbours
 from policies.episodes import estimate_normals
 
 
