@@ -65,7 +65,7 @@ class EpisodeContext:
     net_target: np.ndarray
     centre: np.ndarray
     dense_tree: cKDTree
-    dense_normals: "LazyNormals"
+    dense_normals: "LazyNormals | np.ndarray"
     scorer: ChamferScorer | None = None
     source_idx: list | None = None
     """the encoder's sampling/grouping indices of net_source (batch of 1), set by the first episode."""
