@@ -183,8 +183,23 @@ def apply_action(state: RegistrationState, action: int, steps: StepSizes,
         if state.level >= steps.finest:
             return replace(state, step=state.step + 1, done=True)
         return replace(state, level=state.level + 1, step=state.step + 1)
-    pose = candidate_poses(state.target_T_source, state.level, steps, pivot_source)[a]
-    return replace(state, target_T_source=pose, step=state.step + 1)
+    pose = _move(state.target_T_source, a, state.level, steps, pivot_source)
+    return RegistrationState(pose, state.level, state.step + 1, state.done)
+
+
+def _move(target_T_source: np.ndarray, action: int, level: int, steps: StepSizes, pivot_source: np.ndarray) -> np.ndarray:
+    """``candidate_poses(...)[action]`` computed alone, with the same arithmetic (bit-identical, tested)."""
+    level = _check_level(level, steps)
+    rotation, translation = target_T_source[:3, :3], target_T_source[:3, 3]
+    out = np.array(target_T_source)  # a copy of the same dtype, as candidate_poses makes
+    if action < 6:
+        centre = rotation @ pivot_source + translation
+        rot = steps._rotations[level, action]
+        out[:3, :3] = rot @ rotation
+        out[:3, 3] = centre - np.einsum("ij,j->i", rot, centre - translation)
+    else:
+        out[:3, 3] = translation + (_AXES[_AXIS_OF[action - 6]] * _SIGNS[action - 6]) * steps.translation_m[level]
+    return out
 
 
 def subsample_rows(count: int, n: int, rng: np.random.Generator, replace_if_short: bool = False) -> np.ndarray:

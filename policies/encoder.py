@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -22,19 +23,38 @@ __all__ = ["farthest_point_sample", "ball_query", "gather_points", "shared_mlp",
 
 def farthest_point_sample(xyz: torch.Tensor, npoint: int) -> torch.Tensor:
     """Indices (B, npoint) of farthest point sampling of xyz (B, N, 3). The first pick is the point
-    farthest from the centroid, so the result does not depend on the order of the points (up to ties)."""
+    farthest from the centroid, so the result does not depend on the order of the points (up to ties).
+
+    A CPU tensor outside autograd takes a numpy loop (:func:`_fps_numpy`), faster at the sizes of an
+    episode; its float32 arithmetic is the torch loop's, so both give the same indices (tested)."""
     batch, n, _ = xyz.shape
     if npoint > n:
         raise ValueError(f"farthest_point_sample: expected npoint <= {n} points, got {npoint}")
-    idx = torch.empty(batch, npoint, dtype=torch.long, device=xyz.device)
-    rows = torch.arange(batch, device=xyz.device)
     centroid = xyz.mean(dim=1, keepdim=True)
     farthest = ((xyz - centroid) ** 2).sum(-1).argmax(-1)
+    if xyz.device.type == "cpu" and not xyz.requires_grad:
+        return torch.from_numpy(_fps_numpy(xyz.detach().numpy(), npoint, farthest.numpy()))
+    idx = torch.empty(batch, npoint, dtype=torch.long, device=xyz.device)
+    rows = torch.arange(batch, device=xyz.device)
     min_dist = torch.full((batch, n), float("inf"), dtype=xyz.dtype, device=xyz.device)
     for i in range(npoint):
         idx[:, i] = farthest
         picked = xyz[rows, farthest][:, None, :]
         min_dist = torch.minimum(min_dist, ((xyz - picked) ** 2).sum(-1))
+        farthest = min_dist.argmax(-1)
+    return idx
+
+
+def _fps_numpy(xyz: np.ndarray, npoint: int, first: np.ndarray) -> np.ndarray:
+    """The loop of :func:`farthest_point_sample` in numpy, from the first picks ``first`` (B,)."""
+    batch, n, _ = xyz.shape
+    idx = np.empty((batch, npoint), dtype=np.int64)
+    rows = np.arange(batch)
+    min_dist = np.full((batch, n), np.inf, dtype=xyz.dtype)
+    farthest = first
+    for i in range(npoint):
+        idx[:, i] = farthest
+        np.minimum(min_dist, ((xyz - xyz[rows, farthest][:, None, :]) ** 2).sum(-1), out=min_dist)
         farthest = min_dist.argmax(-1)
     return idx
 

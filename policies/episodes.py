@@ -409,7 +409,11 @@ def run_episodes(policy: ReaperPolicy, contexts: list[EpisodeContext], inits: li
     records: list[StepRecord] = []
     trajectories = [[s.target_T_source] for s in states] if keep_trajectories else None
     target = torch.from_numpy(np.stack([c.net_target for c in contexts]))
-    target_features, target_idx = policy.encode(target)
+    if step_fn is not None:  # the same features, through the (traced) step's encoder
+        target_idx = policy.encoder.indices(target)
+        target_features = step_fn.encode(target, target_idx or None)
+    else:
+        target_features, target_idx = policy.encode(target)
     source0 = torch.from_numpy(np.stack([_moved(c, s.target_T_source) for c, s in zip(contexts, states)]))
     source_idx = policy.encoder.indices(source0)  # FPS / ball query only: the features come each step
     for i, c in enumerate(contexts):  # kept so training batches skip FPS and ball query

@@ -100,6 +100,22 @@ def test_candidates_match_action_delta(pair):
     np.testing.assert_allclose(rotation_error_deg(cands[:6], pose), MagnitudeSchedule().rotation_deg[2], rtol=1e-6)
 
 
+def test_apply_action_moves_exactly_as_the_candidates(pair):
+    """apply_action computes one move alone; it must be the candidate pose bit for bit, since the
+    greedy agent scores candidate_poses and then applies the chosen action."""
+    steps = MagnitudeSchedule().scaled(pair.diagonal)
+    pivot = pair.source.mean(axis=0)
+    rng = np.random.default_rng(3)
+    for trial in range(200):
+        pose = perturb_pose(pair.true_target_T_source, rng, 1.0, 0.2)
+        level = int(rng.integers(0, steps.num_levels))
+        cands = candidate_poses(pose, level, steps, pivot)
+        for action in range(12):
+            moved = apply_action(RegistrationState(pose, level, 5), action, steps, pivot)
+            assert np.array_equal(moved.target_T_source, cands[action])
+            assert (moved.level, moved.step, moved.done) == (level, 6, False)
+
+
 @pytest.mark.parametrize("mode", ["target-to-source", "two-sided"])
 def test_batched_chamfer_equals_per_candidate(pair, mode):
     steps = MagnitudeSchedule().scaled(pair.diagonal)

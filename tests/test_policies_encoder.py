@@ -26,6 +26,35 @@ def test_fps_returns_distinct_points_batched():
         assert len(set(row.tolist())) == 20
 
 
+def _fps_torch_loop(xyz, npoint):
+    """The torch loop of farthest_point_sample (what autograd / other devices run)."""
+    batch, n, _ = xyz.shape
+    idx = torch.empty(batch, npoint, dtype=torch.long)
+    rows = torch.arange(batch)
+    farthest = ((xyz - xyz.mean(dim=1, keepdim=True)) ** 2).sum(-1).argmax(-1)
+    min_dist = torch.full((batch, n), float("inf"))
+    for i in range(npoint):
+        idx[:, i] = farthest
+        min_dist = torch.minimum(min_dist, ((xyz - xyz[rows, farthest][:, None, :]) ** 2).sum(-1))
+        farthest = min_dist.argmax(-1)
+    return idx
+
+
+def test_fps_numpy_path_gives_the_torch_loops_indices():
+    rng = np.random.default_rng(0)
+    for trial in range(300):
+        batch, n = int(rng.choice([1, 2, 7])), int(rng.choice([16, 64, 256]))
+        xyz = rng.normal(size=(batch, n, 3)).astype(np.float32) * rng.uniform(0.01, 2.0)
+        if trial % 3 == 0:
+            xyz = np.round(xyz * 4) / 4  # many exact ties
+        xyz = torch.from_numpy(xyz)
+        npoint = int(rng.choice([8, 16]))
+        assert torch.equal(farthest_point_sample(xyz, npoint), _fps_torch_loop(xyz, npoint))
+    # with autograd the torch loop itself runs
+    xyz = torch.randn(2, 32, 3, requires_grad=True)
+    assert torch.equal(farthest_point_sample(xyz, 8), _fps_torch_loop(xyz.detach(), 8))
+
+
 def test_ball_query_finds_neighbours_within_radius_and_pads_with_the_first():
     xyz = torch.tensor([[[0.0, 0, 0], [0.1, 0, 0], [0.5, 0, 0], [0.15, 0, 0]]])
     centres = xyz[:, :1]
