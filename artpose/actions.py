@@ -184,7 +184,7 @@ def apply_action(state: RegistrationState, action: int, steps: StepSizes,
             return replace(state, step=state.step + 1, done=True)
         return replace(state, level=state.level + 1, step=state.step + 1)
     pose = _move(state.target_T_source, a, state.level, steps, pivot_source)
-    return RegistrationState(pose, state.level, state.step + 1, state.done)
+    return replace(state, target_T_source=pose, step=state.step + 1)
 
 
 def _move(target_T_source: np.ndarray, action: int, level: int, steps: StepSizes, pivot_source: np.ndarray) -> np.ndarray:
