@@ -64,6 +64,11 @@ class ReaperRegistrar:
         trained with mesh normals. "auto" (default): the shipped ``reaper-pca.pt`` (trained with
         PCA normals) when ``checkpoint`` is the shipped default, otherwise none; None: the main
         policy with PCA normals, which it was not trained with (docs/reaper.md, "Mesh normals").
+    levels: magnitude levels an episode runs, the first ones of the MDP's schedule (default: all 8,
+        down to 0.125 deg / 0.025 % steps); stop at the last one ends it. Fewer end at a coarser
+        step: faster and less accurate (7 levels with ``level_budget=2``: 0.65x the default's time,
+        half the greedy agent's, 0.86 instead of 0.69 deg on the test split; docs/reaper.md,
+        "The agent's level budget").
     dense_points: source points (at most: a seeded subsample of the given source) of the residual
         branch's dense copy, whose points and normals give the point-to-plane residuals. The
         denser, the less biased those residuals: give the registrar 8192 source points (the
@@ -79,7 +84,8 @@ class ReaperRegistrar:
                  num_points: int | None = None, scale: float | None = None, seed: int = 0, threads: int = 1,
                  inlier_frac: float = 0.02, level_budget: int | None = None, name: str = "reaper",
                  residual_points: int | None = None, trace: bool = True, ensemble: int = 1,
-                 dense_points: int = 8192, point_cloud_checkpoint: str | Path | None = "auto"):
+                 dense_points: int = 8192, point_cloud_checkpoint: str | Path | None = "auto",
+                 levels: int | None = None):
         loaded = load_policy(checkpoint)
         self.policy, self.config = loaded.policy, loaded.config
         self.checkpoint = checkpoint
@@ -98,7 +104,15 @@ class ReaperRegistrar:
         self.dense_points = int(dense_points)
         if self.dense_points < 16:
             raise ConfigError(f"ReaperRegistrar: expected dense_points >= 16, got {dense_points}")
-        self.schedule = MagnitudeSchedule()
+        full = MagnitudeSchedule()
+        most = min(self.config.num_levels, full.num_levels)
+        if levels is None:
+            levels = most
+        if isinstance(levels, bool) or not isinstance(levels, (int, np.integer)) or not 1 <= levels <= most:
+            raise ConfigError(f"ReaperRegistrar: expected levels, the first magnitude levels an episode runs, "
+                              f"an integer in [1, {most}], got {levels!r}")
+        self.levels = int(levels)
+        self.schedule = MagnitudeSchedule(full.rotation_deg[:self.levels], full.translation_frac[:self.levels])
         self.name = name
         self._step = GreedyStep.for_policy(self.policy) if trace else GreedyStep(self.policy, trace=False)
         if point_cloud_checkpoint == "auto":
@@ -110,7 +124,7 @@ class ReaperRegistrar:
             self._point_cloud_args = (point_cloud_checkpoint, dict(
                 max_steps=max_steps, num_points=num_points, scale=scale, seed=seed, threads=threads,
                 inlier_frac=inlier_frac, level_budget=level_budget, name=name, residual_points=residual_points,
-                trace=trace, ensemble=ensemble, dense_points=dense_points, point_cloud_checkpoint=None))
+                trace=trace, ensemble=ensemble, dense_points=dense_points, point_cloud_checkpoint=None, levels=levels))
         self._point_cloud: ReaperRegistrar | None = None
 
     def _dense_source(self, source: np.ndarray, normals: np.ndarray | None = None):
@@ -192,5 +206,5 @@ class ReaperRegistrar:
 
     def __repr__(self) -> str:
         return (f"ReaperRegistrar(encoder={self.config.encoder!r}, max_steps={self.max_steps}, "
-                f"num_points={self.num_points}, ensemble={self.ensemble}, checkpoint={str(self.checkpoint or 'default')!r}, "
+                f"num_points={self.num_points}, levels={self.levels}, ensemble={self.ensemble}, checkpoint={str(self.checkpoint or 'default')!r}, "
                 f"normals={self.config.normals!r})")

@@ -153,6 +153,27 @@ def test_registrar_returns_a_rigid_pose(tmp_path, problems):
         registrar.register(p.source, p.target, None)
 
 
+def test_registrar_levels_runs_the_first_magnitude_levels_only(tmp_path, problems):
+    from policies.registrar import ReaperRegistrar
+
+    path = save_checkpoint(tmp_path / "tiny.pt", ReaperPolicy(get_config("tiny")))
+    p = problems[0]
+    init = perturbed_inits([p], np.random.default_rng(1), 10.0, 0.02)[0]
+    full = ReaperRegistrar(checkpoint=path, max_steps=64, level_budget=2).register(p.source, p.target, init)
+    same = ReaperRegistrar(checkpoint=path, max_steps=64, level_budget=2, levels=8).register(p.source, p.target, init)
+    assert np.array_equal(same.target_T_source, full.target_T_source)
+    assert full.converged and full.extras["final_level"] == 7
+    for levels in (1, 3, 6):
+        short = ReaperRegistrar(checkpoint=path, max_steps=64, level_budget=2, levels=levels).register(p.source, p.target, init)
+        assert short.converged and short.extras["final_level"] == levels - 1
+        assert short.iterations <= min(3 * levels, full.iterations)  # level budget 2: at most 2 moves + 1 stop per level
+        # the same moves as the full episode up to where it ends (the trajectory holds the moved poses only)
+        assert all(np.array_equal(a, b) for a, b in zip(short.trajectory, full.trajectory))
+    for bad in (0, 9, 2.5, "7", True):
+        with pytest.raises(ConfigError, match="levels"):
+            ReaperRegistrar(checkpoint=path, levels=bad)
+
+
 def test_gauss_newton_row_points_back_to_the_truth(problems):
     from policies.episodes import residual_inputs
 
