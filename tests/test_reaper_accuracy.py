@@ -16,11 +16,11 @@ import pytest
 
 from artpose.geometry import rotation_error_deg, transform_points
 
-MEASURED = {  # (ensemble, mesh normals given, registrar options): (mean root rotation error deg, mean centroid translation error % diagonal)
-    (1, True, ""): (0.424, 0.287),  # measured 2026-12-13 21:56 UTC, shipped checkpoint (mesh-normals recipe), default registrar
-    (3, True, ""): (0.307, 0.224),  # ensemble=3
-    (1, False, ""): (0.843, 0.594),  # no normals given: the point-cloud checkpoint reaper-pca.pt (measured 20:13 UTC, when it was the default)
-    (1, True, "levels=7,level_budget=2"): (0.583, 0.355),  # the faster variant of docs/reaper.md (measured 2026-12-14 01:04 UTC)
+MEASURED = {  # (ensemble, mesh normals given, other registrar options): (mean root rotation error deg, mean centroid translation error % diagonal)
+    (1, True, ()): (0.424, 0.287),  # measured 2026-12-13 21:56 UTC, shipped checkpoint (mesh-normals recipe), default registrar
+    (3, True, ()): (0.307, 0.224),  # ensemble=3
+    (1, False, ()): (0.843, 0.594),  # no normals given: the point-cloud checkpoint reaper-pca.pt (measured 20:13 UTC, when it was the default)
+    (1, True, (("levels", 7), ("level_budget", 2))): (0.583, 0.355),  # the faster variant of docs/reaper.md (measured 2026-12-14 01:04 UTC)
 }
 
 
@@ -47,8 +47,7 @@ def problems(tmp_path_factory):
 def test_shipped_reaper_root_accuracy_holds(problems, ensemble, with_normals, options):
     from policies.registrar import ReaperRegistrar
 
-    kwargs = {key: int(value) for key, value in (item.split("=") for item in options.split(",") if item)}
-    registrar = ReaperRegistrar(ensemble=ensemble, **kwargs)
+    registrar = ReaperRegistrar(ensemble=ensemble, **dict(options))
     rot, trans = [], []
     for source, target, truth, diagonal, init, normals in problems:
         pose = registrar.register(source, target, init, source_normals=normals if with_normals else None).target_T_source
@@ -56,7 +55,7 @@ def test_shipped_reaper_root_accuracy_holds(problems, ensemble, with_normals, op
         rot.append(float(rotation_error_deg(pose, truth)))
         trans.append(100 * float(np.linalg.norm(transform_points(pose, centre) - transform_points(truth, centre))) / diagonal)
     mean_rot, mean_trans = float(np.mean(rot)), float(np.mean(trans))
-    print(f"ensemble {ensemble}, normals {with_normals}, options {options or 'none'}: {len(rot)} registrations, mean rotation {mean_rot:.3f} deg, "
+    print(f"ensemble {ensemble}, normals {with_normals}, options {dict(options)}: {len(rot)} registrations, mean rotation {mean_rot:.3f} deg, "
           f"translation {mean_trans:.3f} %")
     expected_rot, expected_trans = MEASURED[ensemble, with_normals, options]
     assert len(rot) >= 36
