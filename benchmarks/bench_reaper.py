@@ -19,6 +19,7 @@ machine read them with the load average printed at the end). ``--estimate`` also
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import sys
@@ -123,14 +124,11 @@ def main() -> None:
                                residual_points=args.residual_points, ensemble=k, levels=levels, **dense)
 
     factories = {}
-    for name, path in checkpoints:
-        for budget in budgets:
-            for k in ensembles:
-                for levels in level_counts:
-                    label = name if budget is None else f"{name} (max {budget} steps)"
-                    label += f", ensemble {k}" if k > 1 else ""
-                    label += f", {levels} levels" if levels is not None else ""
-                    factories[label] = partial(reaper, path, budget, k, levels)
+    for (name, path), budget, k, levels in itertools.product(checkpoints, budgets, ensembles, level_counts):
+        label = name if budget is None else f"{name} (max {budget} steps)"
+        label += f", ensemble {k}" if k > 1 else ""
+        label += f", {levels} levels" if levels is not None else ""
+        factories[label] = partial(reaper, path, budget, k, levels)
     if args.greedy:
         from baselines.greedy import GreedyAgent
 
