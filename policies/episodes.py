@@ -25,7 +25,7 @@ from artpose.geometry import bounding_box_diagonal
 from policies.heads import NONE
 from policies.model import PolicyOutput, ReaperPolicy
 
-__all__ = ["Problem", "EpisodeContext", "make_context", "expert_labels", "expert_soft_labels", "StepRecord", "EpisodeResult",
+__all__ = ["Problem", "EpisodeContext", "make_context", "training_context", "expert_labels", "expert_soft_labels", "StepRecord", "EpisodeResult",
            "run_episodes", "step_state", "residual_inputs", "estimate_normals", "dense_copy", "LazyNormals", "problems_from_split", "perturbed_inits", "pose_errors"]
 
 
@@ -173,6 +173,17 @@ def make_context(problem: Problem, num_points: int, rng: np.random.Generator,
                           centre, dense[0], dense[1], scorer, residual_target=residual_target,
                           chamfer_expert_from=chamfer_expert_from, plane_points=plane_points)
 
+
+def training_context(problem: Problem, config, rng: np.random.Generator, experts: bool = True,
+                     **options) -> EpisodeContext:
+    """:func:`make_context` with a training config's (:class:`policies.config.ReaperConfig`)
+    context options: its points, residual-branch sizes and normals, and with ``experts`` what its
+    expert needs (the chamfer scorer from ``chamfer_expert_from``, the plane expert's points).
+    ``options``: more make_context arguments (``with_scorer`` for PPO's rewards)."""
+    if experts:
+        options.update(chamfer_expert_from=config.chamfer_expert_from, plane_expert=config.expert == "plane")
+    return make_context(problem, config.num_points, rng, residual_points=config.residual_points,
+                        dense_points=config.dense_points, mesh_normals=config.normals == "mesh", **options)
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Row-wise cross product of (N, 3) arrays: the same arithmetic as np.cross without its axis handling."""

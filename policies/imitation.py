@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from policies.config import ReaperConfig
-from policies.episodes import EpisodeContext, Problem, make_context, perturbed_inits, residual_inputs, run_episodes
+from policies.episodes import EpisodeContext, Problem, perturbed_inits, residual_inputs, run_episodes, training_context
 from policies.heads import imitation_loss
 from policies.model import ReaperPolicy
 
@@ -86,10 +86,7 @@ def collect_round(policy: ReaperPolicy, problems: list[Problem], config: ReaperC
     """Roll out ``num_episodes`` DAgger episodes on random problems; returns (contexts, records)."""
     picks = rng.integers(len(problems), size=num_episodes)
     chosen = [problems[i] for i in picks]
-    contexts = [make_context(p, config.num_points, rng, residual_points=config.residual_points,
-                             dense_points=config.dense_points, mesh_normals=config.normals == "mesh",
-                             chamfer_expert_from=config.chamfer_expert_from,
-                             plane_expert=config.expert == "plane") for p in chosen]
+    contexts = [training_context(p, config, rng) for p in chosen]
     inits = perturbed_inits(chosen, rng, config.init_max_angle_deg, config.init_max_translation)
     policy.eval()
     result = run_episodes(policy, contexts, inits, config.max_steps, beta=beta, rng=rng, record=True, label=True,

@@ -12,7 +12,7 @@ import numpy as np
 import torch
 
 from policies.config import ReaperConfig
-from policies.episodes import Problem, make_context, perturbed_inits, run_episodes
+from policies.episodes import Problem, perturbed_inits, run_episodes, training_context
 from policies.heads import imitation_loss
 from policies.imitation import batch_inputs
 from policies.model import ReaperPolicy
@@ -37,10 +37,7 @@ def ppo_iteration(policy: ReaperPolicy, optimizer: torch.optim.Optimizer, proble
     """One PPO iteration: rollouts, GAE, ``rl_epochs`` passes of minibatches. Returns scalars."""
     picks = rng.integers(len(problems), size=config.rl_episodes)
     chosen = [problems[i] for i in picks]
-    contexts = [make_context(p, config.num_points, rng, with_scorer=True, residual_points=config.residual_points,
-                             dense_points=config.dense_points, mesh_normals=config.normals == "mesh",
-                             chamfer_expert_from=config.chamfer_expert_from,
-                             plane_expert=config.expert == "plane") for p in chosen]
+    contexts = [training_context(p, config, rng, with_scorer=True) for p in chosen]
     inits = perturbed_inits(chosen, rng, config.init_max_angle_deg, config.init_max_translation)
     policy.eval()
     result = run_episodes(policy, contexts, inits, config.max_steps, mode="sample", rng=rng, record=True,

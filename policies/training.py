@@ -24,7 +24,7 @@ from artpose.errors import DataError
 from artpose.observation import atomic_write_bytes, atomic_write_text
 from policies.checkpoint import load_checkpoint, save_checkpoint
 from policies.config import ReaperConfig
-from policies.episodes import Problem, make_context, perturbed_inits, pose_errors, problems_from_split, run_episodes
+from policies.episodes import Problem, perturbed_inits, pose_errors, problems_from_split, run_episodes, training_context
 from policies.imitation import LabelledStates, collect_round, imitation_step
 from policies.model import ReaperPolicy
 from policies.rl import ppo_iteration
@@ -49,8 +49,7 @@ def evaluate_policy(policy: ReaperPolicy, problems: list[Problem], config: Reape
                     max_steps: int | None = None) -> dict[str, float]:
     """Mean / median root errors of greedy episodes from refine-protocol inits (fixed by ``seed``)."""
     rng = np.random.default_rng(seed)
-    contexts = [make_context(p, config.num_points, rng, residual_points=config.residual_points,
-                             dense_points=config.dense_points, mesh_normals=config.normals == "mesh") for p in problems]
+    contexts = [training_context(p, config, rng, experts=False) for p in problems]
     inits = perturbed_inits(problems, rng, config.init_max_angle_deg, config.init_max_translation)
     result = run_episodes(policy.eval(), contexts, inits, max_steps or config.max_steps,
                           level_budget=config.level_budget)
