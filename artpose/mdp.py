@@ -30,9 +30,9 @@ from artpose.actions import (  # noqa: F401  (re-exported core)
     ChamferScorer, MagnitudeSchedule, RegistrationState, StepSizes, action_delta, apply_action,
     candidate_poses, encode_observation, pose_distance, subsample,
 )
-from artpose.errors import ConfigError, DataError, RegistrationError
+from artpose.errors import ConfigError, DataError
 from artpose.geometry import (
-    bounding_box_diagonal, check_rigid, invert_pose, make_pose, perturb_pose, rotation_error_deg, transform_points,
+    bounding_box_diagonal, check_rigid, make_pose, perturb_pose, rotation_error_deg, transform_points,
 )
 
 __all__ = [

@@ -68,8 +68,8 @@ def main() -> None:
         tmp = Path(tmp)
         model_dir = make_instance(args.category, 0, tmp / "model")
         model = load_model(model_dir)
-        print(f"| method | points | peak RSS (MB) | wall (s) | downsampled |")
-        print(f"|---|---:|---:|---:|---|")
+        print("| method | points | peak RSS (MB) | wall (s) | downsampled |")
+        print("|---|---:|---:|---:|---|")
         for n in [int(x) for x in args.points.split(",")]:
             obs = tmp / f"obs_{n}.npz"
             make_observation(model, n, obs)

@@ -32,14 +32,14 @@ import logging
 import os
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from artpose.errors import ConfigError
-from artpose.geometry import axis_angle_matrix, make_pose
+from artpose.geometry import axis_angle_matrix
 from artpose.observation import GroundTruth, Observation, atomic_write_bytes, atomic_write_text
 from artpose.registry import parse_method
 

@@ -6,7 +6,7 @@ the object's scale (model part bounding-box diagonal), so one network serves 0.1
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
 from artpose.errors import ConfigError

@@ -9,7 +9,6 @@ on minibatches of the labelled states with Eq. 1 (Adam, batch 32, lambda_r 0.3, 
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np

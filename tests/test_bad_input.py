@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from artpose.errors import ArtposeError, CheckpointError, MethodNotFoundError, ModelError, ObservationError, OutputError
+from artpose.errors import ArtposeError, CheckpointError, MethodNotFoundError, ModelError, ObservationError
 from artpose.observation import Observation, npz_bytes
 
 REPO = Path(__file__).resolve().parents[1]

@@ -2,8 +2,6 @@
 every link's pose and every joint state, refine and global mode, parts without points."""
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 
