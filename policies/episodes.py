@@ -185,6 +185,7 @@ def training_context(problem: Problem, config, rng: np.random.Generator, experts
     return make_context(problem, config.num_points, rng, residual_points=config.residual_points,
                         dense_points=config.dense_points, mesh_normals=config.normals == "mesh", **options)
 
+
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Row-wise cross product of (N, 3) arrays: the same arithmetic as np.cross without its axis handling."""
     a0, a1, a2 = a[:, 0], a[:, 1], a[:, 2]
