@@ -18,6 +18,7 @@ import numpy as np
 
 from artpose.model import ArticulatedObject
 from artpose.observation import Observation, atomic_write_text, load_observation
+from artpose.registration import register_with_normals
 
 __all__ = ["Estimate", "Method", "Estimator", "estimate", "downsample_large", "MAX_OBSERVED_POINTS"]
 
@@ -226,10 +227,7 @@ class Estimator:
 
             target = subsample(root_observed, self.max_root_target)  # the joint solve refines the root anyway
         try:
-            if normals is not None and getattr(self.root_registrar, "uses_source_normals", False):
-                result = self.root_registrar.register(source, target, init, source_normals=normals)
-            else:
-                result = self.root_registrar.register(source, target, init)
+            result = register_with_normals(self.root_registrar, source, target, init, normals)
         except RegistrationError as exc:
             if init is None:
                 raise

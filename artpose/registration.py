@@ -16,7 +16,7 @@ import numpy as np
 from artpose.errors import RegistrationError
 from artpose.geometry import NearestNeighbours, check_rigid
 
-__all__ = ["RegistrationResult", "Registrar", "GlobalThenLocal", "check_clouds", "alignment_scores"]
+__all__ = ["RegistrationResult", "Registrar", "GlobalThenLocal", "check_clouds", "alignment_scores", "register_with_normals"]
 
 
 @dataclass
@@ -54,13 +54,24 @@ class RegistrationResult:
 
 @runtime_checkable
 class Registrar(Protocol):
-    """Anything with ``register(source, target, init=None) -> RegistrationResult``."""
+    """Anything with ``register(source, target, init=None) -> RegistrationResult``. One that also
+    takes the source points' unit normals, ``register(..., source_normals=)``, says so with a class
+    attribute ``uses_source_normals = True`` (:func:`register_with_normals`)."""
 
     name: str
     needs_init: bool
 
     def register(self, source: np.ndarray, target: np.ndarray,
                  init: np.ndarray | None = None) -> RegistrationResult: ...
+
+
+def register_with_normals(registrar: Registrar, source: np.ndarray, target: np.ndarray,
+                          init: np.ndarray | None = None, source_normals: np.ndarray | None = None) -> RegistrationResult:
+    """``registrar.register(source, target, init)``, with ``source_normals`` (N, 3) passed on when
+    given and the registrar takes them (``uses_source_normals``); other registrars never see them."""
+    if source_normals is not None and getattr(registrar, "uses_source_normals", False):
+        return registrar.register(source, target, init, source_normals=source_normals)
+    return registrar.register(source, target, init)
 
 
 def check_clouds(source: np.ndarray, target: np.ndarray, min_points: int = 3,

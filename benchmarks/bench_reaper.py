@@ -31,6 +31,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_greedy import problem_row, summarise  # noqa: E402  (same summary as the greedy bench)
+from artpose.registration import register_with_normals  # noqa: E402
 from evaluation.protocols import root_problems  # noqa: E402  (the same cases)
 
 
@@ -41,10 +42,8 @@ def run_rows(registrar_factory, problems, give_normals: bool = True) -> list[dic
     rows = []
     for case, source, target, truth, diagonal, init, normals in problems:
         registrar = registrar_factory(diagonal)
-        takes = give_normals and getattr(registrar, "uses_source_normals", False)
-        extra = {"source_normals": normals} if takes else {}
         start, cpu_start = time.perf_counter(), time.process_time()
-        result = registrar.register(source, target, init, **extra)
+        result = register_with_normals(registrar, source, target, init, normals if give_normals else None)
         elapsed, cpu = time.perf_counter() - start, time.process_time() - cpu_start
         rows.append(problem_row(case, source, target, truth, diagonal, init, result, [elapsed], [cpu]))
     return rows
