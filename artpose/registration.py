@@ -110,7 +110,8 @@ class GlobalThenLocal:
 
     Given an ``init`` as well (the refine protocol), the local stage also runs from the init and
     the refined pose with the lower ``chamfer_m`` wins, so a global stage fooled by a symmetric
-    part cannot throw away a good initial guess.
+    part cannot throw away a good initial guess. ``source_normals`` reach the stages that take them
+    (:func:`register_with_normals`), so a learned local stage gets the mesh normals it was trained with.
     """
 
     needs_init = False
@@ -120,18 +121,22 @@ class GlobalThenLocal:
         self.local_registrar = local_registrar
         self.name = f"{global_registrar.name}+{local_registrar.name}"
 
+    @property
+    def uses_source_normals(self) -> bool:
+        return any(getattr(r, "uses_source_normals", False) for r in (self.global_registrar, self.local_registrar))
+
     def register(self, source: np.ndarray, target: np.ndarray,
-                 init: np.ndarray | None = None) -> RegistrationResult:
+                 init: np.ndarray | None = None, source_normals: np.ndarray | None = None) -> RegistrationResult:
         start = time.perf_counter()
-        coarse = self.global_registrar.register(source, target, init)
-        fine = self.local_registrar.register(source, target, coarse.target_T_source)
+        coarse = register_with_normals(self.global_registrar, source, target, init, source_normals)
+        fine = register_with_normals(self.local_registrar, source, target, coarse.target_T_source, source_normals)
         fine.iterations += coarse.iterations
         fine.trajectory = [coarse.target_T_source] + (fine.trajectory or [])
         if not coarse.converged:
             fine.message = f"global stage: {coarse.message}; " + fine.message
         fine.extras["start"] = "global"
         if init is not None:
-            from_init = self.local_registrar.register(source, target, init)
+            from_init = register_with_normals(self.local_registrar, source, target, init, source_normals)
             if from_init.chamfer_m <= fine.chamfer_m:
                 from_init.iterations += fine.iterations
                 from_init.extras["start"] = "init"

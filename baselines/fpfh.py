@@ -29,7 +29,7 @@ from scipy.spatial import cKDTree
 
 from artpose.errors import ConfigError, RegistrationError
 from artpose.geometry import NearestNeighbours, axis_angle_matrix, invert_pose, make_pose, transform_points
-from artpose.registration import RegistrationResult, check_clouds
+from artpose.registration import RegistrationResult, check_clouds, register_with_normals
 from baselines._common import SourceCache, make_result, resolve_scale
 
 __all__ = ["FPFHRansac", "FPFHHypotheses", "free_space_fraction", "principal_flips"]
@@ -126,9 +126,15 @@ class FPFHRansac:
             out.append((invert_pose(np.asarray(result.transformation)), float(result.fitness)))
         return out
 
+    @property
+    def uses_source_normals(self) -> bool:
+        """True when the refiner takes source normals (they are passed on to it)."""
+        return bool(getattr(self.refiner, "uses_source_normals", False))
+
     def register(self, source: np.ndarray, target: np.ndarray,
-                 init: np.ndarray | None = None) -> RegistrationResult:
-        """``init`` is accepted for the protocol's sake (checked, then ignored: this is global)."""
+                 init: np.ndarray | None = None, source_normals: np.ndarray | None = None) -> RegistrationResult:
+        """``init`` is accepted for the protocol's sake (checked, then ignored: this is global);
+        ``source_normals`` go to a refiner that takes them (:func:`artpose.registration.register_with_normals`)."""
         start = time.perf_counter()
         source, target, _ = check_clouds(source, target, self.min_points, init)
         prepared = self._cache.get(source)
@@ -213,9 +219,15 @@ class FPFHHypotheses:
         self.free_space_weight, self.free_space_margin = free_space_weight, free_space_margin
         self.name = name
 
+    @property
+    def uses_source_normals(self) -> bool:
+        """True when the refiner takes source normals (they are passed on to it)."""
+        return bool(getattr(self.refiner, "uses_source_normals", False))
+
     def register(self, source: np.ndarray, target: np.ndarray,
-                 init: np.ndarray | None = None) -> RegistrationResult:
-        """``init`` is accepted for the protocol's sake (checked, then ignored: this is global)."""
+                 init: np.ndarray | None = None, source_normals: np.ndarray | None = None) -> RegistrationResult:
+        """``init`` is accepted for the protocol's sake (checked, then ignored: this is global);
+        ``source_normals`` go to a refiner that takes them (:func:`artpose.registration.register_with_normals`)."""
         start = time.perf_counter()
         source, target, _ = check_clouds(source, target, self.ransac.min_points, init)
         scale = resolve_scale(source, self.scale)
@@ -225,7 +237,7 @@ class FPFHHypotheses:
         sparse = source[::4]
         best, best_score, scores, iterations = None, np.inf, [], 0
         for pose in starts:
-            refined = self.refiner.register(source, target, pose)
+            refined = register_with_normals(self.refiner, source, target, pose, source_normals)
             iterations += refined.iterations
             free = free_space_fraction(sparse, target, refined.target_T_source, self.free_space_margin * scale)
             score = refined.chamfer_m / scale + self.free_space_weight * free

@@ -332,6 +332,28 @@ def test_fpfh_hypotheses_find_an_asymmetric_shape_and_keep_the_best_score(asymme
         FPFHHypotheses(runs=0)
 
 
+def test_fpfh_hypotheses_pass_source_normals_to_a_refiner_that_takes_them(asymmetric_pair):
+    from baselines.fpfh import FPFHHypotheses
+
+    class Refiner:  # ICP that records the normals it was given
+        needs_init, uses_source_normals, name = True, True, "recording-icp"
+
+        def __init__(self):
+            self.icp, self.given = Open3DICP(), []
+
+        def register(self, source, target, init=None, source_normals=None):
+            self.given.append(source_normals)
+            return self.icp.register(source, target, init)
+
+    source, target, _, _ = asymmetric_pair
+    normals = np.tile([0.0, 0.0, 1.0], (len(source), 1))
+    refiner = Refiner()
+    registrar = FPFHHypotheses(seed=0, runs=1, refiner=refiner)
+    assert registrar.uses_source_normals and not FPFHHypotheses(runs=1).uses_source_normals
+    registrar.register(source, target, source_normals=normals)
+    assert len(refiner.given) == 4 and all(n is normals for n in refiner.given)  # one per flipped start
+
+
 def test_icp_root_accuracy_on_a_small_generated_split(tmp_path, monkeypatch):
     """Regression guard of point-to-plane ICP on real rendered views (4 categories, 8 views, 3 inits
     of up to 30 deg / 5 % each): measured mean 0.71 deg, p90 2.9 deg, every run within 5 deg / 5 %."""

@@ -50,6 +50,29 @@ def test_a_better_init_beats_a_wrong_global_pose(pair):
     assert not np.allclose(reg.register(source, target).target_T_source, truth)
 
 
+class NormalsTaker(FixedPose):
+    """A local registrar that takes source normals and records what it was given."""
+
+    uses_source_normals = True
+
+    def register(self, source, target, init=None, source_normals=None):
+        self.normals = getattr(self, "normals", []) + [source_normals]
+        return super().register(source, target, init)
+
+
+def test_global_then_local_passes_source_normals_to_the_stages_that_take_them(pair):
+    source, target, truth = pair
+    normals = np.tile([0.0, 0.0, 1.0], (len(source), 1))
+    plain = FixedPose("g", truth)
+    local = NormalsTaker("l", needs_init=True)
+    reg = GlobalThenLocal(plain, local)
+    assert reg.uses_source_normals and not GlobalThenLocal(plain, FixedPose("l2", needs_init=True)).uses_source_normals
+    reg.register(source, target, init=truth, source_normals=normals)  # global stage never sees them
+    assert len(local.normals) == 2 and all(n is normals for n in local.normals)  # from the global pose and the init
+    reg.register(source, target)
+    assert local.normals[-1] is None
+
+
 def test_check_clouds_rejects_bad_input(pair):
     source, target, _ = pair
     with pytest.raises(RegistrationError, match="at least 3"):
