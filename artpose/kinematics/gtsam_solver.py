@@ -126,11 +126,8 @@ def associate(tree, normals: np.ndarray, points_part: np.ndarray, camera_in_part
     k = min(k, len(tree.points))
     dist, idx = tree.tree.query(points_part, k=k)
     facing = np.einsum("mki,mki->mk", normals[idx], camera_in_part - tree.points[idx]) > 0
-    facing[:, -1] |= ~facing.any(axis=1)  # none facing: any will do
-    first = np.argmax(facing, axis=1)
+    first = np.argmax(facing, axis=1)  # the nearest facing one; 0 (the nearest) where none faces
     rows = np.arange(len(points_part))
-    has = facing[rows, first] & np.take_along_axis(facing, first[:, None], 1)[:, 0]
-    first = np.where(facing.any(axis=1) & has, first, 0)
     return dist[rows, first], idx[rows, first]
 
 
