@@ -29,7 +29,7 @@ from artpose.geometry import NearestNeighbours, axis_angle_matrix, batched_chamf
 __all__ = [
     "ACTION_NAMES", "NUM_ACTIONS", "NUM_MOVES", "STOP", "ROTATION_ACTIONS", "TRANSLATION_ACTIONS",
     "CHAMFER_MODES", "MagnitudeSchedule", "StepSizes", "RegistrationState", "action_delta",
-    "candidate_poses", "apply_action", "ChamferScorer", "pose_distance", "subsample", "subsample_rows", "encode_observation",
+    "candidate_poses", "apply_action", "check_action", "ChamferScorer", "pose_distance", "subsample", "subsample_rows", "encode_observation",
 ]
 
 ACTION_NAMES: tuple[str, ...] = (
@@ -125,9 +125,14 @@ class RegistrationState:
                 f"t={np.round(self.target_T_source[:3, 3], 4).tolist()})")
 
 
-def _check_action(action: int) -> int:
-    a = int(action)
-    if a != action or not 0 <= a < NUM_ACTIONS:
+def check_action(action) -> int:
+    """``action`` as an int, if it is one of the 12 moves or stop (an int or integral numpy scalar);
+    ConfigError otherwise (a float such as 2.7, None, a string)."""
+    try:
+        a = int(action)
+    except (TypeError, ValueError):
+        a = None
+    if a is None or a != action or not 0 <= a < NUM_ACTIONS:
         raise ConfigError(f"action: expected an integer in [0, {NUM_ACTIONS}), got {action!r}")
     return a
 
@@ -143,7 +148,7 @@ def action_delta(action: int, level: int, steps: StepSizes, pivot: np.ndarray | 
 
     Rotations turn about ``pivot`` (camera-frame point, metres; origin when None); stop is identity.
     """
-    a, level = _check_action(action), _check_level(level, steps)
+    a, level = check_action(action), _check_level(level, steps)
     delta = np.eye(4)
     if a < 6:
         rot = steps._rotations[level, a]
@@ -176,7 +181,7 @@ def apply_action(state: RegistrationState, action: int, steps: StepSizes,
                  pivot_source: np.ndarray) -> RegistrationState:
     """The state after ``action``: a move changes the pose; stop refines the level, or ends the
     episode at the finest level. The step counter counts every action."""
-    a = _check_action(action)
+    a = check_action(action)
     if state.done:
         raise ConfigError("apply_action: the episode is over (stop was taken at the finest level)")
     if a == STOP:

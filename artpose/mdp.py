@@ -28,7 +28,7 @@ from gymnasium import spaces
 from artpose.actions import (  # noqa: F401  (re-exported core)
     ACTION_NAMES, CHAMFER_MODES, NUM_ACTIONS, NUM_MOVES, ROTATION_ACTIONS, STOP, TRANSLATION_ACTIONS,
     ChamferScorer, MagnitudeSchedule, RegistrationState, StepSizes, action_delta, apply_action,
-    candidate_poses, encode_observation, pose_distance, subsample,
+    candidate_poses, check_action, encode_observation, pose_distance, subsample,
 )
 from artpose.errors import ConfigError, DataError
 from artpose.geometry import (
@@ -318,9 +318,7 @@ class RegistrationEnv(gym.Env):
     def step(self, action):
         if self.state is None:
             raise ConfigError("step: expected reset() before step()")
-        action = int(action)
-        if not self.action_space.contains(action):
-            raise ConfigError(f"action: expected an integer in [0, {NUM_ACTIONS}), got {action}")
+        action = check_action(action)
         before = self.chamfer
         self.state = apply_action(self.state, action, self.steps, self.pivot_source)
         if action != STOP:
@@ -333,7 +331,8 @@ class RegistrationEnv(gym.Env):
     # ------------------------------------------------------------ helpers
     def _observation(self) -> dict[str, Any]:
         obs = encode_observation(self.obs_source, self.obs_target, self.state, self.steps.diagonal)
-        obs["source"] = np.clip(obs["source"], -OBS_BOUND, OBS_BOUND)
+        for cloud in ("source", "target"):  # a stray point far off stays inside the observation space
+            obs[cloud] = np.clip(obs[cloud], -OBS_BOUND, OBS_BOUND)
         obs["step"] = min(obs["step"], self.max_steps)
         obs["level"] = np.int64(obs["level"])
         obs["step"] = np.int64(obs["step"])

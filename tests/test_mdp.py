@@ -177,8 +177,18 @@ def test_bad_inputs_raise(pair):
         MagnitudeSchedule(rotation_deg=(1.0, 0.5), translation_frac=(0.01,))
     env = small_env(pair)
     env.reset(seed=0)
-    with pytest.raises(ArtposeError, match="action"):
-        env.step(13)
+    for bad in (13, -1, 2.7, None, "x"):  # 2.7 is not action 2
+        with pytest.raises(ArtposeError, match="action"):
+            env.step(bad)
+    env.step(np.int64(2))  # a numpy integer is an action
+
+
+def test_a_stray_target_point_stays_inside_the_observation_space(pair):
+    stray = np.vstack([pair.target, pair.target.mean(axis=0) + [0.0, 0.0, 20 * pair.diagonal]])
+    env = RegistrationEnv(pair.source, stray, pair.true_target_T_source, num_points=len(stray))
+    obs, _ = env.reset(seed=0)
+    assert env.observation_space.contains(obs)
+    assert np.abs(obs["target"]).max() == pytest.approx(env.observation_space["target"].high.max())
 
 
 def test_split_episodes_sample_root_parts(tmp_path_factory):
