@@ -151,6 +151,9 @@ def _parse_joint(element: ET.Element) -> Joint:
         raise ModelError(
             f"joint {name!r}: expected type revolute, continuous, prismatic or fixed, got {type_text!r}"
         ) from None
+    if element.find("mimic") is not None and joint_type is not JointType.FIXED:
+        raise ModelError(f"joint {name!r}: <mimic> (a joint driven by another) is not supported; expected "
+                         "independent movable joints (PartNet-Mobility's are)")
     parent, child = element.find("parent"), element.find("child")
     if parent is None or child is None or not parent.get("link") or not child.get("link"):
         raise ModelError(f"joint {name!r}: expected <parent link=...> and <child link=...>")

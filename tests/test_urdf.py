@@ -150,6 +150,9 @@ def test_good_minimal_file_loads_with_scale_and_origin(tmp_path):
     (link("a") + link("b") + joint("j", "a", "c"), BOX_OBJ, "not defined"),
     (link("a", mesh=None) + link("b", mesh=None) + joint("j", "a", "b"), BOX_OBJ, "link with a mesh"),
     ("", BOX_OBJ, "at least one <link>"),
+    (link("a") + link("b") + link("c") + joint("j", "a", "b")
+     + joint("m", "a", "c", extra='<limit lower="-1" upper="0"/><mimic joint="j" multiplier="-1"/>'),
+     BOX_OBJ, "mimic"),
 ])
 def test_bad_files_raise_model_error(tmp_path, body, obj, message):
     with pytest.raises(ModelError, match=message):
