@@ -32,8 +32,8 @@ class EnergySolver:
 
     model_points: model samples per part in the energy (the paper's P_k).
     max_points_per_part: observed points per part used (evenly strided subsample).
-    scan_states: grid size of the coarse scan; xatol: tolerance of the bounded search (radians
-        or metres, as a fraction of the range width).
+    scan_states: grid size of the coarse scan; xatol: tolerance of the bounded search around the
+        scan's best state, as a fraction of the scan's grid step (radians or metres).
     """
 
     model_points: int = 600
