@@ -254,9 +254,9 @@ def test_procedural_trees_two_children_and_three_prismatic(tmp_path, category, q
             assert abs(estimate - true) < 0.01 * model.diagonal, joint.name
 
 
-def test_association_prefers_a_facing_point_and_falls_back_to_the_nearest():
+def test_association_prefers_a_facing_point_and_marks_a_match_without_one_as_far():
     """Among the k nearest model points the first that faces the camera wins; when none faces it,
-    the nearest does (not the k-th nearest)."""
+    the k-th nearest does, so its distance marks the match as doubtful."""
     from artpose.geometry import NearestNeighbours
     from artpose.kinematics.gtsam_solver import associate
 
@@ -265,7 +265,9 @@ def test_association_prefers_a_facing_point_and_falls_back_to_the_nearest():
     observed = np.array([[0.1, 0.0, 0.0]])
     away = np.tile([0.0, 0.0, -1.0], (6, 1))
     dist, idx = associate(NearestNeighbours(points), away, observed, camera, k=6)
-    assert idx.tolist() == [0] and dist == pytest.approx([0.1])
+    assert idx.tolist() == [5] and dist == pytest.approx([4.9])
+    dist, idx = associate(NearestNeighbours(points), away, observed, camera, k=3)
+    assert idx.tolist() == [2] and dist == pytest.approx([1.9])
     some = away.copy()
     some[2] = [0.0, 0.0, 1.0]  # the third nearest faces the camera
     dist, idx = associate(NearestNeighbours(points), some, observed, camera, k=6)

@@ -120,13 +120,16 @@ def associate(tree, normals: np.ndarray, points_part: np.ndarray, camera_in_part
               k: int) -> tuple[np.ndarray, np.ndarray]:
     """Nearest model point of each observed point (both in the part frame), preferring among the
     k nearest the first whose surface faces the camera: a back face cannot be seen, and matching
-    to it holds a thin plate (a door, a screen) one thickness off. Falls back to the nearest."""
+    to it holds a thin plate (a door, a screen) one thickness off. Where none of the k faces the
+    camera the k-th nearest is taken: its larger distance marks the match as doubtful, so the
+    robust loss weighs it less and relabelling may hand the point to another part. (Taking the
+    nearest instead was measured worse: docs/benchmarks.md, "Child parts and whole estimates".)"""
     if k <= 1:
         return tree.query(points_part)
     k = min(k, len(tree.points))
     dist, idx = tree.tree.query(points_part, k=k)
     facing = np.einsum("mki,mki->mk", normals[idx], camera_in_part - tree.points[idx]) > 0
-    first = np.argmax(facing, axis=1)  # the nearest facing one; 0 (the nearest) where none faces
+    first = np.where(facing.any(axis=1), np.argmax(facing, axis=1), k - 1)
     rows = np.arange(len(points_part))
     return dist[rows, first], idx[rows, first]
 
