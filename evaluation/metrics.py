@@ -25,16 +25,18 @@ from typing import Any
 import numpy as np
 
 from artpose.errors import ArtposeError
-from artpose.geometry import rotation_error_deg, transform_points
+from artpose.geometry import is_rigid, rotation_error_deg, transform_points
 from artpose.model import ArticulatedObject
 from artpose.observation import GroundTruth, Observation
 
 __all__ = ["SUCCESS_THRESHOLDS", "success_key", "ModelReference", "PartError", "JointError", "CaseMetrics",
-           "MetricsError", "score_estimate", "wrap_angle"]
+           "MetricsError", "score_estimate", "scored_parts", "wrap_angle"]
 
 #: (degrees, metres) pairs; the first is the headline 5 degrees / 5 cm.
 SUCCESS_THRESHOLDS: tuple[tuple[float, float], ...] = ((5.0, 0.05), (2.0, 0.02), (1.0, 0.01))
 ADD_POINTS_PER_PART = 256
+#: tolerance of the rigidity check of estimated poses (as artpose.geometry.check_rigid)
+RIGID_TOL = 1e-4
 
 
 class MetricsError(ArtposeError):
@@ -50,6 +52,11 @@ def wrap_angle(angle: np.ndarray | float) -> np.ndarray:
     return (np.asarray(angle, dtype=float) + np.pi) % (2.0 * np.pi) - np.pi
 
 
+def scored_parts(model: ArticulatedObject) -> list:
+    """The parts that part metrics score: those with geometry (helper links are skipped)."""
+    return [p for p in model.parts if not p.mesh.is_empty and p.mesh.triangle_areas.sum() > 0]
+
+
 class ModelReference:
     """What scoring needs of one model, computed once: per part its centre and ADD points (part
     frame), the object diagonal, and which observation links belong to which part."""
@@ -57,7 +64,7 @@ class ModelReference:
     def __init__(self, model: ArticulatedObject, add_points: int = ADD_POINTS_PER_PART, seed: int = 0):
         self.model = model
         self.diagonal_m = float(model.diagonal)
-        self.parts = [p for p in model.parts if not p.mesh.is_empty and p.mesh.triangle_areas.sum() > 0]
+        self.parts = scored_parts(model)
         self.centre = {p.index: _surface_centroid(p.mesh.vertices, p.mesh.faces) for p in self.parts}
         samples = model.sample_part_points(add_points, seed=seed)
         self.add_points = {p.index: samples[p.index] for p in self.parts}
@@ -147,7 +154,9 @@ def score_estimate(reference: ModelReference, camera_T_link: Mapping[str, np.nda
                    joints: Mapping[str, float], truth: GroundTruth, observation: Observation | None = None,
                    thresholds: Sequence[tuple[float, float]] = SUCCESS_THRESHOLDS) -> CaseMetrics:
     """Score an estimate (``camera_T_link`` of the part frame links, ``joints`` by name) against
-    ``truth``. Raises MetricsError when the estimate lacks a part's frame link or a joint."""
+    ``truth``. Raises MetricsError when the estimate lacks a part's frame link or a joint, when a
+    pose is not a rigid transform or a joint state is not finite (the evaluator records the case
+    as failed)."""
     model = reference.model
     true_T = _true_camera_T_link(model, truth)
     counts = _observed_counts(model, observation)
@@ -159,6 +168,9 @@ def score_estimate(reference: ModelReference, camera_T_link: Mapping[str, np.nda
         gt = np.asarray(true_T[part.frame_link], dtype=float)
         if est.shape != (4, 4) or not np.all(np.isfinite(est)):
             raise MetricsError(f"estimate: camera_T_link[{part.frame_link!r}] must be a finite 4x4 matrix")
+        if not is_rigid(est, tol=RIGID_TOL):
+            raise MetricsError(f"estimate: camera_T_link[{part.frame_link!r}] must be a rigid transform "
+                               "(orthonormal rotation with det +1, last row 0 0 0 1)")
         centre = reference.centre[part.index][None]
         trans = float(np.linalg.norm(transform_points(est, centre) - transform_points(gt, centre)))
         pts = reference.add_points[part.index]
@@ -173,7 +185,14 @@ def score_estimate(reference: ModelReference, camera_T_link: Mapping[str, np.nda
             raise MetricsError(f"estimate: expected the state of joint {joint.name!r}")
         if joint.name not in truth.joints:
             raise MetricsError(f"ground truth: expected the state of joint {joint.name!r}")
-        delta = float(joints[joint.name]) - float(truth.joints[joint.name])
+        try:
+            value = float(joints[joint.name])
+        except (TypeError, ValueError):
+            raise MetricsError(f"estimate: expected a number as the state of joint {joint.name!r}, "
+                               f"got {joints[joint.name]!r}") from None
+        if not np.isfinite(value):
+            raise MetricsError(f"estimate: expected a finite state of joint {joint.name!r}, got {value}")
+        delta = value - float(truth.joints[joint.name])
         err = JointError(index, joint.name, joint.type.value, model.part_of_link[joint.child])
         if joint.is_angular:
             err.joint_err_deg = float(np.degrees(abs(wrap_angle(delta))))

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import io
+import logging
 from collections import defaultdict
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -12,6 +13,8 @@ import numpy as np
 from artpose.observation import atomic_write_bytes
 
 __all__ = ["plot_error_cdfs", "plot_accuracy_vs_time"]
+
+log = logging.getLogger(__name__)
 
 
 def _pyplot():
@@ -31,17 +34,42 @@ def _save(fig, path: Path) -> Path:
     return path
 
 
+def _model_key(rec: Mapping[str, Any]) -> str | None:
+    return rec.get("model_path") or rec.get("instance")
+
+
+def _failed_part_count(rec: Mapping[str, Any], known: dict[str | None, int]) -> int:
+    """Number of scored parts of a failed case's model: as scored in another case of the same model,
+    else counted from the model file, else 1 (with a warning); remembered in ``known``."""
+    key = _model_key(rec)
+    if key not in known:
+        known[key] = 1
+        if rec.get("model_path"):
+            try:
+                from artpose.urdf import load_model
+                from evaluation.metrics import scored_parts
+
+                known[key] = max(len(scored_parts(load_model(rec["model_path"]))), 1)
+            except Exception as exc:  # noqa: BLE001 - a plot falls back rather than failing the report
+                log.warning("CDF: cannot count the parts of %s (%s); its failed case counts as one part",
+                            rec["model_path"], exc)
+    return known[key]
+
+
 def plot_error_cdfs(records: Sequence[Mapping[str, Any]], protocol: str, path: str | Path) -> Path:
     """CDFs of every part's rotation error (degrees) and translation error (fraction of the
-    diagonal), one line per method; failed cases count as errors beyond the axis."""
+    diagonal), one line per method; a failed case counts as errors beyond the axis, one per part of
+    its model."""
     plt = _pyplot()
     series: dict[str, dict[str, list[float]]] = defaultdict(lambda: {"rot": [], "trans": [], "failed": 0})
+    known = {_model_key(r): len(r["parts"]) for r in records
+             if r["status"] == "ok" and r.get("parts") and _model_key(r) is not None}
     for rec in records:
         if rec["protocol"] != protocol:
             continue
         cell = series[rec["method"]]
         if rec["status"] != "ok":
-            cell["failed"] += 1
+            cell["failed"] += _failed_part_count(rec, known)
             continue
         cell["rot"].extend(p["rot_err_deg"] for p in rec["parts"])
         cell["trans"].extend(p["trans_err_frac"] for p in rec["parts"])

@@ -12,12 +12,15 @@ figure regresses when it is worse than the baseline by more than the tolerance:
 - success rate: more than ``success_drop`` lower (0.10);
 - failures: any more failed cases than the baseline.
 
-Cells of the baseline missing from the run are listed, not failed (a run may cover a subset).
+A figure the baseline has and the run lacks (a part or joint without a finite mean) regresses. Cells
+of the baseline missing from the run are listed, not failed (a run may cover a subset); a cell with
+another number of cases than in the baseline is an error (DataError), not a list of regressions.
 """
 from __future__ import annotations
 
 import json
-from collections.abc import Mapping
+import math
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -27,8 +30,8 @@ from artpose.observation import atomic_write_text
 
 from evaluation.stats import ALL_CATEGORIES
 
-__all__ = ["Tolerances", "RegressionRow", "RegressionResult", "make_baseline", "load_baseline", "compare",
-           "check_run", "BASELINE_DIR"]
+__all__ = ["Tolerances", "RegressionRow", "RegressionResult", "make_baseline", "load_baseline", "load_summary",
+           "compare", "check_run", "BASELINE_DIR"]
 
 BASELINE_DIR = Path(__file__).resolve().parent / "baselines"
 
@@ -45,7 +48,8 @@ class Tolerances:
 
 @dataclass
 class RegressionRow:
-    """One compared figure: ``allowed`` is the largest acceptable value (smallest, for success)."""
+    """One compared figure: ``allowed`` is the largest acceptable value (smallest, for success);
+    ``reason`` says why a figure the run lacks (``current`` NaN) regressed."""
 
     protocol: str
     category: str
@@ -55,6 +59,7 @@ class RegressionRow:
     current: float
     allowed: float
     regressed: bool
+    reason: str = ""
 
 
 @dataclass
@@ -76,7 +81,8 @@ class RegressionResult:
                  f"{'current':>9} {'allowed':>9}  verdict"]
         for r in rows:
             lines.append(f"{r.protocol:<8} {r.category:<16} {r.method:<24} {r.quantity:<22} {r.baseline:>9.4f} "
-                         f"{r.current:>9.4f} {r.allowed:>9.4f}  {'REGRESSED' if r.regressed else 'ok'}")
+                         f"{r.current:>9.4f} {r.allowed:>9.4f}  {'REGRESSED' if r.regressed else 'ok'}"
+                         + (f" ({r.reason})" if r.reason else ""))
         lines.append(f"{len(self.rows)} figures compared, {len(self.regressions)} regressed"
                      + (f", {len(self.missing)} baseline cells not in the run" if self.missing else ""))
         return "\n".join(lines)
@@ -119,16 +125,48 @@ def save_baseline(path: str | Path, baseline: Mapping[str, Any]) -> None:
     atomic_write_text(path, json.dumps(baseline, indent=1, sort_keys=True) + "\n")
 
 
+def _finite(value: Any) -> bool:
+    return value is not None and math.isfinite(float(value))
+
+
 def _higher(row: tuple, base: float | None, cur: float | None, abs_tol: float, rel: float) -> RegressionRow | None:
-    if base is None or cur is None:
+    """A lower-is-better figure; one the baseline has and the run lacks (missing, None, NaN) regresses."""
+    if not _finite(base):
         return None
     allowed = base + max(abs_tol, rel * base)
+    if not _finite(cur):
+        reason = "missing in the run" if cur is None else f"{cur} in the run"
+        return RegressionRow(*row, float(base), float("nan"), float(allowed), True, reason)
     return RegressionRow(*row, float(base), float(cur), float(allowed), bool(cur > allowed))
 
 
+def _indexed(values: Sequence[Any], like: Sequence[Any]) -> list[Any]:
+    """``values`` as long as the baseline's ``like``: None for the indices the run does not have."""
+    return [values[i] if i < len(values) else None for i in range(len(like))]
+
+
+def _check_case_counts(summary: Mapping[str, Any], baseline: Mapping[str, Any]) -> None:
+    """Raise DataError when a cell of both has another number of cases in the run than in the baseline."""
+    differ = []
+    for protocol, cats in baseline["figures"].items():
+        for category, methods in cats.items():
+            for method, base in methods.items():
+                cell = summary.get(protocol, {}).get(category, {}).get(method)
+                if cell is not None and base.get("n_cases") is not None and cell["n_cases"] != base["n_cases"]:
+                    differ.append(f"{protocol}/{category}/{method}: {cell['n_cases']} in the run, "
+                                  f"{base['n_cases']} in the baseline")
+    if differ:
+        raise DataError(f"regress: the run and the baseline differ in the number of cases of {len(differ)} "
+                        f"cell(s) ({'; '.join(differ[:3])}{' ...' if len(differ) > 3 else ''}); expected a run "
+                        f"of the same split and settings as the baseline, or update the baseline")
+
+
 def compare(summary: Mapping[str, Any], baseline: Mapping[str, Any], tolerances: Tolerances | None = None) -> RegressionResult:
-    """Compare a run's summary against baseline figures (tolerances from the file unless given)."""
+    """Compare a run's summary against baseline figures (tolerances from the file unless given).
+    Raises DataError when a cell has another number of cases than in the baseline; a figure of the
+    baseline that the run lacks (missing, None or NaN) counts as regressed."""
     tol = tolerances or Tolerances(**baseline.get("tolerances", {}))
+    _check_case_counts(summary, baseline)
     rows: list[RegressionRow] = []
     missing: list[str] = []
     for protocol, cats in baseline["figures"].items():
@@ -140,11 +178,13 @@ def compare(summary: Mapping[str, Any], baseline: Mapping[str, Any], tolerances:
                     continue
                 cur = _cell_figures(cell)
                 key = (protocol, category, method)
-                for i, (b, c) in enumerate(zip(base["rot_err_deg_mean"], cur["rot_err_deg_mean"])):
+                rot, trans = base["rot_err_deg_mean"], base["trans_err_frac_mean"]
+                for i, (b, c) in enumerate(zip(rot, _indexed(cur["rot_err_deg_mean"], rot))):
                     rows.append(_higher((*key, f"rot_err_deg[{i}]"), b, c, tol.rot_abs_deg, tol.rel))
-                for i, (b, c) in enumerate(zip(base["trans_err_frac_mean"], cur["trans_err_frac_mean"])):
+                for i, (b, c) in enumerate(zip(trans, _indexed(cur["trans_err_frac_mean"], trans))):
                     rows.append(_higher((*key, f"trans_err_frac[{i}]"), b, c, tol.trans_abs_frac, tol.rel))
-                for i, (b, c, unit) in enumerate(zip(base["joint_err_mean"], cur["joint_err_mean"], base["joint_units"])):
+                current_joints = _indexed(cur["joint_err_mean"], base["joint_err_mean"])
+                for i, (b, c, unit) in enumerate(zip(base["joint_err_mean"], current_joints, base["joint_units"])):
                     abs_tol = tol.joint_abs_deg if unit == "deg" else tol.joint_abs_m
                     rows.append(_higher((*key, f"joint_err_{unit}[{i}]"), b, c, abs_tol, tol.rel))
                 b, c = base["success_5deg_5cm"], cur["success_5deg_5cm"]
@@ -160,8 +200,19 @@ def compare(summary: Mapping[str, Any], baseline: Mapping[str, Any], tolerances:
 
 def check_run(run_dir: str | Path, baseline_path: str | Path, tolerances: Tolerances | None = None) -> RegressionResult:
     """Compare ``RUN_DIR/summary.json`` (written by the evaluator's report) against a baseline file."""
+    return compare(load_summary(run_dir), load_baseline(baseline_path), tolerances)
+
+
+def load_summary(run_dir: str | Path) -> dict[str, Any]:
+    """The statistics of a run (``RUN_DIR/summary.json['summary']``); DataError when the file is
+    missing, not JSON, or has no summary."""
     summary_path = Path(run_dir) / "summary.json"
     if not summary_path.is_file():
         raise DataError(f"{run_dir}: expected a run folder with summary.json (run 'artpose evaluate' first)")
-    summary = json.loads(summary_path.read_text())["summary"]
-    return compare(summary, load_baseline(baseline_path), tolerances)
+    try:
+        data = json.loads(summary_path.read_text())
+    except (OSError, ValueError) as exc:
+        raise DataError(f"{summary_path}: expected a run summary JSON ({exc})") from None
+    if not isinstance(data, dict) or not isinstance(data.get("summary"), dict):
+        raise DataError(f"{summary_path}: expected a run summary JSON with a 'summary' object")
+    return data["summary"]

@@ -14,6 +14,8 @@ from typing import Any
 
 import numpy as np
 
+from evaluation.metrics import SUCCESS_THRESHOLDS, success_key
+
 __all__ = ["PERCENTILES", "Statistics", "summarize_records", "ALL_CATEGORIES"]
 
 PERCENTILES = (25, 75, 90, 95)
@@ -82,7 +84,9 @@ def _joint_series(records: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
 
 def _cell(records: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     ok = [r for r in records if r.get("status") == "ok"]
-    success_keys = sorted({k for r in ok for k in r.get("success", {})})
+    # every threshold has a rate, 0 when every case failed; keys of other thresholds are kept too
+    success_keys = sorted({success_key(a, t) for a, t in SUCCESS_THRESHOLDS}
+                          | {k for r in ok for k in r.get("success", {})})
     return {
         "n_cases": len(records),
         "n_failed": len(records) - len(ok),

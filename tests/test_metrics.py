@@ -6,7 +6,8 @@ import pytest
 
 from artpose.geometry import axis_angle_matrix, make_pose, rotation_error_deg
 from artpose.observation import GroundTruth
-from evaluation.metrics import MetricsError, ModelReference, score_estimate, success_key, wrap_angle
+from evaluation.metrics import (SUCCESS_THRESHOLDS, MetricsError, ModelReference, score_estimate, success_key,
+                                wrap_angle)
 from evaluation.protocols import Protocol, case_rng, parse_protocols
 from evaluation.stats import Statistics, summarize_records
 
@@ -85,6 +86,24 @@ def test_missing_link_or_joint_raises(setup):
         score_estimate(ref, truth.camera_T_link, {"joint_0": 0.0, "joint_2": 0.0}, truth)
 
 
+@pytest.mark.parametrize("block", [np.diag([1.0, 1.0, -1.0]), 0.5 * np.eye(3)], ids=["mirrored", "scaled"])
+def test_non_rigid_estimate_raises(setup, block):
+    model, ref, truth, q = setup
+    est = dict(truth.camera_T_link)
+    est["base"] = truth.camera_T_link["base"].copy()
+    est["base"][:3, :3] = block @ est["base"][:3, :3]
+    with pytest.raises(MetricsError, match="rigid"):
+        score_estimate(ref, est, truth.joints, truth)
+
+
+@pytest.mark.parametrize("value", [float("nan"), float("inf"), "open"])
+def test_non_finite_joint_estimate_raises(setup, value):
+    model, ref, truth, q = setup
+    joints = {**truth.joints, "joint_0": value}
+    with pytest.raises(MetricsError, match="joint_0"):
+        score_estimate(ref, truth.camera_T_link, joints, truth)
+
+
 def test_truth_with_root_only_is_completed_by_kinematics(setup):
     model, ref, truth, q = setup
     partial = GroundTruth({"base": truth.camera_T_link["base"]}, truth.joints)
@@ -121,6 +140,13 @@ def test_summary_counts_failures_against_success_and_keeps_part_columns():
     assert cell["joints"][0]["unit"] == "deg"
     pooled = summarize_records(records)["refine"]["all"]["a"]
     assert [p["index"] for p in pooled["parts"]] == [0]
+
+
+def test_a_cell_where_every_case_failed_has_zero_success_rates():
+    cell = summarize_records([_rec("a", "c1", status="failed"), _rec("a", "c2", status="failed")])["refine"]["oven"]["a"]
+    assert cell["success_rate"] == {success_key(a, t): 0.0 for a, t in SUCCESS_THRESHOLDS}
+    pooled = summarize_records([_rec("a", "c1", status="failed")])["refine"]["all"]["a"]
+    assert pooled["success_rate"][success_key(5.0, 0.05)] == 0.0
 
 
 def test_refine_perturbation_depends_on_seed_and_case_only():

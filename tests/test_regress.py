@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from _eval_helpers import register_test_methods, tiny_split
-from artpose.errors import ConfigError
+from artpose.errors import ConfigError, DataError
 from evaluation.benchmark import evaluate_split
 from evaluation.regression import BASELINE_DIR, Tolerances, check_run, compare, make_baseline
 
@@ -52,6 +52,36 @@ def test_cells_missing_from_the_run_are_listed_and_no_overlap_is_an_error():
     assert result.ok and result.missing == ["refine/laptop/m"]
     with pytest.raises(ConfigError):
         compare({"global": {}}, base)
+
+
+def test_figures_the_run_lacks_regress_with_a_reason():
+    base = make_baseline(_summary())
+    lacking = _summary(rot0=None, joint=float("nan"))
+    del lacking["refine"]["oven"]["m"]["parts"][1]  # a part the run has no statistics of at all
+    result = compare(lacking, base)
+    assert {r.quantity for r in result.regressions} == {"rot_err_deg[0]", "rot_err_deg[1]", "trans_err_frac[1]",
+                                                         "joint_err_deg[0]"}
+    text = result.format(only_regressions=True)
+    assert "missing in the run" in text and "nan in the run" in text
+
+
+def test_another_number_of_cases_than_the_baseline_is_an_error():
+    base = make_baseline(_summary())
+    more = _summary()
+    more["refine"]["oven"]["m"]["n_cases"] = 10
+    with pytest.raises(DataError, match="number of cases.*refine/oven/m: 10 in the run, 5 in the baseline"):
+        compare(more, base)
+
+
+@pytest.mark.parametrize("content", [None, "{not json", '{"version": 1}', "[1, 2]"],
+                         ids=["missing", "invalid", "no-summary", "not-an-object"])
+def test_a_missing_or_corrupt_summary_is_a_data_error(tmp_path, content):
+    (tmp_path / "base.json").write_text(json.dumps(make_baseline(_summary())))
+    if content is not None:
+        (tmp_path / "run").mkdir()
+        (tmp_path / "run" / "summary.json").write_text(content)
+    with pytest.raises(DataError, match="summary"):
+        check_run(tmp_path / "run", tmp_path / "base.json")
 
 
 def test_a_degraded_run_fails_the_check(tmp_path_factory, tmp_path):

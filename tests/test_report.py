@@ -67,6 +67,36 @@ def test_plots_and_worst_pictures_are_pngs_linked_from_the_report(run):
     assert "## Failures (3)" in md
 
 
+def test_a_method_that_failed_every_case_shows_zero_success_not_a_dash(run):
+    out, result, report = run
+    raise_row = next(line for line in report.tables["refine"].splitlines() if "| test-raise |" in line)
+    assert raise_row.split("|")[6].strip() == "0%"
+
+
+def _cdf_tops(monkeypatch, path, records):
+    """The last height of every CDF step line drawn for ``records`` (rotation panel first)."""
+    import matplotlib.axes
+
+    from evaluation.plots import plot_error_cdfs
+
+    tops, step = [], matplotlib.axes.Axes.step
+    monkeypatch.setattr(matplotlib.axes.Axes, "step",
+                        lambda self, x, y, *a, **k: tops.append(float(y[-1])) or step(self, x, y, *a, **k))
+    assert plot_error_cdfs(records, "refine", path).read_bytes()[:8] == PNG
+    monkeypatch.undo()
+    return tops
+
+
+def test_a_failed_case_counts_all_its_parts_in_the_cdf(monkeypatch, quirks_dir, tmp_path):
+    part = lambda r: {"index": 0, "rot_err_deg": r, "trans_err_frac": 0.01}  # noqa: E731
+    ok = {"protocol": "refine", "method": "m", "status": "ok", "model_path": "a", "parts": [part(1.0), part(2.0), part(3.0)]}
+    failed = {"protocol": "refine", "method": "m", "status": "failed", "model_path": "a", "parts": []}
+    assert _cdf_tops(monkeypatch, tmp_path / "a.png", [ok, failed]) == [0.5, 0.5]
+    # no case of that model was scored: its parts are counted from the model (3 with geometry)
+    failed_quirks = {**failed, "model_path": str(quirks_dir)}
+    assert _cdf_tops(monkeypatch, tmp_path / "b.png", [ok, failed_quirks]) == [0.5, 0.5]
+
+
 def test_category_order_follows_the_paper_then_all():
     assert category_order(["zzz", "all", "oven", "eyeglasses"]) == ["eyeglasses", "oven", "zzz", "all"]
 
