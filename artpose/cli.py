@@ -53,11 +53,13 @@ def estimate_cmd(
 
     from artpose.pipeline import estimate_files
 
-    bars: list[tqdm] = []  # made after the first observation, so a refused run prints no bar
+    # made after the first observation (so a refused run prints no bar), and only on a terminal
+    # (disable=None), so a captured stderr holds nothing but the final lines
+    bars: list[tqdm] = []
 
     def progress(done: int, total: int) -> None:
         if total > 1 and not bars:
-            bars.append(tqdm(total=total, desc="estimate", unit="obs", leave=False))
+            bars.append(tqdm(total=total, desc="estimate", unit="obs", leave=False, disable=None))
         if bars:
             bars[0].update(done - bars[0].n)
 
@@ -271,13 +273,11 @@ def regress_cmd(
     show_all: bool = typer.Option(False, "--all", help="Print every compared figure, not only regressions."),
 ) -> None:
     """Compare a run against committed baseline figures; exit 1 when a figure regressed beyond its tolerance."""
-    import json
-
-    from evaluation.regression import BASELINE_DIR, check_run, make_baseline, save_baseline
+    from evaluation.regression import BASELINE_DIR, check_run, load_summary, make_baseline, save_baseline
 
     path = baseline or BASELINE_DIR / "benchmark.json"
     if update:
-        summary = json.loads((run_dir / "summary.json").read_text())["summary"]
+        summary = load_summary(run_dir)
         save_baseline(path, make_baseline(summary, description=f"from {run_dir}", command=" ".join(sys.argv)))
         typer.echo(f"wrote baseline {path}")
         return

@@ -187,11 +187,14 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> None:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         try:
             os.unlink(tmp)
         except OSError:
             pass
+        if isinstance(exc, OSError):  # a folder in the way, a full disk, ...: nothing was written
+            what = "a file path, found a folder" if path.is_dir() else f"a writable file ({exc.strerror or exc})"
+            raise OutputError(f"{path}: expected {what}") from None
         raise
 
 

@@ -147,6 +147,16 @@ def estimate(model: ArticulatedObject | str | Path, observation: Observation | s
     return result
 
 
+def _no_init_error(name: str, where: str = "") -> Exception:
+    from artpose.errors import RegistrationError
+    from artpose.registry import list_methods
+
+    global_names = [s.name for s in list_methods() if s.global_mode]
+    return RegistrationError(
+        f"{where}method {name!r} refines an initial root pose: expected an observation with init_root_pose, "
+        f"found none; give one, or use a global method ({', '.join(global_names) or 'none registered'})")
+
+
 # ---------------------------------------------------------------- Estimator (root registrar + child solver)
 class Estimator:
     """A root :class:`~artpose.registration.Registrar` followed by a child solver
@@ -186,6 +196,11 @@ class Estimator:
         self.__dict__.update(state)
         self._sources = weakref.WeakKeyDictionary()
 
+    @property
+    def needs_init(self) -> bool:
+        """Whether an observation must carry ``init_root_pose`` (the root registrar is local)."""
+        return bool(getattr(self.root_registrar, "needs_init", True))
+
     def _source(self, model: ArticulatedObject) -> tuple[np.ndarray, np.ndarray]:
         """Root-part surface samples in the root frame and their triangles' unit normals (seeded,
         cached on the model object)."""
@@ -204,14 +219,8 @@ class Estimator:
         from artpose.kinematics.samples import observed_by_part
 
         init = observation.init_root_pose
-        needs_init = bool(getattr(self.root_registrar, "needs_init", True))
-        if init is None and needs_init:
-            from artpose.registry import list_methods
-
-            global_names = [s.name for s in list_methods() if s.global_mode]
-            raise RegistrationError(
-                f"method {self.name!r} refines an initial root pose, and the observation has no init_root_pose; "
-                f"give one, or use a global method ({', '.join(global_names) or 'none registered'})")
+        if init is None and self.needs_init:
+            raise _no_init_error(self.name)
         root_observed = observed_by_part(model, observation)[0]
         source, normals = self._source(model)
         info: dict[str, Any] = {"root_observed_points": int(len(root_observed))}
@@ -264,7 +273,8 @@ def estimate_files(model_path: str | Path, observation_paths: list[str | Path], 
                    progress: Any = None, **options: Any) -> list[tuple[Path, Estimate]]:
     """Load the model once, estimate every observation with ``method`` and write the contract's
     OUT.json: to ``output`` (one observation only), or ``output_dir/<obs stem>.json`` per
-    observation, or nowhere (the caller prints). ``time_s`` counts the estimation alone.
+    observation, or nowhere (the caller prints). Every observation is loaded and checked against
+    the model before the first is estimated. ``time_s`` counts the estimation alone.
     ``progress(done, total)`` is called after each observation."""
     from artpose.errors import ConfigError
     from artpose.registry import get_method
@@ -282,9 +292,19 @@ def estimate_files(model_path: str | Path, observation_paths: list[str | Path], 
         targets = [Path(output_dir) / f"{p.stem}.json" for p in paths]
         if len(set(targets)) != len(targets):
             raise ConfigError("--output-dir: expected observations with distinct file names, some share a stem")
+    from artpose.errors import OutputError
+
+    for target in targets:
+        if target is not None and target.is_dir():
+            raise OutputError(f"{target}: expected an OUT.json file path, found a folder")
     max_observed = options.pop("max_observed_points", MAX_OBSERVED_POINTS)
     model = load_model(model_path)
     runner = get_method(method, **options)
+    for path in paths:  # every observation is checked before any is estimated, so a bad one leaves nothing written
+        observation = load_observation(path)
+        observation.check_against(model.link_names)
+        if observation.init_root_pose is None and getattr(runner, "needs_init", False):
+            raise _no_init_error(method, f"{path}: ")
     out = []
     for done, (path, target) in enumerate(zip(paths, targets), start=1):
         observation = downsample_large(load_observation(path), max_observed)

@@ -8,15 +8,18 @@ group (a callable taking no arguments that calls :func:`register_method`), or by
 from __future__ import annotations
 
 import difflib
+import inspect
 import logging
-from collections.abc import Callable
+import re
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from importlib.metadata import entry_points
 from typing import Any
 
 from artpose.errors import ConfigError, MethodNotFoundError
 
-__all__ = ["MethodSpec", "register_method", "get_method", "method_spec", "list_methods", "load_plugins", "parse_method"]
+__all__ = ["MethodSpec", "register_method", "get_method", "method_spec", "list_methods", "load_plugins", "parse_method",
+           "accepted_options", "check_method"]
 
 log = logging.getLogger(__name__)
 
@@ -73,11 +76,50 @@ def method_spec(name: str) -> MethodSpec:
     return _METHODS[name]
 
 
+def accepted_options(spec: MethodSpec) -> list[str] | None:
+    """The option names ``spec``'s factory accepts, the keyword parameters of its signature; None
+    when it takes ``**options`` (unknown until it is built: :func:`get_method` reports a rejected one)."""
+    try:
+        params = list(inspect.signature(spec.factory).parameters.values())
+    except (TypeError, ValueError):  # a builtin or C callable without a signature
+        return None
+    if any(p.kind is p.VAR_KEYWORD for p in params):
+        return None
+    return sorted(p.name for p in params if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY))
+
+
+def _unknown_options(name: str, unknown: Iterable[str], accepted: list[str] | None, why: str = "") -> ConfigError:
+    valid = f"; valid options: {', '.join(accepted)}" if accepted else ("; it takes no options" if accepted == [] else "")
+    return ConfigError(f"method {name!r}: expected options its factory accepts, got unknown "
+                       f"{', '.join(map(repr, unknown))}{valid}{why}")
+
+
+def check_method(name: str, **options: Any) -> tuple[MethodSpec, dict[str, Any]]:
+    """(spec, options) of a method name or variant ``name[key=value;...]`` (its own options win
+    over ``options``), without building it: an unknown name raises MethodNotFoundError, an option
+    the factory does not accept (when that is known, :func:`accepted_options`) ConfigError."""
+    base, own = parse_method(name)
+    spec = method_spec(base)
+    merged = {**options, **own}
+    accepted = accepted_options(spec)
+    unknown = sorted(set(merged) - set(accepted)) if accepted is not None else []
+    if unknown:
+        raise _unknown_options(name, unknown, accepted)
+    return spec, merged
+
+
 def get_method(name: str, **options: Any) -> Any:
     """Build the method registered under ``name``, or a variant ``name[key=value;...]`` whose own
-    options (:func:`parse_method`) win over ``options``."""
-    base, own = parse_method(name)
-    return method_spec(base).factory(**{**options, **own})
+    options (:func:`parse_method`) win over ``options``; an option the factory does not accept
+    raises ConfigError."""
+    spec, merged = check_method(name, **options)
+    try:
+        return spec.factory(**merged)
+    except TypeError as exc:  # an option passed on through **options to a callee that lacks it
+        found = re.search(r"unexpected keyword argument '(\w+)'", str(exc))
+        if found is None or found.group(1) not in merged:
+            raise
+        raise _unknown_options(name, [found.group(1)], accepted_options(spec), f" ({exc})") from None
 
 
 def parse_method(spec: str) -> tuple[str, dict[str, Any]]:

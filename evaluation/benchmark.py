@@ -61,6 +61,8 @@ def subsample(cases: Sequence[Any], per_category: int | None) -> list[Any]:
     so the choice depends on the split only."""
     if per_category is None:
         return list(cases)
+    if isinstance(per_category, bool) or not isinstance(per_category, int) or per_category < 1:
+        raise ConfigError(f"cases per category: expected an integer >= 1, got {per_category!r}")
     by_cat: dict[str, dict[str, list]] = defaultdict(lambda: defaultdict(list))
     for case in sorted(cases, key=lambda c: c.id):
         by_cat[case.category][case.instance].append(case)

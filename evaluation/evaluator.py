@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from artpose.errors import ArtposeError, ConfigError, OutputError
+from artpose.errors import ArtposeError, ConfigError, DataError, OutputError
 from artpose.geometry import rotation_error_deg
 from artpose.observation import atomic_write_text
 
@@ -103,6 +103,18 @@ def _runner(name: str, options: tuple) -> Any:
     if isinstance(runner, Exception):
         raise runner
     return runner
+
+
+def _check_by_building(name: str, options: tuple) -> None:
+    """Build a method with options its factory passes on undeclared (``**options``) once here, so
+    an option it rejects (ConfigError) stops the run before any case; the build is kept for the
+    in-process and forked workers (:func:`_runner`), any other failure is left to each case."""
+    try:
+        _runner(name, options)
+    except ConfigError:
+        raise
+    except Exception:  # noqa: BLE001 - recorded as each case's failure, as when built in a worker
+        pass
 
 
 def run_task(task: CaseTask) -> dict[str, Any]:
@@ -245,10 +257,34 @@ def _record_key(rec: Mapping[str, Any]) -> tuple[str, str, str]:
     return (rec["method"], rec["protocol"], rec["case"])
 
 
+_RECORD_KEYS = ("method", "protocol", "case", "status")
+
+
+def _keyed_records(path: Path, records: Iterable[Any]) -> dict[tuple[str, str, str], dict[str, Any]]:
+    """``records`` of the results file ``path`` by (method, protocol, case); a record that is not
+    an object with those keys and a status raises DataError."""
+    keyed = {}
+    for rec in records:
+        missing = [k for k in _RECORD_KEYS if k not in rec] if isinstance(rec, dict) else list(_RECORD_KEYS)
+        if missing:
+            raise DataError(f"{path}: expected records that are JSON objects with keys {', '.join(_RECORD_KEYS)}; "
+                            f"one lacks {', '.join(missing)}: {json.dumps(rec)[:120]} (fix or delete the file, "
+                            "or use --fresh)")
+        keyed[_record_key(rec)] = rec
+    return keyed
+
+
 def _check_run_config(out_dir: Path, config: dict[str, Any]) -> None:
     path = out_dir / RUN_FILE
     if path.is_file():
-        old = json.loads(path.read_text())
+        try:
+            old = json.loads(path.read_text(encoding="utf-8"))
+        except (OSError, ValueError) as exc:
+            raise DataError(f"{path}: expected the JSON run settings of an earlier run ({exc}); fix or delete it, "
+                            "or use --fresh") from None
+        if not isinstance(old, dict):
+            raise DataError(f"{path}: expected the run settings as a JSON object, got {type(old).__name__}; "
+                            "fix or delete it, or use --fresh")
         for key in ("seed", "max_angle_deg", "max_translation_frac", "split_dir"):
             if old.get(key) != config.get(key):
                 raise ConfigError(f"{out_dir}: holds a run with {key}={old.get(key)!r}, this one has "
@@ -360,11 +396,15 @@ def build_tasks(cases: Iterable[Any], methods: Sequence[str], protocols: Sequenc
     global protocol (returned as 'method/protocol' strings). A method may be a variant
     ``name[key=value;...]`` (:func:`artpose.registry.parse_method`): its options go to its factory
     over ``method_options``, and its records keep the whole spec as their method."""
-    from artpose.registry import method_spec, parse_method
+    from artpose.registry import accepted_options, check_method
 
-    # unknown names and malformed variants (name[key=value;...]) fail here, before any work
-    specs = {m: method_spec(parse_method(m)[0]) for m in methods}
+    # unknown names, malformed variants (name[key=value;...]) and options a method's factory does
+    # not accept fail here, before any work
+    specs = {m: check_method(m, **dict(method_options or {}))[0] for m in methods}
     options = tuple(sorted((method_options or {}).items()))
+    for method in methods:
+        if accepted_options(specs[method]) is None and check_method(method, **dict(options))[1]:
+            _check_by_building(method, options)
     cases = sorted(cases, key=lambda c: (_case_field(c, "model_path"), _case_field(c, "id")))
     tasks, skipped = [], []
     for protocol in protocols:
@@ -416,7 +456,7 @@ def evaluate(cases: Iterable[Any], methods: Sequence[str], out_dir: str | Path, 
             (out_dir / RUN_FILE).unlink(missing_ok=True)
         _check_run_config(out_dir, {"version": 1, "seed": seed, "max_angle_deg": max_angle_deg,
                                     "max_translation_frac": max_translation_frac, "split_dir": split_dir})
-        done = {_record_key(r): r for r in read_records(results, repair=True)}
+        done = _keyed_records(results, read_records(results, repair=True))
         if retry_failed and any(r["status"] != "ok" for r in done.values()):
             done = {k: r for k, r in done.items() if r["status"] == "ok"}
             atomic_write_text(results, "".join(json.dumps(r, sort_keys=True) + "\n" for r in done.values()))
@@ -440,7 +480,7 @@ def evaluate(cases: Iterable[Any], methods: Sequence[str], out_dir: str | Path, 
                 run(todo, emit, workers=min(workers, len(todo)), client=client, scheduler=scheduler)
         finally:
             appender.close()
-            records = {_record_key(r): r for r in read_records(results)}
+            records = _keyed_records(results, read_records(results))
             ordered = [records[k] for k in sorted(records, key=lambda k: (k[1], k[0], k[2]))]
             atomic_write_text(results, "".join(json.dumps(r, sort_keys=True) + "\n" for r in ordered))
     return EvaluationRun(out_dir, ordered, len(new), time.perf_counter() - start, skipped)

@@ -9,6 +9,7 @@
 from __future__ import annotations
 
 import hashlib
+import math
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -21,6 +22,10 @@ from artpose.observation import Observation
 __all__ = ["Protocol", "PROTOCOLS", "case_rng", "parse_protocols", "root_problems"]
 
 PROTOCOLS = ("refine", "global")
+
+
+def _real(value: Any) -> bool:
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
 
 
 def case_rng(seed: int, case_id: str) -> np.random.Generator:
@@ -41,9 +46,13 @@ class Protocol:
     def __post_init__(self) -> None:
         if self.name not in PROTOCOLS:
             raise ConfigError(f"protocol {self.name!r}: expected one of {', '.join(PROTOCOLS)}")
-        if not (0.0 <= self.max_angle_deg <= 180.0) or not (0.0 <= self.max_translation_frac):
-            raise ConfigError("protocol: expected max_angle_deg in [0, 180] and max_translation_frac >= 0, got "
-                              f"{self.max_angle_deg}, {self.max_translation_frac}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
+            raise ConfigError(f"seed: expected an integer >= 0, got {self.seed!r}")
+        if not _real(self.max_angle_deg) or not 0.0 <= self.max_angle_deg <= 180.0:
+            raise ConfigError(f"max_angle_deg: expected a number of degrees in [0, 180], got {self.max_angle_deg!r}")
+        if not _real(self.max_translation_frac) or not 0.0 <= self.max_translation_frac < math.inf:
+            raise ConfigError("max_translation_frac: expected a finite fraction of the object diagonal >= 0, got "
+                              f"{self.max_translation_frac!r}")
 
     @property
     def needs_global_mode(self) -> bool:

@@ -29,11 +29,28 @@ def load_estimate_json(path: str | Path) -> dict[str, Any]:
     """An OUT.json of the estimate contract, as ``{camera_T_link: {link: 4x4}, joints, method}``."""
     try:
         data = json.loads(Path(path).read_text())
-        return {"method": data.get("method", Path(path).stem),
-                "camera_T_link": {k: np.asarray(v, dtype=float) for k, v in data["camera_T_link"].items()},
-                "joints": dict(data.get("joints", {}))}
-    except (OSError, ValueError, KeyError, TypeError) as exc:
+    except (OSError, ValueError) as exc:
         raise ObservationError(f"{path}: expected an estimate JSON with camera_T_link ({exc})") from None
+    if not isinstance(data, dict) or not isinstance(data.get("camera_T_link"), dict):
+        found = type(data.get("camera_T_link") if isinstance(data, dict) else data).__name__
+        raise ObservationError(f"{path}: expected an estimate JSON object whose camera_T_link maps each link to "
+                               f"a 4x4 pose, found {found}")
+    poses = {}
+    for link, value in data["camera_T_link"].items():
+        try:
+            pose = np.asarray(value, dtype=float)
+        except (TypeError, ValueError):
+            pose = None
+        if pose is None or pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
+            found = ("no numeric array" if pose is None else
+                     f"shape {pose.shape}" if pose.shape != (4, 4) else "NaN/inf entries")
+            raise ObservationError(f"{path}: camera_T_link[{link!r}]: expected a finite 4x4 pose, found {found}")
+        poses[str(link)] = pose
+    joints = data.get("joints", {})
+    if not isinstance(joints, dict):
+        raise ObservationError(f"{path}: joints: expected a mapping of joint name to value, found {type(joints).__name__}")
+    method = data.get("method", Path(path).stem)
+    return {"method": str(method), "camera_T_link": poses, "joints": dict(joints)}
 
 
 def posed_model_points(model: ArticulatedObject, camera_T_link: dict[str, np.ndarray], n_per_part: int = 400,

@@ -235,6 +235,38 @@ def test_output_that_cannot_be_written(laptop, good_arrays, tmp_path, capfd):
     assert blocker.read_text() == "not a folder"
 
 
+def test_output_that_is_a_folder_is_refused_and_nothing_written(laptop, good_arrays, tmp_path, capfd):
+    obs, folder = tmp_path / "obs.npz", tmp_path / "existing"
+    obs.write_bytes(npz_bytes(good_arrays))
+    folder.mkdir()
+    code, err = _run_main(["estimate", str(laptop), str(obs), "--method", "icp", "--output", str(folder)], capfd)
+    _assert_one_error_line(code, err, "found a folder")
+    assert list(folder.iterdir()) == [] and sorted(p.name for p in tmp_path.iterdir()) == ["existing", "obs.npz"]
+    from artpose.errors import OutputError
+    from artpose.observation import atomic_write_text
+
+    with pytest.raises(OutputError, match="expected a file path, found a folder"):  # the writer itself
+        atomic_write_text(folder, "{}")
+    assert list(folder.iterdir()) == [] and sorted(p.name for p in tmp_path.iterdir()) == ["existing", "obs.npz"]
+
+
+@pytest.mark.parametrize("bad, expected", [("missing", "expected an observation .npz file"),
+                                           ("noinit", "refines an initial root pose"),
+                                           ("badlink", "unknown ['lid']")])
+def test_a_bad_observation_among_several_fails_before_any_is_written(bad, expected, laptop, good_arrays, tmp_path,
+                                                                     capfd):
+    good, other, out = tmp_path / "good.npz", tmp_path / "other.npz", tmp_path / "out"
+    good.write_bytes(npz_bytes(good_arrays))
+    if bad == "noinit":
+        other.write_bytes(npz_bytes(_variant(good_arrays, init_root_pose=None)))
+    elif bad == "badlink":
+        other.write_bytes(npz_bytes(_variant(good_arrays, link_names=np.array(["base", "link_1", "lid"]))))
+    code, err = _run_main(["estimate", str(laptop), str(good), str(other), "--method", "icp", "--output-dir", str(out)],
+                          capfd)
+    _assert_one_error_line(code, err, expected)
+    assert not out.exists() or list(out.iterdir()) == [], "an estimate was written before the bad observation failed"
+
+
 def test_unknown_method_suggests_close_names(laptop, good_arrays, tmp_path, capfd):
     obs, out = tmp_path / "obs.npz", tmp_path / "out.json"
     obs.write_bytes(npz_bytes(good_arrays))

@@ -62,6 +62,8 @@ def test_estimate_several_to_a_folder_and_one_to_stdout(quirks_dir, quirks_model
     (["{obs}", "--method", "icp+nothing"], "expected a registered method"),
     (["{obs}", "{obs2}", "--output", "{tmp}/o.json"], "expected one observation"),
     (["{tmp}/missing.npz"], "expected an observation .npz file"),
+    (["{obs}", "-m", "icp[bogus=1]"], "unknown 'bogus'"),
+    (["{obs}", "--output", "{tmp}"], "found a folder"),
 ])
 def test_bad_input_is_one_line_and_exit_code_2(quirks_dir, observations, tmp_path, monkeypatch, capsys, args, expected):
     (obs, obs2), noinit = observations

@@ -92,3 +92,82 @@ def test_benchmark_makes_the_data_when_missing(split, tmp_path, monkeypatch):
     run, report = run_benchmark(methods=["test-init"], protocols=["refine"], data_dir=tmp_path / "data",
                                 out_dir=tmp_path / "bench", workers=1)
     assert made == [tmp_path / "data"] and len(run.records) == 4 and "refine" in report.tables
+
+
+def _evaluate(split, out, *extra):
+    return CliRunner().invoke(app, ["evaluate", str(split), "--out", str(out), "--workers", "1", "--worst", "0", *extra])
+
+
+def test_evaluate_refuses_a_variant_option_the_method_lacks_before_any_case(split, tmp_path):
+    from _eval_helpers import ShiftedInitMethod
+    from artpose.errors import ConfigError
+    from artpose.registry import register_method
+
+    result = _evaluate(split, tmp_path / "a", "--methods", "test-init,test-shift[bogus=1]")
+    assert isinstance(result.exception, ConfigError) and "valid options: shift" in str(result.exception)
+    # a factory passing **options on undeclared: built once up front, so its TypeError stops the run too
+    register_method("test-kwargs", lambda **options: ShiftedInitMethod(**options), "test-shift by **options (tests)")
+    result = _evaluate(split, tmp_path / "b", "--methods", "test-kwargs[bogus=1]")
+    assert isinstance(result.exception, ConfigError) and "unknown 'bogus'" in str(result.exception)
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+    _ok(_evaluate(split, tmp_path / "c", "--methods", "test-kwargs[shift=0.01]"))
+    records = [json.loads(line) for line in (tmp_path / "c" / "results.jsonl").read_text().splitlines()]
+    assert len(records) == 4 and all(r["status"] == "ok" for r in records)
+
+
+@pytest.mark.parametrize("args, expected", [
+    (["--seed", "-1"], "seed: expected an integer >= 0"),
+    (["--max-trans-frac", "inf"], "max_translation_frac: expected a finite"),
+    (["--max-trans-frac", "-0.1"], "max_translation_frac: expected a finite"),
+    (["--max-angle-deg", "nan"], "max_angle_deg: expected a number of degrees in [0, 180]"),
+    (["--max-angle-deg", "200"], "max_angle_deg: expected a number of degrees in [0, 180]"),
+    (["--per-category", "0"], "cases per category: expected an integer >= 1, got 0"),
+])
+def test_evaluate_refuses_bad_protocol_settings_up_front(split, tmp_path, args, expected):
+    from artpose.errors import ConfigError
+
+    result = _evaluate(split, tmp_path / "run", "--methods", "test-init", *args)
+    assert isinstance(result.exception, ConfigError) and expected in str(result.exception), result.output
+    assert not (tmp_path / "run").exists()  # no run.json holding the bad setting
+
+
+def test_resuming_a_run_folder_with_corrupt_files_is_a_data_error(split, tmp_path):
+    from artpose.errors import DataError
+
+    out = tmp_path / "run"
+    _ok(_evaluate(split, out, "--methods", "test-init"))
+    results, run_json = out / "results.jsonl", out / "run.json"
+    good_results, good_run = results.read_text(), run_json.read_text()
+    results.write_text(good_results + '{"method": "test-init", "protoc')  # a torn last line: tolerated
+    assert "(0 new)" in _ok(_evaluate(split, out, "--methods", "test-init"))
+    for text in ('{"seed": 0, ', "[1, 2]"):
+        run_json.write_text(text)
+        result = _evaluate(split, out, "--methods", "test-init")
+        assert isinstance(result.exception, DataError), result.exception
+        assert "run.json: expected" in str(result.exception)
+    run_json.write_text(good_run)
+    results.write_text(good_results + json.dumps({"protocol": "refine", "case": "x", "status": "ok"}) + "\n")
+    result = _evaluate(split, out, "--methods", "test-init")
+    assert isinstance(result.exception, DataError), result.exception
+    assert "results.jsonl: expected records" in str(result.exception) and "lacks method" in str(result.exception)
+
+
+@pytest.mark.parametrize("data, expected", [
+    ({"camera_T_link": {"base": [[1, 0, 0], [0, 1, 0], [0, 0, 1]]}}, "expected a finite 4x4 pose, found shape (3, 3)"),
+    ({"camera_T_link": {"base": [[1, 0], [1]]}}, "expected a finite 4x4 pose, found no numeric array"),
+    ({"camera_T_link": {"base": [[float("nan")] * 4] * 4}}, "found NaN/inf entries"),
+    ({"camera_T_link": [1, 2]}, "maps each link to a 4x4 pose, found list"),
+    ([1, 2], "maps each link to a 4x4 pose, found list"),
+    ({"camera_T_link": {}, "joints": [0.1]}, "joints: expected a mapping"),
+])
+def test_show_refuses_a_malformed_estimate_json(split, tmp_path, data, expected):
+    from artpose.data import load_split
+    from artpose.errors import ArtposeError
+
+    case = load_split(split)[0]
+    est = tmp_path / "est.json"
+    est.write_text(json.dumps(data))
+    result = CliRunner().invoke(app, ["show", str(case.model_path), str(case.observation_path), str(est),
+                                      "--out", str(tmp_path / "a.png")])
+    assert isinstance(result.exception, ArtposeError) and expected in str(result.exception), result.exception
+    assert not (tmp_path / "a.png").exists()

@@ -107,6 +107,7 @@ def test_atomic_writes_leave_the_old_file_or_the_new_one(tmp_path, monkeypatch):
     """A write that fails before the rename (disk full, a kill) leaves the previous content and no
     temporary file; the estimate and report writers go through atomic_write_*."""
     import artpose.observation as obs_module
+    from artpose.errors import OutputError
     from artpose.observation import atomic_write_text
     from artpose.pipeline import Estimate
 
@@ -117,7 +118,7 @@ def test_atomic_writes_leave_the_old_file_or_the_new_one(tmp_path, monkeypatch):
         raise OSError(28, "No space left on device")
 
     monkeypatch.setattr(obs_module.os, "replace", fail)
-    with pytest.raises(OSError):
+    with pytest.raises(OutputError, match="No space left on device"):
         Estimate("m", {}, {}).save(target)
     assert target.read_text() == "old"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out.json"]
