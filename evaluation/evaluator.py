@@ -400,10 +400,11 @@ def build_tasks(cases: Iterable[Any], methods: Sequence[str], protocols: Sequenc
 
     # unknown names, malformed variants (name[key=value;...]) and options a method's factory does
     # not accept fail here, before any work
-    specs = {m: check_method(m, **dict(method_options or {}))[0] for m in methods}
+    checked = {m: check_method(m, **dict(method_options or {})) for m in methods}
+    specs = {m: spec for m, (spec, _) in checked.items()}
     options = tuple(sorted((method_options or {}).items()))
-    for method in methods:
-        if accepted_options(specs[method]) is None and check_method(method, **dict(options))[1]:
+    for method, (spec, merged) in checked.items():
+        if merged and accepted_options(spec) is None:  # a factory passing **options on: build it once to know
             _check_by_building(method, options)
     cases = sorted(cases, key=lambda c: (_case_field(c, "model_path"), _case_field(c, "id")))
     tasks, skipped = [], []
