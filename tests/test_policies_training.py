@@ -133,6 +133,24 @@ def test_config_rejects_bad_values():
         get_config("tiny", encoder="transformer")
     with pytest.raises(ConfigError):
         get_config("nope")
+    for field, value, message in [("num_points", "abc", "expected an integer"), ("sa_npoints", 5, "list of integers"),
+                                  ("sa_mlps", ((8, "a"), (16,)), "list of lists"), ("residual", 1, "true or false"),
+                                  ("lr", float("nan"), "finite number"), ("checkpoint_every", 0, ">= 1"),
+                                  ("episodes_per_round", 0, ">= 1"), ("seed", -1, ">= 0"), ("rl_lr", 0.0, "> 0"),
+                                  ("num_levels", 4, "magnitude levels"), ("exclude_categories", ("a", 3), "strings")]:
+        with pytest.raises(ConfigError, match=message):
+            get_config("tiny", **{field: value})
+    assert get_config("tiny", lr=1, exclude_categories=("oven",)).lr == 1  # an integer is a number
+
+
+def test_checkpoint_with_malformed_fields_is_a_checkpoint_error(tmp_path):
+    path = save_checkpoint(tmp_path / "a.pt", ReaperPolicy(get_config("tiny")), step=3)
+    for key, value in [("state_dict", [1, 2]), ("state_dict", None), ("step", "x"), ("meta", [1, 2])]:
+        payload = torch.load(path, weights_only=True)
+        payload[key] = value
+        torch.save(payload, tmp_path / "bad.pt")
+        with pytest.raises(CheckpointError):
+            load_checkpoint(tmp_path / "bad.pt")
 
 
 def test_registrar_returns_a_rigid_pose(tmp_path, problems):
@@ -460,3 +478,17 @@ def test_default_registrar_hands_bare_point_clouds_to_the_point_cloud_checkpoint
     assert not np.array_equal(alone.target_T_source, bare.target_T_source)  # the mesh policy's own answer
     with pytest.raises(CheckpointError, match="point_cloud_checkpoint"):
         ReaperRegistrar(point_cloud_checkpoint="no/such/file.pt")
+    # the shipped file named by its path is the shipped default too
+    from policies.checkpoint import DEFAULT_CHECKPOINT
+
+    named = ReaperRegistrar(checkpoint=DEFAULT_CHECKPOINT, max_steps=10).register(d.source, d.target, init)
+    assert np.array_equal(named.target_T_source, bare.target_T_source)
+
+
+@pytest.mark.parametrize("option, value", [("max_steps", 0), ("num_points", 0), ("level_budget", -1), ("seed", -1),
+                                           ("threads", 0)])
+def test_registrar_refuses_bad_options(option, value):
+    from policies.registrar import ReaperRegistrar
+
+    with pytest.raises(ConfigError, match=option):
+        ReaperRegistrar(**{option: value})
