@@ -95,11 +95,15 @@ def load_checkpoint(path: str | Path, expect: ReaperConfig | None = None) -> Che
     policy = ReaperPolicy(config)
     try:
         policy.load_state_dict(payload["state_dict"])
-    except (RuntimeError, KeyError) as exc:
+    except (RuntimeError, KeyError, TypeError, AttributeError) as exc:
         raise CheckpointError(f"{path}: expected weights matching its config's architecture ({str(exc).splitlines()[0]})") from exc
     policy.eval()
-    return Checkpoint(policy, config, int(payload.get("step", 0)), str(payload.get("phase", "imitation")),
-                      payload.get("optimizer"), dict(payload.get("meta", {})), dict(payload.get("extra", {})))
+    step, meta, extra = payload.get("step", 0), payload.get("meta", {}), payload.get("extra", {})
+    if isinstance(step, bool) or not isinstance(step, int) or not isinstance(meta, dict) or not isinstance(extra, dict):
+        raise CheckpointError(f"{path}: expected an integer step and mappings meta and extra, got "
+                              f"{type(step).__name__}, {type(meta).__name__}, {type(extra).__name__}")
+    return Checkpoint(policy, config, step, str(payload.get("phase", "imitation")), payload.get("optimizer"),
+                      dict(meta), dict(extra))
 
 
 _CACHE: dict[tuple[str, float], Checkpoint] = {}

@@ -18,7 +18,7 @@ from artpose.actions import ChamferScorer, MagnitudeSchedule
 from artpose.errors import CheckpointError, ConfigError, RegistrationError
 from artpose.geometry import NearestNeighbours, bounding_box_diagonal, project_to_rigid
 from artpose.registration import RegistrationResult, alignment_scores, check_clouds
-from policies.checkpoint import POINT_CLOUD_CHECKPOINT, load_policy
+from policies.checkpoint import DEFAULT_CHECKPOINT, POINT_CLOUD_CHECKPOINT, load_policy
 from policies.episodes import Problem, dense_copy, make_context, run_episodes
 from policies.inference import GreedyStep
 
@@ -89,13 +89,16 @@ class ReaperRegistrar:
         loaded = load_policy(checkpoint)
         self.policy, self.config = loaded.policy, loaded.config
         self.checkpoint = checkpoint
-        self.max_steps = int(max_steps or self.config.max_steps)
-        self.num_points = int(num_points or self.config.num_points)
+        self.max_steps = int(self.config.max_steps if max_steps is None else max_steps)
+        self.num_points = int(self.config.num_points if num_points is None else num_points)
         if self.max_steps < 1 or self.num_points <= max(self.config.sa_npoints):
             raise ConfigError(f"ReaperRegistrar: expected max_steps >= 1 and num_points > {max(self.config.sa_npoints)}, "
                               f"got {self.max_steps}, {self.num_points}")
         self.scale, self.seed, self.threads = scale, int(seed), int(threads)
         self.level_budget = int(self.config.level_budget if level_budget is None else level_budget)
+        if self.seed < 0 or self.threads < 1 or self.level_budget < 0:
+            raise ConfigError(f"ReaperRegistrar: expected seed >= 0, threads >= 1 and level_budget >= 0, "
+                              f"got {seed}, {threads}, {self.level_budget}")
         self.inlier_frac = float(inlier_frac)
         self.residual_points = int(self.config.residual_points if residual_points is None else residual_points)
         self.ensemble = int(ensemble)
@@ -116,7 +119,8 @@ class ReaperRegistrar:
         self.name = name
         self._step = GreedyStep.for_policy(self.policy) if trace else GreedyStep(self.policy, trace=False)
         if point_cloud_checkpoint == "auto":
-            point_cloud_checkpoint = POINT_CLOUD_CHECKPOINT if checkpoint is None else None
+            shipped = checkpoint is None or Path(checkpoint).resolve() == DEFAULT_CHECKPOINT
+            point_cloud_checkpoint = POINT_CLOUD_CHECKPOINT if shipped else None
         self._point_cloud_args = None  # (checkpoint, options) of the bare-point-cloud registrar, made on first use
         if point_cloud_checkpoint is not None and self.config.normals == "mesh":
             if not Path(point_cloud_checkpoint).is_file():
