@@ -302,18 +302,20 @@ def train_cmd(
     set_fields: Optional[list[str]] = typer.Option(None, "--set", help="FIELD=VALUE override of any ReaperConfig field, VALUE as JSON (repeatable), e.g. --set dagger_rounds=12."),
 ) -> None:
     """Train the ReAPER policy: DAgger imitation (Eq. 1), then PPO (Eq. 2)."""
-    import shutil
-
     from tqdm import tqdm
 
-    from policies.config import get_config
+    from artpose.errors import OutputError
+    from artpose.observation import atomic_write_bytes
+    from policies.config import get_config, parse_overrides
     from policies.training import train
 
-    from policies.config import parse_overrides
-
-    cfg = get_config(config, seed=seed, imitation_steps=imitation_steps, rl_steps=rl_steps,
-                     exclude_categories=tuple(exclude_category) if exclude_category else None,
-                     **parse_overrides(set_fields or []))
+    overrides = parse_overrides(set_fields or [])
+    flags = {"seed": seed, "imitation_steps": imitation_steps, "rl_steps": rl_steps,
+             "exclude_categories": tuple(exclude_category) if exclude_category else None}
+    overrides.update({k: v for k, v in flags.items() if v is not None})  # a flag wins over --set of its field
+    cfg = get_config(config, **overrides)
+    if export is not None and export.is_dir():
+        raise OutputError(f"--export {export}: expected a file path for the policy, found a folder")
     bars: dict[str, tqdm] = {}
 
     def progress(phase: str, step: int, total: int, stats: dict) -> None:
@@ -334,8 +336,7 @@ def train_cmd(
     for bar in bars.values():
         bar.close()
     if export is not None:
-        export.parent.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(result.policy, export)
+        atomic_write_bytes(export, Path(result.policy).read_bytes())
     typer.echo(f"checkpoint {result.checkpoint}; curves {result.curves_csv}, {result.curves_png}")
     typer.echo(" ".join(f"{k}={v:.4g}" for k, v in result.metrics.items()))
 

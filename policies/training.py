@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from artpose.errors import DataError
+from artpose.errors import DataError, OutputError
 from artpose.observation import atomic_write_bytes, atomic_write_text
 from policies.checkpoint import load_checkpoint, save_checkpoint
 from policies.config import ReaperConfig
@@ -104,7 +104,8 @@ def train(config: ReaperConfig, data_dir: str | Path, out_dir: str | Path, resum
           problems: list[Problem] | None = None, val_problems: list[Problem] | None = None) -> TrainResult:
     """Train a policy with ``config`` on ``data_dir``'s train split; outputs under ``out_dir``."""
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise OutputError(f"{out_dir}: expected an output folder, found a file")
     ckpt_path, policy_path = out_dir / "checkpoint.pt", out_dir / "policy.pt"
     csv_path, png_path = out_dir / "curves.csv", out_dir / "curves.png"
     progress = progress or (lambda phase, step, total, stats: None)
@@ -121,6 +122,7 @@ def train(config: ReaperConfig, data_dir: str | Path, out_dir: str | Path, resum
                                           num_source=max(1024, config.dense_points), limit=48)
     val_problems = val_problems or problems[:16]
     log.info("training on %d problems, evaluating on %d", len(problems), len(val_problems))
+    out_dir.mkdir(parents=True, exist_ok=True)  # after the data checks: a refused run leaves no folder
 
     # 2. model, optimiser, resume
     torch.manual_seed(config.seed)
@@ -129,11 +131,13 @@ def train(config: ReaperConfig, data_dir: str | Path, out_dir: str | Path, resum
     step, phase, rows, elapsed_before = 0, "imitation", [], 0.0
     if resume and ckpt_path.is_file():
         ckpt = load_checkpoint(ckpt_path, expect=config)
-        policy, step, phase = ckpt.policy, ckpt.step, ckpt.phase
+        policy.load_state_dict(ckpt.policy.state_dict())  # the weights; the config is this run's
+        step, phase = ckpt.step, ckpt.phase
         optimizer = torch.optim.Adam(policy.parameters(), lr=config.lr if phase == "imitation" else config.rl_lr)
         if ckpt.optimizer:
             optimizer.load_state_dict(ckpt.optimizer)
-        rows = list(ckpt.extra.get("curves", []))
+        # the final evaluation of an ended run is made again at the end of this one
+        rows = [r for r in ckpt.extra.get("curves", []) if r.get("phase") != "final"]
         elapsed_before = float(ckpt.meta.get("train_time_s", 0.0))
         log.info("resumed at %s step %d", phase, step)
     meta = dict(meta or {})

@@ -51,6 +51,39 @@ def test_train_writes_checkpoint_curves_and_resumes(split_dir, tmp_path):
         assert torch.equal(tensor, resumed.policy.state_dict()[name]), name
 
 
+def test_train_flags_and_set_overrides_combine_and_a_resume_records_this_runs_config(split_dir, tmp_path):
+    from policies.checkpoint import load_checkpoint
+
+    out = tmp_path / "run"
+    base = ["train", "--config", "tiny", "--data", str(split_dir), "--out", str(out), "--imitation-steps", "4"]
+    result = CliRunner().invoke(app, [*base, "--set", "rl_steps=1", "--set", "seed=3"])
+    assert result.exit_code == 0, result.output
+    first = load_checkpoint(out / "policy.pt")
+    assert first.config.rl_steps == 1 and first.config.seed == 3
+    # a flag wins over --set of the same field; the resumed run records its own config and one final row
+    again = CliRunner().invoke(app, [*base, "--set", "rl_steps=5", "--rl-steps", "2", "--set", "seed=3",
+                                     "--set", "level_budget=2", "--resume"])
+    assert again.exit_code == 0, again.output
+    resumed = load_checkpoint(out / "policy.pt")
+    assert resumed.config.rl_steps == 2 and resumed.config.level_budget == 2
+    phases = [r["phase"] for r in csv.DictReader((out / "curves.csv").open())]
+    assert phases.count("final") == 1 and phases[-1] == "final" and phases.count("rl") == 2
+
+
+def test_train_refuses_output_paths_it_cannot_write_before_training(split_dir, tmp_path):
+    from artpose.errors import OutputError
+
+    (tmp_path / "afile").write_text("x")
+    (tmp_path / "adir").mkdir()
+    base = ["train", "--config", "tiny", "--data", str(split_dir), "--imitation-steps", "4", "--rl-steps", "0"]
+    result = CliRunner().invoke(app, [*base, "--out", str(tmp_path / "afile")])
+    assert isinstance(result.exception, OutputError) and "found a file" in str(result.exception)
+    result = CliRunner().invoke(app, [*base, "--out", str(tmp_path / "run"), "--export", str(tmp_path / "adir")])
+    assert isinstance(result.exception, OutputError) and not (tmp_path / "run").exists()
+    result = CliRunner().invoke(app, [*base, "--out", str(tmp_path / "none"), "--data", str(tmp_path / "nothing")])
+    assert result.exit_code != 0 and not (tmp_path / "none").exists()
+
+
 def test_train_rejects_an_unknown_preset(tmp_path):
     from artpose.cli import main  # noqa: F401  (the error path goes through main)
     from artpose.errors import ConfigError
