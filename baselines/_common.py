@@ -95,13 +95,14 @@ def pose_change(a_T_b: np.ndarray, a_T_c: np.ndarray) -> tuple[float, float]:
 def make_result(source_tree: NearestNeighbours, target: np.ndarray, target_T_source: np.ndarray,
                 scale: float, start: float, *, converged: bool, iterations: int,
                 trajectory: list[np.ndarray] | None = None, message: str = "",
-                extras: dict | None = None) -> RegistrationResult:
+                extras: dict | None = None, inlier_frac: float = INLIER_FRACTION) -> RegistrationResult:
     """A RegistrationResult with the shared scores of the pose: chamfer (mean target-to-source
-    distance, metres), inlier RMSE and fitness over target points within INLIER_FRACTION x
-    ``scale`` of the source; ``start`` is the perf_counter() value at the start of ``register``."""
+    distance, metres), inlier RMSE and fitness over target points within ``inlier_frac`` (default
+    INLIER_FRACTION) x ``scale`` of the source; ``start`` is the perf_counter() value at the start
+    of ``register``."""
     if not np.all(np.isfinite(target_T_source)):
         raise RegistrationError("registration produced a non-finite pose; expected finite inputs and thresholds")
-    chamfer, rmse, fitness = alignment_scores(source_tree, target, target_T_source, INLIER_FRACTION * scale)
+    chamfer, rmse, fitness = alignment_scores(source_tree, target, target_T_source, inlier_frac * scale)
     return RegistrationResult(
         target_T_source=target_T_source, converged=converged, iterations=iterations,
         chamfer_m=chamfer, inlier_rmse_m=rmse, fitness=fitness,

@@ -161,10 +161,10 @@ class GreedyAgent:
 
         converged = state.done
         message = "" if converged else f"step budget of {self.max_steps} actions spent at level {state.level}"
-        return make_result(tree, target, state.target_T_source, self.inlier_frac * steps.diagonal,
-                           start, converged=converged, iterations=state.step, trajectory=trajectory,
-                           message=message, extras={"actions": actions, "chamfer_per_move_m": chamfers,
-                                                    "final_level": state.level})
+        return make_result(tree, target, state.target_T_source, steps.diagonal, start, converged=converged,
+                           iterations=state.step, trajectory=trajectory, message=message,
+                           extras={"actions": actions, "chamfer_per_move_m": chamfers, "final_level": state.level},
+                           inlier_frac=self.inlier_frac)
 
     def __repr__(self) -> str:
         return (f"GreedyAgent(levels={self.schedule.num_levels}, max_steps={self.max_steps}, "

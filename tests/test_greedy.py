@@ -63,6 +63,25 @@ def test_same_inputs_same_pose_and_budget_flag(pair):
     assert not short.converged and "budget" in short.message and short.iterations == 3
 
 
+def test_fitness_and_rmse_count_inliers_within_inlier_frac_of_the_scale(pair):
+    """The reported scores use inlier_frac (2 %) x scale as documented, not 0.05 x that again;
+    the threshold changes the scores only, never the pose."""
+    from artpose.geometry import NearestNeighbours, bounding_box_diagonal
+    from artpose.registration import alignment_scores
+
+    init = perturbed(pair, 0)
+    result = GreedyAgent().register(pair.source, pair.target, init)
+    threshold = 0.02 * bounding_box_diagonal(pair.source)
+    chamfer, rmse, fitness = alignment_scores(NearestNeighbours(pair.source), pair.target, result.target_T_source,
+                                              threshold)
+    assert result.fitness == pytest.approx(fitness) and result.inlier_rmse_m == pytest.approx(rmse)
+    assert result.chamfer_m == pytest.approx(chamfer)
+    assert result.fitness > 0.3  # a converged fit counts as one (the 0.1 % threshold gave ~0)
+    wider = GreedyAgent(inlier_frac=0.05).register(pair.source, pair.target, init)
+    np.testing.assert_array_equal(wider.target_T_source, result.target_T_source)
+    assert wider.fitness >= result.fitness
+
+
 def test_two_sided_mode_and_custom_schedule_run(pair):
     schedule = MagnitudeSchedule(rotation_deg=(8.0, 2.0, 0.5), translation_frac=(0.02, 0.005, 0.001))
     init = perturbed(pair, 5)
