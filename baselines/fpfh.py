@@ -178,12 +178,19 @@ def free_space_fraction(source: np.ndarray, target: np.ndarray, target_T_source:
     """Fraction of the moved source points that lie in space the camera saw through: along
     (nearly) the ray of an observed point but more than ``margin`` metres nearer the camera than
     it. The camera sits at the target frame's origin (any viewing axis). A pose that explains the
-    observed points with a model that should have hidden them scores high; lower is better."""
+    observed points with a model that should have hidden them scores high; lower is better. The
+    ray spacing is measured between distinct rays (repeated target points count once); with fewer
+    than two distinct rays there is no spacing and the fraction is 0."""
     moved = transform_points(target_T_source, source)
     ranges_t = np.linalg.norm(target, axis=1)
     ranges_m = np.linalg.norm(moved, axis=1)
-    rays = cKDTree(target / ranges_t[:, None])
-    spacing = float(np.median(rays.query(rays.data, k=2)[0][:, 1]))  # angular step between observed rays
+    directions = target / ranges_t[:, None]
+    distinct = np.unique(directions, axis=0)
+    if len(distinct) < 2:
+        return 0.0
+    # angular step between neighbouring observed rays
+    spacing = float(np.median(cKDTree(distinct).query(distinct, k=2)[0][:, 1]))
+    rays = cKDTree(directions)
     dist, idx = rays.query(moved / np.maximum(ranges_m, 1e-12)[:, None], distance_upper_bound=2.0 * spacing)
     on_ray = np.isfinite(dist)
     in_front = ranges_m[on_ray] < ranges_t[idx[on_ray]] - margin

@@ -124,9 +124,9 @@ class Open3DICP:
         angle (degrees) and this distance (fraction of the scale).
     max_points: the observed cloud is thinned to at most this many points (even stride), None keeps all.
     divergence_ratio: when the final pose's chamfer (mean observed-to-model distance) exceeds this
-        times the best chamfer among the poses after each call, that better pose is returned and the
-        result says "diverged" (converged False); the trajectory still lists every pose visited.
-        None turns the check off.
+        times the best chamfer among the poses after each call, and by more than 1e-6 x the scale
+        (below that both are exact fits up to rounding), that better pose is returned and the result says "diverged" (converged False); the
+        trajectory still lists every pose visited. None turns the check off.
     restart_deg: a run that did not converge (and found correspondences) is repeated from six
         starts, its pose turned by +-this angle (degrees) about the camera x, y, z axes through
         the view's centre; the answer with the lowest chamfer is kept, ``extras["restarts"]`` says
@@ -303,9 +303,13 @@ class Open3DICP:
         answer, chamfer = trajectory[-1], chamfers[-1]
         if self.divergence_ratio is not None and len(chamfers) > 1:
             # a later stage that leaves the plain fit clearly worse than an earlier pose has wandered
-            # off (a small view pulled into another minimum): keep the better earlier pose, flagged
+            # off (a small view pulled into another minimum): keep the better earlier pose, flagged.
+            # A change below 1e-6 x scale is no divergence: an exact fit's chamfers are rounding
+            # noise, whose ratios mean nothing
             best = int(np.argmin(chamfers))
-            if best != len(chamfers) - 1 and chamfers[-1] > self.divergence_ratio * chamfers[best]:
+            worse = chamfers[-1] - chamfers[best]
+            if (best != len(chamfers) - 1 and chamfers[-1] > self.divergence_ratio * chamfers[best]
+                    and worse > 1e-6 * prepared.scale):
                 answer, chamfer, converged = trajectory[1 + best], chamfers[best], False
                 message = (f"diverged: the final pose fits {chamfers[-1] / chamfers[best]:.2f}x worse (chamfer) "
                            f"than the pose after stage {best + 1}, which is returned")

@@ -230,6 +230,21 @@ def test_icp_returns_the_better_earlier_pose_when_a_later_stage_diverges(pair, m
         Open3DICP(divergence_ratio=0.5)
 
 
+def test_icp_does_not_call_an_exact_fit_diverged():
+    """Noise-free point-to-point ICP lands on the exact pose: the stages' chamfers are rounding noise
+    (~1e-16 m), whose ratios mean nothing, so the run is converged, not "diverged"."""
+    rng = np.random.default_rng(0)
+    truth = make_pose(perturb_pose(np.eye(4), np.random.default_rng(3), np.radians(30), 0.0)[:3, :3],
+                      np.array([0.05, -0.02, 1.0]))
+    source = rng.uniform(-0.2, 0.2, (2000, 3))
+    target = transform_points(truth, source[:500])
+    init = perturb_pose(truth, np.random.default_rng(1), np.radians(5), 0.01)
+    result = Open3DICP("point-to-point").register(source, target, init)
+    assert result.chamfer_m < 1e-9
+    assert result.converged and "diverged" not in result.message, result.message
+    np.testing.assert_allclose(result.target_T_source, truth, atol=1e-9)
+
+
 def test_icp_starts_again_when_a_run_does_not_settle_and_keeps_the_best_fit(pair):
     """Stages too short to settle from 30 degrees: six restarts from the pose turned +-restart_deg,
     the best chamfer kept (never worse than the first run's); a settled run is not restarted."""
@@ -299,6 +314,21 @@ def test_free_space_fraction_counts_model_points_in_front_of_the_observed_surfac
     assert free_space_fraction(at(0.7, shift=2.0), wall, np.eye(4), 0.02) == 0.0
     half = np.vstack([at(0.7)[: len(grid) // 2], wall[len(grid) // 2:]])
     assert free_space_fraction(half, wall, np.eye(4), 0.02) == pytest.approx((len(grid) // 2) / len(grid))
+
+
+def test_free_space_fraction_ignores_repeated_target_points():
+    """Each observed point given twice: the ray spacing is measured between distinct rays, so the
+    answer is the same as with each point once (a zero spacing would switch the test off)."""
+    from baselines.fpfh import free_space_fraction
+
+    grid = np.stack(np.meshgrid(np.linspace(-0.2, 0.2, 21), np.linspace(-0.2, 0.2, 21)), -1).reshape(-1, 2)
+    wall = np.column_stack([grid, np.ones(len(grid))])
+    nearer = np.column_stack([grid * 0.7, np.full(len(grid), 0.7)])
+    twice = np.repeat(wall, 2, axis=0)
+    assert free_space_fraction(nearer, twice, np.eye(4), 0.02) == pytest.approx(1.0)
+    some = nearer[::3]
+    assert free_space_fraction(some, twice, np.eye(4), 0.02) == free_space_fraction(some, wall, np.eye(4), 0.02)
+    assert free_space_fraction(nearer, np.repeat(wall[:1], 50, axis=0), np.eye(4), 0.02) == 0.0  # one ray: no spacing
 
 
 def test_principal_flips_turn_half_round_about_the_centroid(asymmetric_pair):
