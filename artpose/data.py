@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import logging
+import numbers
 import os
 import shutil
 import tempfile
@@ -48,11 +49,24 @@ def _no_progress(done: int, total: int, case_id: str) -> None:
 
 
 # ---------------------------------------------------------------------------- loading
+def _load_model_cached(path: str | Path) -> ArticulatedObject:
+    """The model at ``path``, cached per process by its URDF file's path, mtime, size and inode, so
+    a folder written again in the same process (a regenerated benchmark) is read again."""
+    from artpose.urdf import load_model, resolve_urdf_path
+
+    urdf = resolve_urdf_path(path)
+    try:
+        stat = urdf.stat()
+    except OSError:  # gone since it was found: the loader says so
+        return load_model(urdf)
+    return _load_model_keyed(str(urdf), (stat.st_mtime_ns, stat.st_size, stat.st_ino))
+
+
 @lru_cache(maxsize=128)
-def _load_model_cached(path: str) -> ArticulatedObject:
+def _load_model_keyed(urdf: str, identity: tuple[int, int, int]) -> ArticulatedObject:
     from artpose.urdf import load_model
 
-    return load_model(path)
+    return load_model(urdf)
 
 
 @dataclass(frozen=True)
@@ -148,6 +162,54 @@ def _seed_sequence(seed: int, category: str, *indices: int) -> np.random.SeedSeq
     return np.random.SeedSequence([int(seed), zlib.crc32(category.encode()), *indices])
 
 
+def _check_settings(instances, views, seed, max_points, view_ranges: dict[str, Any]) -> tuple[int, int, int]:
+    """ConfigError for a generation setting out of range, raised before anything is written;
+    returns the split counts."""
+    counts = split_counts(instances)
+    if views < 1:
+        raise ConfigError(f"views: expected at least 1 per instance, got {views}")
+    if not isinstance(seed, numbers.Integral) or seed < 0:
+        raise ConfigError(f"seed: expected a non-negative integer, got {seed!r}")
+    if not isinstance(max_points, numbers.Integral) or max_points < 1:
+        raise ConfigError(f"max_points: expected an integer of at least 1, got {max_points!r}")
+    for name, values in view_ranges.items():
+        try:
+            low, high = (float(v) for v in values)
+        except (TypeError, ValueError):
+            raise ConfigError(f"{name}: expected (low, high), got {values!r}") from None
+        if not (np.isfinite(low) and np.isfinite(high) and low <= high):
+            raise ConfigError(f"{name}: expected finite (low, high) with low <= high, got {tuple(values)}")
+    if float(view_ranges["distance_range"][0]) <= 0:
+        raise ConfigError(f"distance_range: expected positive distances, got {tuple(view_ranges['distance_range'])}")
+    return counts
+
+
+def _remove_temporaries(out: Path, categories: Sequence[str], instances: int, views: int,
+                        counts: tuple[int, int, int]) -> None:
+    """Remove what an interrupted run of this writer left half-written, so a resumed folder ends up
+    as an uninterrupted run's: temporary instance folders (``models/.<instance>.XXXX``) and
+    temporary files (``.<file>.XXXX.tmp``) of the manifest, the settings and the cases' files."""
+    expected = {out: {MANIFEST, PARTIAL}}
+    for category in categories:
+        for index in range(instances):
+            name = f"{category}_{index:03d}"
+            expected.setdefault(out / "models", set()).add(name)
+            expected.setdefault(out / _instance_split(index, counts), set()).update(
+                f"{name}_v{view:02d}{ext}" for view in range(views) for ext in (".npz", ".gt.json"))
+    for folder, names in expected.items():
+        if not folder.is_dir():
+            continue
+        for path in folder.iterdir():
+            stem = path.name[1:].removesuffix(".tmp") if path.is_file() else path.name[1:]
+            if not path.name.startswith(".") or "." not in stem or stem.rsplit(".", 1)[0] not in names:
+                continue
+            log.info("%s: removing a temporary left by an interrupted run", path)
+            if path.is_dir() and not path.is_symlink():
+                shutil.rmtree(path, ignore_errors=True)
+            else:
+                path.unlink(missing_ok=True)
+
+
 def _make_config(categories, instances, views, seed, max_points, camera, noise, distance_range,
                  elevation_range, azimuth_range) -> dict[str, Any]:
     return {
@@ -240,9 +302,8 @@ def make_split(
         raise ConfigError("categories: expected a list when an instance factory is given")
     if not categories or len(set(categories)) != len(categories):
         raise ConfigError(f"categories: expected at least one category, each once, got {list(categories)}")
-    if views < 1:
-        raise ConfigError(f"views: expected at least 1 per instance, got {views}")
-    counts = split_counts(instances)
+    view_ranges = {"distance_range": distance_range, "elevation_range": elevation_range, "azimuth_range": azimuth_range}
+    counts = _check_settings(instances, views, seed, max_points, view_ranges)
     out = Path(out)
     config = _make_config(categories, instances, views, seed, max_points, camera, noise, distance_range,
                           elevation_range, azimuth_range)
@@ -258,11 +319,11 @@ def make_split(
         if json.loads(partial_path.read_text()) != config:
             raise OutputError(f"{out}: holds an unfinished benchmark made with other settings; expected the same "
                               "settings to resume it (choose another --out)")
+        _remove_temporaries(out, categories, instances, views, counts)
     elif out.is_dir() and any(out.iterdir()):
         raise OutputError(f"{out}: expected an empty or missing folder for a new benchmark, it holds other files")
     atomic_write_text(partial_path, _dumps(config))
 
-    view_ranges = {"distance_range": distance_range, "elevation_range": elevation_range, "azimuth_range": azimuth_range}
     total, done, entries = len(categories) * instances * views, 0, []
     for category in categories:
         for index in range(instances):

@@ -144,6 +144,56 @@ def test_resume_rebuilds_what_is_missing_and_refuses_other_settings(fixture_spli
         make_split(stray, ["cat_a"], seed=3, instance_factory=_fixture_factory(quirks_dir), **SMALL)
 
 
+def test_resume_removes_temporaries_an_interrupted_run_left(fixture_split, tmp_path, quirks_dir):
+    """Killed while a model was being written (its temporary folder stays) and while a file was
+    being written (its .tmp stays): resuming removes them, so the folder matches an uninterrupted run."""
+    out, _ = fixture_split
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    reference = _digests(copy)
+    (copy / "manifest.json").unlink()
+    shutil.rmtree(copy / "models" / "cat_a_001")
+    half = copy / "models" / ".cat_a_001.k3j2h1g0"
+    (half / "instance").mkdir(parents=True)
+    (half / "instance" / "mobility.urdf").write_text("<robot name='half")
+    (copy / "models" / ".cat_b_000.abcd1234").mkdir()  # the model was renamed into place, its folder not yet removed
+    (copy / "test" / ".cat_b_000_v01.gt.json.x8y7z6.tmp").write_text("{")
+    (copy / ".manifest.json.q1w2e3.tmp").write_text("{")
+    (copy / ".make-config.json").write_text(json.dumps(json.loads((out / "manifest.json").read_text())["config"], indent=1, sort_keys=True) + "\n")
+    make_split(copy, ["cat_a", "cat_b"], seed=3, instance_factory=_fixture_factory(quirks_dir), **SMALL)
+    assert _digests(copy) == reference
+    assert sorted(p.name for p in copy.rglob(".*")) == []
+
+
+def test_a_folder_written_again_in_the_same_process_serves_the_new_model(tmp_path):
+    """The model cache is keyed by the URDF file's identity, not its path only: regenerating a
+    folder with another seed renders, and loads, the model now on disk."""
+    pytest.importorskip("artpose.shapes")
+    from artpose.urdf import load_model
+
+    out = tmp_path / "bench"
+    make_split(out, ["laptop"], instances=1, views=1, seed=0, max_points=256)
+    first = load_split(out)[0].load_model()
+    shutil.rmtree(out)
+    make_split(out, ["laptop"], instances=1, views=1, seed=1, max_points=256)
+    case = load_split(out)[0]
+    on_disk = load_model(case.model_path)
+    assert on_disk.movable_joints[0].range != first.movable_joints[0].range  # another instance indeed
+    assert case.load_model().movable_joints[0].range == on_disk.movable_joints[0].range
+    np.testing.assert_array_equal(case.load_model().parts[0].mesh.vertices, on_disk.parts[0].mesh.vertices)
+    # and the observation was rendered from it: its points lie on the on-disk model's links
+    trimesh = pytest.importorskip("trimesh")
+    from artpose.geometry import transform_points
+
+    observation, truth = case.load_observation(), case.load_ground_truth()
+    for index, name in enumerate(observation.link_names):
+        mesh, points = on_disk.links[name].mesh, observation.points[observation.labels == index]
+        if mesh.is_empty or len(points) < 20:
+            continue
+        posed = trimesh.Trimesh(transform_points(truth.camera_T_link[name], mesh.vertices), mesh.faces, process=False)
+        assert np.median(trimesh.proximity.closest_point(posed, points)[1]) < 0.005 * on_disk.diagonal, name
+
+
 def test_load_split_errors(fixture_split, tmp_path):
     out, _ = fixture_split
     with pytest.raises(DataError, match="manifest"):
@@ -192,6 +242,23 @@ def test_bad_settings_raise(tmp_path, quirks_dir):
         make_split(tmp_path / "c", None, instance_factory=factory)
     with pytest.raises(ConfigError, match="expected names from"):
         make_split(tmp_path / "d", ["teapot"])
+
+
+@pytest.mark.parametrize("setting, match", [
+    (dict(max_points=0), "max_points"), (dict(max_points=2.5), "max_points"), (dict(seed=-1), "seed"),
+    (dict(distance_range=(2.0, 1.0)), "distance_range"), (dict(distance_range=(0.0, 1.0)), "distance_range"),
+    (dict(elevation_range=(60.0, 10.0)), "elevation_range"), (dict(azimuth_range=(0.0, float("nan"))), "azimuth_range"),
+])
+def test_bad_settings_are_refused_before_anything_is_written(tmp_path, quirks_dir, setting, match):
+    """A bad setting writes nothing, so the corrected command then runs (not refused as 'an
+    unfinished benchmark made with other settings')."""
+    factory = _fixture_factory(quirks_dir)
+    out = tmp_path / "bench"
+    with pytest.raises(ConfigError, match=match):
+        make_split(out, ["cat_a"], instances=1, views=1, instance_factory=factory, **{"max_points": 64, **setting})
+    assert not out.exists() or not any(out.iterdir())
+    manifest = make_split(out, ["cat_a"], instances=1, views=1, max_points=64, instance_factory=factory)
+    assert len(manifest["cases"]) == 1
 
 
 def test_procedural_categories_make_a_deterministic_split(tmp_path):
