@@ -59,7 +59,10 @@ class Observation:
                 f"labels: expected values in [0, {len(names)}) indexing link_names, got range [{labels.min()}, {labels.max()}]"
             )
         if self.init_root_pose is not None:
-            pose = np.asarray(self.init_root_pose, dtype=float)
+            pose = np.asarray(self.init_root_pose)
+            if not np.issubdtype(pose.dtype, np.number) or np.issubdtype(pose.dtype, np.complexfloating):
+                raise ObservationError(f"init_root_pose: expected a real numeric 4x4 transform, got dtype {pose.dtype}")
+            pose = pose.astype(float, copy=False)
             if pose.shape != (4, 4) or not is_rigid(pose, tol=1e-4):
                 raise ObservationError("init_root_pose: expected a finite rigid 4x4 transform")
             self.init_root_pose = pose

@@ -336,10 +336,11 @@ def render(
     if len(hits.points_camera) == 0:
         raise ObservationError(f"{model.name}: expected the object in view of the camera, no ray hit it")
 
-    # cap the count by seeded subsampling; outliers take their share of the cap
+    # cap the count by seeded subsampling; outliers take their share of the cap, leaving at least
+    # one surface point (their labels come from it), so the total never exceeds the cap
     n_total = min(len(hits.points_camera), max_points)
-    n_outliers = int(round(noise.outlier_fraction * n_total))
-    n_surface = max(n_total - n_outliers, 1)
+    n_outliers = min(int(round(noise.outlier_fraction * n_total)), n_total - 1)
+    n_surface = n_total - n_outliers
     keep = np.sort(rng.choice(len(hits.points_camera), size=n_surface, replace=False))
     points = hits.points_camera[keep]
     true_links = hits.link_index[keep]

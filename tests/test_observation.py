@@ -47,6 +47,9 @@ def test_same_content_same_bytes(tmp_path):
         (dict(init_root_pose=np.ones((4, 4))), "rigid"),
         (dict(init_root_pose=np.full((4, 4), np.nan)), "rigid"),
         (dict(points=np.array([["a", "b", "c"]] * 10)), "float"),
+        (dict(init_root_pose=np.full((4, 4), "x")), "real numeric"),
+        (dict(init_root_pose=np.eye(4).astype(str)), "real numeric"),
+        (dict(init_root_pose=np.eye(4) + 0j), "real numeric"),
     ],
 )
 def test_bad_observations(over, match):
@@ -72,6 +75,18 @@ def test_bad_files(tmp_path):
     (tmp_path / "cut.npz").write_bytes(data[: len(data) // 2])
     with pytest.raises(ObservationError):
         load_observation(tmp_path / "cut.npz")
+
+
+def test_a_file_with_a_non_numeric_init_raises_the_observation_error(tmp_path):
+    from artpose.observation import npz_bytes
+
+    for name, init in (("text", np.full((4, 4), "x")), ("complex", np.eye(4) + 0j)):
+        obs = make_obs()
+        path = tmp_path / f"{name}.npz"
+        path.write_bytes(npz_bytes({"points": obs.points, "labels": obs.labels,
+                                    "link_names": np.array(obs.link_names), "init_root_pose": init}))
+        with pytest.raises(ObservationError, match=f"{path}: init_root_pose: expected a real numeric"):
+            load_observation(path)
 
 
 def test_unknown_link_names():

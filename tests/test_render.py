@@ -101,6 +101,16 @@ def test_same_seed_same_observation_and_the_cap_holds(two_boxes):
     assert not np.array_equal(a.points, c.points)
 
 
+@pytest.mark.parametrize("max_points, outlier_fraction", [(1, 0.6), (2, 0.9), (3, 0.99), (10, 0.95)])
+def test_outliers_never_push_the_count_past_the_cap(two_boxes, max_points, outlier_fraction):
+    camera_T_base = look_at([2.0, -2.0, 1.0], [0.3, 0.0, 0.0])
+    rendered = render(two_boxes, [0.3], camera_T_base, rng=0, noise=RenderNoise(outlier_fraction=outlier_fraction),
+                      max_points=max_points)
+    n_out = rendered.ground_truth.meta["outliers"]
+    assert len(rendered.observation.points) == max_points
+    assert n_out < max_points  # at least one surface point, whose labels the outliers take
+
+
 def test_depth_noise_moves_points_along_their_rays(two_boxes):
     q = np.array([0.4])
     camera_T_base = look_at([2.0, -2.5, 1.2], [0.4, 0.0, 0.0])
