@@ -300,15 +300,15 @@ def estimate_files(model_path: str | Path, observation_paths: list[str | Path], 
     max_observed = options.pop("max_observed_points", MAX_OBSERVED_POINTS)
     model = load_model(model_path)
     runner = get_method(method, **options)
-    for path in paths:  # every observation is checked before any is estimated, so a bad one leaves nothing written
-        observation = load_observation(path)
+    observations = []  # every observation is loaded and checked before any is estimated: a bad one leaves nothing written
+    for path in paths:
+        observation = downsample_large(load_observation(path), max_observed)
         observation.check_against(model.link_names)
         if observation.init_root_pose is None and getattr(runner, "needs_init", False):
             raise _no_init_error(method, f"{path}: ")
+        observations.append(observation)
     out = []
-    for done, (path, target) in enumerate(zip(paths, targets), start=1):
-        observation = downsample_large(load_observation(path), max_observed)
-        observation.check_against(model.link_names)
+    for done, (path, target, observation) in enumerate(zip(paths, targets, observations), start=1):
         start = time.perf_counter()
         result = runner.estimate(model, observation)
         result.time_s = time.perf_counter() - start
