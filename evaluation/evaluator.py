@@ -274,7 +274,10 @@ def _keyed_records(path: Path, records: Iterable[Any]) -> dict[tuple[str, str, s
     return keyed
 
 
-def _check_run_config(out_dir: Path, config: dict[str, Any]) -> None:
+def check_run_settings(out_dir: Path, config: dict[str, Any]) -> None:
+    """Write ``config`` (the settings a run's records depend on) to ``out_dir/run.json``, or, when
+    the folder holds an earlier run, raise ConfigError if any of them differs (a resume must not
+    mix records made under other settings)."""
     path = out_dir / RUN_FILE
     if path.is_file():
         try:
@@ -285,7 +288,7 @@ def _check_run_config(out_dir: Path, config: dict[str, Any]) -> None:
         if not isinstance(old, dict):
             raise DataError(f"{path}: expected the run settings as a JSON object, got {type(old).__name__}; "
                             "fix or delete it, or use --fresh")
-        for key in ("seed", "max_angle_deg", "max_translation_frac", "split_dir"):
+        for key in config:
             if old.get(key) != config.get(key):
                 raise ConfigError(f"{out_dir}: holds a run with {key}={old.get(key)!r}, this one has "
                                   f"{config.get(key)!r}; expected the same settings to resume (use another --out)")
@@ -455,7 +458,7 @@ def evaluate(cases: Iterable[Any], methods: Sequence[str], out_dir: str | Path, 
         if fresh:
             results.unlink(missing_ok=True)
             (out_dir / RUN_FILE).unlink(missing_ok=True)
-        _check_run_config(out_dir, {"version": 1, "seed": seed, "max_angle_deg": max_angle_deg,
+        check_run_settings(out_dir, {"version": 1, "seed": seed, "max_angle_deg": max_angle_deg,
                                     "max_translation_frac": max_translation_frac, "split_dir": split_dir})
         done = _keyed_records(results, read_records(results, repair=True))
         if retry_failed and any(r["status"] != "ok" for r in done.values()):

@@ -29,6 +29,7 @@ import csv
 import io
 import json
 import logging
+import math
 import os
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -322,7 +323,7 @@ def run_robustness(split_dir: str | Path, methods: Sequence[str], out_dir: str |
     from artpose.data import load_split
     from artpose.registry import method_spec
     from evaluation.benchmark import subsample
-    from evaluation.evaluator import RunLock, read_records
+    from evaluation.evaluator import RUN_FILE, RunLock, check_run_settings, read_records
 
     axes = list(axes or AXES)
     for axis in axes:
@@ -346,6 +347,10 @@ def run_robustness(split_dir: str | Path, methods: Sequence[str], out_dir: str |
         results = out_dir / RESULTS_FILE
         if fresh:
             results.unlink(missing_ok=True)
+            (out_dir / RUN_FILE).unlink(missing_ok=True)
+        # records are keyed by (method, case, axis, level): a resume under another seed or split would mix them
+        check_run_settings(out_dir, {"kind": "robustness", "seed": seed, "split_dir": str(Path(split_dir).resolve()),
+                                     "split": split})
         # failed points are run again (a checkpoint may have appeared since); the newest record wins
         done = {_key(r) for r in read_records(results, repair=True) if r["status"] == "ok"}
         tasks = []
@@ -399,6 +404,9 @@ def summarise(records: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
         for axis in axes:
             if axis not in ("points", "init_error", "depth_noise") and any(k[1] == axis for k in by_key):
                 by_key.setdefault((r["method"], axis, 0.0), []).append(r)
+    if not any(r["axis"] == "depth_noise" and r["level"] > 0 for r in records):
+        # the clean records alone: depth noise was not asked for, they serve the other axes' level 0
+        by_key = {k: v for k, v in by_key.items() if k[1] != "depth_noise"}
     rows = []
     for (method, axis, level), group in sorted(by_key.items()):
         ok = [r for r in group if r["status"] == "ok"]
@@ -447,6 +455,17 @@ def format_tables(rows: Sequence[Mapping[str, Any]], metric: str = "part_success
     return "\n".join(out)
 
 
+def _finite_or_null(value: Any) -> Any:
+    """``value`` with every non-finite float as None (null): JSON has no NaN."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _finite_or_null(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite_or_null(v) for v in value]
+    return value
+
+
 def write_curves(records: Sequence[Mapping[str, Any]], out_dir: str | Path, img_dir: str | Path | None = None,
                  prefix: str = "robustness_") -> dict[str, Path]:
     """``curves.csv`` and ``summary.json`` in ``out_dir``, one PNG per axis in ``img_dir`` (default
@@ -465,7 +484,8 @@ def write_curves(records: Sequence[Mapping[str, Any]], out_dir: str | Path, img_
     written = {"csv": out_dir / "curves.csv", "summary": out_dir / "summary.json", "tables": out_dir / "tables.md"}
     atomic_write_text(written["csv"], buffer.getvalue())
     atomic_write_text(written["tables"], format_tables(rows))
-    atomic_write_text(written["summary"], json.dumps({"rows": rows, "target": target_check(rows)}, indent=1))
+    atomic_write_text(written["summary"], json.dumps(_finite_or_null({"rows": rows, "target": target_check(rows)}),
+                                                     indent=1, allow_nan=False))
     # methods that never produced an estimate (no checkpoint, ...) stay in the tables, not in the plots
     methods = sorted({r["method"] for r in rows if r["failed"] < r["cases"]})
     styles = ["-", "--", "-.", ":"]

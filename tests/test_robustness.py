@@ -114,6 +114,29 @@ def test_summary_target_and_plots(tmp_path):
     written = write_curves(records, tmp_path)
     assert (tmp_path / "curves.csv").read_text().startswith("method,axis,level")
     assert written["combined"].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # no depth-noise levels were run: the clean records serve the other axes only
+    assert "depth_noise" not in written and not any(r["axis"] == "depth_noise" for r in summarise(records))
+    # strict JSON: the failed point's mean error is null, not NaN
+    import json
+
+    summary = json.loads((tmp_path / "summary.json").read_text(), parse_constant=lambda c: pytest.fail(c))
+    failed = [r for r in summary["rows"] if r["axis"] == "outliers" and r["level"] == 0.5]
+    assert failed[0]["rot_err_deg"] is None
+
+
+def test_a_robustness_run_resumes_only_under_the_same_settings(tmp_path_factory, tmp_path):
+    from _eval_helpers import tiny_split
+    from artpose.errors import ConfigError
+    from evaluation.robustness import run_robustness
+
+    split = tiny_split(tmp_path_factory)
+    run = dict(axes=["outliers"], per_category=1, categories=["oven"])
+    first = run_robustness(split, ["icp"], tmp_path / "run", **run)
+    assert first and all(r["seed"] == 0 for r in first)
+    with pytest.raises(ConfigError, match="seed"):
+        run_robustness(split, ["icp"], tmp_path / "run", seed=1, **run)
+    again = run_robustness(split, ["icp"], tmp_path / "run", seed=1, fresh=True, **run)
+    assert all(r["seed"] == 1 for r in again)
 
 
 def test_robust_weighting_keeps_icp_gtsam_on_20pct_outliers_and_10pct_flips(tmp_path_factory, tmp_path):
