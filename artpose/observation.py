@@ -178,8 +178,19 @@ def ground_truth_path(observation_path: str | Path) -> Path:
     return p.with_name(p.stem + ".gt.json")
 
 
+def _file_mode() -> int:
+    """The mode a plain ``open`` would give a new file under this process's umask (mkstemp's is 0600)."""
+    umask = os.umask(0)
+    os.umask(umask)
+    return 0o666 & ~umask
+
+
+_FILE_MODE = _file_mode()
+
+
 def atomic_write_bytes(path: str | Path, data: bytes) -> None:
-    """Write a file whole or not at all: a temporary file in the same folder, then rename."""
+    """Write a file whole or not at all: a temporary file in the same folder, then rename. The
+    file gets the permissions a plain ``open`` would give it (the umask's)."""
     path = Path(path)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -189,6 +200,7 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> None:
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
+        os.chmod(tmp, _FILE_MODE)
         os.replace(tmp, path)
     except BaseException as exc:
         try:

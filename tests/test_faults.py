@@ -125,6 +125,10 @@ def test_atomic_writes_leave_the_old_file_or_the_new_one(tmp_path, monkeypatch):
     monkeypatch.undo()
     Estimate("m", {}, {}).save(target)
     assert json.loads(target.read_text())["method"] == "m"
+    # the permissions a plain open() gives under the umask (not mkstemp's 0600)
+    umask = os.umask(0)
+    os.umask(umask)
+    assert target.stat().st_mode & 0o777 == 0o666 & ~umask
     # every writer of results, reports, curves and checkpoints goes through the atomic helpers
     root = Path(__file__).resolve().parents[1]
     for name in ("evaluation/evaluator.py", "evaluation/report.py", "evaluation/robustness.py",
