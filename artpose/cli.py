@@ -208,7 +208,7 @@ def evaluate_cmd(
 
 @app.command("benchmark")
 def benchmark_cmd(
-    preset: str = typer.Option("default", "--preset", help="default (a few cases per category, ~5 min on 2 cores) or full."),
+    preset: str = typer.Option("default", "--preset", help="default (3 test cases per category, about 1 min on 2 cores) or full (every test case)."),
     methods: Optional[str] = typer.Option(None, "--methods", help="Comma-separated methods or variants NAME[key=value;...] (default: every registered one)."),
     protocol: str = typer.Option("both", "--protocol", help="refine, global or both."),
     data: Path = typer.Option(Path("data/builtin"), "--data", help="Benchmark folder; made with defaults when missing."),

@@ -24,6 +24,7 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 import torch
@@ -198,6 +199,14 @@ def cube_rotations() -> np.ndarray:
     return np.stack(mats)
 
 
+@lru_cache(maxsize=1)
+def _import_optimisers() -> None:
+    """Build a throw-away Adam once per process: a process's first torch optimiser imports
+    torch._dynamo (~1 s here). Done when the method is built, so an estimate's time leaves the
+    import out, as the estimate contract says."""
+    torch.optim.Adam([torch.nn.Parameter(torch.zeros(1))])
+
+
 class KeypointEstimator:
     """Keypoint matches + torch joint optimisation of root pose and joint states (see module doc)."""
 
@@ -206,6 +215,7 @@ class KeypointEstimator:
 
     def __init__(self, config: KeypointConfig | None = None, **options):
         self.config = _configure(KeypointConfig, config, options)
+        _import_optimisers()
 
     # -------------------------------------------------------------- data
     def _problem(self, model: ArticulatedObject, observation: Observation) -> dict:

@@ -126,3 +126,15 @@ def test_bad_input_raises(quirks_model):
         KeypointEstimator(lr=-1.0)
     with pytest.raises(ConfigError, match="unknown options"):
         KeypointEstimator(no_such_option=1)
+
+
+def test_building_the_method_pays_torchs_optimiser_imports_not_the_first_estimate():
+    """A process's first torch optimiser imports torch._dynamo (~1 s): the constructor does it, so
+    the estimate contract's time_s (imports excluded) holds for the first estimate too."""
+    import subprocess
+    import sys
+
+    code = ("import sys; from baselines.keypoint import KeypointEstimator; before = 'torch._dynamo' in sys.modules; "
+            "KeypointEstimator(); print(before, 'torch._dynamo' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    assert out == ["False", "True"]
