@@ -11,7 +11,7 @@ from typing import Any
 
 __all__ = ["register", "make_reaper"]
 
-_REGISTRAR_OPTIONS = ("checkpoint", "max_steps", "num_points", "seed", "threads", "scale", "level_budget", "residual_points",
+_REGISTRAR_OPTIONS = ("checkpoint", "max_steps", "num_points", "seed", "threads", "scale", "inlier_frac", "level_budget", "residual_points",
                       "ensemble", "trace", "dense_points", "point_cloud_checkpoint", "levels")
 
 

@@ -272,3 +272,14 @@ def test_association_prefers_a_facing_point_and_marks_a_match_without_one_as_far
     some[2] = [0.0, 0.0, 1.0]  # the third nearest faces the camera
     dist, idx = associate(NearestNeighbours(points), some, observed, camera, k=6)
     assert idx.tolist() == [2] and dist == pytest.approx([1.9])
+
+
+def test_initial_states_clip_bounded_joints_and_wrap_continuous_ones(quirks_model):
+    from artpose.kinematics.gtsam_solver import initial_states
+
+    model = quirks_model
+    kinds = [j.bounded for j in model.movable_joints]
+    assert kinds == [True, True, False]  # door, helper, knob (continuous)
+    q = initial_states(model, np.array([3.0, 0.5, 7.0]))
+    assert q[0] == model.movable_joints[0].range[1] and q[1] == model.movable_joints[1].range[1]
+    assert q[2] == pytest.approx(7.0 - 2 * np.pi)

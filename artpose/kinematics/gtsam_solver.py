@@ -148,10 +148,9 @@ def unobserved_parts(model: ArticulatedObject, observed: list[np.ndarray], has_g
 
 
 def initial_states(model: ArticulatedObject, q_init: np.ndarray | None) -> np.ndarray:
-    """q_init (clipped to the limits) or every joint's prior state."""
+    """q_init (clipped to the limits, continuous joints wrapped to [-pi, pi)) or every joint's prior state."""
     if q_init is not None:
-        q = np.asarray(model.configuration(q_init), dtype=float).copy()
-        return np.array([j.clip(v) for j, v in zip(model.movable_joints, q)], dtype=float)
+        return _wrap(model, np.asarray(model.configuration(q_init), dtype=float).copy())
     return np.array([prior_state(j) for j in model.movable_joints], dtype=float)
 
 
