@@ -283,3 +283,22 @@ def test_initial_states_clip_bounded_joints_and_wrap_continuous_ones(quirks_mode
     q = initial_states(model, np.array([3.0, 0.5, 7.0]))
     assert q[0] == model.movable_joints[0].range[1] and q[1] == model.movable_joints[1].range[1]
     assert q[2] == pytest.approx(7.0 - 2 * np.pi)
+
+
+def test_joint_scans_respect_the_kind_of_joint():
+    """A continuous joint scans its circle and centres an allowed arc across +-pi on pi; an
+    unlimited prismatic joint (built in code) scans its range in metres; one state is the prior."""
+    from artpose.model import Joint, JointType
+
+    z = np.array([0.0, 0.0, 1.0])
+    knob = Joint("knob", JointType.CONTINUOUS, "a", "b", np.eye(4), z)
+    states = joint_candidates(knob, 72)
+    off_pi = np.abs(np.angle(np.exp(1j * (states - np.pi))))
+    allowed = np.where(off_pi < 0.6, 0.0, 1.0)
+    assert abs(abs(feasible_state(states, allowed, circular=True)) - np.pi) < 1e-9
+    slide = Joint("slide", JointType.PRISMATIC, "a", "b", np.eye(4), z)
+    assert not slide.bounded
+    np.testing.assert_allclose(joint_candidates(slide, 5)[[0, -1]], slide.range)
+    door = Joint("door", JointType.REVOLUTE, "a", "b", np.eye(4), z, 0.0, 1.2)
+    np.testing.assert_allclose(joint_candidates(door, 1), [0.6])
+    np.testing.assert_allclose(joint_candidates(knob, 1), [0.0])

@@ -27,7 +27,9 @@ class KinematicSolution:
 
     camera_T_root: 4x4 pose of the URDF root link in the camera frame (metres).
     q: (J,) joint states in ``model.joint_names`` order (radians or metres).
-    unobserved_parts: frame links of parts with no observed points (their state is the prior).
+    unobserved_parts: frame links of parts with geometry but no observed points (and of geometry-less
+        parts whose whole subtree is unseen). Such a part's state comes from what its subtree shows
+        (a hidden door moves a seen knob), the free-space check (GTSAM), or else the prior.
     cost: the solver's final cost in metres (mean distance of observed points to the model; lower
         is better; comparable only within one solver).
     extras: solver details (iterations, candidate costs, ...).
@@ -55,7 +57,7 @@ class ChildSolver(Protocol):
 
 
 def __getattr__(name: str):
-    # solvers load lazily: gtsam is imported only when the joint solver is used
+    # solvers load lazily: the GTSAM solver, and the energy solver that shares its helpers, import gtsam
     if name == "GtsamJointSolver":
         from artpose.kinematics.gtsam_solver import GtsamJointSolver
 

@@ -4,7 +4,8 @@ For child k, E_k(theta) = mean over the moved model points of their distance to 
 plus mean over the observed points of their distance to the moved model (two-sided chamfer). Children
 are solved parents first, each from a coarse scan of its whole range (vectorised over the candidate
 states) followed by a bounded scalar search between the best grid point's neighbours. A part without
-observed points keeps its prior state; a geometry-less helper part is scored on its subtree.
+observed points is scored on its subtree's observed points (a hidden door by its seen knob) and keeps
+its prior state when the whole subtree is unseen; a geometry-less helper part is scored on its subtree.
 """
 from __future__ import annotations
 

@@ -11,21 +11,29 @@ import numpy as np
 from artpose.geometry import NearestNeighbours, invert_pose, transform_points
 from artpose.model import ArticulatedObject, Joint, JointType
 
-__all__ = ["joint_candidates", "prior_state", "scan_joint", "refine_scan", "whole_object_cost", "FreeSpace",
+__all__ = ["joint_candidates", "prior_state", "is_circular", "scan_joint", "refine_scan", "whole_object_cost", "FreeSpace",
            "free_space_scan", "feasible_state"]
 
 
+def is_circular(joint: Joint) -> bool:
+    """A joint whose states are angles on a whole circle (continuous, or angular without limits)."""
+    return joint.type is JointType.CONTINUOUS or (joint.is_angular and not joint.bounded)
+
+
 def joint_candidates(joint: Joint, count: int) -> np.ndarray:
-    """``count`` states covering the joint's range (a continuous joint's circle without repeat)."""
-    lo, hi = joint.range
-    if joint.type is JointType.CONTINUOUS or not joint.bounded:
+    """``count`` states covering the joint's range (a continuous joint's circle without repeat; one
+    state: the prior, :func:`prior_state`)."""
+    if count == 1:
+        return np.array([prior_state(joint)])
+    if is_circular(joint):
         return np.linspace(-np.pi, np.pi, count, endpoint=False)
+    lo, hi = joint.range
     return np.linspace(lo, hi, count)
 
 
 def prior_state(joint: Joint) -> float:
     """The state assumed for a joint nothing observes: its range centre (0 when continuous)."""
-    if joint.type is JointType.CONTINUOUS or not joint.bounded:
+    if is_circular(joint):
         return 0.0
     lo, hi = joint.range
     return 0.5 * (lo + hi)
@@ -159,9 +167,15 @@ def free_space_scan(model: ArticulatedObject, part: int, camera_T_root: np.ndarr
     return free_space.violations(moved, normals)
 
 
-def feasible_state(states: np.ndarray, violations: np.ndarray, tolerance: float = 0.02) -> float:
+def feasible_state(states: np.ndarray, violations: np.ndarray, tolerance: float = 0.02,
+                   circular: bool = False) -> float:
     """The state a part nothing (or little) sees most likely has: among the states whose
-    violations are within ``tolerance`` of the least, the one nearest their midpoint."""
-    ok = np.flatnonzero(violations <= violations.min() + tolerance)
-    mid = 0.5 * (states[ok].min() + states[ok].max())
-    return float(states[ok][np.argmin(np.abs(states[ok] - mid))])
+    violations are within ``tolerance`` of the least, the one nearest their midpoint. ``circular``
+    (a continuous joint's angles): the midpoint is their circular mean, and nearness is the angle
+    between, so allowed states on both sides of +-pi centre on pi, not on one edge."""
+    ok = states[np.flatnonzero(violations <= violations.min() + tolerance)]
+    if not circular:
+        mid = 0.5 * (ok.min() + ok.max())
+        return float(ok[np.argmin(np.abs(ok - mid))])
+    mid = np.arctan2(np.sin(ok).sum(), np.cos(ok).sum())
+    return float(ok[np.argmin(np.abs(np.angle(np.exp(1j * (ok - mid)))))])
