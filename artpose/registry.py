@@ -115,11 +115,16 @@ def get_method(name: str, **options: Any) -> Any:
     spec, merged = check_method(name, **options)
     try:
         return spec.factory(**merged)
-    except TypeError as exc:  # an option passed on through **options to a callee that lacks it
+    except TypeError as exc:  # an option passed on through **options to a callee that lacks it, or one the
+        # method fixes itself (an alias's name, a row's solver): "got multiple values for argument 'x'"
         found = re.search(r"unexpected keyword argument '(\w+)'", str(exc))
-        if found is None or found.group(1) not in merged:
-            raise
-        raise _unknown_options(name, [found.group(1)], accepted_options(spec), f" ({exc})") from None
+        if found is not None and found.group(1) in merged:
+            raise _unknown_options(name, [found.group(1)], accepted_options(spec), f" ({exc})") from None
+        fixed = re.search(r"multiple values for (?:keyword )?argument '(\w+)'", str(exc))
+        if fixed is not None and fixed.group(1) in merged:
+            raise ConfigError(f"method {name!r}: option {fixed.group(1)!r} is set by the method itself; "
+                              "expected it left out") from None
+        raise
 
 
 def parse_method(spec: str) -> tuple[str, dict[str, Any]]:

@@ -99,13 +99,22 @@ def joint_offset(model: ArticulatedObject, joint: Joint) -> np.ndarray:
 def joint_state_from_relative_pose(joint: Joint, joint_T_child: np.ndarray) -> float:
     """The state of ``joint`` closest to a measured joint_T_child (4x4): the rotation about the
     axis that best matches the measured rotation (revolute, continuous), or the translation
-    projected on the axis (prismatic), clipped to the limits."""
+    projected on the axis (prismatic), clipped to the limits. An angle is taken modulo 2 pi: the
+    turn inside the limits (which may reach beyond +-pi), else the limit nearer on the circle."""
     if joint.is_angular:
         axis = joint.axis
         k = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
         rotation = joint_T_child[:3, :3]
         # maximise trace(R(theta)^T R) = const + sin(theta) <K, R> + cos(theta) (a'Ra - tr R)
         value = float(np.arctan2(np.sum(k * rotation), np.trace(rotation) - axis @ rotation @ axis))
+        if joint.bounded:
+            lo, hi = joint.range
+            turned = value + 2 * np.pi * np.ceil((lo - value) / (2 * np.pi))  # the first turn at or above lo
+            if turned <= hi:
+                return float(turned)
+            gap = [abs(float(np.angle(np.exp(1j * (value - limit))))) for limit in (lo, hi)]
+            return float(lo if gap[0] <= gap[1] else hi)
+        return value
     elif joint.type is JointType.PRISMATIC:
         value = float(joint.axis @ joint_T_child[:3, 3])
     else:
@@ -225,6 +234,7 @@ class KinematicFit:
         joints = model.movable_joints
         lower = np.array([j.range[0] if j.bounded else -np.inf for j in joints])
         upper = np.array([j.range[1] if j.bounded else np.inf for j in joints])
+        circular = np.array([j.is_angular and not j.bounded for j in joints], dtype=bool)
         span = np.where(np.isfinite(upper - lower), upper - lower, 1.0)
         lower_b, upper_b = lower - 1e-9 * span, upper + 1e-9 * span
         lower_b[lower_b == upper_b] -= 1e-9
@@ -275,6 +285,7 @@ class KinematicFit:
             root = make_pose(rotvec_to_matrix(x[:3]) @ root[:3, :3], root[:3, 3] + x[3:6] * self.scale_m)
             step = np.abs(x - x0)
             q = np.clip(x[6:], lower, upper)
+            q[circular] = np.angle(np.exp(1j * q[circular]))  # continuous joints back to [-pi, pi]
             if step[:3].max() < 1e-4 and step[3:6].max() < 1e-4 and (len(q) == 0 or step[6:].max() < 1e-4):
                 break
         return root, q

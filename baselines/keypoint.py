@@ -154,6 +154,9 @@ class KeypointConfig:
                               "and polish_rounds >= 0")
         if self.lr <= 0 or self.robust_scale <= 0:
             raise ConfigError("KeypointConfig: expected lr > 0 and robust_scale > 0")
+        if self.reassign_every < 1 or not self.divisions > 0:
+            raise ConfigError(f"KeypointConfig: expected reassign_every >= 1 and divisions > 0, "
+                              f"got {self.reassign_every}, {self.divisions}")
 
 
 def _slices(sorted_parts: np.ndarray) -> dict[int, tuple[int, int]]:

@@ -58,6 +58,9 @@ ROOTS: dict[str, tuple[Any, bool, str, str]] = {
     "fpfh-ransac+icp": (_fpfh_icp, True, "global", "FPFH features + RANSAC global pose, refined by ICP"),
 }
 
+_SEEDED_ROOTS = ("fpfh-ransac+icp",)
+"""roots whose registrar takes a ``seed`` (RANSAC's); the option seeds it and the child solver."""
+
 SOLVERS = {
     "gtsam": "GTSAM joint solve of root pose and joint states",
     "energy": "per-child two-sided chamfer energy, root fixed (paper Eq. 3)",
@@ -81,6 +84,8 @@ def make_estimator(root: str, solver: str = "gtsam", name: str | None = None, **
     cls = GtsamJointSolver if solver == "gtsam" else EnergySolver
     solver_fields = {f.name for f in dataclasses.fields(cls)} - {"name"}
     solver_options = {k: options.pop(k) for k in list(options) if k in solver_fields}
+    if root in _SEEDED_ROOTS and "seed" in solver_options:  # seed seeds the registrar as well as the solver
+        options["seed"] = solver_options["seed"]
     estimator_options = {k: options.pop(k) for k in ("root_points", "min_root_points", "max_root_target")
                          if k in options}
     registrar = ROOTS[root][0](**options)

@@ -50,6 +50,29 @@ def test_joint_state_from_relative_pose_round_trip(axis, value, kind):
     assert joint_state_from_relative_pose(joint, joint.motion(value)) == pytest.approx(value, abs=1e-9)
 
 
+@pytest.mark.parametrize("limits, value, expected", [((0.0, 5.0), 4.0, 4.0), ((-4.0, -3.5), -3.8, -3.8),
+                                                     ((0.0, 1.5), 1.2, 1.2), ((0.0, 1.5), -3.0, 1.5),
+                                                     ((0.0, 1.5), -0.3, 0.0)])
+def test_revolute_states_are_read_modulo_a_turn_within_limits_beyond_pi(limits, value, expected):
+    """The measured angle's turn inside the limits, else the limit nearer on the circle (-3.0 rad
+    is 1.78 rad from 1.5 the short way round, 3.0 from 0)."""
+    joint = Joint("j", JointType.REVOLUTE, "a", "b", np.eye(4), np.array([0.0, 0.0, 1.0]), *limits)
+    assert joint_state_from_relative_pose(joint, joint.motion(value)) == pytest.approx(expected, abs=1e-9)
+
+
+def test_fixed_options_and_seeds_of_the_registered_rows():
+    from artpose.registry import get_method
+
+    with pytest.raises(ConfigError, match="'name' is set by the method"):
+        get_method("icp[name=x]")
+    with pytest.raises(ConfigError, match="'solver' is set by the method"):
+        get_method("dense[solver=lsq]")
+    fpfh = get_method("fpfh-ransac+icp", seed=7)
+    assert fpfh.root_registrar.global_registrar.seed == 7 and fpfh.child_solver.seed == 7
+    with pytest.raises(ConfigError, match="reassign_every"):
+        get_method("keypoint", reassign_every=0)
+
+
 def test_joint_state_clips_to_limits_and_ignores_off_axis_motion():
     joint = Joint("j", JointType.REVOLUTE, "a", "b", np.eye(4), np.array([0.0, 0.0, 1.0]), 0.0, 1.0)
     assert joint_state_from_relative_pose(joint, joint.motion(1.4)) == pytest.approx(1.0)
