@@ -210,7 +210,7 @@ class Estimator:
         return self._sources[model]
 
     def _whole_source(self, model: ArticulatedObject) -> np.ndarray:
-        from artpose.kinematics.gtsam_solver import initial_states
+        from artpose.kinematics.states import initial_states
 
         return model.sample_surface(self.root_points, self.seed, initial_states(model, None))[0]
 

@@ -302,3 +302,12 @@ def test_joint_scans_respect_the_kind_of_joint():
     door = Joint("door", JointType.REVOLUTE, "a", "b", np.eye(4), z, 0.0, 1.2)
     np.testing.assert_allclose(joint_candidates(door, 1), [0.6])
     np.testing.assert_allclose(joint_candidates(knob, 1), [0.0])
+
+
+def test_the_energy_solver_does_not_load_gtsam():
+    import subprocess
+    import sys
+
+    code = "import sys; from artpose.kinematics import EnergySolver; EnergySolver(); print('gtsam' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
+    assert out == "False"

@@ -57,7 +57,7 @@ class ChildSolver(Protocol):
 
 
 def __getattr__(name: str):
-    # solvers load lazily: the GTSAM solver, and the energy solver that shares its helpers, import gtsam
+    # solvers load lazily: gtsam is imported only when the joint solver is used
     if name == "GtsamJointSolver":
         from artpose.kinematics.gtsam_solver import GtsamJointSolver
 

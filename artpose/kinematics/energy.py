@@ -17,7 +17,7 @@ from scipy.optimize import minimize_scalar
 
 from artpose.geometry import NearestNeighbours
 from artpose.kinematics import KinematicSolution
-from artpose.kinematics.gtsam_solver import initial_states, unobserved_parts
+from artpose.kinematics.states import initial_states, unobserved_parts
 from artpose.kinematics.samples import observed_by_part, part_samples, subsample
 from artpose.kinematics.scan import scan_joint
 from artpose.kinematics.tree import KinematicTree

@@ -30,8 +30,9 @@ import numpy as np
 from artpose.geometry import axis_angle_matrix, invert_pose, make_pose, matrix_to_rotvec
 from artpose.kinematics import KinematicSolution
 from artpose.kinematics.samples import observed_by_part, part_samples, subsample
-from artpose.kinematics.scan import (FreeSpace, feasible_state, free_space_scan, is_circular, joint_candidates, prior_state,
+from artpose.kinematics.scan import (FreeSpace, feasible_state, free_space_scan, is_circular, joint_candidates,
                                      refine_scan, scan_joint, whole_object_cost)
+from artpose.kinematics.states import initial_states, unobserved_parts, wrap_states  # noqa: F401  (re-exported)
 from artpose.kinematics.tree import KinematicTree
 from artpose.model import ArticulatedObject
 from artpose.observation import Observation
@@ -132,36 +133,6 @@ def associate(tree, normals: np.ndarray, points_part: np.ndarray, camera_in_part
     first = np.where(facing.any(axis=1), np.argmax(facing, axis=1), k - 1)
     rows = np.arange(len(points_part))
     return dist[rows, first], idx[rows, first]
-
-
-def unobserved_parts(model: ArticulatedObject, observed: list[np.ndarray], has_geometry: list[bool]) -> list[str]:
-    """Frame links of the parts that no observed point constrains: a part with geometry but no
-    points, or a geometry-less helper part whose whole subtree is unseen."""
-    tree = KinematicTree(model)
-    out = []
-    for p, part in enumerate(model.parts):
-        if len(observed[p]):
-            continue
-        if has_geometry[p] or not any(len(observed[s]) for s in tree.subtree(p)):
-            out.append(part.frame_link)
-    return out
-
-
-def initial_states(model: ArticulatedObject, q_init: np.ndarray | None) -> np.ndarray:
-    """q_init (clipped to the limits, continuous joints wrapped to [-pi, pi)) or every joint's prior state."""
-    if q_init is not None:
-        return _wrap(model, np.asarray(model.configuration(q_init), dtype=float).copy())
-    return np.array([prior_state(j) for j in model.movable_joints], dtype=float)
-
-
-def _wrap(model: ArticulatedObject, q: np.ndarray) -> np.ndarray:
-    out = q.copy()
-    for j, joint in enumerate(model.movable_joints):
-        if joint.bounded:
-            out[j] = float(joint.clip(out[j]))
-        elif joint.is_angular:
-            out[j] = (out[j] + np.pi) % (2 * np.pi) - np.pi
-    return out
 
 
 @dataclass
@@ -379,7 +350,7 @@ class GtsamJointSolver:
                 log.warning("joint solve: LM failed (%s); keeping the previous estimate", exc)
                 settled = True
                 break
-            new_q = _wrap(model, new_q)
+            new_q = wrap_states(model, new_q)
             step_rot = float(np.linalg.norm(matrix_to_rotvec(camera_T_root[:3, :3].T @ new_root[:3, :3])))
             step_trans = float(np.linalg.norm(new_root[:3, 3] - camera_T_root[:3, 3]))
             step_q = float(np.max(np.abs(new_q - q))) if len(q) else 0.0
