@@ -16,8 +16,13 @@ __all__ = [
     "rotvec_to_matrix", "matrix_to_rotvec", "rotation_angle", "rotation_error_deg",
     "is_rigid", "check_rigid", "project_to_rigid", "random_rotation", "perturb_pose",
     "chamfer_distance", "directed_distances", "batched_chamfer", "NearestNeighbours",
-    "bounding_box_diagonal",
+    "bounding_box_diagonal", "wrap_angle",
 ]
+
+
+def wrap_angle(angle: np.ndarray | float) -> np.ndarray:
+    """Angles (radians) wrapped to [-pi, pi)."""
+    return (np.asarray(angle, dtype=float) + np.pi) % (2.0 * np.pi) - np.pi
 
 
 def make_pose(rotation: np.ndarray | None = None, translation: np.ndarray | None = None) -> np.ndarray:

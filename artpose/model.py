@@ -120,6 +120,11 @@ class Joint:
         return (float(self.lower), float(self.upper))
 
     @property
+    def is_circular(self) -> bool:
+        """States are angles on a whole circle: a continuous joint, or an angular one without limits."""
+        return self.is_angular and not self.bounded
+
+    @property
     def bounded(self) -> bool:
         return self.type in (JointType.REVOLUTE, JointType.PRISMATIC) and self.lower is not None
 

@@ -31,7 +31,7 @@ from scipy.optimize import least_squares
 
 from artpose.errors import ConfigError, ObservationError
 from artpose.geometry import (NearestNeighbours, axis_angle_matrix, batched_chamfer, invert_pose,
-                              make_pose, rotation_error_deg, rotvec_to_matrix, transform_points)
+                              make_pose, rotation_error_deg, rotvec_to_matrix, transform_points, wrap_angle)
 from artpose.model import ArticulatedObject, Joint, JointType
 from artpose.observation import Observation
 from artpose.pipeline import Estimate
@@ -112,7 +112,7 @@ def joint_state_from_relative_pose(joint: Joint, joint_T_child: np.ndarray) -> f
             turned = value + 2 * np.pi * np.ceil((lo - value) / (2 * np.pi))  # the first turn at or above lo
             if turned <= hi:
                 return float(turned)
-            gap = [abs(float(np.angle(np.exp(1j * (value - limit))))) for limit in (lo, hi)]
+            gap = [abs(float(wrap_angle(value - limit))) for limit in (lo, hi)]
             return float(lo if gap[0] <= gap[1] else hi)
         return value
     elif joint.type is JointType.PRISMATIC:
@@ -234,7 +234,7 @@ class KinematicFit:
         joints = model.movable_joints
         lower = np.array([j.range[0] if j.bounded else -np.inf for j in joints])
         upper = np.array([j.range[1] if j.bounded else np.inf for j in joints])
-        circular = np.array([j.is_angular and not j.bounded for j in joints], dtype=bool)
+        circular = np.array([j.is_circular for j in joints], dtype=bool)
         span = np.where(np.isfinite(upper - lower), upper - lower, 1.0)
         lower_b, upper_b = lower - 1e-9 * span, upper + 1e-9 * span
         lower_b[lower_b == upper_b] -= 1e-9
@@ -285,7 +285,7 @@ class KinematicFit:
             root = make_pose(rotvec_to_matrix(x[:3]) @ root[:3, :3], root[:3, 3] + x[3:6] * self.scale_m)
             step = np.abs(x - x0)
             q = np.clip(x[6:], lower, upper)
-            q[circular] = np.angle(np.exp(1j * q[circular]))  # continuous joints back to [-pi, pi]
+            q[circular] = wrap_angle(q[circular])  # continuous joints back to [-pi, pi)
             if step[:3].max() < 1e-4 and step[3:6].max() < 1e-4 and (len(q) == 0 or step[6:].max() < 1e-4):
                 break
         return root, q

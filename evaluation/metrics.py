@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from artpose.errors import ArtposeError
-from artpose.geometry import is_rigid, rotation_error_deg, transform_points
+from artpose.geometry import is_rigid, rotation_error_deg, transform_points, wrap_angle
 from artpose.model import ArticulatedObject
 from artpose.observation import GroundTruth, Observation
 
@@ -45,11 +45,6 @@ class MetricsError(ArtposeError):
 
 def success_key(max_rot_deg: float, max_trans_m: float) -> str:
     return f"success_{max_rot_deg:g}deg_{max_trans_m * 100:g}cm"
-
-
-def wrap_angle(angle: np.ndarray | float) -> np.ndarray:
-    """Angles (radians) wrapped to [-pi, pi)."""
-    return (np.asarray(angle, dtype=float) + np.pi) % (2.0 * np.pi) - np.pi
 
 
 def scored_parts(model: ArticulatedObject) -> list:

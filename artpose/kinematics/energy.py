@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import minimize_scalar
 
-from artpose.geometry import NearestNeighbours
+from artpose.geometry import NearestNeighbours, wrap_angle
 from artpose.kinematics import KinematicSolution
 from artpose.kinematics.states import initial_states, unobserved_parts
 from artpose.kinematics.samples import observed_by_part, part_samples, subsample
@@ -85,8 +85,8 @@ class EnergySolver:
                 evaluations += int(result.nfev)
                 if result.fun <= cost:
                     value, cost = float(result.x), float(result.fun)
-            if joint.is_angular and not joint.bounded:
-                value = (value + np.pi) % (2 * np.pi) - np.pi
+            if joint.is_circular:
+                value = float(wrap_angle(value))
             q[j] = value
             energies[model.parts[p].frame_link] = float(cost)
         total = float(np.mean(list(energies.values()))) if energies else float("nan")

@@ -30,7 +30,7 @@ import numpy as np
 from artpose.geometry import axis_angle_matrix, invert_pose, make_pose, matrix_to_rotvec
 from artpose.kinematics import KinematicSolution
 from artpose.kinematics.samples import observed_by_part, part_samples, subsample
-from artpose.kinematics.scan import (FreeSpace, feasible_state, free_space_scan, is_circular, joint_candidates,
+from artpose.kinematics.scan import (FreeSpace, feasible_state, free_space_scan, joint_candidates,
                                      refine_scan, scan_joint, whole_object_cost)
 from artpose.kinematics.states import initial_states, unobserved_parts, wrap_states  # noqa: F401  (re-exported)
 from artpose.kinematics.tree import KinematicTree
@@ -245,7 +245,7 @@ class GtsamJointSolver:
                 states = joint_candidates(joint, 2 * self.scan_states)
                 violations = free_space_scan(model, p, camera_T_root, q, states, models, normals, subtree, free_space)
                 if not scored:
-                    q[j] = feasible_state(states, violations, circular=is_circular(joint))
+                    q[j] = feasible_state(states, violations, circular=joint.is_circular)
                     continue
                 costs = scan_joint(model, p, camera_T_root, q, samples.points, samples.trees, observed_scan,
                                    scored, 0, truncate, candidates=states)[1]

@@ -8,16 +8,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from artpose.geometry import NearestNeighbours, invert_pose, transform_points
-from artpose.model import ArticulatedObject, Joint, JointType
+from artpose.geometry import NearestNeighbours, invert_pose, transform_points, wrap_angle
+from artpose.model import ArticulatedObject, Joint
 
-__all__ = ["joint_candidates", "prior_state", "is_circular", "scan_joint", "refine_scan", "whole_object_cost", "FreeSpace",
+__all__ = ["joint_candidates", "prior_state", "scan_joint", "refine_scan", "whole_object_cost", "FreeSpace",
            "free_space_scan", "feasible_state"]
-
-
-def is_circular(joint: Joint) -> bool:
-    """A joint whose states are angles on a whole circle (continuous, or angular without limits)."""
-    return joint.type is JointType.CONTINUOUS or (joint.is_angular and not joint.bounded)
 
 
 def joint_candidates(joint: Joint, count: int) -> np.ndarray:
@@ -25,7 +20,7 @@ def joint_candidates(joint: Joint, count: int) -> np.ndarray:
     state: the prior, :func:`prior_state`)."""
     if count == 1:
         return np.array([prior_state(joint)])
-    if is_circular(joint):
+    if joint.is_circular:
         return np.linspace(-np.pi, np.pi, count, endpoint=False)
     lo, hi = joint.range
     return np.linspace(lo, hi, count)
@@ -33,7 +28,7 @@ def joint_candidates(joint: Joint, count: int) -> np.ndarray:
 
 def prior_state(joint: Joint) -> float:
     """The state assumed for a joint nothing observes: its range centre (0 when continuous)."""
-    if is_circular(joint):
+    if joint.is_circular:
         return 0.0
     lo, hi = joint.range
     return 0.5 * (lo + hi)
@@ -178,4 +173,4 @@ def feasible_state(states: np.ndarray, violations: np.ndarray, tolerance: float 
         mid = 0.5 * (ok.min() + ok.max())
         return float(ok[np.argmin(np.abs(ok - mid))])
     mid = np.arctan2(np.sin(ok).sum(), np.cos(ok).sum())
-    return float(ok[np.argmin(np.abs(np.angle(np.exp(1j * (ok - mid)))))])
+    return float(ok[np.argmin(np.abs(wrap_angle(ok - mid)))])

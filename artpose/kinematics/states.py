@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from artpose.geometry import wrap_angle
 from artpose.kinematics.scan import prior_state
 from artpose.kinematics.tree import KinematicTree
 from artpose.model import ArticulatedObject
@@ -37,6 +38,6 @@ def wrap_states(model: ArticulatedObject, q: np.ndarray) -> np.ndarray:
     for j, joint in enumerate(model.movable_joints):
         if joint.bounded:
             out[j] = float(joint.clip(out[j]))
-        elif joint.is_angular:
-            out[j] = (out[j] + np.pi) % (2 * np.pi) - np.pi
+        elif joint.is_circular:
+            out[j] = wrap_angle(out[j])
     return out
