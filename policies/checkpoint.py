@@ -2,7 +2,8 @@
 
     {"format": "artpose-reaper", "version": CHECKPOINT_VERSION, "artpose_version": str,
      "config": ReaperConfig.to_dict(), "state_dict": ..., "step": int, "phase": str,
-     "optimizer": ... (resumable checkpoints only), "meta": {...}}
+     "optimizer": ... and "extra": {"curves", "imitation": the DAgger buffer} (resumable checkpoints
+     only), "meta": {...}}
 
 Loading checks the format, the version and the architecture and raises CheckpointError saying
 what was expected. Files are written atomically.

@@ -26,7 +26,7 @@ from policies.heads import NONE
 from policies.model import PolicyOutput, ReaperPolicy
 
 __all__ = ["Problem", "EpisodeContext", "make_context", "training_context", "expert_labels", "expert_soft_labels", "StepRecord", "EpisodeResult",
-           "run_episodes", "step_state", "residual_inputs", "estimate_normals", "dense_copy", "LazyNormals", "problems_from_split", "perturbed_inits", "pose_errors"]
+           "run_episodes", "attach_encoder_indices", "step_state", "residual_inputs", "estimate_normals", "dense_copy", "LazyNormals", "problems_from_split", "perturbed_inits", "pose_errors"]
 
 
 @dataclass
@@ -355,6 +355,20 @@ def _moved(ctx: EpisodeContext, pose: np.ndarray) -> np.ndarray:
     return ((ctx.net_source @ pose[:3, :3].T + pose[:3, 3] - ctx.centre) / ctx.problem.diagonal).astype(np.float32)
 
 
+def attach_encoder_indices(policy, contexts: list[EpisodeContext], poses: list[np.ndarray]) -> tuple[list, list]:
+    """The encoder's sampling and grouping indices (FPS, ball query) of the episodes' sources at
+    ``poses`` and of their targets, one batch for all; kept in each context (``source_idx``,
+    ``target_idx``) so training batches of its states skip FPS and ball query. Returns the batched
+    (source_idx, target_idx)."""
+    target = torch.from_numpy(np.stack([c.net_target for c in contexts]))
+    source = torch.from_numpy(np.stack([_moved(c, pose) for c, pose in zip(contexts, poses)]))
+    target_idx, source_idx = policy.encoder.indices(target), policy.encoder.indices(source)
+    for i, c in enumerate(contexts):
+        c.source_idx = [(a[i:i + 1], b[i:i + 1]) for a, b in source_idx]
+        c.target_idx = [(a[i:i + 1], b[i:i + 1]) for a, b in target_idx]
+    return source_idx, target_idx
+
+
 def _act(policy, contexts, states, net, n, source_idx, target_features, mode, step_fn, encoded_cache):
     """One batched network call for the episodes ``net``: (rotation, translation, value, log-prob) per
     episode. With ``step_fn``, a call at the same episodes and poses as its last (a stop moved only
@@ -421,16 +435,12 @@ def run_episodes(policy: ReaperPolicy, contexts: list[EpisodeContext], inits: li
     records: list[StepRecord] = []
     trajectories = [[s.target_T_source] for s in states] if keep_trajectories else None
     target = torch.from_numpy(np.stack([c.net_target for c in contexts]))
+    # FPS / ball query only: the source features come each step
+    source_idx, target_idx = attach_encoder_indices(policy, contexts, [s.target_T_source for s in states])
     if step_fn is not None:  # the same features, through the (traced) step's encoder
-        target_idx = policy.encoder.indices(target)
         target_features = step_fn.encode(target, target_idx or None)
     else:
-        target_features, target_idx = policy.encode(target)
-    source0 = torch.from_numpy(np.stack([_moved(c, s.target_T_source) for c, s in zip(contexts, states)]))
-    source_idx = policy.encoder.indices(source0)  # FPS / ball query only: the features come each step
-    for i, c in enumerate(contexts):  # kept so training batches skip FPS and ball query
-        c.source_idx = [(a[i:i + 1], b[i:i + 1]) for a, b in source_idx]
-        c.target_idx = [(a[i:i + 1], b[i:i + 1]) for a, b in target_idx]
+        target_features = policy.encode(target, target_idx or None)[0]
     chamfer = [c.scorer(s.target_T_source) if c.scorer is not None else 0.0 for c, s in zip(contexts, states)]
     encoded_cache: list = [None]  # (episodes, their poses, source features) of step_fn's last encoding
     # greedy inference skips the network where the level budget forces the stop anyway

@@ -15,27 +15,41 @@ import numpy as np
 import torch
 
 from policies.config import ReaperConfig
-from policies.episodes import EpisodeContext, Problem, perturbed_inits, residual_inputs, run_episodes, training_context
+from policies.episodes import (EpisodeContext, Problem, attach_encoder_indices, perturbed_inits, residual_inputs,
+                               run_episodes, training_context)
 from policies.heads import imitation_loss
 from policies.model import ReaperPolicy
 
-__all__ = ["LabelledStates", "batch_inputs", "collect_round", "imitation_step"]
+__all__ = ["LabelledStates", "batch_inputs", "round_contexts", "collect_round", "imitation_step"]
 
 log = logging.getLogger(__name__)
 
 
 @dataclass
 class LabelledStates:
-    """Expert-labelled states (a ring buffer): context id, pose, level, rotation/translation labels."""
+    """Expert-labelled states (a ring buffer): context id, pose, level, rotation/translation labels.
+
+    Each context remembers the round that made it (:func:`collect_round`'s ``origin``), so
+    :meth:`state_dict` is small (the rows, and per context its round and position) and
+    :meth:`from_state` rebuilds the same contexts: a resumed run trains on the buffer an
+    uninterrupted one had."""
 
     capacity: int
     config: ReaperConfig
     contexts: list[EpisodeContext] = field(default_factory=list)
     rows: list[tuple[int, np.ndarray, int, int, int]] = field(default_factory=list)
+    origins: list[tuple[int, int] | None] = field(default_factory=list)
+    """per context: (index into ``rounds``, position in that round), None when added without an origin."""
+    rounds: list[dict] = field(default_factory=list)
 
-    def add_episodes(self, contexts: list[EpisodeContext], records) -> None:
+    def add_episodes(self, contexts: list[EpisodeContext], records, origin: dict | None = None) -> None:
         offset = len(self.contexts)
         self.contexts.extend(contexts)
+        if origin is None:
+            self.origins.extend([None] * len(contexts))
+        else:
+            self.rounds.append(origin)
+            self.origins.extend((len(self.rounds) - 1, j) for j in range(len(contexts)))
         for r in records:  # soft labels (arrays) replace the hard ones when the records have them
             a, b = r.soft if r.soft is not None else r.label
             self.rows.append((offset + r.episode, r.pose, r.level, a, b))
@@ -45,10 +59,46 @@ class LabelledStates:
             keep = min(used)
             # contexts before the oldest used one are no longer referenced; drop them, shift ids
             self.contexts = self.contexts[keep:]
+            self.origins = self.origins[keep:]
             self.rows = [(c - keep, p, lv, a, b) for c, p, lv, a, b in self.rows]
 
     def __len__(self) -> int:
         return len(self.rows)
+
+    def state_dict(self) -> dict | None:
+        """The buffer as tensors and plain values (a checkpoint's ``extra``), or None when a context
+        was added without its round's origin (it could not be rebuilt)."""
+        if not self.rows or any(o is None for o in self.origins):
+            return None
+        used = sorted({k for k, _ in self.origins})
+        renumber = {k: i for i, k in enumerate(used)}
+        columns = list(zip(*self.rows))
+        return {"rounds": [self.rounds[k] for k in used],
+                "origins": torch.tensor([(renumber[k], j) for k, j in self.origins], dtype=torch.int64),
+                "context": torch.tensor(columns[0], dtype=torch.int64),
+                "pose": torch.from_numpy(np.stack(columns[1])),
+                "level": torch.tensor(columns[2], dtype=torch.int64),
+                "label_r": torch.from_numpy(np.stack(columns[3])),
+                "label_t": torch.from_numpy(np.stack(columns[4]))}
+
+    @classmethod
+    def from_state(cls, state: dict, capacity: int, config: ReaperConfig, policy: ReaperPolicy,
+                   problems: list[Problem]) -> "LabelledStates":
+        """The buffer :meth:`state_dict` described, its contexts made again from their rounds'
+        generator states (``problems`` and ``config`` must be those of the run that wrote it)."""
+        buffer = cls(capacity, config, rounds=list(state["rounds"]))
+        made = []
+        for origin in buffer.rounds:
+            rng = np.random.Generator(np.random.PCG64())
+            rng.bit_generator.state = origin["rng"]
+            contexts, inits = round_contexts(problems, config, rng, origin["episodes"])
+            attach_encoder_indices(policy, contexts, inits)
+            made.append(contexts)
+        buffer.origins = [(int(k), int(j)) for k, j in state["origins"].tolist()]
+        buffer.contexts = [made[k][j] for k, j in buffer.origins]
+        buffer.rows = list(zip(state["context"].tolist(), list(state["pose"].numpy()), state["level"].tolist(),
+                               list(state["label_r"].numpy()), list(state["label_t"].numpy())))
+        return buffer
 
     def sample(self, batch_size: int, rng: np.random.Generator):
         picks = rng.integers(len(self.rows), size=batch_size)
@@ -80,18 +130,27 @@ def batch_inputs(contexts: list[EpisodeContext], poses: list[np.ndarray], levels
             source_idx, target_idx)
 
 
-def collect_round(policy: ReaperPolicy, problems: list[Problem], config: ReaperConfig, beta: float,
-                  rng: np.random.Generator, num_episodes: int):
-    """Roll out ``num_episodes`` DAgger episodes on random problems; returns (contexts, records)."""
+def round_contexts(problems: list[Problem], config: ReaperConfig, rng: np.random.Generator,
+                   num_episodes: int) -> tuple[list[EpisodeContext], list[np.ndarray]]:
+    """A round's episodes before any is run: random problems, their contexts and initial poses."""
     picks = rng.integers(len(problems), size=num_episodes)
     chosen = [problems[i] for i in picks]
     contexts = [training_context(p, config, rng) for p in chosen]
-    inits = perturbed_inits(chosen, rng, config.init_max_angle_deg, config.init_max_translation)
+    return contexts, perturbed_inits(chosen, rng, config.init_max_angle_deg, config.init_max_translation)
+
+
+def collect_round(policy: ReaperPolicy, problems: list[Problem], config: ReaperConfig, beta: float,
+                  rng: np.random.Generator, num_episodes: int):
+    """Roll out ``num_episodes`` DAgger episodes on random problems; returns (contexts, records,
+    origin), origin = the generator's state before the round and the episode count, from which
+    :func:`round_contexts` makes the same contexts again (:meth:`LabelledStates.from_state`)."""
+    origin = {"rng": rng.bit_generator.state, "episodes": int(num_episodes)}
+    contexts, inits = round_contexts(problems, config, rng, num_episodes)
     policy.eval()
     result = run_episodes(policy, contexts, inits, config.max_steps, beta=beta, rng=rng, record=True, label=True,
                           soft_temperature=config.soft_label_temperature,
                           level_budget=config.level_budget if config.dagger_level_budget else 0)
-    return contexts, result.records
+    return contexts, result.records, origin
 
 
 def imitation_step(policy: ReaperPolicy, optimizer: torch.optim.Optimizer, buffer: LabelledStates,

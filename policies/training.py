@@ -129,6 +129,7 @@ def train(config: ReaperConfig, data_dir: str | Path, out_dir: str | Path, resum
     policy = ReaperPolicy(config)
     optimizer = torch.optim.Adam(policy.parameters(), lr=config.lr)
     step, phase, rows, elapsed_before = 0, "imitation", [], 0.0
+    saved_imitation = None  # the DAgger buffer and generator a resumed imitation phase goes on with
     if resume and ckpt_path.is_file():
         ckpt = load_checkpoint(ckpt_path, expect=config)
         policy.load_state_dict(ckpt.policy.state_dict())  # the weights; the config is this run's
@@ -139,27 +140,39 @@ def train(config: ReaperConfig, data_dir: str | Path, out_dir: str | Path, resum
         # the final evaluation of an ended run is made again at the end of this one
         rows = [r for r in ckpt.extra.get("curves", []) if r.get("phase") != "final"]
         elapsed_before = float(ckpt.meta.get("train_time_s", 0.0))
+        saved_imitation = ckpt.extra.get("imitation") if phase == "imitation" else None
         log.info("resumed at %s step %d", phase, step)
     meta = dict(meta or {})
 
-    def save(path: Path, with_optimizer: bool = True) -> None:
+    def save(path: Path, with_optimizer: bool = True, imitation: dict | None = None) -> None:
         meta.update({"train_time_s": elapsed_before + time.perf_counter() - started, "train_cases": len(problems),
                      "categories": sorted({p.category for p in problems})})
+        extra = None
+        if with_optimizer:
+            extra = {"curves": rows} if imitation is None else {"curves": rows, "imitation": imitation}
         save_checkpoint(path, policy, step=step, phase=phase, optimizer=optimizer if with_optimizer else None,
-                        meta=meta, extra={"curves": rows} if with_optimizer else None)
+                        meta=meta, extra=extra)
 
-    # 3. imitation: DAgger rounds, Eq. 1 minibatches
+    # 3. imitation: DAgger rounds, Eq. 1 minibatches. A checkpoint keeps the buffer (and, within a
+    # round, the round's generator), so a resumed run goes on exactly as an uninterrupted one.
     total = config.imitation_steps
     per_round = max(1, math.ceil(total / max(1, config.dagger_rounds)))
     buffer = LabelledStates(config.buffer_size, config)
     while phase == "imitation" and step < total:
         round_index = step // per_round
-        rng = np.random.default_rng([config.seed, 1, round_index, step])
         beta = config.dagger_beta_decay ** round_index
-        # after a resume the buffer is empty: collect the current round again
-        for _ in range(2 if len(buffer) == 0 and round_index > 0 else 1):
-            contexts, records = collect_round(policy, problems, config, beta, rng, config.episodes_per_round)
-            buffer.add_episodes(contexts, records)
+        rng = None
+        if saved_imitation is not None and saved_imitation.get("buffer") is not None:
+            buffer = LabelledStates.from_state(saved_imitation["buffer"], config.buffer_size, config, policy, problems)
+            if step % per_round and saved_imitation.get("rng") is not None:  # stopped within a round
+                rng = np.random.Generator(np.random.PCG64())
+                rng.bit_generator.state = saved_imitation["rng"]
+        saved_imitation = None
+        if rng is None:
+            rng = np.random.default_rng([config.seed, 1, round_index, step])
+            # a buffer lost on resume (a checkpoint of an older artpose): collect the current round again
+            for _ in range(2 if len(buffer) == 0 and round_index > 0 else 1):
+                buffer.add_episodes(*collect_round(policy, problems, config, beta, rng, config.episodes_per_round))
         round_end = min(total, (round_index + 1) * per_round)
         while step < round_end:
             if config.lr_final_frac != 1.0:
@@ -170,12 +183,12 @@ def train(config: ReaperConfig, data_dir: str | Path, out_dir: str | Path, resum
             if step % 10 == 0 or step == round_end:
                 rows.append({"phase": "imitation", "step": step, "imitation/beta": beta, **stats})
             progress("imitation", step, total, stats)
-            if step % config.checkpoint_every == 0:
-                save(ckpt_path)
+            if step % config.checkpoint_every == 0 and step < round_end:  # a round's end is saved after its evaluation
+                save(ckpt_path, imitation={"buffer": buffer.state_dict(), "rng": rng.bit_generator.state})
         evaluation = evaluate_policy(policy, val_problems, config)
         rows.append({"phase": "imitation", "step": step, **evaluation})
         log.info("imitation step %d: %s", step, evaluation)
-        save(ckpt_path)
+        save(ckpt_path, imitation={"buffer": buffer.state_dict()})
     if phase == "imitation":
         save(out_dir / "policy-imitation.pt", with_optimizer=False)  # the imitation-only policy (ablation)
         phase, step = "rl", 0

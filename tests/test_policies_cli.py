@@ -51,6 +51,53 @@ def test_train_writes_checkpoint_curves_and_resumes(split_dir, tmp_path):
         assert torch.equal(tensor, resumed.policy.state_dict()[name]), name
 
 
+@pytest.mark.parametrize("soft, stop_at, saved_at", [(0.25, 7, 5), (0.0, 11, 10), (0.25, 17, 16)])
+def test_imitation_interrupted_and_resumed_ends_as_an_uninterrupted_run(split_dir, tmp_path, soft, stop_at, saved_at):
+    """The checkpoint keeps the DAgger buffer (its contexts made again from their rounds' generator
+    states) and, within a round, the round's generator: a run stopped at step 7 or 11 (resumed from
+    the mid-round checkpoints at 5 and 10) or 17 (from the end of round 2 at 16) ends with the weights
+    and curves of one that never stopped."""
+    from policies.checkpoint import load_checkpoint, save_checkpoint
+    from policies.config import get_config
+    from policies.training import train
+
+    cfg = get_config("tiny", imitation_steps=24, dagger_rounds=3, episodes_per_round=4, rl_steps=1,
+                     checkpoint_every=5, soft_label_temperature=soft)
+
+    class Stop(Exception):
+        pass
+
+    def stop(phase, step, total, stats):
+        if phase == "imitation" and step == stop_at:
+            raise Stop
+
+    whole = train(cfg, split_dir, tmp_path / "whole")
+    with pytest.raises(Stop):
+        train(cfg, split_dir, tmp_path / "cut", progress=stop)
+    saved = load_checkpoint(tmp_path / "cut" / "checkpoint.pt")
+    assert saved.phase == "imitation" and saved.step == saved_at
+    assert saved.extra["imitation"]["buffer"]["pose"].shape[1:] == (4, 4)
+    assert ("rng" in saved.extra["imitation"]) == (saved.step % 8 != 0)
+    resumed = train(cfg, split_dir, tmp_path / "cut", resume=True)
+    assert (tmp_path / "cut" / "curves.csv").read_text() == (tmp_path / "whole" / "curves.csv").read_text()
+    expected = load_checkpoint(whole.policy).policy.state_dict()
+    for name, tensor in load_checkpoint(resumed.policy).policy.state_dict().items():
+        assert torch.equal(tensor, expected[name]), name
+    if stop_at != 7:
+        return
+    # a checkpoint without the buffer (an older artpose) still resumes: the round is collected again
+    save_checkpoint(tmp_path / "cut" / "checkpoint.pt", saved.policy, step=saved.step, phase=saved.phase,
+                    optimizer=_adam_state(saved), meta=saved.meta, extra={"curves": saved.extra["curves"]})
+    again = train(cfg, split_dir, tmp_path / "cut", resume=True)
+    assert load_checkpoint(again.checkpoint).phase == "rl"
+
+
+def _adam_state(ckpt):
+    optimizer = torch.optim.Adam(ckpt.policy.parameters())
+    optimizer.load_state_dict(ckpt.optimizer)
+    return optimizer
+
+
 def test_train_flags_and_set_overrides_combine_and_a_resume_records_this_runs_config(split_dir, tmp_path):
     from policies.checkpoint import load_checkpoint
 

@@ -90,7 +90,7 @@ def test_a_few_seconds_of_imitation_lower_the_loss(problems):
 def test_dagger_rollouts_refine_after_the_level_budget_only_when_asked(problems, dagger_level_budget):
     torch.manual_seed(0)
     cfg = get_config("tiny", level_budget=1, max_steps=12, dagger_level_budget=dagger_level_budget)
-    contexts, records = collect_round(ReaperPolicy(cfg), problems, cfg, 1.0, np.random.default_rng(0), 4)
+    contexts, records, _ = collect_round(ReaperPolicy(cfg), problems, cfg, 1.0, np.random.default_rng(0), 4)
     forced = [r for r in records if r.forced]
     if not dagger_level_budget:
         assert not forced
