@@ -473,7 +473,7 @@ def run_episodes(policy: ReaperPolicy, contexts: list[EpisodeContext], inits: li
                     reward = -eta
                 else:
                     cd = ctx.scorer(new_state.target_T_source)
-                    reward = eta if cd <= chamfer[i] else -eta
+                    reward = eta if cd < chamfer[i] else -eta  # Eq. 2 as artpose.mdp.step_reward: a tie does not lower
                     chamfer[i] = cd
             taken[i] += 1
             if record:

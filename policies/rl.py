@@ -2,7 +2,8 @@
 
 Rollouts sample both heads (the joint log-probability is the sum of the two heads'); the reward is
 Eq. 2 on the chamfer distance (target-to-source, :class:`artpose.actions.ChamferScorer`):
-+eta when a step does not raise it, -eta when it does and on stop (eta 0.5). Advantages by GAE;
++eta when a step lowers it, -eta when it does not (a tie included, as :func:`artpose.mdp.step_reward`)
+and on stop (eta 0.5). Advantages by GAE;
 the loss is the clipped surrogate + value loss - entropy bonus, plus ``bc_coef`` x Eq. 1 on the
 expert's labels of the visited states, so fine-tuning does not drift from the expert.
 """
