@@ -13,6 +13,7 @@ from typing import Optional
 
 import typer
 
+# help texts are rich markup: a literal "[" is written "\\["
 app = typer.Typer(add_completion=False, pretty_exceptions_enable=False, no_args_is_help=True,
                   help="Articulated-object 6D pose estimation from one partial point cloud.")
 data_app = typer.Typer(no_args_is_help=True, help="Make and inspect benchmark splits.")
@@ -168,7 +169,7 @@ def _eval_threads() -> None:
 @app.command("evaluate")
 def evaluate_cmd(
     split_dir: Path = typer.Argument(..., help="A benchmark folder (manifest.json), e.g. data/builtin."),
-    methods: str = typer.Option(..., "--methods", help="Comma-separated method names (`artpose methods`), or variants NAME[key=value;...], e.g. reaper[ensemble=3]."),
+    methods: str = typer.Option(..., "--methods", help="Comma-separated method names (`artpose methods`), or variants NAME\\[key=value;...], e.g. reaper\\[ensemble=3]."),
     protocol: str = typer.Option("refine", "--protocol", help="refine, global or both."),
     name: Optional[str] = typer.Option(None, "--name", help="Run name: writes runs/NAME (default: the split folder's name)."),
     out: Optional[Path] = typer.Option(None, "--out", help="Run folder (overrides --name)."),
@@ -209,7 +210,7 @@ def evaluate_cmd(
 @app.command("benchmark")
 def benchmark_cmd(
     preset: str = typer.Option("default", "--preset", help="default (3 test cases per category, about 1 min on 2 cores) or full (every test case)."),
-    methods: Optional[str] = typer.Option(None, "--methods", help="Comma-separated methods or variants NAME[key=value;...] (default: every registered one)."),
+    methods: Optional[str] = typer.Option(None, "--methods", help="Comma-separated methods or variants NAME\\[key=value;...] (default: every registered one)."),
     protocol: str = typer.Option("both", "--protocol", help="refine, global or both."),
     data: Path = typer.Option(Path("data/builtin"), "--data", help="Benchmark folder; made with defaults when missing."),
     out: Path = typer.Option(Path("runs/benchmark"), "--out", help="Run folder (resumed when it holds a run)."),
