@@ -36,7 +36,8 @@ def register() -> None:
     from artpose.registry import register_method
 
     register_method("reaper", partial(make_reaper, "gtsam", "reaper"),
-                    "ReAPER: learned PointNet++ policy in the 12-action MDP (root), GTSAM joint solve (children)",
+                    "ReAPER: learned PointNet++ policy in the 12-action MDP (root), GTSAM joint solve (children) "
+                    "(= reaper+gtsam)",
                     family="learned")
     register_method("reaper+gtsam", partial(make_reaper, "gtsam"),
                     "ReAPER policy (root) + GTSAM factor graph over root pose and joint states", family="learned")

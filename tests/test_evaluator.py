@@ -146,6 +146,19 @@ def test_subsample_spreads_over_instances_and_aliases_are_found():
     assert distinct_methods(specs) == (["icp+gtsam", "odd"], ["icp"])
 
 
+def test_every_registered_root_name_is_an_alias_of_its_gtsam_row():
+    """`icp`, `greedy`, `reaper`, ... are their `+gtsam` rows under a short name (README, methods):
+    the benchmark and robustness runs must not run them twice."""
+    from artpose.registry import list_methods
+    from evaluation.benchmark import distinct_methods
+
+    specs = list_methods()
+    names = {s.name for s in specs}
+    short = {n for n in names if f"{n}+gtsam" in names}
+    assert {"icp", "greedy", "reaper", "dense"} <= short
+    assert set(distinct_methods(specs)[1]) == short
+
+
 def test_a_method_that_cannot_be_built_fails_each_case_but_is_built_once(cases, tmp_path):
     from artpose.registry import register_method
 
