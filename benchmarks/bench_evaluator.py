@@ -13,7 +13,8 @@ of the run). Method set-up (``method_setup_s``: building a method once per worke
 checkpoint) is the method's cost outside its estimate time and is reported on its own. The
 per-record in-worker share (``eval_time_s - time_s - method_setup_s``) is printed too; for the
 process backend it is the part that matters. ``--run-dir`` gives the same figures for a finished
-run folder (e.g. runs/benchmark).
+run folder (e.g. runs/benchmark). With W workers the wall-based figure is
+(W x wall - time_s - set-up) / time_s: it also holds the idle tail when one worker ends first.
 """
 from __future__ import annotations
 
@@ -51,7 +52,7 @@ def overhead_of(records, wall_s: float, workers: int, **info) -> dict:
     return {
         **info, "records": len(records), "failed": len(records) - len(ok), "workers": workers, "wall_s": wall_s,
         "method_s": method_s, "method_setup_s": setup_s,
-        "overhead_frac": (wall_s - method_s - setup_s) / method_s if workers == 1 else None,
+        "overhead_frac": (workers * wall_s - method_s - setup_s) / method_s,
         "in_worker_overhead_frac": in_worker / method_s,
         "per_record_overhead_ms": 1000 * float(np.median([r["eval_time_s"] - r["time_s"] - r.get("method_setup_s", 0.0)
                                                           for r in ok])),
