@@ -6,8 +6,9 @@ built-in benchmark and training use seed 0) x 2 views x protocol seeds 0-2 = 42 
 the same points alone (a bare point cloud: the registrar hands it to the shipped point-cloud
 checkpoint, trained with PCA normals).
 The figures the checks compare with were measured with the shipped checkpoint when this test was
-written (``MEASURED``); each may rise by max(0.5 deg, 25 %) (rotation) or max(0.25 %, 25 %) of the
-object diagonal (translation), the tolerances of ``evaluation.regression``.
+written (``MEASURED``); each may rise by max(0.5 deg, 25 %) (rotation, the tolerance of
+``evaluation.regression``) or max(0.25 %, 25 %) of the object diagonal (translation: half the
+regression's 0.5 % floor, as these errors are 0.2-0.6 %).
 """
 from __future__ import annotations
 
