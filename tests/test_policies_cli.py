@@ -157,8 +157,25 @@ def test_reaper_methods_are_registered_and_estimate(split_dir, tmp_path):
     init = perturb_pose(np.asarray(truth.camera_T_link[root]), np.random.default_rng(0), 0.1, 0.01)
     obs = Observation(obs.points, obs.labels, obs.link_names, init)
     import artpose
+    from artpose.kinematics.energy import EnergySolver
+    from artpose.kinematics.gtsam_solver import GtsamJointSolver
+    from artpose.pipeline import Estimator
+    from artpose.registry import get_method
+    from policies.registrar import ReaperRegistrar
 
-    for method in ("reaper+energy",):
+    solvers = {"reaper": GtsamJointSolver, "reaper+gtsam": GtsamJointSolver, "reaper+energy": EnergySolver}
+    estimates = {}
+    for method, solver in solvers.items():
+        runner = get_method(method, checkpoint=ckpt, max_steps=4)
+        assert isinstance(runner, Estimator) and isinstance(runner.root_registrar, ReaperRegistrar)
+        assert type(runner.child_solver) is solver, (method, runner.child_solver)
+        assert runner.name == method
         est = artpose.estimate(model, obs, method=method, checkpoint=ckpt, max_steps=4)
+        assert est.method == method
         assert set(est.camera_T_link) == set(model.link_names)
         assert all(is_rigid(T, 1e-5) for T in est.camera_T_link.values())
+        estimates[method] = est
+    # reaper is reaper+gtsam under another name
+    alias, gtsam = estimates["reaper"], estimates["reaper+gtsam"]
+    assert alias.joints == gtsam.joints and alias.unobserved_parts == gtsam.unobserved_parts
+    assert all(np.array_equal(alias.camera_T_link[k], gtsam.camera_T_link[k]) for k in model.link_names)

@@ -1,6 +1,7 @@
 """Eq. 1, a few-second imitation run, checkpoints, and the registrar."""
 from __future__ import annotations
 
+import copy
 from dataclasses import replace
 
 import numpy as np
@@ -237,8 +238,23 @@ def test_soft_labels_peak_on_the_expert_label_and_train(problems):
     buffer.add_episodes(*collect_round(policy, problems, cfg, 1.0, rng, 2))
     _, labels_r, labels_t = buffer.sample(8, rng)
     assert labels_t.shape == (8, 7) and torch.allclose(labels_t.sum(-1), torch.ones(8))
+    # the step's loss is Eq. 1 with the soft labels as targets: recompute it on the same minibatch
+    # (same generator state) with the pre-step weights
+    assert (cfg.lambda_r, cfg.lambda_t) == (0.3, 0.7)
+    inputs, soft_rb, soft_tb = buffer.sample(cfg.batch_size, copy.deepcopy(rng))
+    assert soft_rb.ndim == 2 and not torch.equal(soft_tb, torch.nn.functional.one_hot(soft_tb.argmax(-1), 7).to(soft_tb))
+    policy.train()
+    with torch.no_grad():
+        out = policy(*inputs)
+    log_r = torch.log_softmax(out.rotation_logits, -1)
+    log_t = torch.log_softmax(out.translation_logits, -1)
+    expected = 0.3 * -(soft_rb * log_r).sum(-1).mean() + 0.7 * -(soft_tb * log_t).sum(-1).mean()
+    hard = (0.3 * -log_r.gather(1, soft_rb.argmax(-1, keepdim=True)).mean()
+            + 0.7 * -log_t.gather(1, soft_tb.argmax(-1, keepdim=True)).mean())
+    assert abs(expected.item() - hard.item()) > 1e-3  # the soft loss is not the hard-label one
     stats = imitation_step(policy, torch.optim.Adam(policy.parameters(), lr=1e-3), buffer, cfg, rng)
     assert np.isfinite(stats["imitation/loss"])
+    assert stats["imitation/loss"] == pytest.approx(expected.item(), rel=1e-5, abs=1e-6)
 
 
 def test_lr_schedule_and_overrides():
@@ -454,6 +470,7 @@ def test_registrar_uses_source_normals_only_when_its_policy_was_trained_with_the
         registrar.register(d.source, d.target, init, source_normals=normals[:10])
     assert np.array_equal(results["pca"][0], results["pca"][1])  # ignored
     assert np.array_equal(results["mesh"][0], results["pca"][0])  # none given: PCA normals, same weights
+    assert not np.array_equal(results["mesh"][1], results["mesh"][0])  # given to a mesh-normal policy: used
     cached = [entry for entry in _DENSE_SOURCES.values() if entry[1] is not None]
     assert any(np.array_equal(entry[1], normals) for entry in cached)
     with pytest.raises(RegistrationError, match="unit"):
