@@ -83,3 +83,11 @@ def test_methods_lists_the_combos_one_line_each():
     for name in ("icp", "icp+gtsam", "icp+energy", "icp-p2p+energy", "kiss-icp", "greedy+energy", "fpfh-ransac+icp+gtsam"):
         assert name in lines
     assert "[refine+global]" in lines["fpfh-ransac+icp"] and "[refine]" in lines["greedy"]
+
+
+@pytest.mark.parametrize("command", ["evaluate", "benchmark"])
+def test_help_shows_the_variant_syntax_with_its_brackets(command):
+    """Help texts are rich markup, where [...] is a tag: the variant syntax must survive it."""
+    result = CliRunner().invoke(app, [command, "--help"], terminal_width=200)
+    assert result.exit_code == 0
+    assert "NAME[key=value;...]" in result.output

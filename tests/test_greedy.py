@@ -161,7 +161,10 @@ def test_field_and_exact_scorers_agree_and_exact_mode_recovers(pair):
 def test_accuracy_regression_on_a_small_procedural_split(tmp_path_factory):
     """Root parts of one instance per category, two views each, refine-protocol inits (<= 30 deg,
     <= 5 % of the diagonal). Measured when written: 14 cases, mean 0.81 deg, median 0.84 deg, worst
-    2.0 deg; the built-in test split gives mean 0.96 deg (docs/benchmarks.md)."""
+    2.0 deg (again on 2026-12-14: 0.808 / 0.846 / 2.02); the built-in test split gives mean 0.96 deg
+    (docs/benchmarks.md). Margins ~30 % (mean, median) and 1 deg (worst): a schedule without its three
+    finest levels gives mean 1.58, worst 4.3 deg and fails; the first version (mean < 2, median < 1.5)
+    let it pass."""
     from artpose.data import make_split
     from evaluation.protocols import root_problems
 
@@ -172,4 +175,4 @@ def test_accuracy_regression_on_a_small_procedural_split(tmp_path_factory):
         result = GreedyAgent(scale=diagonal).register(source, target, init)
         errors.append(rotation_error_deg(result.target_T_source, camera_T_root))
     assert len(errors) >= 10
-    assert np.mean(errors) < 2.0 and np.median(errors) < 1.5, np.round(errors, 2)
+    assert np.mean(errors) < 1.05 and np.median(errors) < 1.1 and np.max(errors) < 3.0, np.round(errors, 2)

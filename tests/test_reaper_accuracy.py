@@ -6,9 +6,11 @@ built-in benchmark and training use seed 0) x 2 views x protocol seeds 0-2 = 42 
 the same points alone (a bare point cloud: the registrar hands it to the shipped point-cloud
 checkpoint, trained with PCA normals).
 The figures the checks compare with were measured with the shipped checkpoint when this test was
-written (``MEASURED``); each may rise by max(0.5 deg, 25 %) (rotation, the tolerance of
-``evaluation.regression``) or max(0.25 %, 25 %) of the object diagonal (translation: half the
-regression's 0.5 % floor, as these errors are 0.2-0.6 %).
+written (``MEASURED``); each may rise by 25 % (at least 0.05 deg / 0.02 % of the object diagonal,
+for float noise across CPUs: the policy's argmax can flip on a last bit). That is tighter than
+``evaluation.regression``'s floors (0.5 deg, 0.5 %), which these sub-degree errors would sit far below:
+with them, a policy without its two finest levels (0.64 deg) or an ensemble that ran one episode
+(0.42 deg against 0.31) passed. The same registrations gave the same figures on 2026-12-14.
 """
 from __future__ import annotations
 
@@ -60,5 +62,5 @@ def test_shipped_reaper_root_accuracy_holds(problems, ensemble, with_normals, op
           f"translation {mean_trans:.3f} %")
     expected_rot, expected_trans = MEASURED[ensemble, with_normals, options]
     assert len(rot) >= 36
-    assert mean_rot <= _allowed(expected_rot, 0.5), f"mean root rotation {mean_rot:.2f} deg, measured {expected_rot:.2f}"
-    assert mean_trans <= _allowed(expected_trans, 0.25), f"mean translation {mean_trans:.2f} %, measured {expected_trans:.2f}"
+    assert mean_rot <= _allowed(expected_rot, 0.05), f"mean root rotation {mean_rot:.3f} deg, measured {expected_rot:.3f}"
+    assert mean_trans <= _allowed(expected_trans, 0.02), f"mean translation {mean_trans:.3f} %, measured {expected_trans:.3f}"
