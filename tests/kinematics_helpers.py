@@ -46,3 +46,28 @@ def synthetic_observation(model, q, seed=0, n_per_part=300, noise=0.002, camera_
     base_T_link = model.forward_kinematics(q)
     gt = GroundTruth({k: camera_T_base @ v for k, v in base_T_link.items()}, model.joint_dict(q), {})
     return obs, gt
+
+
+def visible_fraction(model, camera_T_root, q, parts, occluders, n_per_part=400, seed=0):
+    """Fraction of the camera-facing surface samples of ``parts`` (indices) at ``(camera_T_root, q)``
+    that no triangle of the ``occluders`` (part indices) hides: rays cast from the camera centre
+    through trimesh, independent of the solvers' free-space test on observed points."""
+    import trimesh
+
+    rng = np.random.default_rng(seed)
+    camera_T_part = [camera_T_root @ T for T in model.part_poses(q)]
+    points, normals = [], []
+    for p in parts:
+        x, n = model.parts[p].mesh.sample_with_normals(n_per_part, rng)
+        points.append(transform_points(camera_T_part[p], x))
+        normals.append(n @ camera_T_part[p][:3, :3].T)
+    y, ny = np.concatenate(points), np.concatenate(normals)
+    y = y[np.einsum("ni,ni->n", ny, -y) > 0]
+    ranges = np.linalg.norm(y, axis=1)
+    occluder = trimesh.util.concatenate([
+        trimesh.Trimesh(transform_points(camera_T_part[p], model.parts[p].mesh.vertices), model.parts[p].mesh.faces,
+                        process=False) for p in occluders])
+    hits, ray, _ = occluder.ray.intersects_location(np.zeros_like(y), y / ranges[:, None], multiple_hits=False)
+    hidden = np.zeros(len(y), dtype=bool)
+    hidden[ray[np.linalg.norm(hits, axis=1) < ranges[ray] - 1e-6]] = True
+    return float(1.0 - hidden.mean())

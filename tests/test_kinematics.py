@@ -14,13 +14,15 @@ from artpose.errors import ConfigError
 from artpose.geometry import axis_angle_matrix, make_pose, rotation_error_deg
 from artpose.kinematics import ChildSolver, EnergySolver, GtsamJointSolver, KinematicSolution
 from artpose.kinematics.gtsam_solver import _part_error, part_residual
-from artpose.kinematics.samples import part_samples
-from artpose.kinematics.scan import FreeSpace, feasible_state, joint_candidates, refine_scan
+from artpose.kinematics.samples import part_samples, subsample
+from artpose.kinematics.scan import FreeSpace, feasible_state, free_space_scan, joint_candidates, prior_state, refine_scan
 from artpose.kinematics.tree import KinematicTree
 from artpose.urdf import load_model
-from kinematics_helpers import synthetic_observation
+from kinematics_helpers import synthetic_observation, visible_fraction
 
 Q_QUIRKS = np.array([0.9, 0.005, 1.2])  # door (revolute), helper (prismatic 0..1 cm), knob (continuous)
+# the helper away from its prior (the range centre, 0.005): only the knob's points can put it there
+Q_QUIRKS_OFF_PRIOR = np.array([0.9, 0.008, 1.2])
 
 
 def _root_error_deg(solution, truth, model):
@@ -135,27 +137,54 @@ def test_free_space_rules_out_states_that_hide_observed_points():
 
 # ---------------------------------------------------------------- the joint solve
 def test_gtsam_solver_recovers_every_joint_of_the_quirks_fixture(quirks_model):
-    obs, truth = synthetic_observation(quirks_model, Q_QUIRKS, seed=1, init_error=(np.radians(15), 0.03))
+    q = Q_QUIRKS_OFF_PRIOR
+    assert abs(q[1] - prior_state(quirks_model.movable_joints[1])) > 0.002  # not the state it starts from
+    obs, truth = synthetic_observation(quirks_model, q, seed=1, init_error=(np.radians(15), 0.03))
     solver = GtsamJointSolver()
     assert isinstance(solver, ChildSolver)
     solution = solver.solve(quirks_model, obs, obs.init_root_pose)
     assert isinstance(solution, KinematicSolution)
     assert _root_error_deg(solution, truth, quirks_model) < 1.0
-    assert abs(np.degrees(solution.q[0] - Q_QUIRKS[0])) < 1.0
-    assert abs(solution.q[1] - Q_QUIRKS[1]) < 0.004  # helper link: seen only through the knob
+    assert abs(np.degrees(solution.q[0] - q[0])) < 1.0
+    assert abs(solution.q[1] - q[1]) < 0.001  # helper link: seen only through the knob (10 % of its range)
     assert solution.unobserved_parts == []
     assert 0.0 <= solution.q[1] <= 0.01
 
 
-def test_unobserved_part_takes_its_prior_and_is_listed(quirks_model):
-    # the door and everything on it unseen: no crash, door state from the prior, within its limits
-    obs, _ = synthetic_observation(quirks_model, Q_QUIRKS, seed=2, drop_parts=(1, 3), init_error=(0.1, 0.02))
+def test_unobserved_parts_are_listed_and_kept_at_the_prior_or_out_of_sight(quirks_model):
+    """The door and everything on it unseen: all listed, states within their limits; the energy
+    solver keeps every unseen joint at its prior (range centre, 0 for the continuous knob), the
+    joint solve keeps the door where it least conflicts with the observed free space -- out of
+    sight behind the body, not closed over its front and not at the prior."""
+    model = quirks_model
+    obs, _ = synthetic_observation(model, Q_QUIRKS, seed=2, drop_parts=(1, 3), init_error=(0.1, 0.02))
+    solutions = {}
     for solver in (GtsamJointSolver(), EnergySolver()):
-        solution = solver.solve(quirks_model, obs, obs.init_root_pose)
+        solution = solutions[solver.name] = solver.solve(model, obs, obs.init_root_pose)
         assert set(solution.unobserved_parts) == {"link_0", "link_1_helper", "link_1"}
-        for joint, value in zip(quirks_model.movable_joints, solution.q):
+        for joint, value in zip(model.movable_joints, solution.q):
             lo, hi = joint.range
             assert lo - 1e-9 <= value <= hi + 1e-9
+    priors = np.array([np.pi / 4, 0.005, 0.0])  # [0, pi/2] and [0, 0.01] halved; continuous: 0
+    np.testing.assert_allclose(solutions["energy"].q, priors, atol=1e-6)
+    # the joint solve: free-space violations (observed points the door would hide, or rays where
+    # nothing was seen that it would fill) over a fine scan of the door, at the solved root
+    solution = solutions["gtsam"]
+    door = solution.q[0]
+    samples = part_samples(model)
+    models = [subsample(p, 300) for p in samples.points]
+    normals = [subsample(n, 300) for n in samples.normals]
+    space = FreeSpace(obs.points, 0.02 * model.diagonal)
+    states = np.concatenate([joint_candidates(model.movable_joints[0], 181), [door, priors[0]]])
+    violations = free_space_scan(model, 1, solution.camera_T_root, priors, states, models, normals, [1, 3], space)
+    least, at_door, at_prior = violations[:-2].min(), violations[-2], violations[-1]
+    assert at_door <= least + 0.05  # among the least conflicting states (the rule's tolerance: 0.02)
+    assert at_prior > least + 0.15 and abs(door - priors[0]) > 0.2  # the prior conflicts: moved off it
+    # independently, a ray cast through the body's mesh: there the door (and knob) is hidden behind
+    # the body, while closed (its lower limit) it would face the camera in full
+    assert visible_fraction(model, solution.camera_T_root, solution.q, [1, 3], [0]) < 0.05
+    closed = np.array([0.0, solution.q[1], solution.q[2]])
+    assert visible_fraction(model, solution.camera_T_root, closed, [1, 3], [0]) > 0.9
     # the door alone unseen: listed, but its state still follows from the knob on it
     obs, _ = synthetic_observation(quirks_model, Q_QUIRKS, seed=2, drop_parts=(1,), init_error=(0.1, 0.02))
     solution = GtsamJointSolver().solve(quirks_model, obs, obs.init_root_pose)
@@ -170,6 +199,7 @@ def test_joint_limits_are_respected_at_a_limit(quirks_model):
     assert solution.q[0] <= quirks_model.movable_joints[0].range[1] + 1e-12
     assert solution.q[1] <= 0.01 + 1e-12
     assert abs(np.degrees(solution.q[0] - q[0])) < 1.5
+    assert abs(solution.q[1] - q[1]) < 0.001  # the helper at its limit too, not left at its prior (0.005)
 
 
 def test_a_half_turned_root_is_recovered_through_the_children(quirks_model):
