@@ -35,11 +35,14 @@ def test_evaluate_writes_the_run_folder_and_prints_the_table(split, tmp_path):
     assert "(0 new)" in again
 
 
-def test_evaluate_reports_bad_input_as_one_error_line(split, tmp_path):
-    result = CliRunner().invoke(app, ["evaluate", str(tmp_path / "nowhere"), "--methods", "test-init"])
-    from artpose.errors import DataError
+def test_evaluate_reports_bad_input_as_one_error_line(split, tmp_path, capfd):
+    from test_bad_input import _assert_one_error_line, _run_main
 
-    assert isinstance(result.exception, DataError)  # main() turns it into one line and exit code 2
+    # through the real entry point: main() turns the DataError into one stderr line and exit code 2
+    code, err = _run_main(["evaluate", str(tmp_path / "nowhere"), "--methods", "test-init",
+                           "--out", str(tmp_path / "run")], capfd)
+    _assert_one_error_line(code, err, "benchmark folder")
+    assert not (tmp_path / "run").exists()
 
 
 def test_regress_exits_1_on_a_regression(split, tmp_path):

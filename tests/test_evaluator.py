@@ -57,7 +57,13 @@ def test_same_seed_same_results_whatever_the_backend(cases, tmp_path):
     pooled = evaluate(cases, ["test-init", "test-centroid"], tmp_path / "b", workers=2, backend="process", seed=3)
     assert strip_times(serial.records) == strip_times(pooled.records)
     other = evaluate(cases, ["test-init"], tmp_path / "c", workers=1, seed=4)
-    assert other.records[0]["init_rot_err_deg"] != serial.records[-1]["init_rot_err_deg"]
+    # the same (method, case) under the two seeds: another seed draws another perturbation of each case
+    by_seed = {seed: {r["case"]: r for r in run.records if r["method"] == "test-init"}
+               for seed, run in ((3, serial), (4, other))}
+    assert set(by_seed[3]) == set(by_seed[4]) == {c.id for c in cases}
+    for case, rec in by_seed[4].items():
+        assert rec["seed"] == 4 and by_seed[3][case]["seed"] == 3
+        assert rec["init_rot_err_deg"] != by_seed[3][case]["init_rot_err_deg"], case
 
 
 def test_dask_backend_on_a_loopback_cluster(cases, tmp_path):

@@ -2,7 +2,8 @@
 odd labels and link names, non-rigid or NaN inits) and on valid but weird ones (a few points, one
 label, duplicated points, huge or tiny coordinates, shuffled link names), of the quirks fixture, a
 procedural laptop and small random models, it raises nothing but ArtposeError, and every estimate
-it returns has a finite rigid pose for every link and joint states within their limits.
+it returns has a finite rigid pose for every link and joint states within their limits. A valid
+observation with an init must be estimated; without one, the (refining) methods must say so.
 
 ARTPOSE_FUZZ_EXAMPLES sets the budget (small by default; e.g. ``ARTPOSE_FUZZ_EXAMPLES=400
 pytest tests/test_fuzz_estimate.py`` for the longer on-demand run).
@@ -19,7 +20,7 @@ from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
 import artpose
-from artpose.errors import ArtposeError
+from artpose.errors import ArtposeError, RegistrationError
 from artpose.geometry import is_rigid, make_pose, random_rotation, transform_points
 from artpose.observation import Observation, npz_bytes
 from artpose.urdf import load_model
@@ -170,20 +171,25 @@ def _check_estimate(model, result) -> None:
             assert lo - 1e-6 <= value <= hi + 1e-6, f"{joint.name}={value} outside [{lo}, {hi}]"
 
 
-def _estimate_or_artpose_error(model, arrays, method, as_file: bool, tmp: Path) -> None:
+def _estimate(model, arrays, method, as_file: bool, tmp: Path):
+    """``artpose.estimate`` of the arrays, given as an OBS.npz file or as an Observation."""
     init = arrays["init"]
+    if as_file:
+        data = {"points": arrays["points"], "labels": arrays["labels"],
+                "link_names": np.array(arrays["link_names"], dtype=str)}
+        if init is not None:
+            data["init_root_pose"] = init
+        path = tmp / "obs.npz"
+        path.write_bytes(npz_bytes(data))
+        observation = path
+    else:
+        observation = Observation(arrays["points"], arrays["labels"], arrays["link_names"], init)
+    return artpose.estimate(model, observation, method=method)
+
+
+def _estimate_or_artpose_error(model, arrays, method, as_file: bool, tmp: Path) -> None:
     try:
-        if as_file:
-            data = {"points": arrays["points"], "labels": arrays["labels"],
-                    "link_names": np.array(arrays["link_names"], dtype=str)}
-            if init is not None:
-                data["init_root_pose"] = init
-            path = tmp / "obs.npz"
-            path.write_bytes(npz_bytes(data))
-            observation = path
-        else:
-            observation = Observation(arrays["points"], arrays["labels"], arrays["link_names"], init)
-        result = artpose.estimate(model, observation, method=method)
+        result = _estimate(model, arrays, method, as_file, tmp)
     except ArtposeError as exc:
         assert str(exc), "an ArtposeError must say what was expected"
         event(f"raised {type(exc).__name__}")
@@ -214,7 +220,21 @@ def test_weird_valid_observations_give_rigid_poses_within_limits(quirks_dir, tmp
         assert "expected" in str(model)
         return
     arrays = data.draw(weird_valid_arrays(model))
-    _estimate_or_artpose_error(model, arrays, data.draw(st.sampled_from(METHODS)), data.draw(st.booleans()), tmp_path)
+    method, as_file = data.draw(st.sampled_from(METHODS)), data.draw(st.booleans())
+    # the observation is valid, so the one thing allowed to stop an estimate is the missing init every
+    # method here (all refine a root pose) needs; with an init, however weird the points, labels or
+    # init, the method must return an estimate (the unmutated code does on every draw)
+    if arrays["init"] is None:
+        with pytest.raises(RegistrationError, match="init_root_pose"):
+            _estimate(model, arrays, method, as_file, tmp_path)
+        event("refused: no init")
+        return
+    try:
+        result = _estimate(model, arrays, method, as_file, tmp_path)
+    except ArtposeError as exc:
+        raise AssertionError(f"{method} refused a valid observation with an init: {type(exc).__name__}: {exc}") from exc
+    event("estimated")
+    _check_estimate(model, result)
 
 
 def test_the_checks_can_fail(quirks_model):
