@@ -65,6 +65,9 @@ class ReaperPolicy(nn.Module):
         onehot = F.one_hot(level, self.config.num_levels).to(source_features.dtype)
         parts = [self.norm(torch.cat([source_features, target_features], dim=-1)), onehot]
         if self.config.residual:
+            if residual is None:
+                raise TypeError("residual: expected the (B, M + 1, 13) residual inputs that this policy's residual "
+                                "branch reads (its config has residual=True)")
             h = self.residual(residual[:, :-1])
             gn = residual[:, -1]
             parts += [self.residual_norm(torch.cat([max_pool(h, 1), h.mean(dim=1)], dim=-1)), gn]

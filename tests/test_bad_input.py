@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from artpose.errors import ArtposeError, CheckpointError, MethodNotFoundError, ModelError, ObservationError
+from artpose.errors import CheckpointError, MethodNotFoundError, ModelError, ObservationError
 from artpose.observation import Observation, npz_bytes
 
 REPO = Path(__file__).resolve().parents[1]
@@ -306,7 +306,7 @@ def test_checkpoints_of_another_version_or_architecture(tmp_path, laptop, good_a
     (tmp_path / "junk.pt").write_bytes(b"\x00" * 100)
     with pytest.raises(CheckpointError, match="expected a torch checkpoint"):
         load_checkpoint(tmp_path / "junk.pt")
-    with pytest.raises(ArtposeError):
+    with pytest.raises(CheckpointError, match="expected a ReAPER checkpoint file, found nothing"):
         load_checkpoint(tmp_path / "missing.pt")
     # and through a method: reaper built on a checkpoint of another version
     import artpose

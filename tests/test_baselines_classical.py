@@ -386,7 +386,10 @@ def test_fpfh_hypotheses_pass_source_normals_to_a_refiner_that_takes_them(asymme
 
 def test_icp_root_accuracy_on_a_small_generated_split(tmp_path, monkeypatch):
     """Regression guard of point-to-plane ICP on real rendered views (4 categories, 8 views, 3 inits
-    of up to 30 deg / 5 % each): measured mean 0.71 deg, p90 2.9 deg, every run within 5 deg / 5 %."""
+    of up to 30 deg / 5 % each). Measured 2026-12-14: rotation mean 0.712 deg, median 0.136, p90 2.90,
+    worst 4.30; translation mean 0.68 %, worst 2.61 % of the diagonal; all 24 runs converged and
+    within 5 deg / 5 %. Bounds are ~25-30 % above those. Without the finest stage (0.05 / 0.01 kernel)
+    the mean is 1.01 deg, the median 0.72 and only 11 of 24 runs converge."""
     import importlib.util
     import sys
     from pathlib import Path
@@ -399,10 +402,18 @@ def test_icp_root_accuracy_on_a_small_generated_split(tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "bench_registration", bench)
     spec.loader.exec_module(bench)
     make_split(tmp_path, categories=["laptop", "drawer", "eyeglasses", "dishwasher"], instances=1, views=2, max_points=1024)
-    stats = bench.run(tmp_path, {"icp": lambda s: Open3DICP(scale=s)}, trials=3)["summary"]["icp"]["all"]
+    report = bench.run(tmp_path, {"icp": lambda s: Open3DICP(scale=s)}, trials=3)
+    stats = report["summary"]["icp"]["all"]
+    worst_rot = max(r["rotation_deg"] for r in report["rows"])
+    worst_trans = 100 * max(r["translation_frac"] for r in report["rows"])
+    print(f"icp: mean {stats['mean_rotation_deg']:.3f} deg, median {stats['median_rotation_deg']:.3f}, "
+          f"p90 {stats['p90_rotation_deg']:.2f}, worst {worst_rot:.2f} deg / {worst_trans:.2f} %, "
+          f"mean trans {stats['mean_translation_pct']:.2f} %, converged {stats['converged_rate']:.2f}")
     assert stats["n"] == 24
-    assert stats["mean_rotation_deg"] < 1.2 and stats["p90_rotation_deg"] < 4.0
-    assert stats["success_rate"] >= 0.95
+    assert stats["mean_rotation_deg"] < 0.9 and stats["median_rotation_deg"] < 0.18
+    assert stats["p90_rotation_deg"] < 3.7 and worst_rot < 5.5
+    assert stats["mean_translation_pct"] < 0.88 and worst_trans < 3.4
+    assert stats["success_rate"] >= 0.95 and stats["converged_rate"] >= 0.9
 
 
 def test_fpfh_ransac_runs_on_one_open3d_thread_and_restores_the_setting(pair, monkeypatch):

@@ -83,13 +83,38 @@ def test_fitness_and_rmse_count_inliers_within_inlier_frac_of_the_scale(pair):
 
 
 def test_two_sided_mode_and_custom_schedule_run(pair):
+    """Two-sided mode really scores two-sided (exact KD-tree chamfer, which on this partial view adds
+    the large mean distance of the unseen source side: measured 0.107 m at the init against 0.024 m
+    target-to-source) and the agent walks the given 3-level schedule, every move one of its steps."""
     schedule = MagnitudeSchedule(rotation_deg=(8.0, 2.0, 0.5), translation_frac=(0.02, 0.005, 0.001))
     init = perturbed(pair, 5)
-    result = GreedyAgent(schedule=schedule, chamfer_mode="two-sided", num_points=64).register(
-        pair.source, pair.target, init)
-    assert result.extras["actions"].count(STOP) <= 3
+    agent = GreedyAgent(schedule=schedule, chamfer_mode="two-sided", num_points=64)
+    assert agent.chamfer_mode == "two-sided" and agent.distance == "exact"  # the field scores one side only
+    result = agent.register(pair.source, pair.target, init)
+    one_sided = GreedyAgent(schedule=schedule, distance="exact", num_points=64).register(pair.source, pair.target, init)
+    two_c, one_c = result.extras["chamfer_per_move_m"], one_sided.extras["chamfer_per_move_m"]
+    assert two_c[0] > 2.0 * one_c[0] and two_c[-1] > 2.0 * one_c[-1]
+    assert result.extras["actions"] != one_sided.extras["actions"]
     assert rotation_error_deg(result.target_T_source, pair.true_target_T_source) < rotation_error_deg(
         init, pair.true_target_T_source)
+    # the custom schedule: 3 levels, so a converged run stops exactly 3 times and ends on level 2 ...
+    actions = result.extras["actions"]
+    assert result.converged and result.extras["final_level"] == 2 and actions.count(STOP) == 3
+    # ... and each move turns by that level's angle about the centroid or shifts by its step
+    level, poses, levels_moved = 0, iter(zip(result.trajectory, result.trajectory[1:])), set()
+    for action in actions:
+        if action == STOP:
+            level += 1
+            continue
+        before, after = next(poses)
+        levels_moved.add(level)
+        if action < 6:
+            assert rotation_error_deg(after, before) == pytest.approx(schedule.rotation_deg[level], rel=1e-6)
+        else:
+            assert np.allclose(after[:3, :3], before[:3, :3])
+            assert np.linalg.norm(after[:3, 3] - before[:3, 3]) == pytest.approx(
+                schedule.translation_frac[level] * pair.diagonal, rel=1e-6)
+    assert levels_moved == {0, 1, 2}
 
 
 def test_bad_inputs_raise(pair):

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-from artpose.errors import ArtposeError
+from artpose.errors import ArtposeError, ConfigError, DataError
 from artpose.geometry import chamfer_distance, perturb_pose, rotation_error_deg, transform_points
 from artpose.mdp import (
     ENV_ID, NUM_ACTIONS, STOP, ChamferScorer, Expert, MagnitudeSchedule, RegistrationEnv, RegistrationState,
@@ -173,7 +173,7 @@ def test_bad_inputs_raise(pair):
         RegistrationEnv(pair.source, pair.target)
     with pytest.raises(ArtposeError, match="chamfer_mode"):
         small_env(pair, chamfer_mode="one-sided")
-    with pytest.raises(ArtposeError):
+    with pytest.raises(ConfigError, match="expected equally long, non-empty rotation_deg and translation_frac, got 2 and 1"):
         MagnitudeSchedule(rotation_deg=(1.0, 0.5), translation_frac=(0.01,))
     env = small_env(pair)
     env.reset(seed=0)
@@ -204,7 +204,7 @@ def test_split_episodes_sample_root_parts(tmp_path_factory):
     while not (terminated or truncated):
         _, _, terminated, truncated, info = env.step(env.unwrapped.expert_action())
     assert info["pose_distance_m"] < 0.1 * start
-    with pytest.raises(ArtposeError):
+    with pytest.raises(DataError, match="expected cases in split 'val', found none"):
         RegistrationEnv(split_dir=split_dir, split="val")  # no val instance among 3
 
 

@@ -118,7 +118,7 @@ def test_train_flags_and_set_overrides_combine_and_a_resume_records_this_runs_co
 
 
 def test_train_refuses_output_paths_it_cannot_write_before_training(split_dir, tmp_path):
-    from artpose.errors import OutputError
+    from artpose.errors import DataError, OutputError
 
     (tmp_path / "afile").write_text("x")
     (tmp_path / "adir").mkdir()
@@ -129,6 +129,8 @@ def test_train_refuses_output_paths_it_cannot_write_before_training(split_dir, t
     assert isinstance(result.exception, OutputError) and not (tmp_path / "run").exists()
     result = CliRunner().invoke(app, [*base, "--out", str(tmp_path / "none"), "--data", str(tmp_path / "nothing")])
     assert result.exit_code != 0 and not (tmp_path / "none").exists()
+    assert isinstance(result.exception, DataError), repr(result.exception)
+    assert "expected a benchmark folder with manifest.json" in str(result.exception)
 
 
 def test_train_rejects_an_unknown_preset(tmp_path):
@@ -136,7 +138,8 @@ def test_train_rejects_an_unknown_preset(tmp_path):
     from artpose.errors import ConfigError
 
     result = CliRunner().invoke(app, ["train", "--config", "huge", "--out", str(tmp_path)])
-    assert isinstance(result.exception, ConfigError)
+    assert isinstance(result.exception, ConfigError), repr(result.exception)
+    assert "preset 'huge': expected one of ['default', 'paper', 'pointnet', 'tiny']" in str(result.exception)
 
 
 def test_reaper_methods_are_registered_and_estimate(split_dir, tmp_path):

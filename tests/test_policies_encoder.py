@@ -85,8 +85,10 @@ def test_policy_output_shapes(preset):
 
 def test_residual_branch_requires_its_inputs():
     policy = ReaperPolicy(get_config("tiny"))
-    with pytest.raises(TypeError):
+    with pytest.raises(TypeError, match="expected the .B, M \\+ 1, 13. residual inputs"):
         policy(torch.randn(1, 64, 3), torch.randn(1, 64, 3), torch.tensor([0]))
+    # control: the same call with its (B, M + 1, 13) residual inputs runs, so the missing input was the fault
+    assert policy(torch.randn(1, 64, 3), torch.randn(1, 64, 3), torch.tensor([0]), torch.randn(1, 65, 13)).value.shape == (1,)
     plain = ReaperPolicy(get_config("tiny", residual=False))
     assert plain(torch.randn(1, 64, 3), torch.randn(1, 64, 3), torch.tensor([0])).value.shape == (1,)
 

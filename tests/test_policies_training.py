@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import copy
+import re
 from dataclasses import replace
 
 import numpy as np
@@ -146,11 +147,14 @@ def test_config_rejects_bad_values():
 
 def test_checkpoint_with_malformed_fields_is_a_checkpoint_error(tmp_path):
     path = save_checkpoint(tmp_path / "a.pt", ReaperPolicy(get_config("tiny")), step=3)
-    for key, value in [("state_dict", [1, 2]), ("state_dict", None), ("step", "x"), ("meta", [1, 2])]:
+    weights = "expected weights matching its config's architecture"
+    types = "expected an integer step and mappings meta and extra, got"
+    for key, value, expected in [("state_dict", [1, 2], weights), ("state_dict", None, weights),
+                                 ("step", "x", f"{types} str, dict, dict"), ("meta", [1, 2], f"{types} int, list, dict")]:
         payload = torch.load(path, weights_only=True)
         payload[key] = value
         torch.save(payload, tmp_path / "bad.pt")
-        with pytest.raises(CheckpointError):
+        with pytest.raises(CheckpointError, match=re.escape(expected)):
             load_checkpoint(tmp_path / "bad.pt")
 
 
