@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from artpose.errors import DataError, OutputError
+from artpose.errors import CheckpointError, DataError, OutputError
 from artpose.observation import atomic_write_bytes, atomic_write_text
 from policies.checkpoint import load_checkpoint, save_checkpoint
 from policies.config import ReaperConfig
@@ -99,6 +99,29 @@ def _write_curves(rows: list[dict], csv_path: Path, png_path: Path) -> None:
     atomic_write_bytes(png_path, out.getvalue())
 
 
+def _restore_imitation(saved: dict, ckpt_path: Path, within_round: bool, config: ReaperConfig,
+                       policy: ReaperPolicy, problems: list[Problem]) -> tuple[LabelledStates, np.random.Generator | None]:
+    """The DAgger buffer (and, stopped within a round, the round's generator) a checkpoint kept; an
+    empty buffer and None when it kept none or was made on other training problems (the round is
+    then collected again)."""
+    empty = LabelledStates(config.buffer_size, config)
+    if not isinstance(saved, dict) or saved.get("buffer") is None:
+        return empty, None
+    if saved.get("problems") != [p.name for p in problems]:
+        log.warning("%s: its DAgger buffer was made on other training problems; collecting the round again", ckpt_path)
+        return empty, None
+    try:
+        buffer = LabelledStates.from_state(saved["buffer"], config.buffer_size, config, policy, problems)
+        rng = None
+        if within_round and saved.get("rng") is not None:
+            rng = np.random.Generator(np.random.PCG64())
+            rng.bit_generator.state = saved["rng"]
+    except (KeyError, TypeError, ValueError, IndexError, AttributeError, RuntimeError) as exc:
+        raise CheckpointError(f"{ckpt_path}: expected a DAgger buffer as artpose train writes it, could not rebuild "
+                              f"it ({type(exc).__name__}: {exc}); train without --resume to start over") from exc
+    return buffer, rng
+
+
 def train(config: ReaperConfig, data_dir: str | Path, out_dir: str | Path, resume: bool = False,
           progress: Progress | None = None, meta: dict | None = None,
           problems: list[Problem] | None = None, val_problems: list[Problem] | None = None) -> TrainResult:
@@ -158,16 +181,14 @@ def train(config: ReaperConfig, data_dir: str | Path, out_dir: str | Path, resum
     total = config.imitation_steps
     per_round = max(1, math.ceil(total / max(1, config.dagger_rounds)))
     buffer = LabelledStates(config.buffer_size, config)
+    problem_names = [p.name for p in problems]  # the buffer refers to problems by position
     while phase == "imitation" and step < total:
         round_index = step // per_round
         beta = config.dagger_beta_decay ** round_index
         rng = None
-        if saved_imitation is not None and saved_imitation.get("buffer") is not None:
-            buffer = LabelledStates.from_state(saved_imitation["buffer"], config.buffer_size, config, policy, problems)
-            if step % per_round and saved_imitation.get("rng") is not None:  # stopped within a round
-                rng = np.random.Generator(np.random.PCG64())
-                rng.bit_generator.state = saved_imitation["rng"]
-        saved_imitation = None
+        if saved_imitation is not None:
+            buffer, rng = _restore_imitation(saved_imitation, ckpt_path, step % per_round != 0, config, policy, problems)
+            saved_imitation = None
         if rng is None:
             rng = np.random.default_rng([config.seed, 1, round_index, step])
             # a buffer lost on resume (a checkpoint of an older artpose): collect the current round again
@@ -184,11 +205,12 @@ def train(config: ReaperConfig, data_dir: str | Path, out_dir: str | Path, resum
                 rows.append({"phase": "imitation", "step": step, "imitation/beta": beta, **stats})
             progress("imitation", step, total, stats)
             if step % config.checkpoint_every == 0 and step < round_end:  # a round's end is saved after its evaluation
-                save(ckpt_path, imitation={"buffer": buffer.state_dict(), "rng": rng.bit_generator.state})
+                save(ckpt_path, imitation={"buffer": buffer.state_dict(), "rng": rng.bit_generator.state,
+                                           "problems": problem_names})
         evaluation = evaluate_policy(policy, val_problems, config)
         rows.append({"phase": "imitation", "step": step, **evaluation})
         log.info("imitation step %d: %s", step, evaluation)
-        save(ckpt_path, imitation={"buffer": buffer.state_dict()})
+        save(ckpt_path, imitation={"buffer": buffer.state_dict(), "problems": problem_names})
     if phase == "imitation":
         save(out_dir / "policy-imitation.pt", with_optimizer=False)  # the imitation-only policy (ablation)
         phase, step = "rl", 0

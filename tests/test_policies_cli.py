@@ -92,6 +92,44 @@ def test_imitation_interrupted_and_resumed_ends_as_an_uninterrupted_run(split_di
     assert load_checkpoint(again.checkpoint).phase == "rl"
 
 
+def test_a_resumed_buffer_must_be_whole_and_from_the_same_problems(split_dir, tmp_path, caplog):
+    """A damaged buffer is a CheckpointError naming the file; one made on other training problems
+    (the buffer refers to them by position) is dropped with a warning and the round collected again."""
+    from artpose.errors import CheckpointError
+    from policies.checkpoint import load_checkpoint, save_checkpoint
+    from policies.config import get_config
+    from policies.training import train
+
+    cfg = get_config("tiny", imitation_steps=12, dagger_rounds=2, episodes_per_round=2, rl_steps=0, checkpoint_every=4)
+    out = tmp_path / "run"
+
+    class Stop(Exception):
+        pass
+
+    def stop(phase, step, total, stats):
+        if step == 9:
+            raise Stop
+
+    with pytest.raises(Stop):
+        train(cfg, split_dir, out, progress=stop)
+    ckpt = load_checkpoint(out / "checkpoint.pt")  # step 8, within the second round
+    saved = {**ckpt.extra["imitation"]}
+    assert ckpt.step == 8 and saved["problems"] and saved["buffer"]["pose"].shape[1:] == (4, 4) and saved["rng"]
+
+    def rewrite(imitation):
+        save_checkpoint(out / "checkpoint.pt", ckpt.policy, step=8, phase="imitation", optimizer=_adam_state(ckpt),
+                        meta=ckpt.meta, extra={"curves": ckpt.extra["curves"], "imitation": imitation})
+
+    rewrite({**saved, "buffer": {**saved["buffer"], "rounds": [{"episodes": 2}]}})  # a round without its generator
+    with pytest.raises(CheckpointError, match="checkpoint.pt: expected a DAgger buffer"):
+        train(cfg, split_dir, out, resume=True)
+    rewrite({**saved, "problems": ["another case"] + saved["problems"][1:]})
+    with caplog.at_level("WARNING", logger="policies.training"):
+        result = train(cfg, split_dir, out, resume=True)
+    assert "made on other training problems" in caplog.text
+    assert load_checkpoint(result.checkpoint).phase == "rl"
+
+
 def _adam_state(ckpt):
     optimizer = torch.optim.Adam(ckpt.policy.parameters())
     optimizer.load_state_dict(ckpt.optimizer)
