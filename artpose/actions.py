@@ -126,15 +126,13 @@ class RegistrationState:
 
 
 def check_action(action) -> int:
-    """``action`` as an int, if it is one of the 12 moves or stop (an int or integral numpy scalar);
-    ConfigError otherwise (a float such as 2.7, None, a string)."""
-    try:
-        a = int(action)
-    except (TypeError, ValueError):
-        a = None
-    if a is None or a != action or not 0 <= a < NUM_ACTIONS:
+    """``action`` as an int, if it is one of the 12 moves or stop (an int, a numpy integer or a 0-d
+    integer array, as ``action_space.sample()`` and vector environments give); ConfigError otherwise
+    (a float, even 3.0, which ``action_space.contains`` refuses too; a bool; None; a string)."""
+    value = action.item() if isinstance(action, np.ndarray) and action.ndim == 0 and action.dtype.kind in "iu" else action
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) or not 0 <= value < NUM_ACTIONS:
         raise ConfigError(f"action: expected an integer in [0, {NUM_ACTIONS}), got {action!r}")
-    return a
+    return int(value)
 
 
 def _check_level(level: int, steps: StepSizes) -> int:

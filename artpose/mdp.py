@@ -146,7 +146,7 @@ def _box_mesh(size: np.ndarray, centre: np.ndarray) -> tuple[np.ndarray, np.ndar
 def demo_pair(seed: int = 0, num_source: int = 2048, num_target: int = 1024, noise_frac: float = 0.002,
               ) -> EpisodeSource:
     """A small synthetic problem with no files: an asymmetric cabinet-like block (a body, a top box
-    and a handle; 0.8 m diagonal) seen from one side (faces turned away from the camera culled,
+    and a handle; 0.78 m diagonal) seen from one side (faces turned away from the camera culled,
     sensor noise ``noise_frac`` of the diagonal), at a seeded true pose 1.5 m in front of the camera."""
     from artpose.model import Mesh
 
@@ -230,7 +230,8 @@ class RegistrationEnv(gym.Env):
 
     Observation (Dict): ``source`` and ``target`` float32 (num_points, 3), camera frame minus the target
     centroid, divided by the diagonal; ``level`` Discrete(levels); ``step`` Discrete(max_steps + 1).
-    ``info``: chamfer_m, pose_distance_m, rotation_error_deg, translation_error_m, level, target_T_source, episode.
+    ``info``: chamfer_m, pose_distance_m, rotation_error_deg, translation_error_m, level, target_T_source, episode_id
+    (not ``episode``: gymnasium's RecordEpisodeStatistics writes its statistics there). No rendering.
     """
 
     metadata = {"render_modes": []}
@@ -246,8 +247,12 @@ class RegistrationEnv(gym.Env):
             raise ConfigError(f"chamfer_mode: expected one of {CHAMFER_MODES}, got {chamfer_mode!r}")
         if num_points < 1 or max_steps < 1:
             raise ConfigError(f"num_points and max_steps: expected positive integers, got {num_points}, {max_steps}")
-        if not np.isfinite(eta):
-            raise ConfigError(f"eta: expected a finite reward magnitude, got {eta}")
+        if not np.isfinite(eta) or eta < 0:
+            raise ConfigError(f"eta: expected a finite reward magnitude >= 0, got {eta}")
+        if scorer_points < 1:
+            raise ConfigError(f"scorer_points: expected a positive integer, got {scorer_points}")
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ConfigError(f"render_mode: expected None (this environment does not render), got {render_mode!r}")
         self.schedule = schedule or MagnitudeSchedule()
         self.num_points, self.max_steps, self.eta = int(num_points), int(max_steps), float(eta)
         self.max_init_rotation = np.radians(max_init_rotation_deg)
@@ -348,8 +353,13 @@ class RegistrationEnv(gym.Env):
             "translation_error_m": float(np.linalg.norm(centre_err)),
             "level": int(self.state.level),
             "target_T_source": pose.copy(),
-            "episode": self.episode.id,
+            "episode_id": self.episode.id,
         }
+
+    def render(self) -> None:
+        """Nothing to render (``metadata["render_modes"]`` is empty): plot ``info["target_T_source"]``
+        yourself, as examples/mdp_episode.py does."""
+        return None
 
     def expert_action(self) -> int:
         """The expert's label for the current state."""

@@ -177,10 +177,37 @@ def test_bad_inputs_raise(pair):
         MagnitudeSchedule(rotation_deg=(1.0, 0.5), translation_frac=(0.01,))
     env = small_env(pair)
     env.reset(seed=0)
-    for bad in (13, -1, 2.7, None, "x"):  # 2.7 is not action 2
+    for bad in (13, -1, 2.7, 3.0, True, np.float64(2.0), np.array(2.0), None, "x"):  # 2.7 is not action 2, 3.0 not 3
         with pytest.raises(ArtposeError, match="action"):
             env.step(bad)
     env.step(np.int64(2))  # a numpy integer is an action
+    env.step(np.array(3))  # and a 0-d integer array (what a vector environment hands each copy)
+    for bad_option in ({"eta": -0.5}, {"scorer_points": 0}, {"render_mode": "human"}):
+        with pytest.raises(ConfigError, match=next(iter(bad_option))):
+            small_env(pair, **bad_option)
+    assert env.render() is None
+
+
+def test_gymnasiums_episode_statistics_wrappers_run_to_the_end(pair):
+    """info must leave the key "episode" to RecordEpisodeStatistics (it asserted, or refused, when
+    the environment put its episode id there)."""
+    from gymnasium.vector import SyncVectorEnv
+    from gymnasium.wrappers import RecordEpisodeStatistics
+    from gymnasium.wrappers.vector import RecordEpisodeStatistics as VectorRecordEpisodeStatistics
+
+    env = RecordEpisodeStatistics(gym.make(ENV_ID, num_points=32, max_steps=5))
+    _, info = env.reset(seed=0)
+    assert "episode" not in info and info["episode_id"]
+    for _ in range(5):
+        _, _, terminated, truncated, info = env.step(0)
+    assert truncated and info["episode"]["l"] == 5
+    vector = VectorRecordEpisodeStatistics(SyncVectorEnv([lambda: gym.make(ENV_ID, num_points=32, max_steps=4)] * 2))
+    vector.reset(seed=0)
+    ended = []
+    for _ in range(4):
+        _, _, _, truncated, info = vector.step(np.array([0, 0]))
+        ended.append("episode" in info)
+    assert ended == [False, False, False, True] and truncated.all() and list(info["episode"]["l"]) == [4, 4]
 
 
 def test_a_stray_target_point_stays_inside_the_observation_space(pair):
@@ -198,7 +225,7 @@ def test_split_episodes_sample_root_parts(tmp_path_factory):
     make_split(split_dir, categories=["drawer"], instances=3, views=1, max_points=256)
     env = gym.make(ENV_ID, split_dir=split_dir, split="train", num_points=32, max_steps=150)
     _, info = env.reset(seed=2)
-    assert info["episode"].startswith("drawer_") and info["rotation_error_deg"] <= 30.0 + 1e-9
+    assert info["episode_id"].startswith("drawer_") and info["rotation_error_deg"] <= 30.0 + 1e-9
     start = info["pose_distance_m"]
     terminated = truncated = False
     while not (terminated or truncated):
