@@ -145,6 +145,11 @@ def test_realistic_sizes_vary_with_the_seed(tmp_path, category):
         extent = np.ptp(vertices, axis=0)
         assert np.all(extent >= lo) and np.all(extent <= hi), f"{category} seed {seed}: extents {extent}"
         extents.append(extent)
+        # meta.json's overall dimensions are the closed object's (depth: the body's, handles aside)
+        dims = json.loads((tmp_path / str(seed) / "meta.json").read_text())["dimensions_m"]
+        for name, axis in (("width", 1), ("height", 2), ("length", 0)):
+            if name in dims:
+                assert abs(dims[name] - extent[axis]) < 1e-4, f"{category} seed {seed}: {name} {dims[name]} vs {extent[axis]}"
     assert len({tuple(np.round(e, 4)) for e in extents}) == 4
 
 

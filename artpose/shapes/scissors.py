@@ -40,6 +40,6 @@ def build(rng: np.random.Generator) -> ObjectSpec:
     opening = np.radians(rng.uniform(45.0, 65.0))
     pivot = JointSpec("revolute", (0.0, 0.0, 0.0), (0.0, 0.0, -1.0), 0.0, opening)
     upper = PartSpec("blade_upper", [("blade-upper", upper_blade), ("handle-upper", upper_handle)], pivot)
-    dims = {"length": p.blade_len + p.arm_len + 2 * p.loop_r * p.loop_stretch, "blade_length": p.blade_len,
+    dims = {"length": p.blade_len + p.arm_len + p.loop_r * (1.0 + p.loop_stretch), "blade_length": p.blade_len,
             "thickness": p.thick}
     return ObjectSpec("scissors", body, [upper], dims, {"zero_state": "closed"})
