@@ -11,7 +11,7 @@ import pytest
 import trimesh
 
 from artpose.errors import ConfigError
-from artpose.geometry import axis_angle_matrix, make_pose, rotation_error_deg
+from artpose.geometry import axis_angle_matrix, make_pose, rotation_error_deg, wrap_angle
 from artpose.kinematics import ChildSolver, EnergySolver, GtsamJointSolver, KinematicSolution
 from artpose.kinematics.gtsam_solver import _part_error, part_residual
 from artpose.kinematics.samples import part_samples, subsample
@@ -190,6 +190,34 @@ def test_unobserved_parts_are_listed_and_kept_at_the_prior_or_out_of_sight(quirk
     solution = GtsamJointSolver().solve(quirks_model, obs, obs.init_root_pose)
     assert solution.unobserved_parts == ["link_0"]
     assert abs(np.degrees(solution.q[0] - Q_QUIRKS[0])) < 3.0
+
+
+@pytest.fixture(scope="module")
+def asymmetric_knob_model(quirks_dir, tmp_path_factory):
+    """The quirks fixture with its knob (a cube, the same turned 90 deg) made a bar on one side of the
+    axis (x in [-0.03, 0.09]), so the knob's angle shows in its points."""
+    import shutil
+
+    folder = tmp_path_factory.mktemp("asym") / "quirks"
+    shutil.copytree(quirks_dir, folder)
+    obj = folder / "textured_objs" / "original-4.obj"
+    faces = [line for line in obj.read_text().splitlines() if line.startswith("f ")]
+    corners = [(x, y, z) for x in (-0.03, 0.09) for y in (-0.015, 0.015) for z in (-0.02, 0.02)]
+    obj.write_text("".join(f"v {x} {y} {z}\n" for x, y, z in corners) + "\n".join(faces) + "\n")
+    return load_model(folder)
+
+
+@pytest.mark.parametrize("knob, seed", [(-3.05, 3), (3.13, 2), (-3.13, 4)])
+def test_a_barely_seen_continuous_joint_near_pi_keeps_its_prior_across_the_wrap(asymmetric_knob_model, knob, seed):
+    """A part seen by fewer than few_points gets a firm prior at its scanned state; for a continuous
+    joint near +-pi that prior must be the representative nearest the (wrapped) state. Unwrapped,
+    it sat 2 pi away once the state crossed +-pi and pulled the knob round: 53, 24 and 13 deg off in
+    these three cases (10 knob points, the true root given), 2.9, 0.6 and 2.0 deg now."""
+    model = asymmetric_knob_model
+    q = np.array([0.6, 0.005, knob])
+    obs, truth = synthetic_observation(model, q, seed=seed, keep_per_part={3: 10})
+    solution = GtsamJointSolver(refine_root=False).solve(model, obs, truth.camera_T_link[model.root_link])
+    assert abs(np.degrees(wrap_angle(solution.q[2] - knob))) < 5.0
 
 
 def test_joint_limits_are_respected_at_a_limit(quirks_model):

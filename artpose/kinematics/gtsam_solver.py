@@ -27,7 +27,7 @@ from functools import partial
 import gtsam
 import numpy as np
 
-from artpose.geometry import axis_angle_matrix, invert_pose, make_pose, matrix_to_rotvec
+from artpose.geometry import axis_angle_matrix, invert_pose, make_pose, matrix_to_rotvec, wrap_angle
 from artpose.kinematics import KinematicSolution
 from artpose.kinematics.samples import observed_by_part, part_samples, subsample
 from artpose.kinematics.scan import (FreeSpace, feasible_state, free_space_scan, joint_candidates,
@@ -53,6 +53,15 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
     b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
     return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+
+
+def _state_steps(model: ArticulatedObject, new_q: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """new_q - q per joint, a circular joint's the short way round (a crossing of +-pi is no 2 pi step)."""
+    steps = np.asarray(new_q, dtype=float) - np.asarray(q, dtype=float)
+    for j, joint in enumerate(model.movable_joints):
+        if joint.is_circular:
+            steps[j] = wrap_angle(steps[j])
+    return steps
 
 
 def part_residual(tree: KinematicTree, part: int, camera_T_root: np.ndarray, q: np.ndarray,
@@ -353,7 +362,7 @@ class GtsamJointSolver:
             new_q = wrap_states(model, new_q)
             step_rot = float(np.linalg.norm(matrix_to_rotvec(camera_T_root[:3, :3].T @ new_root[:3, :3])))
             step_trans = float(np.linalg.norm(new_root[:3, 3] - camera_T_root[:3, 3]))
-            step_q = float(np.max(np.abs(new_q - q))) if len(q) else 0.0
+            step_q = float(np.max(np.abs(_state_steps(model, new_q, q)))) if len(q) else 0.0
             camera_T_root, q = new_root, new_q
             if step_rot < self.settle_rad and step_trans < self.settle_rad * diagonal and step_q < self.settle_rad:
                 settled = True
@@ -476,8 +485,10 @@ class GtsamJointSolver:
             few = subtree_points[part] < self.few_points
             # weak prior everywhere (well-posed), a firm one at the scanned state for barely seen parts
             prior_sigma = 0.1 * width if few else 10.0 * width
-            graph.add(gtsam.PriorFactorDouble(key, float(q_prior[j] if few else q[j]),
-                                              gtsam.noiseModel.Isotropic.Sigma(1, prior_sigma)))
+            mean = float(q_prior[j] if few else q[j])
+            if joint.is_circular:  # the prior's representative nearest the state (both wrapped to [-pi, pi))
+                mean = float(q[j] + wrap_angle(mean - q[j]))
+            graph.add(gtsam.PriorFactorDouble(key, mean, gtsam.noiseModel.Isotropic.Sigma(1, prior_sigma)))
             if joint.bounded:
                 limit_sigma = 0.05 if joint.is_angular else 0.01 * diagonal
                 # soft: a stiff barrier is invisible to LM's linear model inside the range and makes
