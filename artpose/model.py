@@ -102,6 +102,14 @@ class Joint:
     lower: float | None = None
     upper: float | None = None
 
+    def __post_init__(self) -> None:
+        if self.type in ("revolute", "continuous", "prismatic"):
+            axis = np.asarray(self.axis, dtype=float).reshape(-1)
+            norm = float(np.linalg.norm(axis)) if axis.shape == (3,) else 0.0
+            if not np.isfinite(norm) or norm < 1e-9:
+                raise ModelError(f"joint {self.name!r}: expected a finite, non-zero 3-vector axis, got {self.axis!r}")
+            object.__setattr__(self, "axis", axis / norm)  # a longer axis would scale the motion, not only turn it
+
     @property
     def movable(self) -> bool:
         return self.type is not JointType.FIXED

@@ -229,3 +229,16 @@ def test_diagonal_and_meshes_in_base(toy):
     merged = Mesh.concatenate([box_mesh([1, 1, 1]), Mesh.empty(), shifted])
     assert merged.faces.max() == 15 and len(merged.faces) == 24
     assert merged.triangle_areas.sum() == pytest.approx(48.0)
+
+
+def test_a_joint_axis_is_made_unit_and_a_zero_axis_refused():
+    """URDF axes are normalised by the reader; a Joint built in code must be too, else a revolute
+    joint's (0, 0, 2) made forward kinematics non-rigid (R^T R = diag(1.18, 1.18, 1) at 0.5 rad)."""
+    joint = Joint("j", JointType.REVOLUTE, "a", "b", np.eye(4), np.array([0.0, 0.0, 2.0]), -1.0, 1.0)
+    assert np.array_equal(joint.axis, [0.0, 0.0, 1.0])
+    model = ArticulatedObject("toy", [Link("a"), Link("b", Mesh(np.eye(3), np.array([[0, 1, 2]])))], [joint])
+    for pose in model.forward_kinematics(np.array([0.5])).values():
+        assert is_rigid(pose, 1e-9)
+    for bad in (np.zeros(3), np.array([np.nan, 0.0, 1.0]), np.array([1.0, 0.0])):
+        with pytest.raises(ModelError, match="expected a finite, non-zero 3-vector axis"):
+            Joint("j", JointType.PRISMATIC, "a", "b", np.eye(4), bad)

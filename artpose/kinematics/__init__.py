@@ -30,8 +30,9 @@ class KinematicSolution:
     unobserved_parts: frame links of parts with geometry but no observed points (and of geometry-less
         parts whose whole subtree is unseen). Such a part's state comes from what its subtree shows
         (a hidden door moves a seen knob), the free-space check (GTSAM), or else the prior.
-    cost: the solver's final cost in metres (mean distance of observed points to the model; lower
-        is better; comparable only within one solver).
+    cost: the solver's final cost in metres, lower is better, comparable only within one solver:
+        GTSAM's mean distance of the observed points to the model, the energy solver's mean over
+        the children of their two-sided chamfer energy (Eq. 3).
     extras: solver details (iterations, candidate costs, ...).
     """
 
