@@ -220,6 +220,28 @@ def test_a_barely_seen_continuous_joint_near_pi_keeps_its_prior_across_the_wrap(
     assert abs(np.degrees(wrap_angle(solution.q[2] - knob))) < 5.0
 
 
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_rescan_at_the_refined_root_puts_a_child_back_in_its_basin(asymmetric_knob_model, seed):
+    """The first scan runs at the initial root: 10 deg / 2 % off, it turns the knob half round
+    (-178, +180, -168 deg in these cases by default), and the rounds stay in that basin though the
+    root ends within 0.2 deg. ``rescan=True`` scans again at the refined root and solves on from
+    there when that fits better."""
+    model = asymmetric_knob_model
+    q = np.array([0.6, 0.005, 0.0])
+    obs, truth = synthetic_observation(model, q, seed=seed)
+    rng = np.random.default_rng(1000 + seed)
+    axis, shift = rng.normal(size=3), rng.normal(size=3)
+    camera_T_root = truth.camera_T_link[model.root_link]
+    init = camera_T_root.copy()
+    init[:3, :3] = axis_angle_matrix(axis / np.linalg.norm(axis), np.radians(10.0)) @ camera_T_root[:3, :3]
+    init[:3, 3] += 0.02 * model.diagonal * shift / np.linalg.norm(shift)
+    obs.init_root_pose = init  # the observation carries it too, as in the pipeline (not the truth)
+    solution = GtsamJointSolver(rescan=True).solve(model, obs, init)
+    assert solution.extras["rescanned"]
+    assert abs(np.degrees(wrap_angle(solution.q[2]))) < 3.0
+    assert _root_error_deg(solution, truth, model) < 0.5
+
+
 def test_joint_limits_are_respected_at_a_limit(quirks_model):
     q = np.array([quirks_model.movable_joints[0].range[1], 0.01, 0.3])  # door and helper at their upper limits
     obs, _ = synthetic_observation(quirks_model, q, seed=4, init_error=(np.radians(10), 0.02))

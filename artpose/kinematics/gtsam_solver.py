@@ -169,6 +169,9 @@ class GtsamJointSolver:
         best (at most ``max_contenders``) each get ``contender_rounds`` rounds, and the one that
         then explains the points best is solved through.
     refine_root: False keeps the root pose fixed (only the joints move).
+    rescan: after the rounds, scan the joints again at the refined root; when that scan fits better
+        than the solved states, run the rounds again from it and keep the better whole-object fit
+        (the first scan ran at the initial root, which can put a child in the wrong basin).
     """
 
     residual: str = "point-to-plane"
@@ -192,6 +195,7 @@ class GtsamJointSolver:
     contender_rounds: int = 4
     settle_rad: float = 1e-3
     refine_root: bool = True
+    rescan: bool = False
     seed: int = 0
     name: str = "gtsam"
 
@@ -327,10 +331,23 @@ class GtsamJointSolver:
             results = [(whole_object_cost(model, camera_T_root, q, samples.trees, used, truncate), i,
                         camera_T_root, q, rounds, settled)]
         final, best, camera_T_root, q, rounds, _ = min(results, key=lambda r: r[0])
+        rescanned = False
+        if self.rescan and q_init is None and len(q):
+            q_scan = self._scan_all(model, tree, samples, observed_scan, camera_T_root, q0, scan_truncate, fine=True,
+                                    free_space=free_space)
+            if whole_object_cost(model, camera_T_root, q_scan, samples.trees, observed_scan, scan_truncate) < \
+                    whole_object_cost(model, camera_T_root, q, samples.trees, observed_scan, scan_truncate):
+                root_again, q_again, more, _ = self._rounds(model, tree, samples, used, camera_T_root, q_scan, q_scan,
+                                                            truncate, self.max_outer)
+                rounds += more
+                cost_again = whole_object_cost(model, root_again, q_again, samples.trees, used, truncate)
+                if cost_again < final:
+                    final, camera_T_root, q, rescanned = cost_again, root_again, q_again, True
         return KinematicSolution(
             camera_T_root=camera_T_root, q=q, unobserved_parts=unobserved, cost=final,
             extras={"rounds": rounds, "root_candidates": len(candidates), "chosen_candidate": best,
                     "solved_candidates": len(contenders), "candidate_costs_m": [s[0] for s in scored],
+                    "rescanned": rescanned,
                     "time_s": time.perf_counter() - start},
         )
 
