@@ -107,9 +107,33 @@ def _read_mesh_cached(path: str, mtime: float) -> tuple[np.ndarray, np.ndarray]:
         raise ModelError(f"mesh {path}: expected at least one triangle, the mesh is empty")
     if not np.all(np.isfinite(vertices)):
         raise ModelError(f"mesh {path}: expected finite vertex coordinates")
+    faces = _consistent_winding(vertices, faces, path)
     vertices.flags.writeable = False
     faces.flags.writeable = False
     return vertices, faces
+
+
+def _consistent_winding(vertices: np.ndarray, faces: np.ndarray, path: str) -> np.ndarray:
+    """``faces`` with every connected piece wound one way, and a closed piece's normals outwards
+    (trimesh's fix_winding and fix_inversion on a vertex-merged copy; only the flipped faces are
+    reversed, so a mesh wound well already is returned as it is). Mesh files of real objects mix
+    windings, and the child solvers take a face's normal for the side a camera can see."""
+    import trimesh
+
+    original = trimesh.Trimesh(vertices, faces, process=False)
+    if len(faces) > 200_000:  # the repair walks every face; leave very large meshes as they are
+        return faces
+    repaired = original.copy()
+    repaired.merge_vertices()
+    trimesh.repair.fix_winding(repaired)
+    trimesh.repair.fix_inversion(repaired, multibody=True)
+    flip = np.einsum("fi,fi->f", original.face_normals, repaired.face_normals) < 0
+    if not flip.any():
+        return faces
+    log.info("mesh %s: %d of %d faces rewound to match their neighbours", path, int(flip.sum()), len(faces))
+    faces = faces.copy()
+    faces[flip] = faces[flip][:, ::-1]
+    return faces
 
 
 def read_mesh(path: str | Path) -> Mesh:

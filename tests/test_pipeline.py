@@ -7,7 +7,7 @@ import pytest
 
 import artpose
 from artpose.errors import ConfigError, RegistrationError
-from artpose.geometry import rotation_error_deg
+from artpose.geometry import matrix_to_rotvec, rotation_error_deg
 from artpose.kinematics import EnergySolver, GtsamJointSolver
 from artpose.pipeline import Estimate, Estimator, estimate_files
 from artpose.registration import RegistrationResult
@@ -89,10 +89,13 @@ def test_unseen_root_keeps_the_init_and_the_children_fix_it(quirks_model):
     assert result.unobserved_parts == ["base"]
     assert result.extras["root"].startswith("kept the init")
     # the door is seen (a plate: spun in its plane only its outline holds it); the root only up to
-    # a turn about the hinge (the door state absorbs it), still better than the init
+    # a turn about the hinge, which the door state absorbs: the root's error about any other axis is
+    # small (measured over seeds 0-5: 0.1-0.8 deg, while about the hinge it reaches 51 deg)
     assert rotation_error_deg(result.camera_T_link["link_0"], truth.camera_T_link["link_0"]) < 3.0
-    init_err = rotation_error_deg(obs.init_root_pose, truth.camera_T_link["base"])
-    assert rotation_error_deg(result.camera_T_link["base"], truth.camera_T_link["base"]) < init_err
+    hinge = quirks_model.movable_joints[0]
+    hinge_axis = (truth.camera_T_link[hinge.parent] @ hinge.parent_T_joint)[:3, :3] @ hinge.axis
+    error = matrix_to_rotvec(result.camera_T_link["base"][:3, :3] @ truth.camera_T_link["base"][:3, :3].T)
+    assert np.degrees(np.linalg.norm(error - np.dot(error, hinge_axis) * hinge_axis)) < 1.5
 
 
 def test_method_combos_are_registered():

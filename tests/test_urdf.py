@@ -196,3 +196,37 @@ def test_forward_kinematics_matches_yourdfpy_on_quirks(quirks_dir, quirks_model)
     rng = np.random.default_rng(1)
     configurations = [quirks_model.zero_configuration()] + [quirks_model.sample_configuration(rng) for _ in range(5)]
     compare_with_yourdfpy(quirks_dir / "mobility.urdf", quirks_model, configurations)
+
+
+def test_mesh_windings_are_made_consistent_and_outward(quirks_dir, tmp_path):
+    """The fixture's boxes are wound inwards (negative volume), as mesh files of real objects often
+    are, and a file may mix windings; the child solvers read a face's normal as the side a camera
+    can see. The reader rewinds them: every closed piece outwards, and a copy with every other face
+    reversed loads the very same faces (measured on the joint solve: half the faces reversed took
+    the root from 0.25 to 1.29 deg and the helper joint from 0.9 to 3.9 mm before)."""
+    import shutil
+
+    import trimesh
+
+    model = load_model(quirks_dir)
+    for part in model.parts:
+        if part.mesh.is_empty:
+            continue
+        for piece in trimesh.Trimesh(part.mesh.vertices, part.mesh.faces, process=False).split(only_watertight=False):
+            piece.merge_vertices()
+            assert piece.is_winding_consistent and piece.volume > 0
+    mixed = tmp_path / "mixed"
+    shutil.copytree(quirks_dir, mixed)
+    for obj in (mixed / "textured_objs").glob("*.obj"):
+        lines, k = [], 0
+        for line in obj.read_text().splitlines():
+            if line.startswith("f "):
+                if k % 2 == 0:
+                    first, *rest = line.split()
+                    line = " ".join([first, *rest[::-1]])
+                k += 1
+            lines.append(line)
+        obj.write_text("\n".join(lines) + "\n")
+    again = load_model(mixed)
+    for a, b in zip(model.parts, again.parts):
+        assert np.array_equal(a.mesh.faces, b.mesh.faces) and np.array_equal(a.mesh.vertices, b.mesh.vertices)
