@@ -99,6 +99,17 @@ def _write_curves(rows: list[dict], csv_path: Path, png_path: Path) -> None:
     atomic_write_bytes(png_path, out.getvalue())
 
 
+BUFFER_FIELDS = ("num_points", "residual_points", "dense_points", "normals", "level_scale", "max_steps", "level_budget",
+                 "init_max_angle_deg", "init_max_translation", "soft_label_temperature", "expert",
+                 "chamfer_expert_from_level", "dagger_level_budget", "buffer_size", "seed")
+"""the config fields that shape the DAgger buffer's contexts and labels: a resume that changes one
+collects the round again instead of rebuilding the saved buffer."""
+
+
+def _buffer_key(config: ReaperConfig, problems: list[Problem]) -> dict:
+    return {"problems": [p.name for p in problems], "config": {f: getattr(config, f) for f in BUFFER_FIELDS}}
+
+
 def _restore_imitation(saved: dict, ckpt_path: Path, within_round: bool, config: ReaperConfig,
                        policy: ReaperPolicy, problems: list[Problem]) -> tuple[LabelledStates, np.random.Generator | None]:
     """The DAgger buffer (and, stopped within a round, the round's generator) a checkpoint kept; an
@@ -107,8 +118,14 @@ def _restore_imitation(saved: dict, ckpt_path: Path, within_round: bool, config:
     empty = LabelledStates(config.buffer_size, config)
     if not isinstance(saved, dict) or saved.get("buffer") is None:
         return empty, None
-    if saved.get("problems") != [p.name for p in problems]:
+    key = _buffer_key(config, problems)
+    if saved.get("problems") != key["problems"]:
         log.warning("%s: its DAgger buffer was made on other training problems; collecting the round again", ckpt_path)
+        return empty, None
+    changed = sorted(f for f in BUFFER_FIELDS if (saved.get("config") or {}).get(f) != key["config"][f])
+    if changed:
+        log.warning("%s: its DAgger buffer was made with other %s; collecting the round again", ckpt_path,
+                    ", ".join(changed))
         return empty, None
     try:
         buffer = LabelledStates.from_state(saved["buffer"], config.buffer_size, config, policy, problems)
@@ -181,7 +198,7 @@ def train(config: ReaperConfig, data_dir: str | Path, out_dir: str | Path, resum
     total = config.imitation_steps
     per_round = max(1, math.ceil(total / max(1, config.dagger_rounds)))
     buffer = LabelledStates(config.buffer_size, config)
-    problem_names = [p.name for p in problems]  # the buffer refers to problems by position
+    buffer_key = _buffer_key(config, problems)  # the buffer refers to problems by position
     while phase == "imitation" and step < total:
         round_index = step // per_round
         beta = config.dagger_beta_decay ** round_index
@@ -205,12 +222,11 @@ def train(config: ReaperConfig, data_dir: str | Path, out_dir: str | Path, resum
                 rows.append({"phase": "imitation", "step": step, "imitation/beta": beta, **stats})
             progress("imitation", step, total, stats)
             if step % config.checkpoint_every == 0 and step < round_end:  # a round's end is saved after its evaluation
-                save(ckpt_path, imitation={"buffer": buffer.state_dict(), "rng": rng.bit_generator.state,
-                                           "problems": problem_names})
+                save(ckpt_path, imitation={"buffer": buffer.state_dict(), "rng": rng.bit_generator.state, **buffer_key})
         evaluation = evaluate_policy(policy, val_problems, config)
         rows.append({"phase": "imitation", "step": step, **evaluation})
         log.info("imitation step %d: %s", step, evaluation)
-        save(ckpt_path, imitation={"buffer": buffer.state_dict(), "problems": problem_names})
+        save(ckpt_path, imitation={"buffer": buffer.state_dict(), **buffer_key})
     if phase == "imitation":
         save(out_dir / "policy-imitation.pt", with_optimizer=False)  # the imitation-only policy (ablation)
         phase, step = "rl", 0

@@ -128,6 +128,16 @@ def test_a_resumed_buffer_must_be_whole_and_from_the_same_problems(split_dir, tm
         result = train(cfg, split_dir, out, resume=True)
     assert "made on other training problems" in caplog.text
     assert load_checkpoint(result.checkpoint).phase == "rl"
+    # a resume whose config would make other contexts or labels (here soft labels after hard ones,
+    # which np.stack could not even batch together) collects the round again
+    from dataclasses import replace
+
+    rewrite(saved)
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="policies.training"):
+        result = train(replace(cfg, soft_label_temperature=0.5), split_dir, out, resume=True)
+    assert "made with other soft_label_temperature" in caplog.text
+    assert load_checkpoint(result.checkpoint).phase == "rl"
 
 
 def _adam_state(ckpt):
