@@ -52,7 +52,8 @@ def overhead_of(records, wall_s: float, workers: int, **info) -> dict:
     return {
         **info, "records": len(records), "failed": len(records) - len(ok), "workers": workers, "wall_s": wall_s,
         "method_s": method_s, "method_setup_s": setup_s,
-        "overhead_frac": (workers * wall_s - method_s - setup_s) / method_s,
+        # the evaluator starts at most one worker per record
+        "overhead_frac": (min(workers, max(1, len(records))) * wall_s - method_s - setup_s) / method_s,
         "in_worker_overhead_frac": in_worker / method_s,
         "per_record_overhead_ms": 1000 * float(np.median([r["eval_time_s"] - r["time_s"] - r.get("method_setup_s", 0.0)
                                                           for r in ok])),
