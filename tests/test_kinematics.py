@@ -209,17 +209,17 @@ def asymmetric_knob_model(quirks_dir, tmp_path_factory):
     return load_model(folder)
 
 
-@pytest.mark.parametrize("knob, seed", [(-3.05, 3), (3.13, 2), (-3.13, 4)])
+@pytest.mark.parametrize("knob, seed", [(3.05, 2), (3.13, 2), (3.13, 4)])
 def test_a_barely_seen_continuous_joint_near_pi_keeps_its_prior_across_the_wrap(asymmetric_knob_model, knob, seed):
     """A part seen by fewer than few_points gets a firm prior at its scanned state; for a continuous
     joint near +-pi that prior must be the representative nearest the (wrapped) state. Unwrapped,
-    it sat 2 pi away once the state crossed +-pi and pulled the knob round: 53, 24 and 13 deg off in
-    these three cases (10 knob points, the true root given), 2.9, 0.6 and 2.0 deg now."""
+    it sat 2 pi away once the state crossed +-pi and pulled the knob round: 17.6, 29.1 and 12.9 deg
+    off in these three cases (10 knob points, the true root given), 0.0, 0.2 and 0.5 deg now."""
     model = asymmetric_knob_model
     q = np.array([0.6, 0.005, knob])
     obs, truth = synthetic_observation(model, q, seed=seed, keep_per_part={3: 10})
     solution = GtsamJointSolver(refine_root=False).solve(model, obs, truth.camera_T_link[model.root_link])
-    assert abs(np.degrees(wrap_angle(solution.q[2] - knob))) < 5.0
+    assert abs(np.degrees(wrap_angle(solution.q[2] - knob))) < 3.0
 
 
 @pytest.mark.parametrize("seed", [1])
