@@ -42,7 +42,11 @@ def main() -> None:
     parser.add_argument("results", help="a run folder's results.jsonl")
     args = parser.parse_args()
     with open(args.results) as f:
-        rows = run_means([json.loads(line) for line in f if line.strip()])
+        records = [json.loads(line) for line in f if line.strip()]
+    if any("parts" not in r and r.get("status") == "ok" for r in records):
+        raise SystemExit(f"{args.results}: expected the results.jsonl of `artpose evaluate` or `benchmark` "
+                         "(records with per-part errors); a robustness run's records have no parts")
+    rows = run_means(records)
     keys = list(rows[0]) if rows else []
     print(" | ".join(keys))
     for row in rows:
