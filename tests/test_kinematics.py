@@ -226,7 +226,7 @@ def test_a_barely_seen_continuous_joint_near_pi_keeps_its_prior_across_the_wrap(
 def test_rescan_at_the_refined_root_puts_a_child_back_in_its_basin(asymmetric_knob_model, seed):
     """The first scan runs at the initial root: 10 deg / 2 % off, it can turn the knob half round
     (-175 deg in this case by default; 1 of seeds 0-11), and the rounds stay in that basin though the
-    root ends within 0.5 deg. ``rescan=True`` scans again at the refined root and solves on from
+    root ends within 1 deg (0.86). ``rescan=True`` scans again at the refined root and solves on from
     there when that fits better."""
     model = asymmetric_knob_model
     q = np.array([0.6, 0.005, 0.0])
