@@ -20,7 +20,7 @@ from policies.episodes import (EpisodeContext, Problem, attach_encoder_indices, 
 from policies.heads import imitation_loss
 from policies.model import ReaperPolicy
 
-__all__ = ["LabelledStates", "batch_inputs", "round_contexts", "collect_round", "imitation_step"]
+__all__ = ["LabelledStates", "batch_inputs", "generator_at", "round_contexts", "collect_round", "imitation_step"]
 
 log = logging.getLogger(__name__)
 
@@ -89,9 +89,7 @@ class LabelledStates:
         buffer = cls(capacity, config, rounds=list(state["rounds"]))
         made = []
         for origin in buffer.rounds:
-            rng = np.random.Generator(np.random.PCG64())
-            rng.bit_generator.state = origin["rng"]
-            contexts, inits = round_contexts(problems, config, rng, origin["episodes"])
+            contexts, inits = round_contexts(problems, config, generator_at(origin["rng"]), origin["episodes"])
             attach_encoder_indices(policy, contexts, inits)
             made.append(contexts)
         buffer.origins = [(int(k), int(j)) for k, j in state["origins"].tolist()]
@@ -128,6 +126,13 @@ def batch_inputs(contexts: list[EpisodeContext], poses: list[np.ndarray], levels
                       for k in range(len(contexts[0].target_idx))]
     return (torch.from_numpy(source), torch.from_numpy(target), torch.as_tensor(levels), residual,
             source_idx, target_idx)
+
+
+def generator_at(state: dict) -> np.random.Generator:
+    """A numpy generator in the saved ``bit_generator.state`` (of a PCG64, what default_rng makes)."""
+    rng = np.random.Generator(np.random.PCG64())
+    rng.bit_generator.state = state
+    return rng
 
 
 def round_contexts(problems: list[Problem], config: ReaperConfig, rng: np.random.Generator,

@@ -25,7 +25,7 @@ from artpose.observation import atomic_write_bytes, atomic_write_text
 from policies.checkpoint import load_checkpoint, save_checkpoint
 from policies.config import ReaperConfig
 from policies.episodes import Problem, perturbed_inits, pose_errors, problems_from_split, run_episodes, training_context
-from policies.imitation import LabelledStates, collect_round, imitation_step
+from policies.imitation import LabelledStates, collect_round, generator_at, imitation_step
 from policies.model import ReaperPolicy
 from policies.rl import ppo_iteration
 
@@ -131,8 +131,7 @@ def _restore_imitation(saved: dict, ckpt_path: Path, within_round: bool, config:
         buffer = LabelledStates.from_state(saved["buffer"], config.buffer_size, config, policy, problems)
         rng = None
         if within_round and saved.get("rng") is not None:
-            rng = np.random.Generator(np.random.PCG64())
-            rng.bit_generator.state = saved["rng"]
+            rng = generator_at(saved["rng"])
     except (KeyError, TypeError, ValueError, IndexError, AttributeError, RuntimeError) as exc:
         raise CheckpointError(f"{ckpt_path}: expected a DAgger buffer as artpose train writes it, could not rebuild "
                               f"it ({type(exc).__name__}: {exc}); train without --resume to start over") from exc
