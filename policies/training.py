@@ -9,6 +9,7 @@ DIR/curves.csv and DIR/curves.png.
 from __future__ import annotations
 
 import csv
+import hashlib
 import io
 import logging
 import math
@@ -107,7 +108,15 @@ collects the round again instead of rebuilding the saved buffer."""
 
 
 def _buffer_key(config: ReaperConfig, problems: list[Problem]) -> dict:
-    return {"problems": [p.name for p in problems], "config": {f: getattr(config, f) for f in BUFFER_FIELDS}}
+    """What a saved buffer must match to be rebuilt: the problems (names, and a digest of their
+    points and poses: a split made again under the same names may hold other clouds) and BUFFER_FIELDS."""
+    digest = hashlib.sha256()
+    for p in problems:
+        for array in (p.source, p.target, p.target_T_source, p.source_normals):
+            if array is not None:
+                digest.update(np.ascontiguousarray(array, dtype=float).tobytes())
+    return {"problems": [p.name for p in problems], "problems_sha256": digest.hexdigest(),
+            "config": {f: getattr(config, f) for f in BUFFER_FIELDS}}
 
 
 def _restore_imitation(saved: dict, ckpt_path: Path, within_round: bool, config: ReaperConfig,
@@ -119,7 +128,7 @@ def _restore_imitation(saved: dict, ckpt_path: Path, within_round: bool, config:
     if not isinstance(saved, dict) or saved.get("buffer") is None:
         return empty, None
     key = _buffer_key(config, problems)
-    if saved.get("problems") != key["problems"]:
+    if saved.get("problems") != key["problems"] or saved.get("problems_sha256") != key["problems_sha256"]:
         log.warning("%s: its DAgger buffer was made on other training problems; collecting the round again", ckpt_path)
         return empty, None
     changed = sorted(f for f in BUFFER_FIELDS if (saved.get("config") or {}).get(f) != key["config"][f])

@@ -123,11 +123,14 @@ def test_a_resumed_buffer_must_be_whole_and_from_the_same_problems(split_dir, tm
     rewrite({**saved, "buffer": {**saved["buffer"], "rounds": [{"episodes": 2}]}})  # a round without its generator
     with pytest.raises(CheckpointError, match="checkpoint.pt: expected a DAgger buffer"):
         train(cfg, split_dir, out, resume=True)
-    rewrite({**saved, "problems": ["another case"] + saved["problems"][1:]})
-    with caplog.at_level("WARNING", logger="policies.training"):
-        result = train(cfg, split_dir, out, resume=True)
-    assert "made on other training problems" in caplog.text
-    assert load_checkpoint(result.checkpoint).phase == "rl"
+    for other in ({"problems": ["another case"] + saved["problems"][1:]},  # another case, or
+                  {"problems_sha256": "0" * 64}):  # the same names over other clouds (a split made again)
+        rewrite({**saved, **other})
+        caplog.clear()
+        with caplog.at_level("WARNING", logger="policies.training"):
+            result = train(cfg, split_dir, out, resume=True)
+        assert "made on other training problems" in caplog.text
+        assert load_checkpoint(result.checkpoint).phase == "rl"
     # a resume whose config would make other contexts or labels (here soft labels after hard ones,
     # which np.stack could not even batch together) collects the round again
     from dataclasses import replace
