@@ -120,9 +120,9 @@ def _consistent_winding(vertices: np.ndarray, faces: np.ndarray, path: str) -> n
     windings, and the child solvers take a face's normal for the side a camera can see."""
     import trimesh
 
-    original = trimesh.Trimesh(vertices, faces, process=False)
     if len(faces) > 200_000:  # the repair walks every face; leave very large meshes as they are
         return faces
+    original = trimesh.Trimesh(vertices, faces, process=False)
     repaired = original.copy()
     repaired.merge_vertices()
     trimesh.repair.fix_winding(repaired)

@@ -120,14 +120,13 @@ def _buffer_key(config: ReaperConfig, problems: list[Problem]) -> dict:
 
 
 def _restore_imitation(saved: dict, ckpt_path: Path, within_round: bool, config: ReaperConfig,
-                       policy: ReaperPolicy, problems: list[Problem]) -> tuple[LabelledStates, np.random.Generator | None]:
+                       policy: ReaperPolicy, problems: list[Problem], key: dict) -> tuple[LabelledStates, np.random.Generator | None]:
     """The DAgger buffer (and, stopped within a round, the round's generator) a checkpoint kept; an
-    empty buffer and None when it kept none or was made on other training problems (the round is
-    then collected again)."""
+    empty buffer and None when it kept none or its ``key`` (:func:`_buffer_key`) differs: other
+    training problems or BUFFER_FIELDS (the round is then collected again)."""
     empty = LabelledStates(config.buffer_size, config)
     if not isinstance(saved, dict) or saved.get("buffer") is None:
         return empty, None
-    key = _buffer_key(config, problems)
     if saved.get("problems") != key["problems"] or saved.get("problems_sha256") != key["problems_sha256"]:
         log.warning("%s: its DAgger buffer was made on other training problems; collecting the round again", ckpt_path)
         return empty, None
@@ -212,7 +211,8 @@ def train(config: ReaperConfig, data_dir: str | Path, out_dir: str | Path, resum
         beta = config.dagger_beta_decay ** round_index
         rng = None
         if saved_imitation is not None:
-            buffer, rng = _restore_imitation(saved_imitation, ckpt_path, step % per_round != 0, config, policy, problems)
+            buffer, rng = _restore_imitation(saved_imitation, ckpt_path, step % per_round != 0, config, policy, problems,
+                                             buffer_key)
             saved_imitation = None
         if rng is None:
             rng = np.random.default_rng([config.seed, 1, round_index, step])
