@@ -109,6 +109,21 @@ class Joint:
             if not np.isfinite(norm) or norm < 1e-9:
                 raise ModelError(f"joint {self.name!r}: expected a finite, non-zero 3-vector axis, got {self.axis!r}")
             object.__setattr__(self, "axis", axis / norm)  # a longer axis would scale the motion, not only turn it
+        if self.type in ("revolute", "prismatic"):
+            limits = (self.lower, self.upper)
+            if self.type == "prismatic" and None in limits:
+                # A slide has no natural range: scanning an invented one (say +-1 m) is wrong for a
+                # 5 cm drawer and for a 3 m gate alike. URDF requires the limits as well.
+                raise ModelError(f"joint {self.name!r}: expected lower and upper limits (metres) for a prismatic "
+                                 f"joint, got lower={self.lower}, upper={self.upper}")
+            if (limits[0] is None) != (limits[1] is None):
+                raise ModelError(f"joint {self.name!r}: expected both limits or neither (a revolute joint without "
+                                 f"limits turns a whole circle), got lower={self.lower}, upper={self.upper}")
+            if None not in limits:
+                lower, upper = float(limits[0]), float(limits[1])
+                if not (np.isfinite(lower) and np.isfinite(upper) and lower <= upper):
+                    raise ModelError(f"joint {self.name!r}: expected finite limits with lower <= upper, "
+                                     f"got lower={self.lower}, upper={self.upper}")
 
     @property
     def movable(self) -> bool:
@@ -120,11 +135,11 @@ class Joint:
 
     @property
     def range(self) -> tuple[float, float]:
-        """(lower, upper) of the joint state; continuous joints and missing limits give [-pi, pi]."""
+        """(lower, upper) of the joint state; continuous joints and revolute ones without limits give [-pi, pi]."""
         if self.type is JointType.FIXED:
             return (0.0, 0.0)
         if self.type is JointType.CONTINUOUS or self.lower is None or self.upper is None:
-            return (-np.pi, np.pi) if self.is_angular else (-1.0, 1.0)
+            return (-np.pi, np.pi)
         return (float(self.lower), float(self.upper))
 
     @property

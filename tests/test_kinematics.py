@@ -383,9 +383,8 @@ def test_joint_scans_respect_the_kind_of_joint():
     off_pi = np.abs(np.angle(np.exp(1j * (states - np.pi))))
     allowed = np.where(off_pi < 0.6, 0.0, 1.0)
     assert abs(abs(feasible_state(states, allowed, circular=True)) - np.pi) < 1e-9
-    slide = Joint("slide", JointType.PRISMATIC, "a", "b", np.eye(4), z)
-    assert not slide.bounded
-    np.testing.assert_allclose(joint_candidates(slide, 5)[[0, -1]], slide.range)
+    slide = Joint("slide", JointType.PRISMATIC, "a", "b", np.eye(4), z, -0.05, 0.3)
+    np.testing.assert_allclose(joint_candidates(slide, 5)[[0, -1]], [-0.05, 0.3])
     door = Joint("door", JointType.REVOLUTE, "a", "b", np.eye(4), z, 0.0, 1.2)
     np.testing.assert_allclose(joint_candidates(door, 1), [0.6])
     np.testing.assert_allclose(joint_candidates(knob, 1), [0.0])

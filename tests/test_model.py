@@ -241,4 +241,22 @@ def test_a_joint_axis_is_made_unit_and_a_zero_axis_refused():
         assert is_rigid(pose, 1e-9)
     for bad in (np.zeros(3), np.array([np.nan, 0.0, 1.0]), np.array([1.0, 0.0])):
         with pytest.raises(ModelError, match="expected a finite, non-zero 3-vector axis"):
-            Joint("j", JointType.PRISMATIC, "a", "b", np.eye(4), bad)
+            Joint("j", JointType.PRISMATIC, "a", "b", np.eye(4), bad, 0.0, 1.0)
+
+
+def test_joint_limits_are_checked_when_built_in_code():
+    """The URDF reader requires limits on revolute and prismatic joints; a Joint built in code gets the
+    same check. An unlimited slide used to be searched over an invented +-1 m, whatever the object's size."""
+    z = np.array([0.0, 0.0, 1.0])
+    with pytest.raises(ModelError, match="expected lower and upper limits .metres. for a prismatic joint"):
+        Joint("slide", JointType.PRISMATIC, "a", "b", np.eye(4), z)
+    with pytest.raises(ModelError, match="expected lower and upper limits"):
+        Joint("slide", JointType.PRISMATIC, "a", "b", np.eye(4), z, 0.0, None)
+    with pytest.raises(ModelError, match="expected both limits or neither"):
+        Joint("door", JointType.REVOLUTE, "a", "b", np.eye(4), z, 0.0, None)
+    for lower, upper in ((0.5, 0.1), (0.0, np.inf), (np.nan, 1.0)):
+        with pytest.raises(ModelError, match="expected finite limits with lower <= upper"):
+            Joint("door", JointType.REVOLUTE, "a", "b", np.eye(4), z, lower, upper)
+    free = Joint("knob", JointType.REVOLUTE, "a", "b", np.eye(4), z)
+    assert free.is_circular and free.range == (-np.pi, np.pi)
+    assert Joint("slide", JointType.PRISMATIC, "a", "b", np.eye(4), z, -0.05, 0.3).range == (-0.05, 0.3)
