@@ -231,7 +231,9 @@ class RegistrationEnv(gym.Env):
     Observation (Dict): ``source`` and ``target`` float32 (num_points, 3), camera frame minus the target
     centroid, divided by the diagonal; ``level`` Discrete(levels); ``step`` Discrete(max_steps + 1).
     ``info``: chamfer_m, pose_distance_m, rotation_error_deg, translation_error_m, level, target_T_source, episode_id
-    (not ``episode``: gymnasium's RecordEpisodeStatistics writes its statistics there). No rendering.
+    (not ``episode``: gymnasium's RecordEpisodeStatistics writes its statistics there), clipped_points (observed
+    points beyond ``OBS_BOUND`` diagonals of the target centroid, clipped onto the box; a warning the first
+    time). No rendering.
     """
 
     metadata = {"render_modes": []}
@@ -280,6 +282,7 @@ class RegistrationEnv(gym.Env):
         self.action_space = spaces.Discrete(NUM_ACTIONS)
         self.episode: EpisodeSource | None = None
         self.state: RegistrationState | None = None
+        self._clipped, self._warned_clipping = 0, False
 
     @staticmethod
     def _check_pair(source, target, true_pose, diagonal) -> EpisodeSource:
@@ -336,8 +339,17 @@ class RegistrationEnv(gym.Env):
     # ------------------------------------------------------------ helpers
     def _observation(self) -> dict[str, Any]:
         obs = encode_observation(self.obs_source, self.obs_target, self.state, self.steps.diagonal)
+        self._clipped = 0
         for cloud in ("source", "target"):  # a stray point far off stays inside the observation space
-            obs[cloud] = np.clip(obs[cloud], -OBS_BOUND, OBS_BOUND)
+            outside = np.abs(obs[cloud]).max(axis=1) > OBS_BOUND
+            if outside.any():
+                self._clipped += int(outside.sum())
+                obs[cloud] = np.clip(obs[cloud], -OBS_BOUND, OBS_BOUND)
+        if self._clipped and not self._warned_clipping:
+            self._warned_clipping = True
+            log.warning("RegistrationEnv: %d observed points lie more than %g diagonals from the target centroid "
+                        "and were clipped to the observation box (info['clipped_points'] counts them per step)",
+                        self._clipped, OBS_BOUND)
         obs["step"] = min(obs["step"], self.max_steps)
         obs["level"] = np.int64(obs["level"])
         obs["step"] = np.int64(obs["step"])
@@ -354,6 +366,7 @@ class RegistrationEnv(gym.Env):
             "level": int(self.state.level),
             "target_T_source": pose.copy(),
             "episode_id": self.episode.id,
+            "clipped_points": self._clipped,
         }
 
     def render(self) -> None:
