@@ -39,3 +39,8 @@ class ConfigError(ArtposeError):
 
 class DataError(ArtposeError):
     """A benchmark split folder that is missing, incomplete or malformed."""
+
+
+class EstimateError(ArtposeError):
+    """A method's result that breaks the estimate contract (a link or joint missing or unknown, a pose that
+    is not a finite rigid transform, a state that is not a finite number): a defect of the method."""

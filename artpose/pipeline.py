@@ -26,6 +26,8 @@ log = logging.getLogger(__name__)
 
 #: observations with more points are voxel-downsampled (per label) before a method sees them
 MAX_OBSERVED_POINTS = 200_000
+#: tolerance of the rigidity checks on a method's poses (the evaluator's as well)
+RIGID_TOL = 1e-4
 
 
 def downsample_large(observation: Observation, max_points: int | None = MAX_OBSERVED_POINTS) -> Observation:
@@ -102,6 +104,31 @@ class Estimate:
     def save(self, path: str | Path) -> None:
         atomic_write_text(path, json.dumps(self.to_json(), indent=1))
 
+    def check_contract(self, model: ArticulatedObject) -> "Estimate":
+        """Raise EstimateError unless this is what the estimate contract promises for ``model``: a
+        finite rigid camera_T_link for every link and a finite state for every movable joint, no
+        other names. ``estimate`` and ``estimate_files`` check every result before handing it on."""
+        from artpose.errors import EstimateError
+        from artpose.geometry import is_rigid
+
+        name = self.method or "the method"
+        for what, given, expected in (("camera_T_link", self.camera_T_link, model.link_names),
+                                      ("joints", self.joints, model.joint_names)):
+            missing = [k for k in expected if k not in given]
+            unknown = [k for k in given if k not in expected]
+            if missing or unknown:
+                raise EstimateError(f"{name}: expected {what} for exactly the model's {len(expected)} names; "
+                                    f"missing {missing[:5]}, unknown {unknown[:5]}")
+        for link, pose in self.camera_T_link.items():
+            pose = np.asarray(pose, dtype=float) if np.asarray(pose).dtype.kind in "fiu" else None
+            if pose is None or not is_rigid(pose, tol=RIGID_TOL):
+                raise EstimateError(f"{name}: expected camera_T_link[{link!r}] to be a finite rigid 4x4 transform "
+                                    "(orthonormal rotation, det +1, last row 0 0 0 1)")
+        for joint, value in self.joints.items():
+            if not isinstance(value, (int, float, np.integer, np.floating)) or not np.isfinite(value):
+                raise EstimateError(f"{name}: expected a finite number as the state of joint {joint!r}, got {value!r}")
+        return self
+
     def __repr__(self) -> str:
         return f"Estimate({self.method!r}, links={len(self.camera_T_link)}, joints={self.joints}, time_s={self.time_s:.4f})"
 
@@ -144,7 +171,7 @@ def estimate(model: ArticulatedObject | str | Path, observation: Observation | s
     result.time_s = time.perf_counter() - start
     if isinstance(method, str):
         result.method = method
-    return result
+    return result.check_contract(model)
 
 
 def _no_init_error(name: str, where: str = "") -> Exception:
@@ -216,6 +243,7 @@ class Estimator:
 
     def _root_pose(self, model: ArticulatedObject, observation: Observation) -> tuple[np.ndarray, dict[str, Any]]:
         from artpose.errors import RegistrationError
+        from artpose.geometry import is_rigid
         from artpose.kinematics.samples import observed_by_part
 
         init = observation.init_root_pose
@@ -243,6 +271,11 @@ class Estimator:
             log.warning("%s: root registration failed (%s); keeping the init", self.name, exc)
             info["root"] = f"kept the init: {exc}"
             return init, info
+        root_T = np.asarray(result.target_T_source)
+        if root_T.dtype.kind not in "fiu" or not is_rigid(root_T.astype(float), tol=RIGID_TOL):
+            raise RegistrationError(f"{self.name}: the root registrar {getattr(self.root_registrar, 'name', '')!r} "
+                                    "returned a pose that is not a finite rigid 4x4 transform (a defect of the "
+                                    "registrar, not of the input)")
         info.update(root_converged=bool(result.converged), root_iterations=int(result.iterations),
                     root_chamfer_m=float(result.chamfer_m), root_time_s=float(result.time_s),
                     root_message=result.message)
@@ -313,6 +346,7 @@ def estimate_files(model_path: str | Path, observation_paths: list[str | Path], 
         result = runner.estimate(model, observation)
         result.time_s = time.perf_counter() - start
         result.method = method
+        result.check_contract(model)
         if target is not None:
             result.save(target)
         out.append((path, result))

@@ -28,6 +28,7 @@ from artpose.errors import ArtposeError
 from artpose.geometry import is_rigid, rotation_error_deg, transform_points, wrap_angle
 from artpose.model import ArticulatedObject
 from artpose.observation import GroundTruth, Observation
+from artpose.pipeline import RIGID_TOL
 
 __all__ = ["SUCCESS_THRESHOLDS", "success_key", "ModelReference", "PartError", "JointError", "CaseMetrics",
            "MetricsError", "score_estimate", "scored_parts", "wrap_angle"]
@@ -35,8 +36,6 @@ __all__ = ["SUCCESS_THRESHOLDS", "success_key", "ModelReference", "PartError", "
 #: (degrees, metres) pairs; the first is the headline 5 degrees / 5 cm.
 SUCCESS_THRESHOLDS: tuple[tuple[float, float], ...] = ((5.0, 0.05), (2.0, 0.02), (1.0, 0.01))
 ADD_POINTS_PER_PART = 256
-#: tolerance of the rigidity check of estimated poses (as artpose.geometry.check_rigid)
-RIGID_TOL = 1e-4
 
 
 class MetricsError(ArtposeError):

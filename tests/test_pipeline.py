@@ -161,3 +161,73 @@ def test_estimator_gives_the_root_samples_normals_to_a_registrar_that_takes_them
     points, expected = quirks_model.root_part.mesh.sample_with_normals(64, np.random.default_rng(0))
     assert np.array_equal(source, points) and np.array_equal(normals, expected)
     assert np.allclose(np.linalg.norm(normals, axis=1), 1.0) and plain.calls == 1
+
+
+class Broken:
+    """A method whose estimate breaks the contract in one way (``fault``)."""
+
+    name = "broken"
+
+    def __init__(self, fault):
+        self.fault = fault
+
+    def estimate(self, model, observation):
+        poses = {link: np.eye(4) for link in model.link_names}
+        joints = {name: 0.0 for name in model.joint_names}
+        if self.fault == "unknown link":
+            poses["not_" + model.link_names[0]] = poses.pop(model.link_names[0])
+        elif self.fault == "no joints":
+            joints = {}
+        elif self.fault == "nan pose":
+            poses[model.link_names[-1]] = np.full((4, 4), np.nan)
+        elif self.fault == "scaled pose":
+            poses[model.link_names[0]] = np.diag([2.0, 2.0, 2.0, 1.0])
+        elif self.fault == "nan joint":
+            joints[model.joint_names[0]] = float("nan")
+        elif self.fault == "text joint":
+            joints[model.joint_names[0]] = "0.1"
+        return Estimate(self.name, poses, joints)
+
+
+@pytest.mark.parametrize("fault,message", [
+    ("unknown link", r"expected camera_T_link for exactly the model's \d+ names; missing \['base'\], unknown \['not_base'\]"),
+    ("no joints", r"expected joints for exactly the model's \d+ names; missing \['joint_0'"),
+    ("nan pose", "to be a finite rigid 4x4 transform"),
+    ("scaled pose", r"expected camera_T_link\['base'\] to be a finite rigid 4x4 transform"),
+    ("nan joint", "expected a finite number as the state of joint 'joint_0', got nan"),
+    ("text joint", "expected a finite number as the state of joint 'joint_0', got '0.1'"),
+])
+def test_a_result_that_breaks_the_estimate_contract_is_refused_before_it_is_written(quirks_model, quirks_dir, tmp_path,
+                                                                                    monkeypatch, fault, message):
+    """estimate() and `artpose estimate` handed such results on (OUT.json with NaN, made-up links, no joints)."""
+    from artpose.errors import EstimateError
+
+    obs, _ = synthetic_observation(quirks_model, Q, seed=1)
+    with pytest.raises(EstimateError, match=message):
+        artpose.estimate(quirks_model, obs, method=Broken(fault))
+    import artpose.registry as registry
+
+    registry.list_methods()  # plugins in first, so the copy below holds them
+    monkeypatch.setattr(registry, "_METHODS", dict(registry._METHODS))
+    from artpose.registry import register_method
+
+    register_method("unit-test-broken", lambda: Broken(fault), "breaks the contract (tests)")
+    obs.save(tmp_path / "obs.npz")
+    with pytest.raises(EstimateError, match="unit-test-broken: expected"):
+        estimate_files(quirks_dir, [tmp_path / "obs.npz"], method="unit-test-broken", output=tmp_path / "out.json")
+    assert not (tmp_path / "out.json").exists()
+
+
+@pytest.mark.parametrize("pose", [np.full((4, 4), np.nan), np.diag([1.5, 1.5, 1.5, 1.0])], ids=["nan", "scaled"])
+def test_a_registrar_that_returns_no_rigid_pose_is_named(quirks_model, pose):
+    """A NaN root pose went on into the child solver (a scipy traceback); a scaled one was accepted."""
+
+    class Bad(KeepInit):
+        name = "bad-root"
+
+        def register(self, source, target, init=None):
+            return RegistrationResult(pose, True, 0, 0.0, 0.0, 1.0, 0.0)
+
+    obs, _ = synthetic_observation(quirks_model, Q, seed=1, init_error=(np.radians(2), 0.005))
+    with pytest.raises(RegistrationError, match="root registrar 'bad-root' returned a pose that is not a finite rigid"):
+        Estimator(Bad(), EnergySolver(), "bad+energy").estimate(quirks_model, obs)
