@@ -41,11 +41,17 @@ class MethodSpec:
 
 _METHODS: dict[str, MethodSpec] = {}
 _PLUGINS_LOADED = False
+_NAME = re.compile(r"[A-Za-z0-9_.+\-]+")
 
 
 def register_method(name: str, factory: Callable[..., Any], description: str, *,
                     global_mode: bool = False, family: str = "") -> None:
-    """Add (or replace) a method under ``name``."""
+    """Add (or replace) a method under ``name``: letters, digits and ``_ . + -`` (a name with brackets,
+    commas, semicolons or spaces could never be selected: those spell variants and lists)."""
+    if not isinstance(name, str) or not _NAME.fullmatch(name):
+        raise ConfigError(f"register_method: expected a name of letters, digits and '_.+-', got {name!r}")
+    if not callable(factory):
+        raise ConfigError(f"register_method {name!r}: expected a callable factory, got {factory!r}")
     _METHODS[name] = MethodSpec(name, factory, description, global_mode, family)
 
 
@@ -58,8 +64,8 @@ def load_plugins() -> None:
     for ep in sorted(entry_points(group="artpose.methods"), key=lambda e: e.name):
         try:
             ep.load()()
-        except ImportError as exc:  # an optional package missing must not hide the others
-            log.warning("methods from %s not available: %s", ep.value, exc)
+        except Exception as exc:  # a missing optional package or a broken plugin must not hide the others
+            log.warning("methods from %s not available: %s: %s", ep.value, type(exc).__name__, exc)
 
 
 def list_methods() -> list[MethodSpec]:

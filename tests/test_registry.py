@@ -2,7 +2,7 @@ from __future__ import annotations
 
 import pytest
 
-from artpose.errors import MethodNotFoundError
+from artpose.errors import ConfigError, MethodNotFoundError
 from artpose.registry import get_method, list_methods, method_spec, register_method
 
 
@@ -44,3 +44,37 @@ def test_a_bogus_option_of_a_builtin_method_is_a_config_error():
 
     with pytest.raises(ConfigError, match="method 'icp\\[bogus=1\\]'.*unknown 'bogus'"):
         get_method("icp[bogus=1]")
+
+
+def test_a_broken_plugin_is_skipped_with_a_warning_and_the_others_still_load(monkeypatch, caplog):
+    """One plugin whose register() raised a TypeError took every method down (ImportError alone was caught)."""
+    import artpose.registry as registry
+
+    class EntryPoint:
+        def __init__(self, name, hook):
+            self.name, self.value, self._hook = name, f"plugin_{name}:register", hook
+
+        def load(self):
+            return self._hook
+
+    def broken():
+        raise TypeError("register() missing 1 required positional argument")
+
+    def good():
+        registry.register_method("unit-test-plugin", lambda: "built", "from a plugin")
+
+    monkeypatch.setattr(registry, "_PLUGINS_LOADED", False)
+    monkeypatch.setattr(registry, "entry_points", lambda group: [EntryPoint("a_broken", broken), EntryPoint("b_good", good)])
+    with caplog.at_level("WARNING", logger="artpose.registry"):
+        names = [spec.name for spec in registry.list_methods()]
+    assert "unit-test-plugin" in names
+    assert any("plugin_a_broken:register not available: TypeError" in r.getMessage() for r in caplog.records)
+    registry._METHODS.pop("unit-test-plugin", None)
+
+
+@pytest.mark.parametrize("name", ["fast[k=3]", " spaced ", "a,b", "x;y", "", 3])
+def test_a_name_that_could_never_be_selected_is_refused(name):
+    with pytest.raises(ConfigError, match="register_method: expected a name of letters, digits"):
+        register_method(name, lambda: None, "never selectable")
+    with pytest.raises(ConfigError, match="expected a callable factory"):
+        register_method("unit-test-not-callable", None, "not callable")
