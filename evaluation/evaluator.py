@@ -274,10 +274,11 @@ def _keyed_records(path: Path, records: Iterable[Any]) -> dict[tuple[str, str, s
     return keyed
 
 
-def check_run_settings(out_dir: Path, config: dict[str, Any]) -> None:
+def check_run_settings(out_dir: Path, config: dict[str, Any], newer: Sequence[str] = ()) -> None:
     """Write ``config`` (the settings a run's records depend on) to ``out_dir/run.json``, or, when
     the folder holds an earlier run, raise ConfigError if any of them differs (a resume must not
-    mix records made under other settings)."""
+    mix records made under other settings). Keys in ``newer`` were added to the settings later: a
+    run.json of older code that lacks them is accepted and gets them written in."""
     path = out_dir / RUN_FILE
     if path.is_file():
         try:
@@ -289,9 +290,13 @@ def check_run_settings(out_dir: Path, config: dict[str, Any]) -> None:
             raise DataError(f"{path}: expected the run settings as a JSON object, got {type(old).__name__}; "
                             "fix or delete it, or use --fresh")
         for key in config:
+            if key in newer and key not in old:
+                continue
             if old.get(key) != config.get(key):
                 raise ConfigError(f"{out_dir}: holds a run with {key}={old.get(key)!r}, this one has "
                                   f"{config.get(key)!r}; expected the same settings to resume (use another --out)")
+        if any(key not in old for key in config):
+            atomic_write_text(path, json.dumps({**old, **config}, indent=1, sort_keys=True))
     else:
         atomic_write_text(path, json.dumps(config, indent=1, sort_keys=True))
 
@@ -458,8 +463,10 @@ def evaluate(cases: Iterable[Any], methods: Sequence[str], out_dir: str | Path, 
         if fresh:
             results.unlink(missing_ok=True)
             (out_dir / RUN_FILE).unlink(missing_ok=True)
+        # records are keyed by (method, protocol, case id): cases of another split may share ids
         check_run_settings(out_dir, {"version": 1, "seed": seed, "max_angle_deg": max_angle_deg,
-                                    "max_translation_frac": max_translation_frac, "split_dir": split_dir})
+                                    "max_translation_frac": max_translation_frac, "split_dir": split_dir,
+                                    "splits": sorted({_case_field(c, "split") for c in cases})}, newer=("splits",))
         done = _keyed_records(results, read_records(results, repair=True))
         if retry_failed and any(r["status"] != "ok" for r in done.values()):
             done = {k: r for k, r in done.items() if r["status"] == "ok"}
@@ -487,4 +494,9 @@ def evaluate(cases: Iterable[Any], methods: Sequence[str], out_dir: str | Path, 
             records = _keyed_records(results, read_records(results))
             ordered = [records[k] for k in sorted(records, key=lambda k: (k[1], k[0], k[2]))]
             atomic_write_text(results, "".join(json.dumps(r, sort_keys=True) + "\n" for r in ordered))
-    return EvaluationRun(out_dir, ordered, len(new), time.perf_counter() - start, skipped)
+    # the file keeps every record the folder ever got; the run (and so its tables) holds this run's tasks
+    # alone: an earlier run's other categories or methods used to join its tables, so that methods
+    # were compared on different cases
+    asked = {t.key for t in tasks}
+    return EvaluationRun(out_dir, [r for r in ordered if _record_key(r) in asked], len(new),
+                         time.perf_counter() - start, skipped)

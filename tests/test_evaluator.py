@@ -98,6 +98,29 @@ def test_resume_refuses_other_settings(cases, tmp_path):
         evaluate(cases[:1], ["test-init"], tmp_path / "r", workers=1, seed=1)
 
 
+def test_a_folder_holds_one_split_and_a_run_reports_its_own_cases(cases, tmp_path):
+    """Another split or other categories into the same folder used to join the run's records, so its
+    tables compared methods on different cases. Now another split is refused (records are keyed by
+    case id), and a run's records are its own tasks' (the file keeps all); an older run.json gets the
+    new key."""
+    import dataclasses
+
+    out = tmp_path / "r"
+    evaluate(cases[:2], ["test-init"], out, workers=1)
+    with pytest.raises(ConfigError, match="holds a run with splits=\\['test'\\], this one has \\['val'\\]"):
+        evaluate([dataclasses.replace(c, split="val") for c in cases[:2]], ["test-init"], out, workers=1)
+    other = evaluate(cases[2:], ["test-centroid"], out, workers=1)
+    assert [(r["method"], r["case"]) for r in other.records] == [("test-centroid", cases[2].id)]
+    both = evaluate(cases, ["test-init"], out, workers=1)
+    assert both.n_new == 1 and sorted(r["case"] for r in both.records) == sorted(c.id for c in cases)
+    assert {r["method"] for r in both.records} == {"test-init"}
+    assert len(read_records(out / RESULTS_FILE)) == 4
+    settings = json.loads((out / "run.json").read_text())
+    (out / "run.json").write_text(json.dumps({k: v for k, v in settings.items() if k != "splits"}))
+    assert evaluate(cases[:2], ["test-init"], out, workers=1).n_new == 0
+    assert json.loads((out / "run.json").read_text()) == settings
+
+
 def test_lock_refuses_a_second_writer_and_takes_over_a_stale_one(cases, tmp_path):
     out = tmp_path / "locked"
     out.mkdir()
