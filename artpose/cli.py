@@ -272,6 +272,7 @@ def regress_cmd(
     baseline: Optional[Path] = typer.Option(None, "--baseline", help="Baseline JSON (default: evaluation/baselines/benchmark.json)."),
     update: bool = typer.Option(False, "--update", help="Write the run's figures as the baseline instead of checking."),
     show_all: bool = typer.Option(False, "--all", help="Print every compared figure, not only regressions."),
+    require_all: bool = typer.Option(False, "--require-all", help="Also exit 1 when the run lacks a (protocol, category, method) cell of the baseline (they are listed either way)."),
 ) -> None:
     """Compare a run against committed baseline figures; exit 1 when a figure regressed beyond its tolerance."""
     from evaluation.regression import BASELINE_DIR, check_run, load_summary, make_baseline, save_baseline
@@ -282,7 +283,7 @@ def regress_cmd(
         save_baseline(path, make_baseline(summary, description=f"from {run_dir}", command=" ".join(sys.argv)))
         typer.echo(f"wrote baseline {path}")
         return
-    result = check_run(run_dir, path)
+    result = check_run(run_dir, path, require_all=require_all)
     typer.echo(result.format(only_regressions=not show_all))
     if not result.ok:
         raise typer.Exit(1)

@@ -13,7 +13,8 @@ figure regresses when it is worse than the baseline by more than the tolerance:
 - failures: any more failed cases than the baseline.
 
 A figure the baseline has and the run lacks (a part or joint without a finite mean) regresses. Cells
-of the baseline missing from the run are listed, not failed (a run may cover a subset); a cell with
+of the baseline missing from the run are listed by method, and not failed (a run may cover a subset)
+unless ``require_all`` (``artpose regress --require-all``); a cell with
 another number of cases than in the baseline is an error (DataError), not a list of regressions.
 """
 from __future__ import annotations
@@ -66,6 +67,8 @@ class RegressionRow:
 class RegressionResult:
     rows: list[RegressionRow]
     missing: list[str] = field(default_factory=list)
+    require_all: bool = False
+    """Whether a baseline cell the run lacks fails the check (``artpose regress --require-all``)."""
 
     @property
     def regressions(self) -> list[RegressionRow]:
@@ -73,7 +76,15 @@ class RegressionResult:
 
     @property
     def ok(self) -> bool:
-        return not self.regressions
+        return not self.regressions and not (self.require_all and self.missing)
+
+    def missing_by_method(self) -> dict[str, int]:
+        """'protocol/method' -> how many of its baseline cells (categories) the run lacks."""
+        counts: dict[str, int] = {}
+        for cell in self.missing:
+            protocol, _, method = cell.split("/", 2)
+            counts[f"{protocol}/{method}"] = counts.get(f"{protocol}/{method}", 0) + 1
+        return counts
 
     def format(self, only_regressions: bool = False) -> str:
         rows = self.regressions if only_regressions else self.rows
@@ -83,6 +94,9 @@ class RegressionResult:
             lines.append(f"{r.protocol:<8} {r.category:<16} {r.method:<24} {r.quantity:<22} {r.baseline:>9.4f} "
                          f"{r.current:>9.4f} {r.allowed:>9.4f}  {'REGRESSED' if r.regressed else 'ok'}"
                          + (f" ({r.reason})" if r.reason else ""))
+        if self.missing:
+            named = ", ".join(f"{m} ({n} cells)" for m, n in sorted(self.missing_by_method().items()))
+            lines.append(f"not in the run ({'FAILED: --require-all' if self.require_all else 'not counted'}): {named}")
         lines.append(f"{len(self.rows)} figures compared, {len(self.regressions)} regressed"
                      + (f", {len(self.missing)} baseline cells not in the run" if self.missing else ""))
         return "\n".join(lines)
@@ -161,10 +175,12 @@ def _check_case_counts(summary: Mapping[str, Any], baseline: Mapping[str, Any]) 
                         f"of the same split and settings as the baseline, or update the baseline")
 
 
-def compare(summary: Mapping[str, Any], baseline: Mapping[str, Any], tolerances: Tolerances | None = None) -> RegressionResult:
+def compare(summary: Mapping[str, Any], baseline: Mapping[str, Any], tolerances: Tolerances | None = None,
+            require_all: bool = False) -> RegressionResult:
     """Compare a run's summary against baseline figures (tolerances from the file unless given).
     Raises DataError when a cell has another number of cases than in the baseline; a figure of the
-    baseline that the run lacks (missing, None or NaN) counts as regressed."""
+    baseline that the run lacks (missing, None or NaN) counts as regressed; a whole cell the run lacks
+    is listed by name, and fails the check only with ``require_all``."""
     tol = tolerances or Tolerances(**baseline.get("tolerances", {}))
     _check_case_counts(summary, baseline)
     rows: list[RegressionRow] = []
@@ -195,12 +211,13 @@ def compare(summary: Mapping[str, Any], baseline: Mapping[str, Any], tolerances:
     if not rows:
         raise ConfigError(f"regress: the run shares no (protocol, category, method) with the baseline; "
                           f"baseline cells: {', '.join(missing[:8])}{' ...' if len(missing) > 8 else ''}")
-    return RegressionResult(rows, missing)
+    return RegressionResult(rows, missing, require_all)
 
 
-def check_run(run_dir: str | Path, baseline_path: str | Path, tolerances: Tolerances | None = None) -> RegressionResult:
+def check_run(run_dir: str | Path, baseline_path: str | Path, tolerances: Tolerances | None = None,
+              require_all: bool = False) -> RegressionResult:
     """Compare ``RUN_DIR/summary.json`` (written by the evaluator's report) against a baseline file."""
-    return compare(load_summary(run_dir), load_baseline(baseline_path), tolerances)
+    return compare(load_summary(run_dir), load_baseline(baseline_path), tolerances, require_all)
 
 
 def load_summary(run_dir: str | Path) -> dict[str, Any]:

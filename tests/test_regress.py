@@ -48,8 +48,15 @@ def test_cells_missing_from_the_run_are_listed_and_no_overlap_is_an_error():
     base = make_baseline(_summary())
     other = copy.deepcopy(base)
     other["figures"]["refine"]["laptop"] = other["figures"]["refine"]["oven"]
+    other["figures"]["refine"]["oven"]["gone"] = other["figures"]["refine"]["oven"]["m"]
+    other["figures"]["refine"]["laptop"]["gone"] = other["figures"]["refine"]["oven"]["m"]
     result = compare(_summary(), other)
-    assert result.ok and result.missing == ["refine/laptop/m"]
+    assert result.ok and sorted(result.missing) == ["refine/laptop/gone", "refine/laptop/m", "refine/oven/gone"]
+    assert "not in the run (not counted): refine/gone (2 cells), refine/m (1 cells)" in result.format()
+    strict = compare(_summary(), other, require_all=True)  # a method dropped from the run fails with --require-all
+    assert not strict.ok and not strict.regressions
+    assert "not in the run (FAILED: --require-all): refine/gone (2 cells)" in strict.format()
+    assert compare(_summary(), base, require_all=True).ok
     with pytest.raises(ConfigError):
         compare({"global": {}}, base)
 
