@@ -204,10 +204,12 @@ class Estimator:
         self.root_registrar = root_registrar
         self.child_solver = child_solver
         self.name = name or f"{getattr(root_registrar, 'name', 'root')}+{getattr(child_solver, 'name', 'children')}"
-        if int(root_points) < 16:
-            from artpose.errors import ConfigError
+        from artpose.options import check_number
 
-            raise ConfigError(f"root_points: expected >= 16 root-part samples, got {root_points}")
+        check_number("root_points", root_points, integer=True, low=16)
+        check_number("min_root_points", min_root_points, integer=True, low=0)
+        check_number("max_root_target", max_root_target, integer=True, low=3)
+        check_number("seed", seed, integer=True, low=0)
         self.root_points = int(root_points)
         self.min_root_points = min_root_points
         self.max_root_target = max_root_target

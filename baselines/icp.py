@@ -31,6 +31,7 @@ import open3d as o3d
 from artpose.errors import ConfigError
 from artpose.geometry import NearestNeighbours, axis_angle_matrix, invert_pose, make_pose
 from artpose.registration import RegistrationResult, check_clouds
+from artpose.options import check_number
 from baselines._common import SourceCache, make_result, pose_change, resolve_scale
 
 __all__ = ["IcpStage", "Open3DICP"]
@@ -151,16 +152,17 @@ class Open3DICP:
             raise ConfigError(f"robust_kernel: expected one of {KERNELS}, got {robust_kernel!r}")
         if direction not in DIRECTIONS:
             raise ConfigError(f"direction: expected one of {DIRECTIONS}, got {direction!r}")
+        for option, value, integer, low, op, none in (
+                ("scale", scale, False, 0, ">", True), ("max_iterations", max_iterations, True, 1, ">=", True),
+                ("tolerance_deg", tolerance_deg, False, 0, ">=", False), ("tolerance", tolerance, False, 0, ">=", False),
+                ("normal_neighbours", normal_neighbours, True, 3, ">=", False),
+                ("max_points", max_points, True, 6, ">=", True), ("divergence_ratio", divergence_ratio, False, 1, ">=", True),
+                ("restart_deg", restart_deg, False, 0, ">", True)):
+            check_number(option, value, integer=integer, low=low, op=op, allow_none=none)
         stages = tuple(stages)
         if not stages or any(s.max_distance <= 0 or s.max_iterations < 1 or s.stride < 1
                              or (s.kernel is not None and s.kernel <= 0) for s in stages):
             raise ConfigError(f"stages: expected stages with positive distance, iterations, stride and kernel width, got {stages}")
-        if max_iterations is not None and max_iterations < 1:
-            raise ConfigError(f"max_iterations: expected at least 1, got {max_iterations}")
-        if divergence_ratio is not None and divergence_ratio < 1.0:
-            raise ConfigError(f"divergence_ratio: expected None or a ratio >= 1, got {divergence_ratio}")
-        if normal_neighbours < 3 or (max_points is not None and max_points < 6):
-            raise ConfigError(f"normal_neighbours >= 3 and max_points >= 6 expected, got {normal_neighbours}, {max_points}")
         self.variant = variant
         self.robust_kernel = robust_kernel if variant == "point-to-plane" else None
         self.scale = scale

@@ -6,11 +6,11 @@ the object's scale (model part bounding-box diagonal), so one network serves 0.1
 """
 from __future__ import annotations
 
-import math
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
 from artpose.errors import ConfigError
+from artpose.options import check_kinds, check_ranges
 
 __all__ = ["ReaperConfig", "PRESETS", "get_config", "config_from_dict", "parse_overrides"]
 
@@ -157,20 +157,14 @@ class ReaperConfig:
         return self.chamfer_expert_from_level if self.expert == "chamfer" else None
 
     def __post_init__(self) -> None:
-        _check_kinds(self)
+        check_kinds(self)
         from artpose.actions import MagnitudeSchedule
 
         levels = MagnitudeSchedule().num_levels
         if self.num_levels != levels:
             raise ConfigError(f"num_levels: expected {levels}, the MDP's magnitude levels (fewer at inference: "
                               f"the registrar's levels option), got {self.num_levels}")
-        for names, low, what in _RANGES:
-            for name in names:
-                value = getattr(self, name)
-                for v in value if isinstance(value, tuple) else (value,):
-                    for x in v if isinstance(v, tuple) else (v,):
-                        if not (x > low if what == "> " else x >= low):
-                            raise ConfigError(f"{name}: expected values {what}{low}, got {value!r}")
+        check_ranges(self, _RANGES)
         if self.encoder not in ("pointnet2", "pointnet"):
             raise ConfigError(f"encoder: expected 'pointnet2' or 'pointnet', got {self.encoder!r}")
         if self.normals not in ("pca", "mesh"):
@@ -204,51 +198,15 @@ class ReaperConfig:
         return {k: _plain(v) for k, v in asdict(self).items()}
 
 
-_RANGES = (  # (fields, bound, "> " or ">= "): every value of the field (every entry of a tuple) within it
+_RANGES = (  # (fields, bound, ">" or ">="): every value of the field (every entry of a tuple) within it
     (("num_points", "sa_npoints", "sa_nsample", "sa_mlps", "global_mlp", "residual_mlp", "head_hidden", "batch_size",
       "dagger_rounds", "episodes_per_round", "buffer_size", "rl_episodes", "rl_epochs", "checkpoint_every",
-      "max_steps"), 1, ">= "),
+      "max_steps"), 1, ">="),
     (("seed", "imitation_steps", "rl_steps", "residual_points", "level_budget", "num_train_cases",
       "soft_label_temperature", "dagger_beta_decay", "eta", "value_coef", "entropy_coef", "bc_coef", "clip",
-      "gamma", "gae_lambda", "init_max_angle_deg", "init_max_translation", "lambda_r", "lambda_t"), 0, ">= "),
-    (("sa_radius", "level_scale", "lr", "rl_lr", "lr_final_frac"), 0, "> "),
+      "gamma", "gae_lambda", "init_max_angle_deg", "init_max_translation", "lambda_r", "lambda_t"), 0, ">="),
+    (("sa_radius", "level_scale", "lr", "rl_lr", "lr_final_frac"), 0, ">"),
 )
-
-
-def _kind(default: Any) -> str:
-    if isinstance(default, bool):
-        return "true or false"
-    if isinstance(default, int):
-        return "an integer"
-    if isinstance(default, float):
-        return "a finite number"
-    if isinstance(default, str):
-        return "a string"
-    plural = {"true or false": "booleans", "an integer": "integers", "a finite number": "finite numbers",
-              "a string": "strings"}
-    return f"a list of {plural.get(_kind(default[0]), 'lists') if default else 'strings'}"
-
-
-def _same_kind(value: Any, default: Any) -> bool:
-    if isinstance(default, bool):
-        return isinstance(value, bool)
-    if isinstance(default, int):
-        return isinstance(value, int) and not isinstance(value, bool)
-    if isinstance(default, float):
-        return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-    if isinstance(default, str):
-        return isinstance(value, str)
-    if isinstance(default, tuple):  # entries of the kind of the default's first entry (strings if it is empty)
-        return isinstance(value, tuple) and all(_same_kind(v, default[0] if default else "") for v in value)
-    return True
-
-
-def _check_kinds(config: "ReaperConfig") -> None:
-    """ConfigError for a field whose value is not of its default's kind (``--set num_points=abc``)."""
-    for f in fields(config):
-        value = getattr(config, f.name)
-        if not _same_kind(value, f.default):
-            raise ConfigError(f"{f.name}: expected {_kind(f.default)}, got {value!r}")
 
 
 def _plain(value: Any) -> Any:

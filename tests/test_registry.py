@@ -1,5 +1,7 @@
 from __future__ import annotations
 
+import re
+
 import pytest
 
 from artpose.errors import ConfigError, MethodNotFoundError
@@ -78,3 +80,21 @@ def test_a_name_that_could_never_be_selected_is_refused(name):
         register_method(name, lambda: None, "never selectable")
     with pytest.raises(ConfigError, match="expected a callable factory"):
         register_method("unit-test-not-callable", None, "not callable")
+
+
+@pytest.mark.parametrize("variant,message", [
+    ("icp+gtsam[max_iterations=abc]", "max_iterations: expected an integer >= 1 or none, got 'abc'"),
+    ("icp+gtsam[max_iterations=2.5]", "max_iterations: expected an integer >= 1 or none, got 2.5"),
+    ("icp+gtsam[root_points=abc]", "root_points: expected an integer >= 16, got 'abc'"),
+    ("icp+gtsam[model_points=1]", "model_points: expected values >= 16, got 1"),
+    ("icp+gtsam[model_points=0]", "model_points: expected values >= 16, got 0"),
+    ("icp+gtsam[kernel_scale=abc]", "kernel_scale: expected a finite number, got 'abc'"),
+    ("icp+gtsam[rescan=1]", "rescan: expected true or false, got 1"),
+    ("icp+energy[scan_states=0]", "scan_states: expected values >= 2, got 0"),
+    ("icp+energy[xatol=0]", "xatol: expected values > 0, got 0"),
+])
+def test_a_variant_option_of_the_wrong_kind_or_range_is_a_config_error_naming_it(variant, message):
+    """They were tracebacks deep in a solve (max_iterations=abc, model_points=1, scan_states=0), or ran and
+    gave nonsense without a word (model_points=0: a 40 deg child error)."""
+    with pytest.raises(ConfigError, match=re.escape(message)):
+        get_method(variant)

@@ -23,6 +23,7 @@ from artpose.kinematics.scan import scan_joint
 from artpose.kinematics.tree import KinematicTree
 from artpose.model import ArticulatedObject
 from artpose.observation import Observation
+from artpose.options import check_kinds, check_ranges
 
 __all__ = ["EnergySolver"]
 
@@ -43,6 +44,11 @@ class EnergySolver:
     xatol: float = 1e-2
     seed: int = 0
     name: str = "energy"
+
+    def __post_init__(self) -> None:
+        check_kinds(self)
+        check_ranges(self, ((("model_points",), 16, ">="), (("max_points_per_part",), 3, ">="),
+                            (("scan_states",), 2, ">="), (("xatol",), 0, ">"), (("seed",), 0, ">=")))
 
     def solve(self, model: ArticulatedObject, observation: Observation, camera_T_root_init: np.ndarray,
               q_init: np.ndarray | None = None) -> KinematicSolution:

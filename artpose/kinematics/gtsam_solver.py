@@ -144,6 +144,15 @@ def associate(tree, normals: np.ndarray, points_part: np.ndarray, camera_in_part
     return dist[rows, first], idx[rows, first]
 
 
+_RANGES = (  # (fields, bound, ">" or ">="): GtsamJointSolver's numbers within their sense
+    (("model_points",), 16, ">="), (("max_points_per_part", "scan_points"), 3, ">="), (("scan_states",), 2, ">="),
+    (("max_outer", "lm_iterations", "association_k", "max_contenders", "few_points"), 1, ">="),
+    (("flip_fit", "ambiguity"), 1, ">="),
+    (("barely_seen", "relabel_margin", "flip_slack", "contender_rounds", "seed"), 0, ">="),
+    (("scan_truncate", "kernel_scale", "settle_rad"), 0, ">"),
+)
+
+
 @dataclass
 class GtsamJointSolver:
     """Joint solve of the root pose and all joint states (see the module docstring).
@@ -201,9 +210,12 @@ class GtsamJointSolver:
 
     def __post_init__(self) -> None:
         from artpose.errors import ConfigError
+        from artpose.options import check_kinds, check_ranges
 
+        check_kinds(self)
         if self.residual not in ("point-to-plane", "point-to-point"):
             raise ConfigError(f"residual: expected 'point-to-plane' or 'point-to-point', got {self.residual!r}")
+        check_ranges(self, _RANGES)
 
     # ---------------------------------------------------------------- start selection
     def _root_candidates(self, model, samples, observed, camera_T_root_init, observation, truncate):
