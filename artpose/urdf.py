@@ -3,11 +3,14 @@
 Handles the format as it is found in the wild: several visuals per link with their own origins and
 scales, ``package://`` and relative mesh paths, helper links with no geometry, joints listed before
 links, continuous joints without limits, limits without effort/velocity, fixed root joints with rpy
-(R = Rz Ry Rx), and OBJ files whose MTL or textures are missing. Collision elements are ignored.
+(R = Rz Ry Rx), OBJ files whose MTL or textures are missing, OBJ text with a BOM, tabs or indented
+lines, non-convex OBJ polygons, and COLLADA units. Collision elements are ignored.
 """
 from __future__ import annotations
 
+import io
 import logging
+import re
 import xml.etree.ElementTree as ET
 from functools import lru_cache
 from pathlib import Path
@@ -93,12 +96,163 @@ def _resolve_mesh_path(filename: str, urdf_dir: Path) -> Path:
     raise ModelError(f"mesh {filename!r}: expected a file, looked at {[str(c) for c in candidates]}")
 
 
-@lru_cache(maxsize=256)
-def _read_mesh_cached(path: str, mtime: float) -> tuple[np.ndarray, np.ndarray]:
+_BOM = b"\xef\xbb\xbf"
+_OBJ_VERTEX = re.compile(rb"\nv +(\S+) +(\S+) +(\S+)")
+_OBJ_POLYGON = re.compile(rb"\nf +\S+ +\S+ +\S+ +\S[^\n]*")  # a face line of four or more vertices
+
+
+def _obj_clean_text(raw: bytes) -> bytes:
+    """OBJ text with the whitespace the OBJ format allows but trimesh's reader skips a line over
+    made plain: a UTF-8 BOM before the first line, tabs as separators, indented lines. trimesh drops
+    such a line, so every later vertex index shifts by one (a different shape, or an empty mesh).
+    Returns ``raw`` itself when nothing needs changing."""
+    needs = raw.startswith(_BOM) or b"\t" in raw or raw[:1].isspace() or re.search(rb"\n[ \v\f]", raw)
+    if not needs:
+        return raw
+    text = raw[len(_BOM):] if raw.startswith(_BOM) else raw
+    # continuation lines are joined first (as trimesh does), so their indent stays a separator
+    text = text.replace(b"\r\n", b"\n").replace(b"\\\n", b"").replace(b"\t", b" ")
+    return b"\n".join(line.lstrip() for line in text.split(b"\n"))
+
+
+def _polygons_in_plane(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For polygons (m, k, 3): whether each is convex (m,), and their 2D coordinates (m, k, 2) in
+    their planes, counter-clockwise about their Newell normals. A polygon without area counts as
+    convex (a fan is as good as anything)."""
+    points = points - points.mean(axis=1, keepdims=True)
+    normal = np.cross(points, np.roll(points, -1, axis=1)).sum(axis=1)
+    norm = np.linalg.norm(normal, axis=1)
+    degenerate = norm <= 1e-12 * np.maximum(np.abs(points).max(axis=(1, 2)), 1e-150) ** 2
+    normal = normal / np.where(degenerate, 1.0, norm)[:, None]
+    helper = np.where((np.abs(normal[:, 0]) < 0.9)[:, None], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0])
+    u = np.cross(normal, helper)
+    u /= np.maximum(np.linalg.norm(u, axis=1, keepdims=True), 1e-300)
+    w = np.cross(normal, u)
+    flat = np.stack([np.einsum("mkj,mj->mk", points, u), np.einsum("mkj,mj->mk", points, w)], axis=2)
+    edges = np.roll(flat, -1, axis=1) - flat
+    prev = np.roll(edges, 1, axis=1)
+    turn = prev[..., 0] * edges[..., 1] - prev[..., 1] * edges[..., 0]
+    lengths = np.linalg.norm(edges, axis=2) * np.linalg.norm(prev, axis=2)
+    winding = np.arctan2(turn, np.einsum("mkj,mkj->mk", prev, edges)).sum(axis=1)
+    # every corner turns left (or goes straight) and the boundary goes round once: not a star
+    convex = np.all(turn >= -1e-9 * lengths, axis=1) & (np.abs(winding) < 2 * np.pi + 1e-6)
+    return convex | degenerate, flat
+
+
+def _obj_triangulate_polygons(text: bytes, path: str) -> bytes | None:
+    """Face lines of more than three vertices that are not convex, split into triangles by ear
+    clipping (mapbox_earcut) in the polygon's plane, each keeping the polygon's winding; trimesh fans
+    every polygon from its first vertex, which covers area outside a non-convex one. Convex polygons
+    are left to trimesh. Without mapbox_earcut the non-convex polygons are named in a warning. None when
+    no line changes."""
+    text = b"\n" + text  # every line, the first too, starts after a newline
+    found = _OBJ_POLYGON.findall(text)
+    if not found:
+        return None
+    joined = b"".join(found)
+    if b"/" in joined:  # keep the vertex index of each 'v/vt/vn'
+        joined = re.sub(rb"/[^ \n]*", b"", joined)
+    rows = [line.split()[1:] for line in joined.split(b"\n")[1:]]
+    before = np.zeros(len(rows), dtype=np.int64)  # vertices defined before each polygon line
+    if b"-" in joined:  # negative indices count back from the vertices defined so far
+        vertex_starts = np.array([m.start() for m in _OBJ_VERTEX.finditer(text)], dtype=np.int64)
+        before = np.searchsorted(vertex_starts, [m.start() for m in _OBJ_POLYGON.finditer(text)])
+    lengths = np.fromiter(map(len, rows), dtype=np.int64, count=len(rows))
+    non_convex = []
+    try:
+        vertices = np.array(_OBJ_VERTEX.findall(text), dtype=float).reshape(-1, 3)
+        for count in np.unique(lengths):
+            which = np.flatnonzero(lengths == count)
+            index = np.array([rows[i] for i in which], dtype=np.int64)
+            index = np.where(index > 0, index - 1, before[which, None] + index)
+            if index.min() < 0 or index.max() >= len(vertices):
+                return None
+            convex, flat = _polygons_in_plane(vertices[index])
+            non_convex += [(int(which[g]), flat[g]) for g in np.flatnonzero(~convex)]
+    except ValueError:
+        return None  # not what it looks like: let trimesh read (or refuse) it as it is
+    if not non_convex:
+        return None
+    try:
+        import mapbox_earcut
+    except ImportError:
+        log.warning("mesh %s: %d non-convex polygon(s) fanned from their first vertex, which covers area outside "
+                    "them (expected triangles or convex polygons; triangulating them needs mapbox_earcut)",
+                    path, len(non_convex))
+        return None
+    spans = [m.span() for m in _OBJ_POLYGON.finditer(text)]
+    pieces, end, unfixed = [], 0, 0
+    for row, flat in sorted(non_convex, key=lambda item: item[0]):
+        start, stop = spans[row]
+        tokens = text[start:stop].split()[1:]
+        triangles = mapbox_earcut.triangulate_float64(flat, np.array([len(flat)], dtype=np.uint32)).reshape(-1, 3)
+        if len(triangles) != len(flat) - 2:  # self-intersecting: earcut gives up on part of it
+            unfixed += 1
+            continue
+        a, b, c = flat[triangles[:, 0]], flat[triangles[:, 1]], flat[triangles[:, 2]]
+        clockwise = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0]) < 0
+        triangles[clockwise] = triangles[clockwise][:, ::-1]  # the polygon's own winding
+        pieces += [text[end:start], b"".join(b"\nf " + b" ".join(tokens[i] for i in tri) for tri in triangles)]
+        end = stop
+    if unfixed:
+        log.warning("mesh %s: %d self-intersecting polygon(s) fanned from their first vertex (expected simple "
+                    "polygons)", path, unfixed)
+    if unfixed == len(non_convex):
+        return None
+    log.info("mesh %s: %d non-convex polygon(s) triangulated by ear clipping", path, len(non_convex) - unfixed)
+    return b"".join(pieces + [text[end:]])[1:]
+
+
+def _load_trimesh(path: str):
+    """trimesh's mesh of a file; OBJ text is cleaned first (:func:`_obj_clean_text`, non-convex
+    polygons :func:`_obj_triangulate_polygons`), a COLLADA file's <unit> applied (metres)."""
     import trimesh
 
+    options = dict(force="mesh", process=False, skip_materials=True)
+    suffix = Path(path).suffix.lower()
+    if suffix != ".obj":
+        loaded = trimesh.load(path, **options)
+        if suffix == ".dae":
+            loaded = _in_metres(loaded, path)
+        return loaded
+    raw = Path(path).read_bytes()
+    text = _obj_clean_text(raw)
+    loaded = trimesh.load(path, **options) if text is raw else trimesh.load(io.BytesIO(text), file_type="obj", **options)
+    # a polygon of n vertices gives n - 2 triangles: more triangles than face lines means polygons
+    face_lines = (b"\n" + text).count(b"\nf ")
+    if len(getattr(loaded, "faces", ())) > face_lines:
+        polygons = _obj_triangulate_polygons(text, path)
+        if polygons is not None:
+            loaded = trimesh.load(io.BytesIO(polygons), file_type="obj", **options)
+    return loaded
+
+
+def _in_metres(loaded, path: str):
+    """A COLLADA mesh scaled by its file's <unit meter=...> (trimesh reads it but leaves the
+    coordinates in the file's unit)."""
+    import trimesh
+
+    units = getattr(loaded, "units", None)
+    if not units:
+        return loaded  # COLLADA's default unit is the metre
     try:
-        loaded = trimesh.load(path, force="mesh", process=False, skip_materials=True)
+        factor = float(trimesh.units.unit_conversion(units, "meters"))
+    except Exception:  # trimesh raises several types on a unit it cannot parse
+        raise ModelError(f"mesh {path}: expected a COLLADA <unit> trimesh can convert to metres, got {units!r}") from None
+    if not (np.isfinite(factor) and factor > 0):
+        raise ModelError(f"mesh {path}: expected a positive COLLADA unit, got {units!r}")
+    if factor != 1.0:
+        log.debug("mesh %s: COLLADA unit %s, coordinates scaled by %g to metres", path, units, factor)
+        loaded.vertices = np.asarray(loaded.vertices, dtype=float) * factor
+    return loaded
+
+
+@lru_cache(maxsize=256)
+def _read_mesh_cached(path: str, mtime_ns: int, ctime_ns: int, size: int) -> tuple[np.ndarray, np.ndarray]:
+    try:
+        loaded = _load_trimesh(path)
+    except ModelError:
+        raise
     except Exception as exc:  # trimesh raises many types on corrupt files
         raise ModelError(f"mesh {path}: expected a readable triangle mesh ({exc})") from None
     vertices = np.asarray(loaded.vertices, dtype=float)
@@ -139,7 +293,10 @@ def _consistent_winding(vertices: np.ndarray, faces: np.ndarray, path: str) -> n
 def read_mesh(path: str | Path) -> Mesh:
     """Vertices and faces of a mesh file (OBJ, STL, PLY ...); materials are not needed."""
     path = Path(path)
-    vertices, faces = _read_mesh_cached(str(path.resolve()), path.stat().st_mtime)
+    # the key sees a rewrite inside one mtime tick and new content under a restored mtime (cp -p,
+    # rsync -t, tar): utime and every write move ctime
+    st = path.stat()
+    vertices, faces = _read_mesh_cached(str(path.resolve()), st.st_mtime_ns, st.st_ctime_ns, st.st_size)
     return Mesh(vertices, faces)
 
 
