@@ -4,7 +4,8 @@ Handles the format as it is found in the wild: several visuals per link with the
 scales, ``package://`` and relative mesh paths, helper links with no geometry, joints listed before
 links, continuous joints without limits, limits without effort/velocity, fixed root joints with rpy
 (R = Rz Ry Rx), OBJ files whose MTL or textures are missing, OBJ text with a BOM, tabs or indented
-lines, non-convex OBJ polygons, and COLLADA units. Collision elements are ignored.
+lines, non-convex OBJ polygons, COLLADA units, mirroring scales, and <box>/<cylinder>/<sphere>
+visuals. Collision elements give the geometry only of a link that has no visual geometry.
 """
 from __future__ import annotations
 
@@ -85,7 +86,9 @@ def _resolve_mesh_path(filename: str, urdf_dir: Path) -> Path:
     if filename.startswith("package://"):
         rest = filename[len("package://"):]
         package, _, inner = rest.partition("/")
-        candidates += [urdf_dir / inner, urdf_dir.parent / package / inner, urdf_dir / rest]
+        candidates += [urdf_dir / inner, urdf_dir.parent / package / inner, urdf_dir / rest,
+                       # ROS: the package folder holds urdf/ (its name may differ from the package's)
+                       urdf_dir.parent / inner, urdf_dir.parent.parent / rest]
     elif filename.startswith("file://"):
         candidates.append(Path(filename[len("file://"):]))
     else:
@@ -300,24 +303,79 @@ def read_mesh(path: str | Path) -> Mesh:
     return Mesh(vertices, faces)
 
 
+def _positive(element: ET.Element, attribute: str, what: str) -> float:
+    value = _float(element.get(attribute), what)
+    if value is None or value <= 0:
+        raise ModelError(f"{what}: expected a positive number, got {element.get(attribute)!r}")
+    return value
+
+
+def _primitive(geometry: ET.Element, name: str, what: str) -> Mesh | None:
+    """A <box size>, <cylinder radius length> (along z) or <sphere radius> centred on the visual
+    frame, outward wound; None when the geometry holds none of them."""
+    import trimesh
+
+    if (box := geometry.find("box")) is not None:
+        text = box.get("size")
+        size = _floats(text, 3, f"link {name!r} {what} box size", (0.0, 0.0, 0.0))
+        if text is None or not np.all(size > 0):
+            raise ModelError(f"link {name!r} {what} box size: expected 3 positive numbers (full extents), got {text!r}")
+        shape = trimesh.creation.box(extents=size)
+    elif (cylinder := geometry.find("cylinder")) is not None:
+        shape = trimesh.creation.cylinder(radius=_positive(cylinder, "radius", f"link {name!r} {what} cylinder radius"),
+                                          height=_positive(cylinder, "length", f"link {name!r} {what} cylinder length"),
+                                          sections=32)
+    elif (sphere := geometry.find("sphere")) is not None:
+        shape = trimesh.creation.icosphere(subdivisions=3,
+                                           radius=_positive(sphere, "radius", f"link {name!r} {what} sphere radius"))
+    else:
+        return None
+    return Mesh(np.asarray(shape.vertices, dtype=float), np.asarray(shape.faces, dtype=np.int64))
+
+
+def _element_mesh(element: ET.Element, name: str, what: str, urdf_dir: Path) -> Mesh | None:
+    """The geometry of one <visual> or <collision> in the link frame (None if it has none)."""
+    link_T_element = _origin(element.find("origin"), f"link {name!r} {what}")
+    geometry = element.find("geometry")
+    if geometry is None:
+        log.debug("link %s: %s without <geometry>, skipped", name, what)
+        return None
+    mesh_el = geometry.find("mesh")
+    if mesh_el is None:
+        mesh = _primitive(geometry, name, what)
+        if mesh is None:
+            log.warning("link %s: %s geometry %s is not supported (expected mesh, box, cylinder or sphere), skipped",
+                        name, what, [child.tag for child in geometry])
+            return None
+        return mesh.transformed(link_T_element)
+    filename = mesh_el.get("filename")
+    if not filename:
+        raise ModelError(f"link {name!r}: expected a mesh filename")
+    scale_text = mesh_el.get("scale")
+    scale = _floats(scale_text, 3, f"link {name!r} mesh scale", (1.0, 1.0, 1.0))
+    if np.any(scale == 0):
+        raise ModelError(f"link {name!r} mesh scale: expected 3 finite non-zero numbers, got {scale_text!r}")
+    mesh = read_mesh(_resolve_mesh_path(filename, urdf_dir))
+    faces = mesh.faces
+    if np.linalg.det(link_T_element[:3, :3] * scale) < 0:
+        faces = faces[:, ::-1]  # a mirroring scale turns the surface inside out: wind it back outwards
+    return Mesh(mesh.vertices * scale, faces).transformed(link_T_element)
+
+
 def _parse_link(element: ET.Element, urdf_dir: Path) -> Link:
     name = element.get("name")
     if not name:
         raise ModelError("link: expected a name attribute")
-    meshes = []
-    for visual in element.findall("visual"):
-        link_T_visual = _origin(visual.find("origin"), f"link {name!r} visual")
-        geometry = visual.find("geometry")
-        mesh_el = geometry.find("mesh") if geometry is not None else None
-        if mesh_el is None:
-            log.debug("link %s: visual without a mesh (primitive shapes are skipped)", name)
-            continue
-        filename = mesh_el.get("filename")
-        if not filename:
-            raise ModelError(f"link {name!r}: expected a mesh filename")
-        scale = _floats(mesh_el.get("scale"), 3, f"link {name!r} mesh scale", (1.0, 1.0, 1.0))
-        mesh = read_mesh(_resolve_mesh_path(filename, urdf_dir))
-        meshes.append(Mesh(mesh.vertices * scale, mesh.faces).transformed(link_T_visual))
+    meshes = [m for el in element.findall("visual") if (m := _element_mesh(el, name, "visual", urdf_dir)) is not None]
+    if not meshes and element.find("collision") is not None:
+        try:
+            meshes = [m for el in element.findall("collision")
+                      if (m := _element_mesh(el, name, "collision", urdf_dir)) is not None]
+        except ModelError as exc:  # a stand-in only: without it the link is as before, without geometry
+            log.warning("link %s: no visual geometry, and its collision geometry is unusable (%s)", name, exc)
+            meshes = []
+        if meshes:
+            log.info("link %s: no visual geometry, its collision geometry is used", name)
     return Link(name, Mesh.concatenate(meshes))
 
 
@@ -391,6 +449,9 @@ def load_urdf(path: str | Path) -> ArticulatedObject:
     model.semantics = _read_semantics(semantics) if semantics.is_file() else {}
     if all(p.mesh.is_empty for p in model.parts):
         raise ModelError(f"{path}: expected at least one link with a mesh, found none")
+    area = sum(float(p.mesh.triangle_areas.sum()) for p in model.parts if not p.mesh.is_empty)
+    if not area > 0:  # nothing to sample or register against; estimates would copy their start
+        raise ModelError(f"{path}: expected at least one link with surface area, every triangle is degenerate")
     return model
 
 

@@ -11,6 +11,7 @@ import os
 import numpy as np
 import pytest
 
+from artpose.errors import ModelError
 from artpose.urdf import load_model, read_mesh
 
 BOX_V = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], float)
@@ -71,6 +72,91 @@ def test_obj_whitespace_and_bom_keep_every_vertex(tmp_path, obj):
     assert len(mesh.faces) == 12  # trimesh drops the loose vertex
     np.testing.assert_array_equal(mesh.vertices, BOX_V)
     assert mesh.triangle_areas.sum() == pytest.approx(6.0)
+
+
+# ---------------------------------------------------------------- 2. mirroring scale
+def test_mirroring_scale_keeps_the_faces_outward(tmp_path):
+    model = load_model(write(tmp_path, link("a", extra=' scale="-1 2 1"') + link("b", mesh=None)
+                             + joint("j", "a", "b")))
+    mesh = model.links["a"].mesh
+    np.testing.assert_allclose(mesh.vertices.min(0), [-1, 0, 0])
+    np.testing.assert_allclose(mesh.vertices.max(0), [0, 2, 1])
+    assert volume(mesh) == pytest.approx(2.0)            # was -2: inside out
+    assert volume(model.parts[0].mesh) == pytest.approx(2.0)
+
+
+# ---------------------------------------------------------------- 3. no surface area
+@pytest.mark.parametrize("extra, obj, message", [
+    (' scale="0 0 0"', BOX_OBJ, "non-zero"),
+    (' scale="1 1 0"', BOX_OBJ, "non-zero"),
+    ("", "v 0 0 0\nv 1 0 0\nv 2 0 0\nf 1 2 3\nf 1 3 2\n", "surface area"),
+])
+def test_models_without_surface_area_are_refused(tmp_path, extra, obj, message):
+    body = link("a", extra=extra) + link("b", mesh=None) + joint("j", "a", "b")
+    with pytest.raises(ModelError, match=message):
+        load_model(write(tmp_path, body, {"box.obj": obj}))
+
+
+# ---------------------------------------------------------------- 5. primitives and collision-only links
+def test_primitive_visuals_are_built_in_the_link_frame(tmp_path):
+    def prim(name, geometry, origin=""):
+        return f'<link name="{name}"><visual>{origin}<geometry>{geometry}</geometry></visual></link>'
+
+    body = (prim("box", '<box size="1 2 3"/>', '<origin xyz="1 0 0"/>')
+            + prim("cyl", '<cylinder radius="0.5" length="2"/>', '<origin rpy="1.5707963267948966 0 0"/>')
+            + prim("ball", '<sphere radius="0.3"/>')
+            + joint("j1", "box", "cyl") + joint("j2", "box", "ball"))
+    model = load_model(write(tmp_path, body, {}))
+    box, cyl, ball = (model.links[n].mesh for n in ("box", "cyl", "ball"))
+    np.testing.assert_allclose(box.vertices.min(0), [0.5, -1, -1.5])
+    np.testing.assert_allclose(box.vertices.max(0), [1.5, 1, 1.5])
+    assert volume(box) == pytest.approx(6.0)
+    # the cylinder runs along its z; the origin turns that z onto the link's -y
+    np.testing.assert_allclose(cyl.vertices.min(0), [-0.5, -1, -0.5], atol=1e-9)
+    np.testing.assert_allclose(cyl.vertices.max(0), [0.5, 1, 0.5], atol=1e-9)
+    assert volume(cyl) == pytest.approx(math.pi * 0.25 * 2, rel=0.02)
+    np.testing.assert_allclose(np.linalg.norm(ball.vertices, axis=1), 0.3)
+    assert volume(ball) == pytest.approx(4 / 3 * math.pi * 0.3 ** 3, rel=0.03)
+
+
+@pytest.mark.parametrize("geometry, message", [
+    ('<box size="1 0 1"/>', "box size"), ('<box/>', "box size"),
+    ('<cylinder radius="0.5"/>', "cylinder length"), ('<sphere radius="-1"/>', "sphere radius"),
+])
+def test_bad_primitives_raise(tmp_path, geometry, message):
+    body = f'<link name="a"><visual><geometry>{geometry}</geometry></visual></link>' + link("b") + joint("j", "a", "b")
+    with pytest.raises(ModelError, match=message):
+        load_model(write(tmp_path, body))
+
+
+def test_collision_geometry_only_for_links_without_visual_geometry(tmp_path, caplog):
+    tri = "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n"
+    collision = '<collision><geometry><mesh filename="tri.obj"/></geometry></collision>'
+    body = (f'<link name="a">{collision}</link>'
+            f'<link name="b"><visual><geometry><mesh filename="box.obj"/></geometry></visual>{collision}</link>'
+            + joint("j", "a", "b"))
+    with caplog.at_level(logging.INFO, logger="artpose.urdf"):
+        model = load_model(write(tmp_path, body, {"box.obj": BOX_OBJ, "tri.obj": tri}))
+    assert len(model.links["a"].mesh.faces) == 1      # collision-only: its collision mesh
+    assert len(model.links["b"].mesh.faces) == 12     # a visual: the collision is not added
+    assert "link a" in caplog.text and "collision" in caplog.text
+    # a missing collision mesh leaves such a link without geometry, as before, with a warning
+    body = '<link name="a"><collision><geometry><mesh filename="gone.obj"/></geometry></collision></link>' + link("b")
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="artpose.urdf"):
+        model = load_model(write(tmp_path / "gone", body + joint("j", "a", "b")))
+    assert model.links["a"].mesh.is_empty and "gone.obj" in caplog.text
+
+
+# ---------------------------------------------------------------- 6. package:// in a ROS layout
+@pytest.mark.parametrize("folder_name", ["my_pkg", "checkout_of_my_pkg"])
+def test_package_uri_in_the_ros_layout(tmp_path, folder_name):
+    pkg = tmp_path / folder_name
+    write(pkg / "urdf", link("a", mesh="package://my_pkg/meshes/visual/box.obj") + link("b", mesh=None)
+          + joint("j", "a", "b"), {}, urdf_name="robot.urdf")
+    (pkg / "meshes" / "visual").mkdir(parents=True)
+    (pkg / "meshes" / "visual" / "box.obj").write_text(BOX_OBJ)
+    assert len(load_model(pkg / "urdf" / "robot.urdf").links["a"].mesh.faces) == 12
 
 
 # ---------------------------------------------------------------- 7. non-convex polygons
