@@ -379,6 +379,9 @@ def _parse_link(element: ET.Element, urdf_dir: Path) -> Link:
     return Link(name, Mesh.concatenate(meshes))
 
 
+_LIMIT_MAX = 1e6  # metres or radians; beyond it a "limit" means "none", and sampling it overflows
+
+
 def _parse_joint(element: ET.Element) -> Joint:
     name = element.get("name")
     if not name:
@@ -413,6 +416,10 @@ def _parse_joint(element: ET.Element) -> Joint:
             upper = 0.0
         if lower is not None and upper is not None and lower > upper:
             raise ModelError(f"joint {name!r}: expected limit lower <= upper, got {lower} > {upper}")
+        if max(abs(lower or 0.0), abs(upper or 0.0)) > _LIMIT_MAX:
+            unit = "m" if joint_type is JointType.PRISMATIC else "rad"
+            raise ModelError(f"joint {name!r}: expected physical limits (|limit| <= {_LIMIT_MAX:g} {unit}; an unlimited "
+                             f"turn is a continuous joint), got lower={lower}, upper={upper}")
     if joint_type in (JointType.REVOLUTE, JointType.PRISMATIC) and lower is None:
         raise ModelError(f"joint {name!r}: expected a <limit lower upper> for a {joint_type.value} joint")
     return Joint(name, joint_type, parent.get("link"), child.get("link"),
@@ -441,7 +448,7 @@ def load_urdf(path: str | Path) -> ArticulatedObject:
         import json
 
         try:
-            category = str(json.loads(meta.read_text()).get("model_cat", ""))
+            category = str(json.loads(_side_text(meta)).get("model_cat", ""))
         except (ValueError, AttributeError):
             category = ""
     model = ArticulatedObject(root.get("name") or path.parent.name, links, joints, category=category)
@@ -455,10 +462,22 @@ def load_urdf(path: str | Path) -> ArticulatedObject:
     return model
 
 
+def _side_text(path: Path) -> str:
+    """A side file's text: UTF-8 with or without a BOM; bytes that are not UTF-8 become U+FFFD with a
+    warning (side files only label the model, so a stray byte does not refuse it)."""
+    raw = path.read_bytes()
+    try:
+        return raw.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        log.warning("%s: expected UTF-8 text, byte %d is not (%s); undecodable bytes replaced by U+FFFD",
+                    path, exc.start, exc.reason)
+        return raw.decode("utf-8-sig", errors="replace")
+
+
 def _read_semantics(path: Path) -> dict[str, tuple[str, str]]:
     """semantics.txt: 'link_name joint_kind label' per line -> {link: (kind, label)}."""
     out = {}
-    for line in path.read_text().splitlines():
+    for line in _side_text(path).splitlines():
         fields = line.split()
         if len(fields) >= 3:
             out[fields[0]] = (fields[1], " ".join(fields[2:]))

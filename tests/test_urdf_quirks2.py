@@ -97,6 +97,22 @@ def test_models_without_surface_area_are_refused(tmp_path, extra, obj, message):
         load_model(write(tmp_path, body, {"box.obj": obj}))
 
 
+# ---------------------------------------------------------------- 4. side-file encodings
+def test_semantics_and_meta_with_bom_or_other_encodings(tmp_path, caplog):
+    body = link("link_0") + link("base", mesh=None) + joint("j", "base", "link_0")
+    sem = "link_0 hinge rotation_door\r\nbase free base\r\n"
+    model = load_model(write(tmp_path / "bom", body, {"box.obj": BOX_OBJ, "semantics.txt": b"\xef\xbb\xbf" + sem.encode(),
+                                                      "meta.json": b'\xef\xbb\xbf{"model_cat": "Door"}'}))
+    assert model.semantics == {"link_0": ("hinge", "rotation_door"), "base": ("free", "base")}
+    assert model.category == "Door"
+    with caplog.at_level(logging.WARNING, logger="artpose.urdf"):
+        model = load_model(write(tmp_path / "latin1", body, {"box.obj": BOX_OBJ,
+                                                             "semantics.txt": "link_0 hinge porte_\xe9\n".encode("latin-1")}))
+    assert model.semantics == {"link_0": ("hinge", "porte_\ufffd")}
+    assert "semantics.txt" in caplog.text and "UTF-8" in caplog.text
+    assert load_model(write(tmp_path / "binary", body, {"box.obj": BOX_OBJ, "semantics.txt": bytes(range(256))}))
+
+
 # ---------------------------------------------------------------- 5. primitives and collision-only links
 def test_primitive_visuals_are_built_in_the_link_frame(tmp_path):
     def prim(name, geometry, origin=""):
@@ -228,3 +244,12 @@ def test_mesh_cache_sees_new_content_under_the_old_mtime(tmp_path):
     assert read_mesh(path).vertices.max() == 9
 
 
+# ---------------------------------------------------------------- 10. non-physical limits
+@pytest.mark.parametrize("kind, limit", [
+    ("revolute", '<limit lower="-1e308" upper="1e308"/>'),
+    ("prismatic", '<limit lower="0" upper="1e7"/>'),
+])
+def test_non_physical_limits_are_refused(tmp_path, kind, limit):
+    body = link("a") + link("b") + joint("j", "a", "b", kind=kind, extra=limit)
+    with pytest.raises(ModelError, match="physical limits"):
+        load_model(write(tmp_path, body))
