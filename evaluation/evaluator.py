@@ -73,9 +73,19 @@ _RUNNERS: dict[tuple, Any] = {}
 def _init_worker() -> None:
     os.environ["OMP_NUM_THREADS"] = "1"
     import sys
+    import threading
 
     if "torch" in sys.modules:
         sys.modules["torch"].set_num_threads(1)
+    # a worker outlives a parent killed with SIGKILL (no shutdown runs): it ends itself once orphaned
+    parent = os.getppid()
+    threading.Thread(target=_exit_when_orphaned, args=(parent,), daemon=True, name="orphan-watch").start()
+
+
+def _exit_when_orphaned(parent: int, period_s: float = 0.5) -> None:
+    while os.getppid() == parent:
+        time.sleep(period_s)
+    os._exit(1)
 
 
 def _model_and_reference(path: str):

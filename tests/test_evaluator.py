@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import os
+from pathlib import Path
 
 import pytest
 
@@ -201,3 +202,56 @@ def test_a_method_that_cannot_be_built_fails_each_case_but_is_built_once(cases, 
     run = evaluate(cases, ["test-broken"], tmp_path / "b", workers=1)
     assert [r["status"] for r in run.records] == ["failed"] * 3 and len(calls) == 1
     assert all("RuntimeError: no checkpoint" == r["error"] for r in run.records)
+
+
+def _children(pid: int) -> set[int]:
+    try:
+        return {int(c) for c in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()}
+    except OSError:
+        return set()
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="reads /proc to find the workers")
+def test_workers_end_themselves_when_the_run_is_killed(quirks_dir, tmp_path):
+    """After `kill -9` of `artpose evaluate --workers 2`, its two workers lived on (parent pid 1) until
+    their tasks ended; they now exit within a second of being orphaned."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    script = f"""
+import sys, time
+sys.path.insert(0, {str(Path(__file__).parent)!r})
+from _eval_helpers import make_cases
+from artpose.registry import register_method
+from artpose.urdf import load_model
+from evaluation.evaluator import evaluate
+
+class Sleeper:
+    name = "test-sleep"
+    def estimate(self, model, observation):
+        time.sleep(120)
+
+register_method("test-sleep", Sleeper, "sleeps (tests)")
+cases = make_cases(load_model({str(quirks_dir)!r}), {str(quirks_dir)!r}, __import__("pathlib").Path({str(tmp_path / "cases")!r}), n=2, points=60)
+evaluate(cases, ["test-sleep"], {str(tmp_path / "run")!r}, workers=2)
+"""
+    parent = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 60
+        while len(_children(parent.pid)) < 2 and time.monotonic() < deadline and parent.poll() is None:
+            time.sleep(0.1)
+        workers = _children(parent.pid)
+        assert len(workers) >= 2, "the run did not start its two workers"
+        time.sleep(0.5)  # the workers' initializer has run: they are sleeping in their tasks
+    finally:
+        parent.send_signal(signal.SIGKILL)
+        parent.wait()
+    deadline = time.monotonic() + 10
+    while any(Path(f"/proc/{w}").exists() for w in workers) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    alive = [w for w in workers if Path(f"/proc/{w}").exists() and "zombie" not in Path(f"/proc/{w}/status").read_text()]
+    for w in alive:
+        os.kill(w, signal.SIGKILL)
+    assert not alive, f"workers {alive} outlived the killed run"
