@@ -374,7 +374,14 @@ def _run_dask(tasks: Sequence[CaseTask], emit: Callable[[dict], None], workers: 
                                    dashboard_address=None, processes=True)
             own = client = Client(cluster)
     try:
-        futures = client.map(run_task, list(tasks), pure=False)
+        # dask's workers are other processes (not forks): they know only the methods of entry points, so
+        # the specs of the run's methods go with the tasks (methods registered at run time failed case by case)
+        from functools import partial
+
+        from artpose.registry import method_spec, parse_method
+
+        specs = {base: method_spec(base) for base in {parse_method(t.method)[0] for t in tasks}}
+        futures = client.map(partial(_run_task_with_methods, specs), list(tasks), pure=False)
         for future in as_completed(futures):
             emit(future.result())
     finally:
@@ -383,6 +390,17 @@ def _run_dask(tasks: Sequence[CaseTask], emit: Callable[[dict], None], workers: 
             own.close()
             if cluster is not None:
                 cluster.close()
+
+
+def _run_task_with_methods(specs: Mapping[str, Any], task: CaseTask) -> dict[str, Any]:
+    """:func:`run_task` after registering those of ``specs`` (name -> MethodSpec) this process lacks."""
+    from artpose.registry import list_methods, register_method
+
+    known = {spec.name for spec in list_methods()}
+    for name, spec in specs.items():
+        if name not in known:
+            register_method(name, spec.factory, spec.description, global_mode=spec.global_mode, family=spec.family)
+    return run_task(task)
 
 
 _BACKENDS = {"serial": _run_serial, "process": _run_process, "dask": _run_dask}

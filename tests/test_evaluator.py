@@ -78,6 +78,26 @@ def test_dask_backend_on_a_loopback_cluster(cases, tmp_path):
     assert strip_times(run.records) == strip_times(serial.records)
 
 
+def test_dask_worker_processes_get_the_methods_registered_at_run_time(cases, tmp_path):
+    """Worker processes of a LocalCluster are not forks: a method registered at run time passed the
+    up-front check, then failed in every case with MethodNotFoundError."""
+    distributed = pytest.importorskip("distributed")
+    from _eval_helpers import InitMethod
+    from artpose.registry import register_method
+
+    class RuntimeInit:  # defined here, so it travels by value (the workers cannot import the tests)
+        name = "test-init-runtime"
+
+        def estimate(self, model, observation):
+            return InitMethod.estimate(self, model, observation)
+
+    register_method("test-init-runtime", RuntimeInit, "the init, registered at run time (tests)")
+    with distributed.LocalCluster(n_workers=1, processes=True, threads_per_worker=1, host="127.0.0.1",
+                                  dashboard_address=None) as cluster, distributed.Client(cluster) as client:
+        run = evaluate(cases[:2], ["test-init-runtime"], tmp_path / "d", backend="dask", client=client)
+    assert [r["status"] for r in run.records] == ["ok", "ok"], [r["error"] for r in run.records]
+
+
 def test_interrupted_run_resumes_and_loses_nothing(cases, tmp_path):
     full = evaluate(cases, ["test-init", "test-centroid"], tmp_path / "full", workers=1)
     out = tmp_path / "resumed"
