@@ -471,6 +471,9 @@ def evaluate(cases: Iterable[Any], methods: Sequence[str], out_dir: str | Path, 
         raise ConfigError(f"--backend {backend!r}: expected one of {', '.join(BACKENDS)}")
     if not methods:
         raise ConfigError("methods: expected at least one method name")
+    if len(set(methods)) < len(methods):  # each would run every case again, and count twice
+        log.warning("methods named twice are run once: %s", ", ".join(sorted({m for m in methods if list(methods).count(m) > 1})))
+        methods = list(dict.fromkeys(methods))
     workers = max(1, int(workers or os.cpu_count() or 1))
     protos = [Protocol(p, max_angle_deg, max_translation_frac, seed) for p in protocols]
     cases = list(cases)

@@ -11,6 +11,7 @@ import csv
 import io
 import json
 import logging
+import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -120,7 +121,8 @@ def _render_worst(out_dir: Path, records: Sequence[Mapping[str, Any]], k: int) -
     models: dict[str, Any] = {}
     for (protocol, method), recs in worst_records(records, k).items():
         for rec in recs:
-            name = f"worst/{protocol}__{method.replace('+', '_')}__{rec['case']}.png".replace(" ", "_")
+            stem = re.sub(r"[^A-Za-z0-9_.=-]", "_", f"{protocol}__{method.replace('+', '_')}__{rec['case']}")
+            name = f"worst/{stem}.png"  # a variant value may hold '/', which made folders
             try:
                 if rec["model_path"] not in models:
                     models[rec["model_path"]] = load_model(rec["model_path"])

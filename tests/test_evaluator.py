@@ -34,6 +34,12 @@ def test_records_score_the_method_and_failures_are_recorded(cases, tmp_path):
     assert len(lines) == 6 and all(json.loads(line)["case"] for line in lines)
 
 
+def test_a_method_named_twice_runs_once(cases, tmp_path):
+    """`--methods icp+gtsam,icp+gtsam` ran every case twice and said "4 results (8 new)"."""
+    run = evaluate(cases, ["test-init", "test-init"], tmp_path / "run", workers=1)
+    assert run.n_new == len(run.records) == len(cases)
+
+
 def test_method_variants_carry_their_own_options(cases, tmp_path):
     run = evaluate(cases, ["test-shift", "test-shift[shift=0.25]"], tmp_path / "run", workers=2, method_options={"shift": 0.5})
     by = {(r["method"], r["case"]): r for r in run.records}

@@ -116,3 +116,13 @@ def test_comparison_table_puts_the_papers_numbers_beside_ours():
     assert "1.2°" in oven and "0.020" in oven and "1.6°, 2.2°" in oven and "0.9s" in oven
     assert "ArtImage" in next(line for line in text.splitlines() if line.startswith("| scissors"))
     assert paper_row("no-such")[0] is None
+
+
+def test_a_worst_picture_of_a_variant_with_a_slash_stays_in_worst(run, tmp_path):
+    """A variant value with '/' (a checkpoint path) made folders under worst/ instead of a file name."""
+    out, result, _ = run
+    renamed = [dict(r, method="test-init[checkpoint=runs/a b/c.pt]") for r in result.records if r["method"] == "test-init"]
+    write_report(tmp_path, renamed, worst_k=1)
+    pictures = [p for p in (tmp_path / "worst").rglob("*") if p.is_file()]
+    assert [p.parent for p in pictures] == [tmp_path / "worst"]
+    assert pictures[0].name.startswith("refine__test-init_checkpoint=runs_a_b_c.pt___quirks_")
