@@ -82,6 +82,23 @@ def _origin(element: ET.Element | None, what: str) -> np.ndarray:
 
 
 def _resolve_mesh_path(filename: str, urdf_dir: Path) -> Path:
+    """The mesh file a URDF names: relative to the URDF's folder, ``package://`` (also in the ROS layout)
+    or ``file://``; names padded with spaces, written with Windows backslashes or percent-escaped (as
+    URIs are) are tried in their plain form too, after the name as written."""
+    from urllib.parse import unquote
+
+    written = filename
+    plain = filename.strip().replace("\\", "/")
+    candidates: list[Path] = []
+    for name in dict.fromkeys([written, plain, unquote(plain)]):
+        candidates += [c for c in _mesh_candidates(name, urdf_dir) if c not in candidates]
+    for candidate in candidates:
+        if candidate.is_file():
+            return candidate
+    raise ModelError(f"mesh {filename!r}: expected a file, looked at {[str(c) for c in candidates]}")
+
+
+def _mesh_candidates(filename: str, urdf_dir: Path) -> list[Path]:
     candidates = []
     if filename.startswith("package://"):
         rest = filename[len("package://"):]
@@ -93,10 +110,7 @@ def _resolve_mesh_path(filename: str, urdf_dir: Path) -> Path:
         candidates.append(Path(filename[len("file://"):]))
     else:
         candidates.append(urdf_dir / filename)
-    for candidate in candidates:
-        if candidate.is_file():
-            return candidate
-    raise ModelError(f"mesh {filename!r}: expected a file, looked at {[str(c) for c in candidates]}")
+    return candidates
 
 
 _BOM = b"\xef\xbb\xbf"

@@ -253,3 +253,20 @@ def test_non_physical_limits_are_refused(tmp_path, kind, limit):
     body = link("a") + link("b") + joint("j", "a", "b", kind=kind, extra=limit)
     with pytest.raises(ModelError, match="physical limits"):
         load_model(write(tmp_path, body))
+
+
+@pytest.mark.parametrize("written", ["textured_objs\\box one.obj", " textured_objs/box one.obj ",
+                                     "textured_objs/box%20one.obj", "package://p/textured_objs/box%20one.obj",
+                                     "textured_objs/box one.obj"])
+def test_mesh_names_with_backslashes_padding_or_escapes_resolve(tmp_path, written):
+    """URDFs written on Windows use backslashes, URI-style names escape spaces as %20, and some pad
+    the attribute with spaces: each was 'expected a file'."""
+    write(tmp_path, link("a", mesh=written) + link("b", mesh=None) + joint("j", "a", "b"),
+          {"textured_objs/box one.obj": BOX_OBJ})
+    assert len(load_model(tmp_path).links["a"].mesh.faces) == 12
+
+
+def test_a_literal_percent_in_a_file_name_still_wins(tmp_path):
+    write(tmp_path, link("a", mesh="box%20.obj") + link("b", mesh=None) + joint("j", "a", "b"),
+          {"box%20.obj": BOX_OBJ, "box .obj": "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n"})
+    assert len(load_model(tmp_path).links["a"].mesh.faces) == 12
