@@ -33,9 +33,10 @@ def resolve_urdf_path(path: str | Path) -> Path:
     if path.is_dir():
         candidate = path / "mobility.urdf"
         if not candidate.is_file():
-            urdfs = sorted(path.glob("*.urdf"))
+            urdfs = sorted(p for p in path.iterdir() if p.suffix.lower() == ".urdf" and p.is_file())
             if len(urdfs) != 1:
-                raise ModelError(f"{path}: expected a folder with mobility.urdf (or one .urdf file)")
+                found = f"found {', '.join(p.name for p in urdfs)}: give the file itself" if urdfs else "found none"
+                raise ModelError(f"{path}: expected a folder with mobility.urdf (or one .urdf file), {found}")
             candidate = urdfs[0]
         return candidate
     if not path.is_file():

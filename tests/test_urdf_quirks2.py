@@ -270,3 +270,12 @@ def test_a_literal_percent_in_a_file_name_still_wins(tmp_path):
     write(tmp_path, link("a", mesh="box%20.obj") + link("b", mesh=None) + joint("j", "a", "b"),
           {"box%20.obj": BOX_OBJ, "box .obj": "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n"})
     assert len(load_model(tmp_path).links["a"].mesh.faces) == 12
+
+
+def test_a_folder_with_one_upper_case_urdf_loads_and_two_are_named(tmp_path):
+    write(tmp_path / "one", link("a") + link("b", mesh=None) + joint("j", "a", "b"), urdf_name="Robot.URDF")
+    assert load_model(tmp_path / "one").link_names == ["a", "b"]
+    write(tmp_path / "two", link("a") + link("b", mesh=None) + joint("j", "a", "b"), urdf_name="x.urdf")
+    (tmp_path / "two" / "y.urdf").write_text((tmp_path / "two" / "x.urdf").read_text())
+    with pytest.raises(ModelError, match="found x.urdf, y.urdf: give the file itself"):
+        load_model(tmp_path / "two")
