@@ -88,6 +88,10 @@ class Mesh:
         return f"Mesh(vertices={len(self.vertices)}, faces={len(self.faces)})"
 
 
+#: largest joint limit taken as physical (metres or radians)
+LIMIT_MAX = 1e6
+
+
 @dataclass(frozen=True)
 class Joint:
     """A URDF joint. ``parent_T_joint`` is its <origin>; ``axis`` a unit vector in the joint frame;
@@ -124,6 +128,10 @@ class Joint:
                 if not (np.isfinite(lower) and np.isfinite(upper) and lower <= upper):
                     raise ModelError(f"joint {self.name!r}: expected finite limits with lower <= upper, "
                                      f"got lower={self.lower}, upper={self.upper}")
+                if max(abs(lower), abs(upper)) > LIMIT_MAX:  # a "limit" meaning "none": sampling it overflows
+                    unit = "m" if self.type == "prismatic" else "rad"
+                    raise ModelError(f"joint {self.name!r}: expected physical limits (|limit| <= {LIMIT_MAX:g} {unit}; "
+                                     f"an unlimited turn is a continuous joint), got lower={lower}, upper={upper}")
 
     @property
     def movable(self) -> bool:

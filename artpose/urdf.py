@@ -394,7 +394,6 @@ def _parse_link(element: ET.Element, urdf_dir: Path) -> Link:
     return Link(name, Mesh.concatenate(meshes))
 
 
-_LIMIT_MAX = 1e6  # metres or radians; beyond it a "limit" means "none", and sampling it overflows
 
 
 def _parse_joint(element: ET.Element) -> Joint:
@@ -431,10 +430,6 @@ def _parse_joint(element: ET.Element) -> Joint:
             upper = 0.0
         if lower is not None and upper is not None and lower > upper:
             raise ModelError(f"joint {name!r}: expected limit lower <= upper, got {lower} > {upper}")
-        if max(abs(lower or 0.0), abs(upper or 0.0)) > _LIMIT_MAX:
-            unit = "m" if joint_type is JointType.PRISMATIC else "rad"
-            raise ModelError(f"joint {name!r}: expected physical limits (|limit| <= {_LIMIT_MAX:g} {unit}; an unlimited "
-                             f"turn is a continuous joint), got lower={lower}, upper={upper}")
     if joint_type in (JointType.REVOLUTE, JointType.PRISMATIC) and lower is None:
         raise ModelError(f"joint {name!r}: expected a <limit lower upper> for a {joint_type.value} joint")
     return Joint(name, joint_type, parent.get("link"), child.get("link"),

@@ -257,6 +257,8 @@ def test_joint_limits_are_checked_when_built_in_code():
     for lower, upper in ((0.5, 0.1), (0.0, np.inf), (np.nan, 1.0)):
         with pytest.raises(ModelError, match="expected finite limits with lower <= upper"):
             Joint("door", JointType.REVOLUTE, "a", "b", np.eye(4), z, lower, upper)
+    with pytest.raises(ModelError, match="expected physical limits"):  # sample_configuration overflowed
+        Joint("slide", JointType.PRISMATIC, "a", "b", np.eye(4), z, -1e308, 1e308)
     free = Joint("knob", JointType.REVOLUTE, "a", "b", np.eye(4), z)
     assert free.is_circular and free.range == (-np.pi, np.pi)
     assert Joint("slide", JointType.PRISMATIC, "a", "b", np.eye(4), z, -0.05, 0.3).range == (-0.05, 0.3)
