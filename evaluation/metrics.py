@@ -30,11 +30,14 @@ from artpose.model import ArticulatedObject
 from artpose.observation import GroundTruth, Observation
 from artpose.pipeline import RIGID_TOL
 
-__all__ = ["SUCCESS_THRESHOLDS", "success_key", "ModelReference", "PartError", "JointError", "CaseMetrics",
+__all__ = ["SUCCESS_THRESHOLDS", "RELATIVE_SUCCESS_THRESHOLDS", "success_key", "relative_success_key", "ModelReference", "PartError", "JointError", "CaseMetrics",
            "MetricsError", "score_estimate", "scored_parts", "wrap_angle"]
 
 #: (degrees, metres) pairs; the first is the headline 5 degrees / 5 cm.
 SUCCESS_THRESHOLDS: tuple[tuple[float, float], ...] = ((5.0, 0.05), (2.0, 0.02), (1.0, 0.01))
+#: (degrees, fraction of the object diagonal) pairs: 5 cm is a tenth of a scissors' size and a
+#: twentieth of a dishwasher's, so "5 deg / 5 % of the diagonal" compares categories of other sizes
+RELATIVE_SUCCESS_THRESHOLDS: tuple[tuple[float, float], ...] = ((5.0, 0.05),)
 ADD_POINTS_PER_PART = 256
 
 
@@ -44,6 +47,10 @@ class MetricsError(ArtposeError):
 
 def success_key(max_rot_deg: float, max_trans_m: float) -> str:
     return f"success_{max_rot_deg:g}deg_{max_trans_m * 100:g}cm"
+
+
+def relative_success_key(max_rot_deg: float, max_trans_frac: float) -> str:
+    return f"success_{max_rot_deg:g}deg_{max_trans_frac * 100:g}pct"
 
 
 def scored_parts(model: ArticulatedObject) -> list:
@@ -171,6 +178,8 @@ def score_estimate(reference: ModelReference, camera_T_link: Mapping[str, np.nda
         add = float(np.linalg.norm(transform_points(est, pts) - transform_points(gt, pts), axis=1).mean())
         rot = float(rotation_error_deg(est, gt))
         ok = {success_key(a, t): bool(rot <= a and trans <= t) for a, t in thresholds}
+        ok.update({relative_success_key(a, f): bool(rot <= a and trans <= f * reference.diagonal_m)
+                   for a, f in RELATIVE_SUCCESS_THRESHOLDS})
         parts.append(PartError(part.index, part.frame_link, counts[part.index], rot, trans,
                                trans / reference.diagonal_m, add, ok))
     joint_errors: list[JointError] = []
@@ -193,5 +202,6 @@ def score_estimate(reference: ModelReference, camera_T_link: Mapping[str, np.nda
         else:
             err.joint_err_m = abs(delta)
         joint_errors.append(err)
-    success = {success_key(a, t): all(p.success[success_key(a, t)] for p in parts) for a, t in thresholds}
+    keys = [success_key(a, t) for a, t in thresholds] + [relative_success_key(a, f) for a, f in RELATIVE_SUCCESS_THRESHOLDS]
+    success = {k: all(p.success[k] for p in parts) for k in keys}
     return CaseMetrics(parts, joint_errors, success)

@@ -26,6 +26,7 @@ __all__ = ["Report", "write_report", "format_table", "category_order", "worst_re
 log = logging.getLogger(__name__)
 
 HEADLINE_SUCCESS = "success_5deg_5cm"
+RELATIVE_SUCCESS = "success_5deg_5pct"  # 5 deg / 5 % of the object diagonal: comparable across object sizes
 
 
 def category_order(categories: Sequence[str]) -> list[str]:
@@ -49,9 +50,11 @@ def _cell_strings(cell: Mapping[str, Any]) -> dict[str, str]:
     joints = ", ".join(_fmt(j[f"joint_err_{j['unit']}"]["mean"], ".1f" if j["unit"] == "deg" else ".3f",
                             "°" if j["unit"] == "deg" else " m") for j in cell["joints"]) or "—"
     rate = cell["success_rate"].get(HEADLINE_SUCCESS)
+    relative = cell["success_rate"].get(RELATIVE_SUCCESS)  # None in records of runs before Dec 14
     return {
         "rot": rot, "trans": trans, "joints": joints,
         "success": _fmt(None if rate is None else 100 * rate, ".0f", "%"),
+        "relative": _fmt(None if relative is None else 100 * relative, ".0f", "%"),
         "time": _fmt(cell["time_s"]["mean"], ".2f", "s"),
         "n": f"{cell['n_cases']}" + (f" ({cell['n_failed']} failed)" if cell["n_failed"] else ""),
     }
@@ -61,7 +64,7 @@ def format_table(summary: Mapping[str, Any], protocol: str, methods_order: Seque
     """One protocol's Table-1 analog in Markdown."""
     cats = summary.get(protocol, {})
     lines = ["| Category | Method | rotation error ↓ | translation error (m) ↓ | joint state error ↓ | "
-             "5°/5 cm ↑ | time ↓ | n |", "|---|---|---|---|---|---|---|---|"]
+             "5°/5 cm ↑ | 5°/5 % ↑ | time ↓ | n |", "|---|---|---|---|---|---|---|---|---|"]
     for category in category_order(list(cats)):
         methods = list(cats[category])
         if methods_order:
@@ -70,7 +73,7 @@ def format_table(summary: Mapping[str, Any], protocol: str, methods_order: Seque
         for i, method in enumerate(methods):
             s = _cell_strings(cats[category][method])
             lines.append(f"| {label if i == 0 else ''} | {method} | {s['rot']} | {s['trans']} | {s['joints']} | "
-                         f"{s['success']} | {s['time']} | {s['n']} |")
+                         f"{s['success']} | {s['relative']} | {s['time']} | {s['n']} |")
     return "\n".join(lines) + "\n"
 
 

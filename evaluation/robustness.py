@@ -253,11 +253,10 @@ def _score(reference: Any, estimate: Any, truth: GroundTruth) -> dict[str, Any]:
     from evaluation.metrics import score_estimate
 
     metrics = score_estimate(reference, estimate.camera_T_link, estimate.joints, truth)
-    rel = [p.rot_err_deg <= 5.0 and p.trans_err_frac <= 0.05 for p in metrics.parts]
     return {
         "n_parts": len(metrics.parts),
         "part_success_5deg_5cm": float(np.mean([p.success["success_5deg_5cm"] for p in metrics.parts])),
-        "part_success_5deg_5pct": float(np.mean(rel)),
+        "part_success_5deg_5pct": float(np.mean([p.success["success_5deg_5pct"] for p in metrics.parts])),
         "case_success_5deg_5cm": bool(metrics.success["success_5deg_5cm"]),
         "rot_err_deg": float(np.mean([p.rot_err_deg for p in metrics.parts])),
         "trans_err_m": float(np.mean([p.trans_err_m for p in metrics.parts])),

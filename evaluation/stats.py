@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from evaluation.metrics import SUCCESS_THRESHOLDS, success_key
+from evaluation.metrics import RELATIVE_SUCCESS_THRESHOLDS, SUCCESS_THRESHOLDS, relative_success_key, success_key
 
 __all__ = ["PERCENTILES", "Statistics", "summarize_records", "ALL_CATEGORIES"]
 
@@ -86,6 +86,7 @@ def _cell(records: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     ok = [r for r in records if r.get("status") == "ok"]
     # every threshold has a rate, 0 when every case failed; keys of other thresholds are kept too
     success_keys = sorted({success_key(a, t) for a, t in SUCCESS_THRESHOLDS}
+                          | {relative_success_key(a, f) for a, f in RELATIVE_SUCCESS_THRESHOLDS}
                           | {k for r in ok for k in r.get("success", {})})
     return {
         "n_cases": len(records),

@@ -144,7 +144,7 @@ def test_summary_counts_failures_against_success_and_keeps_part_columns():
 
 def test_a_cell_where_every_case_failed_has_zero_success_rates():
     cell = summarize_records([_rec("a", "c1", status="failed"), _rec("a", "c2", status="failed")])["refine"]["oven"]["a"]
-    assert cell["success_rate"] == {success_key(a, t): 0.0 for a, t in SUCCESS_THRESHOLDS}
+    assert cell["success_rate"] == {**{success_key(a, t): 0.0 for a, t in SUCCESS_THRESHOLDS}, "success_5deg_5pct": 0.0}
     pooled = summarize_records([_rec("a", "c1", status="failed")])["refine"]["all"]["a"]
     assert pooled["success_rate"][success_key(5.0, 0.05)] == 0.0
 
@@ -173,3 +173,17 @@ def test_protocol_names_are_checked():
         parse_protocols("refine,sideways")
     with pytest.raises(ConfigError):
         Protocol("sideways")
+
+
+def test_the_relative_success_threshold_follows_the_object_size(setup):
+    """5 cm is a tenth of scissors and a twentieth of a dishwasher: 5 deg / 5 % of the diagonal is
+    scored beside 5 deg / 5 cm, per part and per case."""
+    model, ref, truth, q = setup
+    for frac, relative in ((0.045, True), (0.055, False)):
+        shift = frac * ref.diagonal_m
+        metrics = score_estimate(ref, _moved_root(ref, truth, "link_0", make_pose(None, np.array([shift, 0.0, 0.0]))),
+                                 truth.joints, truth)
+        part = metrics.parts[1]
+        assert part.success["success_5deg_5pct"] is relative
+        assert part.success[success_key(5.0, 0.05)] is (shift <= 0.05)
+        assert metrics.success["success_5deg_5pct"] is relative
