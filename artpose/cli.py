@@ -86,11 +86,17 @@ def data_make_cmd(
     views: int = typer.Option(3, "--views", help="Views per instance, each at its own joint state."),
     seed: int = typer.Option(0, "--seed", help="Seed: the same seed writes the same bytes."),
     max_points: int = typer.Option(2048, "--max-points", help="Points per observation at most."),
+    depth_noise_diag: float = typer.Option(0.002, "--depth-noise-diag", help="Depth noise std as a fraction of the object's diagonal (the built-in benchmark's)."),
+    depth_noise_m: float = typer.Option(0.0, "--depth-noise-m", help="Metric depth noise: a constant std in metres, added to the relative one."),
+    depth_noise_z2: float = typer.Option(0.0, "--depth-noise-z2", help="Metric depth noise growing with depth: std += this x z^2 (z in metres), as depth cameras'."),
 ) -> None:
     """Generate a benchmark split folder: models, observations, ground truth and a manifest."""
+    from dataclasses import replace
+
     from tqdm import tqdm
 
     from artpose.data import make_split
+    from artpose.render import RenderNoise
 
     names = [c.strip() for text in categories for c in text.split(",") if c.strip()] if categories else None
     bars: list[tqdm] = []  # made on the first case, so a refused run prints no bar
@@ -101,7 +107,9 @@ def data_make_cmd(
         bars[0].update(done - bars[0].n)
 
     try:
-        manifest = make_split(out, names, instances, views, seed, max_points=max_points, progress=progress)
+        noise = replace(RenderNoise.default(), depth_sigma_diag=depth_noise_diag, depth_sigma_m=depth_noise_m,
+                        depth_sigma_z2=depth_noise_z2)
+        manifest = make_split(out, names, instances, views, seed, max_points=max_points, noise=noise, progress=progress)
     finally:
         for bar in bars:
             bar.close()

@@ -79,17 +79,28 @@ class RenderNoise:
     their nearest surface point; ``label_flip_near_boundary``: probability that a point near a part
     boundary takes the other part's link label, where near means that a pixel within
     ``boundary_radius_px`` pixels (Chebyshev distance) shows another part, as a 2D segmentation
-    network would blur the boundary."""
+    network would blur the boundary.
+
+    ``depth_sigma_m`` and ``depth_sigma_z2``: a metric sensor model beside the relative one, a std of
+    ``depth_sigma_m + depth_sigma_z2 * z**2`` metres at depth z (metres), as depth cameras' noise grows
+    with the square of the distance: a small object seen close gets little noise, a large one far
+    off much more, where ``depth_sigma_diag`` gives every size the same relative noise. The stds add.
+    Off (0) by default and in the built-in benchmark."""
 
     depth_sigma_diag: float = 0.0
     outlier_fraction: float = 0.0
     outlier_margin: float = 0.1
     label_flip_near_boundary: float = 0.0
     boundary_radius_px: int = 2
+    depth_sigma_m: float = 0.0
+    depth_sigma_z2: float = 0.0
 
     def __post_init__(self) -> None:
         if self.depth_sigma_diag < 0 or not 0 <= self.outlier_fraction < 1 or self.outlier_margin < 0:
             raise ConfigError(f"noise: expected depth_sigma_diag >= 0, 0 <= outlier_fraction < 1, got {self}")
+        if not (np.isfinite(self.depth_sigma_m) and np.isfinite(self.depth_sigma_z2)
+                and self.depth_sigma_m >= 0 and self.depth_sigma_z2 >= 0):
+            raise ConfigError(f"noise: expected finite depth_sigma_m >= 0 and depth_sigma_z2 >= 0, got {self}")
         if not 0 <= self.label_flip_near_boundary <= 1 or self.boundary_radius_px < 1:
             raise ConfigError(f"noise: expected 0 <= label_flip_near_boundary <= 1 and boundary_radius_px >= 1, got {self}")
 
@@ -102,8 +113,16 @@ class RenderNoise:
         """Moderate noise used for the built-in benchmark."""
         return RenderNoise(depth_sigma_diag=0.002, outlier_fraction=0.01, label_flip_near_boundary=0.2)
 
+    @property
+    def metric(self) -> bool:
+        return self.depth_sigma_m > 0 or self.depth_sigma_z2 > 0
+
     def to_json(self) -> dict[str, float]:
-        return asdict(self)
+        """The fields; the metric model's only when it is on, so folders made before it keep their settings."""
+        data = asdict(self)
+        if not self.metric:
+            data.pop("depth_sigma_m"), data.pop("depth_sigma_z2")
+        return data
 
 
 def look_at(eye_base: np.ndarray, target_base: np.ndarray, up_base: np.ndarray = (0.0, 0.0, 1.0)) -> np.ndarray:
@@ -346,8 +365,11 @@ def render(
     true_links = hits.link_index[keep]
 
     # depth noise along each pixel's ray: scaling the point scales its depth
-    if noise.depth_sigma_diag > 0:
-        depth_noise = rng.normal(0.0, noise.depth_sigma_diag * scene.diagonal, size=len(points))
+    if noise.depth_sigma_diag > 0 or noise.metric:
+        sigma = noise.depth_sigma_diag * scene.diagonal
+        if noise.metric:
+            sigma = sigma + noise.depth_sigma_m + noise.depth_sigma_z2 * points[:, 2] ** 2
+        depth_noise = rng.normal(0.0, sigma, size=len(points))
         points = points * (1.0 + depth_noise / points[:, 2])[:, None]
 
     part_of_link = np.array([model.part_of_link[n] for n in model.link_names])

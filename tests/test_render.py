@@ -125,6 +125,28 @@ def test_depth_noise_moves_points_along_their_rays(two_boxes):
     np.testing.assert_allclose(b[:, :2] / b[:, 2:], a[:, :2] / a[:, 2:], atol=1e-9)
 
 
+def test_metric_depth_noise_grows_with_the_square_of_the_depth(two_boxes):
+    """depth_sigma_m + depth_sigma_z2 * z^2, in metres whatever the object's size (a depth camera's),
+    beside the relative depth_sigma_diag; its fields stay out of the settings while it is off."""
+    q = np.array([0.4])
+    dz = {}
+    for distance in (1.0, 3.0):
+        camera_T_base = look_at(np.array([2.0, -2.5, 1.2]) * distance, [0.4, 0.0, 0.0])
+        clean = render(two_boxes, q, camera_T_base, rng=1, max_points=3000)
+        noisy = render(two_boxes, q, camera_T_base, rng=1, max_points=3000,
+                       noise=RenderNoise(depth_sigma_m=0.001, depth_sigma_z2=0.002))
+        a, b = clean.observation.points, noisy.observation.points
+        np.testing.assert_allclose(b[:, :2] / b[:, 2:], a[:, :2] / a[:, 2:], atol=1e-9)
+        dz[distance] = ((b[:, 2] - a[:, 2]) / (0.001 + 0.002 * a[:, 2] ** 2)).std(), np.median(a[:, 2])
+    for distance, (normalised_std, depth) in dz.items():
+        assert 0.9 < normalised_std < 1.1, (distance, normalised_std)
+    assert dz[3.0][1] > 2.5 * dz[1.0][1]  # the far view is ~3x as deep, so ~5-9x as noisy
+    assert "depth_sigma_m" not in RenderNoise.default().to_json()
+    assert RenderNoise(depth_sigma_z2=0.002).to_json()["depth_sigma_z2"] == 0.002
+    with pytest.raises(ConfigError, match="expected finite depth_sigma_m >= 0"):
+        RenderNoise(depth_sigma_m=-0.001)
+
+
 def test_outliers_fill_the_grown_box(two_boxes):
     q = np.array([0.4])
     camera_T_base = look_at([2.0, -2.5, 1.2], [0.4, 0.0, 0.0])
