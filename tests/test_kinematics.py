@@ -283,6 +283,44 @@ def test_energy_solver_recovers_the_door_with_the_root_fixed(quirks_model):
     assert np.mean(errors) < 1.3 and max(errors) < 2.6, np.round(errors, 2)
 
 
+def test_refine_scan_also_looks_beside_the_lowest_states():
+    """A narrow basin between two grid states on a slope shows no local minimum in the coarse scan;
+    ``lowest`` also refines around the lowest states, and finds it."""
+    from artpose.model import Joint, JointType
+
+    door = Joint("door", JointType.REVOLUTE, "a", "b", np.eye(4), np.array([0.0, 0.0, 1.0]), 0.0, 1.0)
+    cost = lambda x: np.asarray(x) - 1.5 * np.exp(-((np.asarray(x) - 0.15) / 0.02) ** 2)  # noqa: E731
+    states = np.linspace(0.0, 1.0, 11)
+    assert refine_scan(door, states, cost(states), cost, minima=1)[0] == pytest.approx(0.0)
+    found, value = refine_scan(door, states, cost(states), cost, minima=1, lowest=2)
+    assert found == pytest.approx(0.15) and value < -1.3
+
+
+def test_the_energy_solver_reaches_a_lower_basin_beside_its_first_search(tmp_path):
+    """A dishwasher door (rendered with the benchmark's noise, root 4 deg off): the bounded search
+    around the best grid state alone ended at 8.8 deg from the truth in a basin of higher energy;
+    the second, finer look finds the lower one at 3.1 deg. It never ends at a higher energy."""
+    from artpose.geometry import perturb_pose
+    from artpose.render import RaycastScene, RenderNoise, render, sample_viewpoint
+    from artpose.shapes import make_instance
+
+    make_instance("dishwasher", 0, tmp_path / "dishwasher")
+    model = load_model(tmp_path / "dishwasher")
+    rng = np.random.default_rng(1)
+    for seed in range(15):
+        q = model.sample_configuration(rng)
+        scene = RaycastScene(model, q)
+        camera_T_base, _ = sample_viewpoint(rng, scene.centre_base, scene.diagonal)
+    rendered = render(model, q, camera_T_base, rng=14, noise=RenderNoise.default(), max_points=2048, scene=scene)
+    root = perturb_pose(rendered.ground_truth.camera_T_link[model.root_link], np.random.default_rng(14),
+                        np.radians(4), 0.01 * model.diagonal)
+    first = EnergySolver(refine_minima=0).solve(model, rendered.observation, root)
+    second = EnergySolver().solve(model, rendered.observation, root)
+    assert second.cost < first.cost - 1e-4
+    errors = [abs(np.degrees(s.q[0] - q[0])) for s in (first, second)]
+    assert errors[0] > 7.0 and errors[1] < 4.0, np.round(errors, 2)
+
+
 def test_bad_solver_option_is_an_artpose_error():
     with pytest.raises(ConfigError, match="point-to-plane"):
         GtsamJointSolver(residual="plane")

@@ -19,13 +19,16 @@ from artpose.geometry import NearestNeighbours, wrap_angle
 from artpose.kinematics import KinematicSolution
 from artpose.kinematics.states import initial_states, unobserved_parts
 from artpose.kinematics.samples import observed_by_part, part_samples, subsample
-from artpose.kinematics.scan import scan_joint
+from artpose.kinematics.scan import refine_scan, scan_joint
 from artpose.kinematics.tree import KinematicTree
 from artpose.model import ArticulatedObject
 from artpose.observation import Observation
 from artpose.options import check_kinds, check_ranges
 
 __all__ = ["EnergySolver"]
+
+
+_SUBSTEPS = 4  # fine states per coarse grid step in the second look
 
 
 @dataclass
@@ -36,19 +39,24 @@ class EnergySolver:
     max_points_per_part: observed points per part used (evenly strided subsample).
     scan_states: grid size of the coarse scan; xatol: tolerance of the bounded search around the
         scan's best state, as a fraction of the scan's grid step (radians or metres).
+    refine_minima: the scan's lowest local minima, and as many of its lowest states, scanned again with
+        4 states per grid step, one step either side;
+        a lower state found there (outside the first search's bracket) is polished by a bounded
+        search of its own. 0: the first search alone (as before Mon Dec 14).
     """
 
     model_points: int = 600
     max_points_per_part: int = 400
     scan_states: int = 36
     xatol: float = 1e-2
+    refine_minima: int = 2
     seed: int = 0
     name: str = "energy"
 
     def __post_init__(self) -> None:
         check_kinds(self)
         check_ranges(self, ((("model_points",), 16, ">="), (("max_points_per_part",), 3, ">="),
-                            (("scan_states",), 2, ">="), (("xatol",), 0, ">"), (("seed",), 0, ">=")))
+                            (("scan_states",), 2, ">="), (("xatol",), 0, ">"), (("seed", "refine_minima"), 0, ">=")))
 
     def solve(self, model: ArticulatedObject, observation: Observation, camera_T_root_init: np.ndarray,
               q_init: np.ndarray | None = None) -> KinematicSolution:
@@ -91,6 +99,30 @@ class EnergySolver:
                 evaluations += int(result.nfev)
                 if result.fun <= cost:
                     value, cost = float(result.x), float(result.fun)
+            if self.refine_minima > 0 and len(states) > 1:
+                # a lower basin a few degrees off the best grid state, or between two grid states (a
+                # door's two faces), which the bounded search above cannot reach: a finer scan around
+                # the scan's lowest local minima (one vectorised call), polished where it finds one
+                def energies_at(thetas: np.ndarray) -> np.ndarray:
+                    nonlocal evaluations
+                    evaluations += len(thetas)
+                    return scan_joint(model, p, camera_T_root, q, model_points, samples.trees, observed, scored,
+                                      1, np.inf, two_sided=True, observed_trees=observed_trees, candidates=thetas)[1]
+
+                fine_value, fine_cost = refine_scan(joint, states, costs, energies_at, self.refine_minima, _SUBSTEPS,
+                                                    lowest=self.refine_minima)
+                if fine_cost < cost:
+                    fine_step = step / _SUBSTEPS
+                    f_lo, f_hi = fine_value - fine_step, fine_value + fine_step
+                    if joint.bounded:
+                        f_lo, f_hi = max(f_lo, joint.range[0]), min(f_hi, joint.range[1])
+                    value, cost = fine_value, fine_cost
+                    if f_hi > f_lo:
+                        result = minimize_scalar(energy, bounds=(f_lo, f_hi), method="bounded",
+                                                 options={"xatol": self.xatol * max(step, 1e-9)})
+                        evaluations += int(result.nfev)
+                        if result.fun <= cost:
+                            value, cost = float(result.x), float(result.fun)
             if joint.is_circular:
                 value = float(wrap_angle(value))
             q[j] = value

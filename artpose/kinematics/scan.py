@@ -78,11 +78,12 @@ def scan_joint(model: ArticulatedObject, part: int, camera_T_root: np.ndarray, q
 
 
 def refine_scan(joint: Joint, states: np.ndarray, costs: np.ndarray, cost_of, minima: int = 3,
-                substeps: int = 4) -> tuple[float, float]:
-    """Coarse to fine: around each of the ``minima`` lowest local minima of a coarse scan, a finer
-    grid of ``substeps`` states per coarse step (one step either side), all scored with one call
-    of ``cost_of(states) -> costs``. Returns (best state, its cost). A narrow basin -- a wide door
-    whose far edge moves a centimetre per degree -- is then not missed between grid points."""
+                substeps: int = 4, lowest: int = 0) -> tuple[float, float]:
+    """Coarse to fine: around each of the ``minima`` lowest local minima of a coarse scan (and of its
+    ``lowest`` lowest states, minima or not: a basin between two grid states on a slope shows no
+    minimum), a finer grid of ``substeps`` states per coarse step (one step either side), all scored
+    with one call of ``cost_of(states) -> costs``. Returns (best state, its cost). A narrow basin -- a
+    wide door whose far edge moves a centimetre per degree -- is then not missed between grid points."""
     if len(states) < 2:
         return float(states[0]), float(costs[0])
     step = float(states[1] - states[0])
@@ -91,6 +92,8 @@ def refine_scan(joint: Joint, states: np.ndarray, costs: np.ndarray, cost_of, mi
     right = np.roll(costs, -1) if circular else np.concatenate([costs[1:], [np.inf]])
     local = np.flatnonzero((costs <= left) & (costs <= right))
     local = local[np.argsort(costs[local])][:minima]
+    if lowest > 0:
+        local = np.union1d(local, np.argsort(costs, kind="stable")[:lowest])
     offsets = np.linspace(-step, step, 2 * substeps + 1)
     fine = (states[local][:, None] + offsets[None]).reshape(-1)
     if joint.bounded:
