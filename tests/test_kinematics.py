@@ -321,6 +321,39 @@ def test_the_energy_solver_reaches_a_lower_basin_beside_its_first_search(tmp_pat
     assert errors[0] > 7.0 and errors[1] < 4.0, np.round(errors, 2)
 
 
+def test_free_space_visible_wants_a_facing_normal_and_nothing_observed_in_front():
+    observed = np.array([[0.0, 0.0, 1.0], [0.1, 0.0, 1.0], [0.0, 0.1, 1.0], [0.1, 0.1, 1.0]])
+    free_space = FreeSpace(observed, margin=0.01)
+    points = np.array([[0.0, 0.0, 0.9],    # in front of an observed point, facing: visible
+                       [0.0, 0.0, 1.2],    # behind one (a wall behind a panel): hidden
+                       [0.0, 0.0, 0.9],    # in front, but its normal points away: hidden
+                       [0.0, 0.0, 1.005]])  # on the observed surface (within the margin): visible
+    normals = np.array([[0.0, 0.0, -1.0], [0.0, 0.0, -1.0], [0.0, 0.0, 1.0], [0.0, 0.0, -1.0]])
+    assert free_space.visible(points, normals).tolist() == [True, False, False, True]
+
+
+def test_the_visible_only_energy_does_not_pull_a_drawer_out_by_its_hidden_box(tmp_path):
+    """The paper's model-to-observed term counts the whole drawer box, most of it hidden behind the
+    front panel and the body, so it prefers a drawer pulled out (here 103 mm too far with the true
+    root); counting the model points the camera could see gives 17 mm. Over the benchmark's 42 test
+    cases the prismatic error goes 48-55 -> 13-18 mm (docs/benchmarks.md), though not in every case."""
+    from artpose.render import RaycastScene, RenderNoise, render, sample_viewpoint
+    from artpose.shapes import make_instance
+
+    make_instance("drawer", 0, tmp_path / "drawer")
+    model = load_model(tmp_path / "drawer")
+    rng = np.random.default_rng(3)
+    for seed in range(4):
+        q = model.sample_configuration(rng)
+        scene = RaycastScene(model, q)
+        camera_T_base, _ = sample_viewpoint(rng, scene.centre_base, scene.diagonal)
+    rendered = render(model, q, camera_T_base, rng=3, noise=RenderNoise.default(), max_points=2048, scene=scene)
+    root = rendered.ground_truth.camera_T_link[model.root_link]
+    paper = EnergySolver().solve(model, rendered.observation, root)
+    visible = EnergySolver(visible_only=True).solve(model, rendered.observation, root)
+    assert abs(paper.q[1] - q[1]) > 0.08 and abs(visible.q[1] - q[1]) < 0.03, (paper.q - q, visible.q - q)
+
+
 def test_bad_solver_option_is_an_artpose_error():
     with pytest.raises(ConfigError, match="point-to-plane"):
         GtsamJointSolver(residual="plane")

@@ -19,7 +19,7 @@ from artpose.geometry import NearestNeighbours, wrap_angle
 from artpose.kinematics import KinematicSolution
 from artpose.kinematics.states import initial_states, unobserved_parts
 from artpose.kinematics.samples import observed_by_part, part_samples, subsample
-from artpose.kinematics.scan import refine_scan, scan_joint
+from artpose.kinematics.scan import FreeSpace, refine_scan, scan_joint
 from artpose.kinematics.tree import KinematicTree
 from artpose.model import ArticulatedObject
 from artpose.observation import Observation
@@ -43,6 +43,10 @@ class EnergySolver:
         4 states per grid step, one step either side;
         a lower state found there (outside the first search's bracket) is polished by a bounded
         search of its own. 0: the first search alone (as before Mon Dec 14).
+    visible_only: the model-to-observed term counts only the model points the camera could see at
+        each state (normal towards the camera, no observed point in front of them on their ray):
+        not the paper's Eq. 3, whose term also counts a drawer's hidden box and pulls it outwards
+        (docs/benchmarks.md, "The energy solver's second look"). Off by default.
     """
 
     model_points: int = 600
@@ -50,6 +54,7 @@ class EnergySolver:
     scan_states: int = 36
     xatol: float = 1e-2
     refine_minima: int = 2
+    visible_only: bool = False
     seed: int = 0
     name: str = "energy"
 
@@ -69,6 +74,10 @@ class EnergySolver:
         has_geometry = [samples.has_geometry(p) for p in range(len(model.parts))]
         observed_trees = {p: NearestNeighbours(o) for p, o in enumerate(observed) if len(o)}
         q = initial_states(model, q_init)
+        visibility = None
+        if self.visible_only:
+            normals = [subsample(n, self.model_points) for n in samples.normals]
+            visibility = (normals, FreeSpace(observation.points, 0.01 * model.diagonal))
         evaluations, energies = 0, {}
         for p in range(1, len(model.parts)):
             own = has_geometry[p] and len(observed[p])
@@ -79,7 +88,7 @@ class EnergySolver:
             j = model.joint_index[joint.name]
             states, costs = scan_joint(model, p, camera_T_root, q, model_points, samples.trees, observed,
                                        scored, self.scan_states, np.inf, two_sided=True,
-                                       observed_trees=observed_trees)
+                                       observed_trees=observed_trees, visibility=visibility)
             evaluations += len(states)
             best = int(np.argmin(costs))
             step = states[1] - states[0] if len(states) > 1 else 0.0
@@ -90,7 +99,7 @@ class EnergySolver:
             def energy(theta: float) -> float:
                 return float(scan_joint(model, p, camera_T_root, q, model_points, samples.trees, observed,
                                         scored, 1, np.inf, two_sided=True, observed_trees=observed_trees,
-                                        candidates=np.array([theta]))[1][0])
+                                        candidates=np.array([theta]), visibility=visibility)[1][0])
 
             value, cost = states[best], costs[best]
             if hi > lo:
@@ -107,7 +116,8 @@ class EnergySolver:
                     nonlocal evaluations
                     evaluations += len(thetas)
                     return scan_joint(model, p, camera_T_root, q, model_points, samples.trees, observed, scored,
-                                      1, np.inf, two_sided=True, observed_trees=observed_trees, candidates=thetas)[1]
+                                      1, np.inf, two_sided=True, observed_trees=observed_trees, candidates=thetas,
+                                      visibility=visibility)[1]
 
                 fine_value, fine_cost = refine_scan(joint, states, costs, energies_at, self.refine_minima, _SUBSTEPS,
                                                     lowest=self.refine_minima)

@@ -45,10 +45,14 @@ def scan_joint(model: ArticulatedObject, part: int, camera_T_root: np.ndarray, q
                model_points: list[np.ndarray], model_trees: list[NearestNeighbours | None],
                observed: list[np.ndarray], scored_parts: list[int], count: int, truncate: float,
                two_sided: bool = False, observed_trees: dict[int, NearestNeighbours] | None = None,
-               candidates: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+               candidates: np.ndarray | None = None,
+               visibility: tuple[list[np.ndarray], "FreeSpace"] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Costs (K,) of K candidate states of the joint moving ``part`` (other states from ``q``):
     mean truncated distance from each observed point of ``scored_parts`` to its part's model
-    (target-to-source), plus with ``two_sided`` the model-to-observed mean (paper Eq. 3)."""
+    (target-to-source), plus with ``two_sided`` the model-to-observed mean (paper Eq. 3).
+    ``visibility`` (model normals per part, FreeSpace of the observation): the model-to-observed mean
+    counts only the model points that could be seen at each state (:meth:`FreeSpace.visible`; all of
+    them where none could)."""
     joint = model.joints[model.parts[part].joint]
     j = model.joint_index[joint.name]
     states = joint_candidates(joint, count) if candidates is None else np.asarray(candidates, dtype=float)
@@ -68,7 +72,14 @@ def scan_joint(model: ArticulatedObject, part: int, camera_T_root: np.ndarray, q
             costs += dist.mean(axis=1)
             moved = transform_points(camera_T_part[:, s], model_points[p])  # (K, N, 3)
             tree = observed_trees[p] if observed_trees and p in observed_trees else NearestNeighbours(observed[p])
-            costs += np.minimum(tree.query(moved)[0], truncate).mean(axis=1)
+            to_observed = np.minimum(tree.query(moved)[0], truncate)  # (K, N)
+            if visibility is not None:
+                normals, free_space = visibility
+                seen = free_space.visible(moved, np.einsum("kij,nj->kni", camera_T_part[:, s, :3, :3], normals[p]))
+                seen[~seen.any(axis=1)] = True
+                costs += (to_observed * seen).sum(axis=1) / seen.sum(axis=1)
+            else:
+                costs += to_observed.mean(axis=1)
         else:
             costs += dist.sum(axis=1)
     if not two_sided:
@@ -136,6 +147,18 @@ class FreeSpace:
         spacing = self.tree.tree.query(self.directions, k=2)[0][:, 1] if len(points_camera) > 1 else np.ones(1)
         self.radius = 2.0 * float(np.median(spacing))
         self.margin = margin
+
+    def visible(self, points_camera: np.ndarray, normals_camera: np.ndarray) -> np.ndarray:
+        """Whether each point (..., N, 3) could be seen: its normal faces the camera and no observed
+        point on its ray lies in front of it by more than ``margin`` (a drawer box's wall behind its
+        front panel, the far side of a door)."""
+        ranges = np.linalg.norm(points_camera, axis=-1)
+        directions = points_camera / np.maximum(ranges, 1e-12)[..., None]
+        facing = np.einsum("...ni,...ni->...n", normals_camera, directions) < 0
+        dist, idx = self.tree.tree.query(directions.reshape(-1, 3), distance_upper_bound=self.radius)
+        hit = np.isfinite(dist).reshape(ranges.shape)
+        idx = np.minimum(idx, len(self.ranges) - 1).reshape(ranges.shape)
+        return facing & ~(hit & (self.ranges[idx] < ranges - self.margin))
 
     def violations(self, points_camera: np.ndarray, normals_camera: np.ndarray) -> np.ndarray:
         """Fraction (...,) of the camera-facing points (..., N, 3) that lie in front of an observed
