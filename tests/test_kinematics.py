@@ -354,6 +354,26 @@ def test_the_visible_only_energy_does_not_pull_a_drawer_out_by_its_hidden_box(tm
     assert abs(paper.q[1] - q[1]) > 0.08 and abs(visible.q[1] - q[1]) < 0.03, (paper.q - q, visible.q - q)
 
 
+def test_the_energy_solver_keeps_an_unseen_door_out_of_free_space(tmp_path):
+    """The built-in test case washing_machine_000_v01 sees no point of the door (true state 17.9 deg):
+    the energy solver left it at its prior, the middle of the range (53.0 deg); free-space reasoning
+    (states where the door would not hide observed points nor show against the background) gives
+    28.3 deg, as the GTSAM solver reasons."""
+    from artpose.data import make_split
+    from artpose.observation import GroundTruth, load_observation
+
+    make_split(tmp_path, categories=["washing_machine"], instances=8, views=3, seed=0)
+    model = load_model(tmp_path / "models" / "washing_machine_000")
+    observation = load_observation(tmp_path / "test" / "washing_machine_000_v01.npz")
+    truth = GroundTruth.load(tmp_path / "test" / "washing_machine_000_v01.gt.json")
+    door = model.movable_joints[0]
+    assert observation.labels.tolist().count(observation.link_names.index(door.child)) == 0
+    root = truth.camera_T_link[model.root_link]
+    errors = [abs(np.degrees(EnergySolver(free_space=fs).solve(model, observation, root).q[0] - truth.joints[door.name]))
+              for fs in (False, True)]
+    assert errors[0] > 30.0 and errors[1] < 15.0, np.round(errors, 1)
+
+
 def test_bad_solver_option_is_an_artpose_error():
     with pytest.raises(ConfigError, match="point-to-plane"):
         GtsamJointSolver(residual="plane")

@@ -4,8 +4,9 @@ For child k, E_k(theta) = mean over the moved model points of their distance to 
 plus mean over the observed points of their distance to the moved model (two-sided chamfer). Children
 are solved parents first, each from a coarse scan of its whole range (vectorised over the candidate
 states) followed by a bounded scalar search between the best grid point's neighbours. A part without
-observed points is scored on its subtree's observed points (a hidden door by its seen knob) and keeps
-its prior state when the whole subtree is unseen; a geometry-less helper part is scored on its subtree.
+observed points is scored on its subtree's observed points (a hidden door by its seen knob); when the
+whole subtree is unseen it is kept out of where it would hide observed points (``free_space``, as the
+GTSAM solver does), or at its prior state; a geometry-less helper part is scored on its subtree.
 """
 from __future__ import annotations
 
@@ -19,7 +20,8 @@ from artpose.geometry import NearestNeighbours, wrap_angle
 from artpose.kinematics import KinematicSolution
 from artpose.kinematics.states import initial_states, unobserved_parts
 from artpose.kinematics.samples import observed_by_part, part_samples, subsample
-from artpose.kinematics.scan import FreeSpace, refine_scan, scan_joint
+from artpose.kinematics.scan import (FreeSpace, feasible_state, free_space_scan, joint_candidates, refine_scan,
+                                     scan_joint)
 from artpose.kinematics.tree import KinematicTree
 from artpose.model import ArticulatedObject
 from artpose.observation import Observation
@@ -47,6 +49,11 @@ class EnergySolver:
         each state (normal towards the camera, no observed point in front of them on their ray):
         not the paper's Eq. 3, whose term also counts a drawer's hidden box and pulls it outwards
         (docs/benchmarks.md, "The energy solver's second look"). Off by default.
+    free_space: a part that no point sees (nor any of its subtree) takes, among the states where its
+        model would hide the fewest observed points or show against the background, the middle one, as
+        the GTSAM solver does (a washing machine's door seen by no point was left at the middle of its
+        range, 35 deg off); False keeps its prior state, the paper's energy saying nothing of it.
+        Only when the solve gets no joint states to start from.
     """
 
     model_points: int = 600
@@ -55,6 +62,7 @@ class EnergySolver:
     xatol: float = 1e-2
     refine_minima: int = 2
     visible_only: bool = False
+    free_space: bool = True
     seed: int = 0
     name: str = "energy"
 
@@ -78,14 +86,23 @@ class EnergySolver:
         if self.visible_only:
             normals = [subsample(n, self.model_points) for n in samples.normals]
             visibility = (normals, FreeSpace(observation.points, 0.01 * model.diagonal))
-        evaluations, energies = 0, {}
+        evaluations, energies, free_space = 0, {}, None
         for p in range(1, len(model.parts)):
             own = has_geometry[p] and len(observed[p])
             scored = [p] if own else [s for s in tree.subtree(p) if has_geometry[s] and len(observed[s])]
-            if not scored:
-                continue  # nothing sees it: the prior state stays
             joint = model.joints[model.parts[p].joint]
             j = model.joint_index[joint.name]
+            if not scored:  # nothing sees it: kept out of where it would hide observed points, or at its prior
+                subtree = [s for s in tree.subtree(p) if has_geometry[s]]
+                if self.free_space and q_init is None and subtree:
+                    if free_space is None:
+                        free_space = FreeSpace(observation.points, 0.02 * model.diagonal)
+                    states = joint_candidates(joint, 2 * self.scan_states)
+                    violations = free_space_scan(model, p, camera_T_root, q, states, [subsample(x, 300) for x in samples.points],
+                                                 [subsample(n, 300) for n in samples.normals], subtree, free_space)
+                    evaluations += len(states)
+                    q[j] = feasible_state(states, violations, circular=joint.is_circular)
+                continue
             states, costs = scan_joint(model, p, camera_T_root, q, model_points, samples.trees, observed,
                                        scored, self.scan_states, np.inf, two_sided=True,
                                        observed_trees=observed_trees, visibility=visibility)
