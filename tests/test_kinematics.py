@@ -153,28 +153,34 @@ def test_gtsam_solver_recovers_every_joint_of_the_quirks_fixture(quirks_model):
 
 def test_unobserved_parts_are_listed_and_kept_at_the_prior_or_out_of_sight(quirks_model):
     """The door and everything on it unseen: all listed, states within their limits; the energy
-    solver keeps every unseen joint at its prior (range centre, 0 for the continuous knob), the
-    joint solve keeps the door where it least conflicts with the observed free space -- out of
-    sight behind the body, not closed over its front and not at the prior."""
+    solver with ``free_space=False`` keeps every unseen joint at its prior (range centre, 0 for the
+    continuous knob); the joint solve and the energy solver keep the door where it least conflicts
+    with the observed free space -- out of sight behind the body, not closed over its front and not
+    at the prior."""
     model = quirks_model
     obs, _ = synthetic_observation(model, Q_QUIRKS, seed=2, drop_parts=(1, 3), init_error=(0.1, 0.02))
     solutions = {}
-    for solver in (GtsamJointSolver(), EnergySolver()):
-        solution = solutions[solver.name] = solver.solve(model, obs, obs.init_root_pose)
+    for name, solver in (("gtsam", GtsamJointSolver()), ("energy", EnergySolver()),
+                         ("prior", EnergySolver(free_space=False))):
+        solution = solutions[name] = solver.solve(model, obs, obs.init_root_pose)
         assert set(solution.unobserved_parts) == {"link_0", "link_1_helper", "link_1"}
         for joint, value in zip(model.movable_joints, solution.q):
             lo, hi = joint.range
             assert lo - 1e-9 <= value <= hi + 1e-9
     priors = np.array([np.pi / 4, 0.005, 0.0])  # [0, pi/2] and [0, 0.01] halved; continuous: 0
-    np.testing.assert_allclose(solutions["energy"].q, priors, atol=1e-6)
-    # the joint solve: free-space violations (observed points the door would hide, or rays where
-    # nothing was seen that it would fill) over a fine scan of the door, at the solved root
-    solution = solutions["gtsam"]
-    door = solution.q[0]
+    np.testing.assert_allclose(solutions["prior"].q, priors, atol=1e-6)
     samples = part_samples(model)
     models = [subsample(p, 300) for p in samples.points]
     normals = [subsample(n, 300) for n in samples.normals]
     space = FreeSpace(obs.points, 0.02 * model.diagonal)
+    energy = solutions["energy"]
+    states = np.concatenate([joint_candidates(model.movable_joints[0], 181), [energy.q[0], priors[0]]])
+    violations = free_space_scan(model, 1, energy.camera_T_root, priors, states, models, normals, [1, 3], space)
+    assert violations[-2] <= violations[:-2].min() + 0.05 and violations[-1] > violations[-2] + 0.05
+    # the joint solve: free-space violations (observed points the door would hide, or rays where
+    # nothing was seen that it would fill) over a fine scan of the door, at the solved root
+    solution = solutions["gtsam"]
+    door = solution.q[0]
     states = np.concatenate([joint_candidates(model.movable_joints[0], 181), [door, priors[0]]])
     violations = free_space_scan(model, 1, solution.camera_T_root, priors, states, models, normals, [1, 3], space)
     least, at_door, at_prior = violations[:-2].min(), violations[-2], violations[-1]
