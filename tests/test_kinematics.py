@@ -302,22 +302,30 @@ def test_refine_scan_also_looks_beside_the_lowest_states():
     assert found == pytest.approx(0.15) and value < -1.3
 
 
+def _procedural_render(tmp_path, category: str, draws_seed: int, view: int):
+    """(model, q, rendering) of a procedural instance (seed 0): joint state and viewpoint number
+    ``view`` of a generator seeded ``draws_seed``, rendered with the benchmark's noise (seed ``view``)."""
+    from artpose.render import RaycastScene, RenderNoise, render, sample_viewpoint
+    from artpose.shapes import make_instance
+
+    make_instance(category, 0, tmp_path / category)
+    model = load_model(tmp_path / category)
+    rng = np.random.default_rng(draws_seed)
+    for _ in range(view + 1):
+        q = model.sample_configuration(rng)
+        scene = RaycastScene(model, q)
+        camera_T_base, _ = sample_viewpoint(rng, scene.centre_base, scene.diagonal)
+    rendered = render(model, q, camera_T_base, rng=view, noise=RenderNoise.default(), max_points=2048, scene=scene)
+    return model, q, rendered
+
+
 def test_the_energy_solver_reaches_a_lower_basin_beside_its_first_search(tmp_path):
     """A dishwasher door (rendered with the benchmark's noise, root 4 deg off): the bounded search
     around the best grid state alone ended at 8.8 deg from the truth in a basin of higher energy;
     the second, finer look finds the lower one at 3.1 deg. It never ends at a higher energy."""
     from artpose.geometry import perturb_pose
-    from artpose.render import RaycastScene, RenderNoise, render, sample_viewpoint
-    from artpose.shapes import make_instance
 
-    make_instance("dishwasher", 0, tmp_path / "dishwasher")
-    model = load_model(tmp_path / "dishwasher")
-    rng = np.random.default_rng(1)
-    for seed in range(15):
-        q = model.sample_configuration(rng)
-        scene = RaycastScene(model, q)
-        camera_T_base, _ = sample_viewpoint(rng, scene.centre_base, scene.diagonal)
-    rendered = render(model, q, camera_T_base, rng=14, noise=RenderNoise.default(), max_points=2048, scene=scene)
+    model, q, rendered = _procedural_render(tmp_path, "dishwasher", 1, 14)
     root = perturb_pose(rendered.ground_truth.camera_T_link[model.root_link], np.random.default_rng(14),
                         np.radians(4), 0.01 * model.diagonal)
     first = EnergySolver(refine_minima=0).solve(model, rendered.observation, root)
@@ -343,17 +351,7 @@ def test_the_visible_only_energy_does_not_pull_a_drawer_out_by_its_hidden_box(tm
     front panel and the body, so it prefers a drawer pulled out (here 103 mm too far with the true
     root); counting the model points the camera could see gives 17 mm. Over the benchmark's 42 test
     cases the prismatic error goes 48-55 -> 13-18 mm (docs/benchmarks.md), though not in every case."""
-    from artpose.render import RaycastScene, RenderNoise, render, sample_viewpoint
-    from artpose.shapes import make_instance
-
-    make_instance("drawer", 0, tmp_path / "drawer")
-    model = load_model(tmp_path / "drawer")
-    rng = np.random.default_rng(3)
-    for seed in range(4):
-        q = model.sample_configuration(rng)
-        scene = RaycastScene(model, q)
-        camera_T_base, _ = sample_viewpoint(rng, scene.centre_base, scene.diagonal)
-    rendered = render(model, q, camera_T_base, rng=3, noise=RenderNoise.default(), max_points=2048, scene=scene)
+    model, q, rendered = _procedural_render(tmp_path, "drawer", 3, 3)
     root = rendered.ground_truth.camera_T_link[model.root_link]
     paper = EnergySolver().solve(model, rendered.observation, root)
     visible = EnergySolver(visible_only=True).solve(model, rendered.observation, root)

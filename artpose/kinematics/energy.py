@@ -109,22 +109,27 @@ class EnergySolver:
             evaluations += len(states)
             best = int(np.argmin(costs))
             step = states[1] - states[0] if len(states) > 1 else 0.0
-            lo, hi = states[best] - step, states[best] + step
-            if joint.bounded:
-                lo, hi = max(lo, joint.range[0]), min(hi, joint.range[1])
 
             def energy(theta: float) -> float:
                 return float(scan_joint(model, p, camera_T_root, q, model_points, samples.trees, observed,
                                         scored, 1, np.inf, two_sided=True, observed_trees=observed_trees,
                                         candidates=np.array([theta]), visibility=visibility)[1][0])
 
-            value, cost = states[best], costs[best]
-            if hi > lo:
+            def polish(centre: float, half_width: float, value: float, cost: float) -> tuple[float, float]:
+                """(state, energy): the bounded search within ``half_width`` of ``centre`` (inside the
+                limits) where it ends lower than ``cost``, else (value, cost)."""
+                nonlocal evaluations
+                lo, hi = centre - half_width, centre + half_width
+                if joint.bounded:
+                    lo, hi = max(lo, joint.range[0]), min(hi, joint.range[1])
+                if hi <= lo:
+                    return value, cost
                 result = minimize_scalar(energy, bounds=(lo, hi), method="bounded",
                                          options={"xatol": self.xatol * max(step, 1e-9)})
                 evaluations += int(result.nfev)
-                if result.fun <= cost:
-                    value, cost = float(result.x), float(result.fun)
+                return (float(result.x), float(result.fun)) if result.fun <= cost else (value, cost)
+
+            value, cost = polish(states[best], step, states[best], costs[best])
             if self.refine_minima > 0 and len(states) > 1:
                 # a lower basin a few degrees off the best grid state, or between two grid states (a
                 # door's two faces), which the bounded search above cannot reach: a finer scan around
@@ -139,17 +144,7 @@ class EnergySolver:
                 fine_value, fine_cost = refine_scan(joint, states, costs, energies_at, self.refine_minima, _SUBSTEPS,
                                                     lowest=self.refine_minima)
                 if fine_cost < cost:
-                    fine_step = step / _SUBSTEPS
-                    f_lo, f_hi = fine_value - fine_step, fine_value + fine_step
-                    if joint.bounded:
-                        f_lo, f_hi = max(f_lo, joint.range[0]), min(f_hi, joint.range[1])
-                    value, cost = fine_value, fine_cost
-                    if f_hi > f_lo:
-                        result = minimize_scalar(energy, bounds=(f_lo, f_hi), method="bounded",
-                                                 options={"xatol": self.xatol * max(step, 1e-9)})
-                        evaluations += int(result.nfev)
-                        if result.fun <= cost:
-                            value, cost = float(result.x), float(result.fun)
+                    value, cost = polish(fine_value, step / _SUBSTEPS, fine_value, fine_cost)
             if joint.is_circular:
                 value = float(wrap_angle(value))
             q[j] = value

@@ -148,29 +148,30 @@ class FreeSpace:
         self.radius = 2.0 * float(np.median(spacing))
         self.margin = margin
 
+    def _rays(self, points_camera: np.ndarray, normals_camera: np.ndarray):
+        """Per point (..., N): whether its normal faces the camera, its range, whether an observed
+        point lies on its ray, and that observed point's range."""
+        ranges = np.linalg.norm(points_camera, axis=-1)
+        directions = points_camera / np.maximum(ranges, 1e-12)[..., None]
+        facing = np.einsum("...ni,...ni->...n", normals_camera, directions) < 0
+        dist, idx = self.tree.tree.query(directions.reshape(-1, 3), distance_upper_bound=self.radius)
+        hit = np.isfinite(dist).reshape(ranges.shape)
+        idx = np.minimum(idx, len(self.ranges) - 1).reshape(ranges.shape)
+        return facing, ranges, hit, self.ranges[idx]
+
     def visible(self, points_camera: np.ndarray, normals_camera: np.ndarray) -> np.ndarray:
         """Whether each point (..., N, 3) could be seen: its normal faces the camera and no observed
         point on its ray lies in front of it by more than ``margin`` (a drawer box's wall behind its
         front panel, the far side of a door)."""
-        ranges = np.linalg.norm(points_camera, axis=-1)
-        directions = points_camera / np.maximum(ranges, 1e-12)[..., None]
-        facing = np.einsum("...ni,...ni->...n", normals_camera, directions) < 0
-        dist, idx = self.tree.tree.query(directions.reshape(-1, 3), distance_upper_bound=self.radius)
-        hit = np.isfinite(dist).reshape(ranges.shape)
-        idx = np.minimum(idx, len(self.ranges) - 1).reshape(ranges.shape)
-        return facing & ~(hit & (self.ranges[idx] < ranges - self.margin))
+        facing, ranges, hit, observed = self._rays(points_camera, normals_camera)
+        return facing & ~(hit & (observed < ranges - self.margin))
 
     def violations(self, points_camera: np.ndarray, normals_camera: np.ndarray) -> np.ndarray:
         """Fraction (...,) of the camera-facing points (..., N, 3) that lie in front of an observed
         point on their ray (by more than ``margin``)."""
-        ranges = np.linalg.norm(points_camera, axis=-1)
-        directions = points_camera / np.maximum(ranges, 1e-12)[..., None]
-        facing = np.einsum("...ni,...ni->...n", normals_camera, directions) < 0
-        dist, idx = self.tree.tree.query(directions.reshape(-1, 3), distance_upper_bound=self.radius)
-        hit = np.isfinite(dist).reshape(ranges.shape)
-        idx = np.minimum(idx, len(self.ranges) - 1).reshape(ranges.shape)
+        facing, ranges, hit, observed = self._rays(points_camera, normals_camera)
         # seen against the background (nothing observed on the ray), or hiding an observed point
-        seen = facing & (~hit | (ranges < self.ranges[idx] - self.margin))
+        seen = facing & (~hit | (ranges < observed - self.margin))
         return seen.sum(axis=-1) / np.maximum(facing.sum(axis=-1), 1)
 
 
