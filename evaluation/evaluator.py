@@ -62,8 +62,8 @@ class CaseTask:
     method_options: tuple[tuple[str, Any], ...] = ()
 
     @property
-    def key(self) -> tuple[str, str, str]:
-        return (self.method, self.protocol["name"], self.case_id)
+    def key(self) -> tuple[str, str, str, str]:
+        return (self.method, self.protocol["name"], self.case_id, self.split)
 
 
 _MODELS: dict[str, Any] = {}
@@ -73,11 +73,18 @@ _RUNNERS: dict[tuple, Any] = {}
 def _init_worker() -> None:
     os.environ["OMP_NUM_THREADS"] = "1"
     import sys
-    import threading
 
     if "torch" in sys.modules:
         sys.modules["torch"].set_num_threads(1)
-    # a worker outlives a parent killed with SIGKILL (no shutdown runs): it ends itself once orphaned
+
+
+def _init_pool_worker() -> None:
+    """A pool worker's start: one thread, and an end of its own once orphaned (a worker outlives a run
+    killed with SIGKILL, which runs no shutdown). Never in the caller's process: the serial backend
+    runs there, and its parent may well go (nohup, a notebook's launcher)."""
+    import threading
+
+    _init_worker()
     parent = os.getppid()
     threading.Thread(target=_exit_when_orphaned, args=(parent,), daemon=True, name="orphan-watch").start()
 
@@ -263,15 +270,16 @@ def read_records(path: str | Path, repair: bool = False) -> list[dict[str, Any]]
     return records
 
 
-def _record_key(rec: Mapping[str, Any]) -> tuple[str, str, str]:
-    return (rec["method"], rec["protocol"], rec["case"])
+def _record_key(rec: Mapping[str, Any]) -> tuple[str, str, str, str]:
+    # the split too: cases of two splits may share ids (in a split folder made by hand)
+    return (rec["method"], rec["protocol"], rec["case"], str(rec.get("split", "")))
 
 
 _RECORD_KEYS = ("method", "protocol", "case", "status")
 
 
-def _keyed_records(path: Path, records: Iterable[Any]) -> dict[tuple[str, str, str], dict[str, Any]]:
-    """``records`` of the results file ``path`` by (method, protocol, case); a record that is not
+def _keyed_records(path: Path, records: Iterable[Any]) -> dict[tuple[str, str, str, str], dict[str, Any]]:
+    """``records`` of the results file ``path`` by (method, protocol, case, split); a record that is not
     an object with those keys and a status raises DataError."""
     keyed = {}
     for rec in records:
@@ -347,7 +355,7 @@ def _run_process(tasks: Sequence[CaseTask], emit: Callable[[dict], None], worker
 
     # fork keeps methods registered at run time (plugins, tests) visible in the workers
     context = multiprocessing.get_context("fork")
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=_init_worker)
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=_init_pool_worker)
     try:
         futures = [pool.submit(run_task, t) for t in tasks]
         for future in as_completed(futures):
@@ -494,10 +502,8 @@ def evaluate(cases: Iterable[Any], methods: Sequence[str], out_dir: str | Path, 
         if fresh:
             results.unlink(missing_ok=True)
             (out_dir / RUN_FILE).unlink(missing_ok=True)
-        # records are keyed by (method, protocol, case id): cases of another split may share ids
         check_run_settings(out_dir, {"version": 1, "seed": seed, "max_angle_deg": max_angle_deg,
-                                    "max_translation_frac": max_translation_frac, "split_dir": split_dir,
-                                    "splits": sorted({_case_field(c, "split") for c in cases})}, newer=("splits",))
+                                    "max_translation_frac": max_translation_frac, "split_dir": split_dir})
         done = _keyed_records(results, read_records(results, repair=True))
         if retry_failed and any(r["status"] != "ok" for r in done.values()):
             done = {k: r for k, r in done.items() if r["status"] == "ok"}
@@ -523,7 +529,7 @@ def evaluate(cases: Iterable[Any], methods: Sequence[str], out_dir: str | Path, 
         finally:
             appender.close()
             records = _keyed_records(results, read_records(results))
-            ordered = [records[k] for k in sorted(records, key=lambda k: (k[1], k[0], k[2]))]
+            ordered = [records[k] for k in sorted(records, key=lambda k: (k[1], k[0], k[2], k[3]))]
             atomic_write_text(results, "".join(json.dumps(r, sort_keys=True) + "\n" for r in ordered))
     # the file keeps every record the folder ever got; the run (and so its tables) holds this run's tasks
     # alone: an earlier run's other categories or methods used to join its tables, so that methods

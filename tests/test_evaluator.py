@@ -125,27 +125,23 @@ def test_resume_refuses_other_settings(cases, tmp_path):
         evaluate(cases[:1], ["test-init"], tmp_path / "r", workers=1, seed=1)
 
 
-def test_a_folder_holds_one_split_and_a_run_reports_its_own_cases(cases, tmp_path):
+def test_a_run_reports_its_own_cases_and_splits_do_not_mix(cases, tmp_path):
     """Another split or other categories into the same folder used to join the run's records, so its
-    tables compared methods on different cases. Now another split is refused (records are keyed by
-    case id), and a run's records are its own tasks' (the file keeps all); an older run.json gets the
-    new key."""
+    tables compared methods on different cases; and a case of another split with the same id was
+    taken for done. Records are keyed by split too, and a run's records are its own tasks' (the file
+    keeps all)."""
     import dataclasses
 
     out = tmp_path / "r"
     evaluate(cases[:2], ["test-init"], out, workers=1)
-    with pytest.raises(ConfigError, match="holds a run with splits=\\['test'\\], this one has \\['val'\\]"):
-        evaluate([dataclasses.replace(c, split="val") for c in cases[:2]], ["test-init"], out, workers=1)
+    val = evaluate([dataclasses.replace(c, split="val") for c in cases[:2]], ["test-init"], out, workers=1)
+    assert val.n_new == 2 and {r["split"] for r in val.records} == {"val"}
     other = evaluate(cases[2:], ["test-centroid"], out, workers=1)
     assert [(r["method"], r["case"]) for r in other.records] == [("test-centroid", cases[2].id)]
     both = evaluate(cases, ["test-init"], out, workers=1)
     assert both.n_new == 1 and sorted(r["case"] for r in both.records) == sorted(c.id for c in cases)
-    assert {r["method"] for r in both.records} == {"test-init"}
-    assert len(read_records(out / RESULTS_FILE)) == 4
-    settings = json.loads((out / "run.json").read_text())
-    (out / "run.json").write_text(json.dumps({k: v for k, v in settings.items() if k != "splits"}))
-    assert evaluate(cases[:2], ["test-init"], out, workers=1).n_new == 0
-    assert json.loads((out / "run.json").read_text()) == settings
+    assert {(r["method"], r["split"]) for r in both.records} == {("test-init", "test")}
+    assert len(read_records(out / RESULTS_FILE)) == 6
 
 
 def test_lock_refuses_a_second_writer_and_takes_over_a_stale_one(cases, tmp_path):
@@ -228,6 +224,15 @@ def test_a_method_that_cannot_be_built_fails_each_case_but_is_built_once(cases, 
     run = evaluate(cases, ["test-broken"], tmp_path / "b", workers=1)
     assert [r["status"] for r in run.records] == ["failed"] * 3 and len(calls) == 1
     assert all("RuntimeError: no checkpoint" == r["error"] for r in run.records)
+
+
+def test_the_serial_backend_starts_no_orphan_watch_in_the_callers_process(cases, tmp_path):
+    """The watch ends a process whose parent went; in the caller's own process (workers=1) it would
+    end the user's program once its launcher exits (nohup, a notebook)."""
+    import threading
+
+    evaluate(cases[:1], ["test-init"], tmp_path / "serial", workers=1)
+    assert "orphan-watch" not in {t.name for t in threading.enumerate()}
 
 
 def _children(pid: int) -> set[int]:
