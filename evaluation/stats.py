@@ -88,6 +88,9 @@ def _cell(records: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     success_keys = sorted({success_key(a, t) for a, t in SUCCESS_THRESHOLDS}
                           | {relative_success_key(a, f) for a, f in RELATIVE_SUCCESS_THRESHOLDS}
                           | {k for r in ok for k in r.get("success", {})})
+    # a threshold some scored record lacks (records made before it existed) has no rate: counting
+    # those records as failures would show a made-up 0 %
+    success_keys = [k for k in success_keys if all(k in r.get("success", {}) for r in ok)]
     return {
         "n_cases": len(records),
         "n_failed": len(records) - len(ok),

@@ -187,3 +187,17 @@ def test_the_relative_success_threshold_follows_the_object_size(setup):
         assert part.success["success_5deg_5pct"] is relative
         assert part.success[success_key(5.0, 0.05)] is (shift <= 0.05)
         assert metrics.success["success_5deg_5pct"] is relative
+
+
+def test_records_made_before_a_threshold_existed_give_it_no_rate():
+    """Records of runs before Mon Dec 14 have no success_5deg_5pct; counted as failures they showed 0 %."""
+    old = [_rec("a", "c1"), _rec("a", "c2")]  # only success_5deg_5cm, as then
+    new = [dict(r, success={**r["success"], "success_5deg_5pct": True}) for r in old]
+    assert "success_5deg_5pct" not in summarize_records(old)["refine"]["oven"]["a"]["success_rate"]
+    assert summarize_records(new)["refine"]["oven"]["a"]["success_rate"]["success_5deg_5pct"] == 1.0
+    mixed = summarize_records([old[0], new[1]])["refine"]["oven"]["a"]["success_rate"]
+    assert "success_5deg_5pct" not in mixed and mixed["success_5deg_5cm"] == 1.0
+    from evaluation.report import format_table
+
+    row = next(line for line in format_table(summarize_records(old), "refine").splitlines() if "| a |" in line)
+    assert row.split("|")[6:8] == [" 100% ", " — "]
