@@ -8,6 +8,7 @@ a failure as a miss. Translation errors are metres, as in the paper.
 from __future__ import annotations
 
 import csv
+import hashlib
 import io
 import json
 import logging
@@ -124,8 +125,11 @@ def _render_worst(out_dir: Path, records: Sequence[Mapping[str, Any]], k: int) -
     models: dict[str, Any] = {}
     for (protocol, method), recs in worst_records(records, k).items():
         for rec in recs:
-            stem = re.sub(r"[^A-Za-z0-9_.=-]", "_", f"{protocol}__{method.replace('+', '_')}__{rec['case']}")
-            name = f"worst/{stem}.png"  # a variant value may hold '/', which made folders
+            raw = f"{protocol}__{method.replace('+', '_')}__{rec['case']}"
+            stem = re.sub(r"[^A-Za-z0-9_.=-]", "_", raw)  # a variant value may hold '/', which made folders
+            if stem != raw:  # two variants may clean to one name: the whole spec's digest tells them apart
+                stem += "__" + hashlib.sha1(f"{protocol}|{method}|{rec['case']}".encode()).hexdigest()[:8]
+            name = f"worst/{stem}.png"
             try:
                 if rec["model_path"] not in models:
                     models[rec["model_path"]] = load_model(rec["model_path"])

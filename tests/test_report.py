@@ -121,8 +121,9 @@ def test_comparison_table_puts_the_papers_numbers_beside_ours():
 def test_a_worst_picture_of_a_variant_with_a_slash_stays_in_worst(run, tmp_path):
     """A variant value with '/' (a checkpoint path) made folders under worst/ instead of a file name."""
     out, result, _ = run
-    renamed = [dict(r, method="test-init[checkpoint=runs/a b/c.pt]") for r in result.records if r["method"] == "test-init"]
+    init = [r for r in result.records if r["method"] == "test-init"]
+    renamed = [dict(r, method=m) for r in init for m in ("test-init[checkpoint=runs/a b/c.pt]", "test-init[checkpoint=runs/a_b/c.pt]")]
     write_report(tmp_path, renamed, worst_k=1)
-    pictures = [p for p in (tmp_path / "worst").rglob("*") if p.is_file()]
-    assert [p.parent for p in pictures] == [tmp_path / "worst"]
-    assert pictures[0].name.startswith("refine__test-init_checkpoint=runs_a_b_c.pt___quirks_")
+    pictures = sorted(p for p in (tmp_path / "worst").rglob("*") if p.is_file())
+    assert [p.parent for p in pictures] == [tmp_path / "worst"] * 2  # the two clean to one name: both kept
+    assert all(p.name.startswith("refine__test-init_checkpoint=runs_a_b_c.pt___quirks_") for p in pictures)
