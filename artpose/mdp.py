@@ -231,9 +231,10 @@ class RegistrationEnv(gym.Env):
     Observation (Dict): ``source`` and ``target`` float32 (num_points, 3), camera frame minus the target
     centroid, divided by the diagonal; ``level`` Discrete(levels); ``step`` Discrete(max_steps + 1).
     ``info``: chamfer_m, pose_distance_m, rotation_error_deg, translation_error_m, level, target_T_source, episode_id
-    (not ``episode``: gymnasium's RecordEpisodeStatistics writes its statistics there), clipped_points (observed
-    points beyond ``OBS_BOUND`` diagonals of the target centroid, clipped onto the box; a warning the first
-    time). No rendering.
+    (not ``episode``: gymnasium's RecordEpisodeStatistics writes its statistics there), clipped_points (points
+    of the source and target clouds beyond ``OBS_BOUND`` diagonals of the target centroid, clipped onto the
+    box: a stray observed point, or source points an estimate moved far off; a warning the first time).
+    No rendering.
     """
 
     metadata = {"render_modes": []}
@@ -347,9 +348,9 @@ class RegistrationEnv(gym.Env):
                 obs[cloud] = np.clip(obs[cloud], -OBS_BOUND, OBS_BOUND)
         if self._clipped and not self._warned_clipping:
             self._warned_clipping = True
-            log.warning("RegistrationEnv: %d observed points lie more than %g diagonals from the target centroid "
-                        "and were clipped to the observation box (info['clipped_points'] counts them per step)",
-                        self._clipped, OBS_BOUND)
+            log.warning("RegistrationEnv: %d points of the source and target clouds lie more than %g diagonals from "
+                        "the target centroid and were clipped to the observation box (info['clipped_points'] counts "
+                        "them per step)", self._clipped, OBS_BOUND)
         obs["step"] = min(obs["step"], self.max_steps)
         obs["level"] = np.int64(obs["level"])
         obs["step"] = np.int64(obs["step"])

@@ -212,17 +212,18 @@ def test_gymnasiums_episode_statistics_wrappers_run_to_the_end(pair):
 
 def test_a_stray_target_point_stays_inside_the_observation_space(pair, caplog):
     """It is clipped onto the box, and said so: info counts the clipped points, a warning names them once."""
-    stray = np.vstack([pair.target, pair.target.mean(axis=0) + [0.0, 0.0, 20 * pair.diagonal]])
+    centre = pair.target.mean(axis=0)
+    stray = np.vstack([pair.target, centre + [0.0, 0.0, 20 * pair.diagonal], centre - [0.0, 30 * pair.diagonal, 0.0]])
     env = RegistrationEnv(pair.source, stray, pair.true_target_T_source, num_points=len(stray))
     with caplog.at_level("WARNING", logger="artpose.mdp"):
         obs, info = env.reset(seed=0)
         _, _, _, _, info_step = env.step(0)
     assert env.observation_space.contains(obs)
     assert np.abs(obs["target"]).max() == pytest.approx(env.observation_space["target"].high.max())
-    assert info["clipped_points"] == 1 and info_step["clipped_points"] == 1
+    assert info["clipped_points"] == 2 and info_step["clipped_points"] == 2
     assert [r.message for r in caplog.records if "clipped" in r.message] == [
-        "RegistrationEnv: 1 observed points lie more than 16 diagonals from the target centroid and were clipped "
-        "to the observation box (info['clipped_points'] counts them per step)"]
+        "RegistrationEnv: 2 points of the source and target clouds lie more than 16 diagonals from the target "
+        "centroid and were clipped to the observation box (info['clipped_points'] counts them per step)"]
     _, info = RegistrationEnv(pair.source, pair.target, pair.true_target_T_source).reset(seed=0)
     assert info["clipped_points"] == 0
 
