@@ -370,6 +370,9 @@ def render(
         if noise.metric:
             sigma = sigma + noise.depth_sigma_m + noise.depth_sigma_z2 * points[:, 2] ** 2
         depth_noise = rng.normal(0.0, sigma, size=len(points))
+        # a point never crosses half way to the camera (a large metric std could put it behind it;
+        # at the built-in benchmark's noise this would take a 375-sigma draw)
+        depth_noise = np.maximum(depth_noise, -0.5 * points[:, 2])
         points = points * (1.0 + depth_noise / points[:, 2])[:, None]
 
     part_of_link = np.array([model.part_of_link[n] for n in model.link_names])

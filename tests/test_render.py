@@ -145,6 +145,10 @@ def test_metric_depth_noise_grows_with_the_square_of_the_depth(two_boxes):
     assert RenderNoise(depth_sigma_z2=0.002).to_json()["depth_sigma_z2"] == 0.002
     with pytest.raises(ConfigError, match="expected finite depth_sigma_m >= 0"):
         RenderNoise(depth_sigma_m=-0.001)
+    camera_T_base = look_at([2.0, -2.5, 1.2], [0.4, 0.0, 0.0])  # a std of metres: no point behind the camera
+    wild = render(two_boxes, q, camera_T_base, rng=1, max_points=3000, noise=RenderNoise(depth_sigma_m=2.0))
+    clean = render(two_boxes, q, camera_T_base, rng=1, max_points=3000)
+    assert (wild.observation.points[:, 2] >= 0.5 * clean.observation.points[:, 2] - 1e-9).all()
 
 
 def test_outliers_fill_the_grown_box(two_boxes):
