@@ -176,6 +176,8 @@ class Broken:
         joints = {name: 0.0 for name in model.joint_names}
         if self.fault == "unknown link":
             poses["not_" + model.link_names[0]] = poses.pop(model.link_names[0])
+        elif self.fault == "extra link":
+            poses["made_up"] = np.eye(4)
         elif self.fault == "no joints":
             joints = {}
         elif self.fault == "nan pose":
@@ -191,6 +193,7 @@ class Broken:
 
 @pytest.mark.parametrize("fault,message", [
     ("unknown link", r"expected camera_T_link for exactly the model's \d+ names; missing \['base'\], unknown \['not_base'\]"),
+    ("extra link", r"expected camera_T_link for exactly the model's \d+ names; missing \[\], unknown \['made_up'\]"),
     ("no joints", r"expected joints for exactly the model's \d+ names; missing \['joint_0'"),
     ("nan pose", "to be a finite rigid 4x4 transform"),
     ("scaled pose", r"expected camera_T_link\['base'\] to be a finite rigid 4x4 transform"),
