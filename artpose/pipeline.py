@@ -120,7 +120,10 @@ class Estimate:
                 raise EstimateError(f"{name}: expected {what} for exactly the model's {len(expected)} names; "
                                     f"missing {missing[:5]}, unknown {unknown[:5]}")
         for link, pose in self.camera_T_link.items():
-            pose = np.asarray(pose, dtype=float) if np.asarray(pose).dtype.kind in "fiu" else None
+            try:
+                pose = np.asarray(pose, dtype=float)
+            except (TypeError, ValueError):  # text, None, ragged lists
+                pose = None
             if pose is None or not is_rigid(pose, tol=RIGID_TOL):
                 raise EstimateError(f"{name}: expected camera_T_link[{link!r}] to be a finite rigid 4x4 transform "
                                     "(orthonormal rotation, det +1, last row 0 0 0 1)")

@@ -176,6 +176,8 @@ class Broken:
         joints = {name: 0.0 for name in model.joint_names}
         if self.fault == "unknown link":
             poses["not_" + model.link_names[0]] = poses.pop(model.link_names[0])
+        elif self.fault == "ragged pose":
+            poses[model.link_names[0]] = [[1.0, 0.0], [0.0]]
         elif self.fault == "extra link":
             poses["made_up"] = np.eye(4)
         elif self.fault == "no joints":
@@ -196,6 +198,7 @@ class Broken:
     ("extra link", r"expected camera_T_link for exactly the model's \d+ names; missing \[\], unknown \['made_up'\]"),
     ("no joints", r"expected joints for exactly the model's \d+ names; missing \['joint_0'"),
     ("nan pose", "to be a finite rigid 4x4 transform"),
+    ("ragged pose", r"expected camera_T_link\['base'\] to be a finite rigid 4x4 transform"),
     ("scaled pose", r"expected camera_T_link\['base'\] to be a finite rigid 4x4 transform"),
     ("nan joint", "expected a finite number as the state of joint 'joint_0', got nan"),
     ("text joint", "expected a finite number as the state of joint 'joint_0', got '0.1'"),
