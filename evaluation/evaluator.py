@@ -292,11 +292,10 @@ def _keyed_records(path: Path, records: Iterable[Any]) -> dict[tuple[str, str, s
     return keyed
 
 
-def check_run_settings(out_dir: Path, config: dict[str, Any], newer: Sequence[str] = ()) -> None:
+def check_run_settings(out_dir: Path, config: dict[str, Any]) -> None:
     """Write ``config`` (the settings a run's records depend on) to ``out_dir/run.json``, or, when
     the folder holds an earlier run, raise ConfigError if any of them differs (a resume must not
-    mix records made under other settings). Keys in ``newer`` were added to the settings later: a
-    run.json of older code that lacks them is accepted and gets them written in."""
+    mix records made under other settings)."""
     path = out_dir / RUN_FILE
     if path.is_file():
         try:
@@ -308,13 +307,9 @@ def check_run_settings(out_dir: Path, config: dict[str, Any], newer: Sequence[st
             raise DataError(f"{path}: expected the run settings as a JSON object, got {type(old).__name__}; "
                             "fix or delete it, or use --fresh")
         for key in config:
-            if key in newer and key not in old:
-                continue
             if old.get(key) != config.get(key):
                 raise ConfigError(f"{out_dir}: holds a run with {key}={old.get(key)!r}, this one has "
                                   f"{config.get(key)!r}; expected the same settings to resume (use another --out)")
-        if any(key not in old for key in config):
-            atomic_write_text(path, json.dumps({**old, **config}, indent=1, sort_keys=True))
     else:
         atomic_write_text(path, json.dumps(config, indent=1, sort_keys=True))
 

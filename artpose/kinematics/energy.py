@@ -42,9 +42,9 @@ class EnergySolver:
     scan_states: grid size of the coarse scan; xatol: tolerance of the bounded search around the
         scan's best state, as a fraction of the scan's grid step (radians or metres).
     refine_minima: the scan's lowest local minima, and as many of its lowest states, scanned again with
-        4 states per grid step, one step either side;
-        a lower state found there (outside the first search's bracket) is polished by a bounded
-        search of its own. 0: the first search alone (as before Mon Dec 14).
+        4 states per grid step, one step either side; a state found there below the first search's
+        answer is polished by a bounded search of its own. 0: the first search alone (as before Mon
+        Dec 14).
     visible_only: the model-to-observed term counts only the model points the camera could see at
         each state (normal towards the camera, no observed point in front of them on their ray):
         not the paper's Eq. 3, whose term also counts a drawer's hidden box and pulls it outwards
@@ -86,7 +86,7 @@ class EnergySolver:
         if self.visible_only:
             normals = [subsample(n, self.model_points) for n in samples.normals]
             visibility = (normals, FreeSpace(observation.points, 0.01 * model.diagonal))
-        evaluations, energies, free_space = 0, {}, None
+        evaluations, energies, free_space = 0, {}, None  # free_space: (FreeSpace, model points, normals), made once
         for p in range(1, len(model.parts)):
             own = has_geometry[p] and len(observed[p])
             scored = [p] if own else [s for s in tree.subtree(p) if has_geometry[s] and len(observed[s])]
@@ -96,10 +96,11 @@ class EnergySolver:
                 subtree = [s for s in tree.subtree(p) if has_geometry[s]]
                 if self.free_space and q_init is None and subtree:
                     if free_space is None:
-                        free_space = FreeSpace(observation.points, 0.02 * model.diagonal)
+                        free_space = (FreeSpace(observation.points, 0.02 * model.diagonal),
+                                      [subsample(x, 300) for x in samples.points], [subsample(n, 300) for n in samples.normals])
+                    space, points_300, normals_300 = free_space
                     states = joint_candidates(joint, 2 * self.scan_states)
-                    violations = free_space_scan(model, p, camera_T_root, q, states, [subsample(x, 300) for x in samples.points],
-                                                 [subsample(n, 300) for n in samples.normals], subtree, free_space)
+                    violations = free_space_scan(model, p, camera_T_root, q, states, points_300, normals_300, subtree, space)
                     evaluations += len(states)
                     q[j] = feasible_state(states, violations, circular=joint.is_circular)
                 continue
