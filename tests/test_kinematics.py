@@ -335,6 +335,31 @@ def test_the_energy_solver_reaches_a_lower_basin_beside_its_first_search(tmp_pat
     assert errors[0] > 7.0 and errors[1] < 4.0, np.round(errors, 2)
 
 
+def test_the_energy_solvers_second_look_also_searches_beside_its_lowest_states(tmp_path, monkeypatch):
+    """The built-in test case oven_000_v01 with kiss-icp's root: the door's lower basin lies between two
+    grid states on a slope, next to none of the scan's local minima; refining beside the lowest states
+    finds it (door 4.9 -> 1.0 deg; over the 42 test cases and five energy methods this part of the
+    search changes three answers: two better, icp+energy's oven_001_v01 2.7 -> 5.6 deg)."""
+    import artpose.kinematics.energy as energy_module
+    from artpose.data import make_split
+    from artpose.observation import GroundTruth, load_observation
+    from artpose.registry import get_method
+    from evaluation.protocols import Protocol
+
+    make_split(tmp_path, categories=["oven"], instances=8, views=3, seed=0)
+    model = load_model(tmp_path / "models" / "oven_000")
+    truth = GroundTruth.load(tmp_path / "test" / "oven_000_v01.gt.json")
+    seen = Protocol("refine", 30.0, 0.05, 0).prepare("oven_000_v01", load_observation(tmp_path / "test" / "oven_000_v01.npz"),
+                                                     truth.camera_T_link[model.root_link], model.diagonal)
+    door = model.movable_joints[0].name
+    with_lowest = get_method("kiss-icp+energy").estimate(model, seen).joints[door]
+    refine_scan = energy_module.refine_scan
+    monkeypatch.setattr(energy_module, "refine_scan", lambda *a, **k: refine_scan(*a, **{**k, "lowest": 0}))
+    minima_only = get_method("kiss-icp+energy").estimate(model, seen).joints[door]
+    errors = [abs(np.degrees(value - truth.joints[door])) for value in (minima_only, with_lowest)]
+    assert errors[0] > 4.0 and errors[1] < 1.5, np.round(errors, 2)
+
+
 def test_free_space_visible_wants_a_facing_normal_and_nothing_observed_in_front():
     observed = np.array([[0.0, 0.0, 1.0], [0.1, 0.0, 1.0], [0.0, 0.1, 1.0], [0.1, 0.1, 1.0]])
     free_space = FreeSpace(observed, margin=0.01)
