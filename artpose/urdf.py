@@ -394,8 +394,6 @@ def _parse_link(element: ET.Element, urdf_dir: Path) -> Link:
     return Link(name, Mesh.concatenate(meshes))
 
 
-
-
 def _parse_joint(element: ET.Element) -> Joint:
     name = element.get("name")
     if not name:
