@@ -20,21 +20,33 @@ command -v "$PY" >/dev/null 2>&1 || PY=python3
 [ -x .venv/bin/python ] || "$PY" -m venv .venv
 
 stamp=.venv/.artpose-setup
-want=$(cat pyproject.toml scripts/setup.sh | sha256sum | cut -d' ' -f1)
-if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
+want=$(cat pyproject.toml scripts/constraints.txt scripts/setup.sh | sha256sum | cut -d' ' -f1)
+env_rc=0
+.venv/bin/python scripts/check_env.py 2>/dev/null || env_rc=$?
+if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ] || [ "$env_rc" -ne 0 ]; then
+  # a full install needs about 2.0 GB in .venv (torch 0.75 GB of it) and a little more while pip
+  # unpacks; no pip cache is written, so nothing is stored twice
+  need_mb=2300
+  if compgen -G ".venv/lib/python*/site-packages/torch" >/dev/null; then need_mb=700; fi
+  free_mb=$(df -Pm . | awk 'NR == 2 {print $4}')
+  if [ "${free_mb:-0}" -lt "$need_mb" ]; then
+    echo "setup: only ${free_mb} MB free on $(df -P . | awk 'NR == 2 {print $6}'); installing artpose's environment needs about ${need_mb} MB" >&2
+    exit 1
+  fi
+  export PIP_NO_CACHE_DIR=1
   echo "setup: installing torch (CPU build) and artpose into .venv"
   .venv/bin/python -m pip install -q --upgrade pip
   # the CPU build first: a later 'torch' requirement is then already satisfied
   .venv/bin/python -m pip install -q "torch==2.13.0"
-  .venv/bin/python -m pip install -q -e ".[test]"
+  # an older .venv may hold the full Open3D build, which shares the module with open3d-cpu
+  if [ "$(uname -s)-$(uname -m)" = Linux-x86_64 ] && .venv/bin/python -m pip show -q open3d >/dev/null 2>&1; then
+    .venv/bin/python -m pip uninstall -y -q open3d
+  fi
+  # the versions the accepted benchmark baseline was made with (see scripts/constraints.txt)
+  .venv/bin/python -m pip install -q -c scripts/constraints.txt -e ".[test]"
   echo "$want" > "$stamp"
 fi
 
-# refuse a CUDA build of torch (several GB, useless here)
-.venv/bin/python - <<'PYEOF'
-import sys, importlib.metadata as md
-import torch
-cuda_pkgs = [d.metadata["Name"] for d in md.distributions() if (d.metadata["Name"] or "").lower().startswith("nvidia-")]
-if torch.version.cuda is not None or cuda_pkgs:
-    sys.exit(f"setup: a CUDA build of torch arrived (cuda={torch.version.cuda}, {cuda_pkgs}); expected the CPU build")
-PYEOF
+# what arrived: refuses a CUDA build of torch (several GB, useless here) and, where the CPU-only
+# Open3D is published, the full one (0.9 GB); checks every requirement is installed
+.venv/bin/python scripts/check_env.py
