@@ -283,12 +283,14 @@ def regress_cmd(
     require_all: bool = typer.Option(False, "--require-all", help="Also exit 1 when the run lacks a (protocol, category, method) cell of the baseline (they are listed either way)."),
 ) -> None:
     """Compare a run against committed baseline figures; exit 1 when a figure regressed beyond its tolerance."""
+    from evaluation.environment import read_environment
     from evaluation.regression import BASELINE_DIR, check_run, load_summary, make_baseline, save_baseline
 
     path = baseline or BASELINE_DIR / "benchmark.json"
     if update:
         summary = load_summary(run_dir)
-        save_baseline(path, make_baseline(summary, description=f"from {run_dir}", command=" ".join(sys.argv)))
+        save_baseline(path, make_baseline(summary, description=f"from {run_dir}", command=" ".join(sys.argv),
+                                          environment=read_environment(run_dir)))
         typer.echo(f"wrote baseline {path}")
         return
     result = check_run(run_dir, path, require_all=require_all)

@@ -28,6 +28,7 @@ from artpose.errors import ArtposeError, ConfigError, DataError, OutputError
 from artpose.geometry import rotation_error_deg
 from artpose.observation import atomic_write_text
 
+from evaluation.environment import ENVIRONMENT_FILE, record_environment
 from evaluation.protocols import Protocol
 
 __all__ = ["CaseTask", "EvaluationRun", "EvaluationError", "RunLock", "evaluate", "run_task", "read_records", "round_floats",
@@ -497,8 +498,10 @@ def evaluate(cases: Iterable[Any], methods: Sequence[str], out_dir: str | Path, 
         if fresh:
             results.unlink(missing_ok=True)
             (out_dir / RUN_FILE).unlink(missing_ok=True)
+            (out_dir / ENVIRONMENT_FILE).unlink(missing_ok=True)
         check_run_settings(out_dir, {"version": 1, "seed": seed, "max_angle_deg": max_angle_deg,
                                     "max_translation_frac": max_translation_frac, "split_dir": split_dir})
+        record_environment(out_dir)
         done = _keyed_records(results, read_records(results, repair=True))
         if retry_failed and any(r["status"] != "ok" for r in done.values()):
             done = {k: r for k, r in done.items() if r["status"] == "ok"}

@@ -29,6 +29,7 @@ from typing import Any
 from artpose.errors import ConfigError, DataError
 from artpose.observation import atomic_write_text
 
+from evaluation.environment import differences, read_environment
 from evaluation.stats import ALL_CATEGORIES
 
 __all__ = ["Tolerances", "RegressionRow", "RegressionResult", "make_baseline", "load_baseline", "load_summary",
@@ -69,6 +70,9 @@ class RegressionResult:
     missing: list[str] = field(default_factory=list)
     require_all: bool = False
     """Whether a baseline cell the run lacks fails the check (``artpose regress --require-all``)."""
+    environment_changes: list[str] = field(default_factory=list)
+    """How the run's environment differs from the baseline's (evaluation.environment.differences);
+    reported, not failed: it says where to look when figures moved without a change of code."""
 
     @property
     def regressions(self) -> list[RegressionRow]:
@@ -97,6 +101,9 @@ class RegressionResult:
         if self.missing:
             named = ", ".join(f"{m} ({n} cells)" for m, n in sorted(self.missing_by_method().items()))
             lines.append(f"not in the run ({'FAILED: --require-all' if self.require_all else 'not counted'}): {named}")
+        if self.environment_changes:
+            lines.append("the run's environment differs from the baseline's (FPFH/RANSAC rows move with it, "
+                         "docs/benchmarks.md 'Across machines'): " + "; ".join(self.environment_changes))
         lines.append(f"{len(self.rows)} figures compared, {len(self.regressions)} regressed"
                      + (f", {len(self.missing)} baseline cells not in the run" if self.missing else ""))
         return "\n".join(lines)
@@ -115,13 +122,17 @@ def _cell_figures(cell: Mapping[str, Any]) -> dict[str, Any]:
 
 
 def make_baseline(summary: Mapping[str, Any], description: str = "", command: str = "",
-                  tolerances: Tolerances = Tolerances()) -> dict[str, Any]:
-    """Baseline figures from a run's summary (``summary.json['summary']``)."""
+                  tolerances: Tolerances = Tolerances(), environment: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """Baseline figures from a run's summary (``summary.json['summary']``), with the environment the
+    run was made in (``environment.json`` of its folder) where known."""
     figures = {protocol: {category: {method: _cell_figures(cell) for method, cell in sorted(methods.items())}
                           for category, methods in sorted(cats.items()) if category != ALL_CATEGORIES}
                for protocol, cats in sorted(summary.items())}
-    return {"version": 1, "description": description, "command": command, "tolerances": asdict(tolerances),
-            "figures": figures}
+    baseline = {"version": 1, "description": description, "command": command, "tolerances": asdict(tolerances),
+                "figures": figures}
+    if environment:
+        baseline["environment"] = dict(environment)
+    return baseline
 
 
 def load_baseline(path: str | Path) -> dict[str, Any]:
@@ -216,8 +227,12 @@ def compare(summary: Mapping[str, Any], baseline: Mapping[str, Any], tolerances:
 
 def check_run(run_dir: str | Path, baseline_path: str | Path, tolerances: Tolerances | None = None,
               require_all: bool = False) -> RegressionResult:
-    """Compare ``RUN_DIR/summary.json`` (written by the evaluator's report) against a baseline file."""
-    return compare(load_summary(run_dir), load_baseline(baseline_path), tolerances, require_all)
+    """Compare ``RUN_DIR/summary.json`` (written by the evaluator's report) against a baseline file,
+    and say how the run's environment differs from the baseline's (when both are recorded)."""
+    baseline = load_baseline(baseline_path)
+    result = compare(load_summary(run_dir), baseline, tolerances, require_all)
+    result.environment_changes = differences(baseline.get("environment"), read_environment(run_dir))
+    return result
 
 
 def load_summary(run_dir: str | Path) -> dict[str, Any]:

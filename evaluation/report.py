@@ -20,6 +20,7 @@ from typing import Any
 
 from artpose.observation import atomic_write_text
 
+from evaluation.environment import read_environment
 from evaluation.stats import ALL_CATEGORIES, summarize_records
 
 __all__ = ["Report", "write_report", "format_table", "category_order", "worst_records"]
@@ -180,11 +181,17 @@ def write_report(out_dir: str | Path, records: Sequence[Mapping[str, Any]], *, w
     atomic_write_text(out_dir / "table.csv", _csv_text(summary))
     failures = [{"method": r["method"], "protocol": r["protocol"], "case": r["case"], "error": r["error"]}
                 for r in records if r["status"] != "ok"]
+    environment = read_environment(out_dir)
     atomic_write_text(out_dir / "summary.json", json.dumps(
-        {"version": 1, "run": run, "n_records": len(records), "summary": summary, "failures": failures},
-        indent=1, sort_keys=True))
+        {"version": 1, "run": run, "environment": environment, "n_records": len(records), "summary": summary,
+         "failures": failures}, indent=1, sort_keys=True))
     files += [out_dir / "table.md", out_dir / "table.csv", out_dir / "summary.json"]
     lines = ["# Evaluation report", "", table_md]
+    if environment:
+        cpu = environment.get("cpu", {})
+        packages = ", ".join(f"{k} {v}" for k, v in sorted(environment.get("packages", {}).items()))
+        lines.append(f"Made with Python {environment.get('python')} on {cpu.get('model') or cpu.get('machine')} "
+                     f"({' '.join(cpu.get('simd', [])) or 'no SIMD flags read'}): {packages}.\n")
     if plots and records:
         from evaluation.plots import plot_accuracy_vs_time, plot_error_cdfs
 

@@ -322,6 +322,7 @@ def run_robustness(split_dir: str | Path, methods: Sequence[str], out_dir: str |
     from artpose.data import load_split
     from artpose.registry import method_spec
     from evaluation.benchmark import subsample
+    from evaluation.environment import ENVIRONMENT_FILE, record_environment
     from evaluation.evaluator import RUN_FILE, RunLock, check_run_settings, read_records
 
     axes = list(axes or AXES)
@@ -347,9 +348,11 @@ def run_robustness(split_dir: str | Path, methods: Sequence[str], out_dir: str |
         if fresh:
             results.unlink(missing_ok=True)
             (out_dir / RUN_FILE).unlink(missing_ok=True)
+            (out_dir / ENVIRONMENT_FILE).unlink(missing_ok=True)
         # records are keyed by (method, case, axis, level): a resume under another seed or split would mix them
         check_run_settings(out_dir, {"kind": "robustness", "seed": seed, "split_dir": str(Path(split_dir).resolve()),
                                      "split": split})
+        record_environment(out_dir)
         # failed points are run again (a checkpoint may have appeared since); the newest record wins
         done = {_key(r) for r in read_records(results, repair=True) if r["status"] == "ok"}
         tasks = []

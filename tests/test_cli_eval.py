@@ -50,7 +50,9 @@ def test_regress_exits_1_on_a_regression(split, tmp_path):
     common = ["--methods", "test-init", "--workers", "1", "--worst", "0"]
     _ok(CliRunner().invoke(app, ["evaluate", str(split), *common, "--out", str(good), "--max-angle-deg", "3"]))
     _ok(CliRunner().invoke(app, ["regress", str(good), "--baseline", str(base), "--update"]))
-    assert json.loads(base.read_text())["figures"]["refine"]["oven"]["test-init"]["n_cases"] == 2
+    written = json.loads(base.read_text())
+    assert written["figures"]["refine"]["oven"]["test-init"]["n_cases"] == 2
+    assert written["environment"] == json.loads((good / "environment.json").read_text())
     assert "0 regressed" in _ok(CliRunner().invoke(app, ["regress", str(good), "--baseline", str(base)]))
     _ok(CliRunner().invoke(app, ["evaluate", str(split), *common, "--out", str(bad), "--max-angle-deg", "40"]))
     result = CliRunner().invoke(app, ["regress", str(bad), "--baseline", str(base)])

@@ -5,6 +5,7 @@ import copy
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from _eval_helpers import register_test_methods, tiny_split
@@ -101,6 +102,44 @@ def test_a_degraded_run_fails_the_check(tmp_path_factory, tmp_path):
     evaluate_split(split, ["test-init"], tmp_path / "bad", workers=1, max_angle_deg=30.0, pictures=False)
     result = check_run(tmp_path / "bad", tmp_path / "base.json")
     assert not result.ok and any(r.quantity == "rot_err_deg[0]" for r in result.regressions)
+
+
+def test_a_run_records_its_environment_and_regress_names_what_differs_from_the_baselines(tmp_path_factory, tmp_path):
+    from evaluation.environment import ENVIRONMENT_FILE, describe, read_environment
+
+    register_test_methods()
+    split = tiny_split(tmp_path_factory)
+    run = tmp_path / "run"
+    evaluate_split(split, ["test-init"], run, workers=1, pictures=False)
+    environment = read_environment(run)
+    assert environment == describe()
+    assert environment["packages"]["numpy"] == np.__version__ and environment["cpu"]["machine"]
+    assert json.loads((run / "summary.json").read_text())["environment"] == environment
+    assert "Made with Python" in (run / "report.md").read_text()
+    summary = json.loads((run / "summary.json").read_text())["summary"]
+    same = make_baseline(summary, environment=environment)
+    (tmp_path / "same.json").write_text(json.dumps(same))
+    result = check_run(run, tmp_path / "same.json")
+    assert result.ok and result.environment_changes == [] and "environment differs" not in result.format()
+    other = copy.deepcopy(same)
+    other["environment"]["packages"]["numpy"] = "1.26.0"
+    other["environment"]["cpu"]["simd"] = ["avx2", "avx512f"]
+    (tmp_path / "other.json").write_text(json.dumps(other))
+    result = check_run(run, tmp_path / "other.json")
+    assert result.ok  # reported, not failed
+    assert f"numpy: 1.26.0 -> {np.__version__}" in result.environment_changes
+    assert any(c.startswith("cpu simd: avx2 avx512f -> ") for c in result.environment_changes)
+    assert "environment differs from the baseline's" in result.format()
+    # a baseline of before the record (no 'environment') compares without a word on it
+    (tmp_path / "old.json").write_text(json.dumps(make_baseline(summary)))
+    assert check_run(run, tmp_path / "old.json").environment_changes == []
+    # a resume elsewhere keeps the first record and says so
+    first = json.loads((run / ENVIRONMENT_FILE).read_text())
+    first["packages"]["scipy"] = "0.1"
+    (run / ENVIRONMENT_FILE).write_text(json.dumps(first))
+    from evaluation.environment import record_environment
+    assert record_environment(run) == [f"scipy: 0.1 -> {describe()['packages']['scipy']}"]
+    assert read_environment(run)["packages"]["scipy"] == "0.1"
 
 
 def test_real_method_on_the_small_split_matches_its_committed_baseline(tmp_path_factory, tmp_path):
