@@ -24,9 +24,9 @@ want=$(cat pyproject.toml scripts/constraints.txt scripts/setup.sh | sha256sum |
 env_rc=0
 .venv/bin/python scripts/check_env.py 2>/dev/null || env_rc=$?
 if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ] || [ "$env_rc" -ne 0 ]; then
-  # a full install needs about 2.0 GB in .venv (torch 0.75 GB of it) and a little more while pip
-  # unpacks; no pip cache is written, so nothing is stored twice
-  need_mb=2300
+  # a full install ends at 2.0 GB in .venv (torch 0.75 GB of it) and peaked at 2.2 GB while pip
+  # unpacked (measured on a fresh machine); no pip cache is written, so nothing is stored twice
+  need_mb=2400
   if compgen -G ".venv/lib/python*/site-packages/torch" >/dev/null; then need_mb=700; fi
   free_mb=$(df -Pm . | awk 'NR == 2 {print $4}')
   if [ "${free_mb:-0}" -lt "$need_mb" ]; then
