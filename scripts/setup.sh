@@ -17,23 +17,40 @@ fi
 
 PY=${PYTHON:-python3.11}
 command -v "$PY" >/dev/null 2>&1 || PY=python3
-[ -x .venv/bin/python ] || "$PY" -m venv .venv
+# a full install ends at 2.0 GB in .venv (torch 0.75 GB of it) and peaked at 2.2 GB while pip
+# unpacked (measured on a fresh machine); no pip cache is written, so nothing is stored twice
+need_mb=2400
+if [ ! -x .venv/bin/python ]; then
+  # a link left dangling (its RAM disk was cleared by a reboot) or a venv made half
+  if [ -L .venv ]; then rm .venv; else rm -rf .venv; fi
+  home=$(bash scripts/venv_home.sh "$need_mb")
+  if [ "$home" = . ]; then
+    "$PY" -m venv .venv
+  else
+    # this disk is too full: the venv goes where there is room and .venv links to it
+    venv="$home/artpose-venv-$(pwd -P | sha256sum | cut -c1-12)"
+    echo "setup: too little free disk here for .venv; it goes in $venv (setup makes it again if that is cleared)" >&2
+    rm -rf "$venv"
+    "$PY" -m venv "$venv"
+    ln -s "$venv" .venv
+  fi
+fi
 
 stamp=.venv/.artpose-setup
 want=$(cat pyproject.toml scripts/constraints.txt scripts/setup.sh | sha256sum | cut -d' ' -f1)
 env_rc=0
 .venv/bin/python scripts/check_env.py 2>/dev/null || env_rc=$?
 if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ] || [ "$env_rc" -ne 0 ]; then
-  # a full install ends at 2.0 GB in .venv (torch 0.75 GB of it) and peaked at 2.2 GB while pip
-  # unpacked (measured on a fresh machine); no pip cache is written, so nothing is stored twice
-  need_mb=2400
   if compgen -G ".venv/lib/python*/site-packages/torch" >/dev/null; then need_mb=700; fi
-  free_mb=$(df -Pm . | awk 'NR == 2 {print $4}')
+  free_mb=$(df -Pm .venv/ | awk 'NR == 2 {print $4}')
   if [ "${free_mb:-0}" -lt "$need_mb" ]; then
-    echo "setup: only ${free_mb} MB free on $(df -P . | awk 'NR == 2 {print $6}'); installing artpose's environment needs about ${need_mb} MB" >&2
+    echo "setup: only ${free_mb} MB free on $(df -P .venv/ | awk 'NR == 2 {print $6}'); installing artpose's environment needs about ${need_mb} MB (remove .venv to let setup place it where there is room)" >&2
     exit 1
   fi
   export PIP_NO_CACHE_DIR=1
+  # pip unpacks on the disk that holds .venv, the one just checked
+  export TMPDIR="$PWD/.venv/.pip-tmp"
+  rm -rf "$TMPDIR" && mkdir -p "$TMPDIR"
   echo "setup: installing torch (CPU build) and artpose into .venv"
   .venv/bin/python -m pip install -q --upgrade pip
   # the CPU build first: a later 'torch' requirement is then already satisfied
@@ -44,6 +61,7 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ] || [ "$env_rc" -ne 0 ];
   fi
   # the versions the accepted benchmark baseline was made with (see scripts/constraints.txt)
   .venv/bin/python -m pip install -q -c scripts/constraints.txt -e ".[test]"
+  rm -rf "$TMPDIR" && unset TMPDIR
   echo "$want" > "$stamp"
 fi
 

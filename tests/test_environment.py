@@ -63,3 +63,47 @@ def test_setup_check_refuses_cuda_torch_and_the_full_open3d(monkeypatch):
     if platform.system() == "Linux" and platform.machine() == "x86_64":
         monkeypatch.setattr(check_env, "installed", lambda: dict(have, open3d="0.20.0"))
         assert check_env.main() == 1
+
+
+def _venv_home(tmp_path, free_mb: dict, need_mb: int, candidates: list):
+    """Run scripts/venv_home.sh under a fake df that reports free_mb[top-level folder of tmp_path]."""
+    import json
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+    script = Path(__file__).resolve().parents[1] / "scripts" / "venv_home.sh"
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    fake_df = bin_dir / "df"
+    fake_df.write_text(
+        f"#!{sys.executable}\n"
+        "import json, os, sys\n"
+        f"root, table = {str(tmp_path)!r}, json.loads({json.dumps(json.dumps(free_mb))})\n"
+        "mount = os.path.relpath(os.path.realpath(sys.argv[-1]), root).split(os.sep)[0]\n"
+        "free = table[mount] if '-Pm' in sys.argv else table[mount] * 1024\n"
+        "print('Filesystem 1-blocks Used Available Capacity Mounted on')\n"
+        "print(f'fake{mount} 999999 0 {free} 0% /{mount}')\n")
+    fake_df.chmod(0o755)
+    for name in free_mb:
+        (tmp_path / name).mkdir()
+    env = dict(os.environ, PATH=f"{bin_dir}:{os.environ['PATH']}",
+               ARTPOSE_VENV_DIRS=" ".join(str(tmp_path / c) for c in candidates))
+    return subprocess.run(["bash", str(script), str(need_mb)], cwd=tmp_path / "repo", env=env,
+                          capture_output=True, text=True)
+
+
+def test_setup_puts_the_venv_in_the_checkout_when_its_disk_has_room(tmp_path):
+    out = _venv_home(tmp_path, {"repo": 5000, "shm": 20000}, 2400, ["shm"])
+    assert (out.returncode, out.stdout.strip()) == (0, ".")
+
+
+def test_setup_puts_the_venv_on_another_disk_when_the_checkout_is_full(tmp_path):
+    out = _venv_home(tmp_path, {"repo": 287, "full": 100, "shm": 20000}, 2400, ["missing", "full", "shm"])
+    assert (out.returncode, out.stdout.strip()) == (0, str(tmp_path / "shm")), out.stderr
+
+
+def test_setup_says_what_is_free_where_when_no_disk_has_room(tmp_path):
+    out = _venv_home(tmp_path, {"repo": 287, "shm": 64}, 2400, ["shm"])
+    assert out.returncode == 1 and out.stdout == ""
+    assert "needs about 2400 MB" in out.stderr and "287 MB on /repo" in out.stderr and "64 MB on /shm" in out.stderr
