@@ -161,11 +161,15 @@ def bounding_box_diagonal(points: np.ndarray) -> float:
 
 
 class NearestNeighbours:
-    """A KD-tree over fixed points; queries accept any leading batch shape (..., 3)."""
+    """A KD-tree over fixed points; queries accept any leading batch shape (..., 3).
+
+    The tree is split at sliding midpoints (``balanced_tree=False``) instead of medians: the same
+    nearest neighbours, built in about 0.55x the time and queried in about 0.75x on surface samples
+    of 8192 points (docs/benchmarks.md, "ReAPER")."""
 
     def __init__(self, points: np.ndarray):
         self.points = np.asarray(points, dtype=float)
-        self.tree = cKDTree(self.points)
+        self.tree = cKDTree(self.points, balanced_tree=False)
 
     def query(self, queries: np.ndarray, workers: int = 1) -> tuple[np.ndarray, np.ndarray]:
         """Distances (metres) and indices of the nearest stored point for each query point."""

@@ -121,7 +121,7 @@ class LazyNormals:
 def estimate_normals(points: np.ndarray, k: int = 12) -> tuple[cKDTree, LazyNormals]:
     """A KD-tree over ``points`` and their unit normals (unoriented) from the PCA of k neighbours,
     computed on first read (:class:`LazyNormals`)."""
-    tree = cKDTree(points)
+    tree = cKDTree(points, balanced_tree=False)
     return tree, LazyNormals(tree, k)
 
 
@@ -133,7 +133,7 @@ def dense_copy(source: np.ndarray, n: int, rng: np.random.Generator,
     rows = subsample_rows(len(source), n, rng)
     if normals is None:
         return estimate_normals(source[rows])
-    return cKDTree(source[rows]), np.asarray(normals, dtype=float)[rows]
+    return cKDTree(source[rows], balanced_tree=False), np.asarray(normals, dtype=float)[rows]
 
 
 def make_context(problem: Problem, num_points: int, rng: np.random.Generator,
@@ -205,8 +205,7 @@ def _residual_geometry(ctx: EpisodeContext, pose: np.ndarray) -> tuple:
     net_target = ctx.net_target if ctx.residual_target is None else ctx.residual_target
     if ctx.residual_target_cam is None:  # constant over the episode
         ctx.residual_target_cam = net_target.astype(float) * diag + ctx.centre
-    target_cam = ctx.residual_target_cam
-    target_src = (target_cam - translation) @ rotation  # into the source frame
+    target_src = (ctx.residual_target_cam - translation) @ rotation  # into the source frame
     dist, nearest = ctx.dense_tree.query(target_src)
     normals = ctx.dense_normals[nearest] @ rotation.T  # camera frame
     matched = ((ctx.dense_tree.data[nearest] @ rotation.T + translation) - ctx.centre) / diag
@@ -214,9 +213,11 @@ def _residual_geometry(ctx: EpisodeContext, pose: np.ndarray) -> tuple:
     plane = r[:, None] * normals
     centroid = ((rotation @ ctx.pivot_source + translation) - ctx.centre) / diag
     lever = net_target - centroid
-    torque = _cross(lever, plane)
-    jac = np.concatenate([_cross(matched - centroid, normals), normals], axis=1)
-    geometry = (dist / diag, r, plane, lever, torque, jac)
+    # torque (y - c) x r n and the Jacobian's rotation columns (x - c) x n, as one row-wise product
+    both = _cross(np.concatenate([lever, matched - centroid]), np.concatenate([plane, normals]))
+    m = len(r)
+    jac = np.concatenate([both[m:], normals], axis=1)
+    geometry = (dist / diag, r, plane, lever, both[:m], jac)
     ctx.residual_geometry = (pose.copy(), geometry)
     return geometry
 
@@ -235,15 +236,19 @@ def residual_inputs(ctx: EpisodeContext, pose: np.ndarray, level: int, level_sca
     """
     dist, r, plane, lever, torque, jac = _residual_geometry(ctx, pose)
     zoom = 2.0 * float(level_scale[level])
-    rows = np.concatenate([lever, plane / radius, np.tanh(plane / zoom), np.tanh(torque / (0.3 * zoom)),
-                           np.tanh(r / zoom)[:, None]], axis=1)
+    m = len(r)
+    out = np.empty((m + 1, 13), dtype=np.float32)  # float64 arithmetic, cast once per element
+    out[:m, 0:3] = lever
+    out[:m, 3:6] = plane / radius
+    out[:m, 6:13] = np.tanh(np.concatenate([plane / zoom, torque / (0.3 * zoom), (r / zoom)[:, None]], axis=1))
     # damped, robustly weighted Gauss-Newton step: J = [(x - c) x n, n], J d = -r
     weight = 1.0 / (1.0 + (dist / (4 * zoom + 0.01)) ** 2)
-    jtj = (jac * weight[:, None]).T @ jac / len(r) + damping * np.eye(6)
-    step = -np.linalg.solve(jtj, (jac * weight[:, None]).T @ r / len(r))
+    weighted = (jac * weight[:, None]).T
+    jtj = weighted @ jac / m + damping * np.eye(6)
+    step = -np.linalg.solve(jtj, weighted @ r / m)
     rot_step = np.radians(float(ctx.steps.rotation_rad[level]) * 180 / np.pi)
-    gn = np.concatenate([np.tanh(step[:3] / rot_step), np.tanh(step[3:] / (zoom / 2)), np.tanh(10 * step), [1.0]])
-    return np.concatenate([rows, gn[None]], axis=0).astype(np.float32)
+    out[m] = np.concatenate([np.tanh(step[:3] / rot_step), np.tanh(step[3:] / (zoom / 2)), np.tanh(10 * step), [1.0]])
+    return out
 
 
 def _chamfer_gains(ctx: EpisodeContext, state: RegistrationState) -> np.ndarray:

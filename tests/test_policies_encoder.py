@@ -40,7 +40,12 @@ def _fps_torch_loop(xyz, npoint):
     return idx
 
 
-def test_fps_numpy_path_gives_the_torch_loops_indices():
+@pytest.mark.parametrize("matrix", [True, False])
+def test_fps_numpy_path_gives_the_torch_loops_indices(matrix, monkeypatch):
+    import policies.encoder
+
+    if not matrix:  # large clouds: the numpy loop without the precomputed distance matrix
+        monkeypatch.setattr(policies.encoder, "_FPS_MATRIX_ELEMENTS", 0)
     rng = np.random.default_rng(0)
     for trial in range(300):
         batch, n = int(rng.choice([1, 2, 7])), int(rng.choice([16, 64, 256]))
