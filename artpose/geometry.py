@@ -164,8 +164,8 @@ class NearestNeighbours:
     """A KD-tree over fixed points; queries accept any leading batch shape (..., 3).
 
     The tree is split at sliding midpoints (``balanced_tree=False``) instead of medians: the same
-    nearest neighbours, built in about 0.55x the time and queried in about 0.75x on surface samples
-    of 8192 points (docs/benchmarks.md, "ReAPER")."""
+    nearest neighbours, built in about 0.67x the time and queried in the same time, on surface
+    samples of 8192 points (benchmarks/bench_inference_paths.py; docs/benchmarks.md, "ReAPER")."""
 
     def __init__(self, points: np.ndarray):
         self.points = np.asarray(points, dtype=float)

@@ -54,7 +54,8 @@ def _fps_numpy(xyz: np.ndarray, npoint: int, first: np.ndarray) -> np.ndarray:
 
     The squared distances are those of ``((xyz - xyz[f]) ** 2).sum(-1)``, summed x, y, z in that
     order in float32; small clouds (B x N x N <= 4M) get them all at once as a matrix first, so each
-    pick costs two array operations instead of a dozen (about 0.3x the time at 256 points)."""
+    pick costs two array operations instead of a dozen (about 0.65x the time picking 32 of 256 points;
+    docs/benchmarks.md, "ReAPER")."""
     batch, n, _ = xyz.shape
     idx = np.empty((batch, npoint), dtype=np.int64)
     rows = np.arange(batch)
