@@ -246,7 +246,7 @@ def residual_inputs(ctx: EpisodeContext, pose: np.ndarray, level: int, level_sca
     weighted = (jac * weight[:, None]).T
     jtj = weighted @ jac / m + damping * np.eye(6)
     step = -np.linalg.solve(jtj, weighted @ r / m)
-    rot_step = np.radians(float(ctx.steps.rotation_rad[level]) * 180 / np.pi)
+    rot_step = float(ctx.steps.rotation_rad[level])
     out[m] = np.concatenate([np.tanh(step[:3] / rot_step), np.tanh(step[3:] / (zoom / 2)), np.tanh(10 * step), [1.0]])
     return out
 
