@@ -2,7 +2,8 @@
 
 Run:  OMP_NUM_THREADS=1 python benchmarks/bench_reaper.py [--split-dir data/builtin] [--split test]
           [--checkpoint NAME=PATH ...] [--max-steps 40,20,10] [--greedy] [--estimate reaper+gtsam,icp+gtsam]
-          [--categories a,b] [--seeds 0,1,2] [--ensemble 1,3] [--levels 8,7,6] [--level-budget 2] [--json out.json]
+          [--categories a,b] [--seeds 0,1,2] [--ensemble 1,3] [--levels 8,7,6] [--level-budget 2]
+          [--source-embedding current,initial] [--json out.json]
 
 Every row gets the same inputs per case: the root part's mesh sampled with ``--source-points``
 points and their triangles' normals (8192, what artpose.pipeline.Estimator gives the reaper
@@ -83,6 +84,8 @@ def main() -> None:
     parser.add_argument("--max-steps", default="", help="comma-separated step budgets (default: the checkpoint's)")
     parser.add_argument("--levels", default="", help="comma-separated numbers of magnitude levels an episode runs "
                         "(the first ones of the schedule; default the checkpoint's 8): one row each")
+    parser.add_argument("--source-embedding", default="current", help="comma-separated ReaperRegistrar "
+                        "source_embedding values, one row each: current (every step) or initial (once)")
     parser.add_argument("--level-budget", type=int, default=None, help="moves per level before refining (default: the checkpoint's)")
     parser.add_argument("--num-points", type=int, default=None, help="points per cloud given to the network (default: the checkpoint's)")
     parser.add_argument("--residual-points", type=int, default=None, help="target points of the residual branch (default: the registrar's, 0 = num_points)")
@@ -118,16 +121,20 @@ def main() -> None:
     dense = {} if args.dense_points is None else {"dense_points": args.dense_points}
     ensembles = [int(k) for k in args.ensemble.split(",") if k]
     level_counts = [int(x) for x in args.levels.split(",") if x] or [None]
-    def reaper(path, budget, k, levels, diagonal):  # a fresh registrar per case, as run_rows expects
+    embeddings = [x for x in args.source_embedding.split(",") if x] or ["current"]
+    def reaper(path, budget, k, levels, embedding, diagonal):  # a fresh registrar per case, as run_rows expects
         return ReaperRegistrar(checkpoint=path, max_steps=budget, level_budget=args.level_budget, num_points=args.num_points,
-                               residual_points=args.residual_points, ensemble=k, levels=levels, **dense)
+                               residual_points=args.residual_points, ensemble=k, levels=levels,
+                               source_embedding=embedding, **dense)
 
     factories = {}
-    for (name, path), budget, k, levels in itertools.product(checkpoints, budgets, ensembles, level_counts):
+    for (name, path), budget, k, levels, embedding in itertools.product(checkpoints, budgets, ensembles, level_counts,
+                                                                        embeddings):
         label = name if budget is None else f"{name} (max {budget} steps)"
         label += f", ensemble {k}" if k > 1 else ""
         label += f", {levels} levels" if levels is not None else ""
-        factories[label] = partial(reaper, path, budget, k, levels)
+        label += ", source embedded once" if embedding == "initial" else ""
+        factories[label] = partial(reaper, path, budget, k, levels, embedding)
     if args.greedy:
         from baselines.greedy import GreedyAgent
 

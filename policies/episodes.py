@@ -25,7 +25,7 @@ from artpose.geometry import bounding_box_diagonal
 from policies.heads import NONE
 from policies.model import PolicyOutput, ReaperPolicy
 
-__all__ = ["Problem", "EpisodeContext", "make_context", "training_context", "expert_labels", "expert_soft_labels", "StepRecord", "EpisodeResult",
+__all__ = ["Problem", "SOURCE_EMBEDDINGS", "EpisodeContext", "make_context", "training_context", "expert_labels", "expert_soft_labels", "StepRecord", "EpisodeResult",
            "run_episodes", "attach_encoder_indices", "step_state", "residual_inputs", "estimate_normals", "dense_copy", "LazyNormals", "problems_from_split", "perturbed_inits", "pose_errors"]
 
 
@@ -356,6 +356,10 @@ class EpisodeResult:
     trajectories: list[list[np.ndarray]] | None = None
 
 
+SOURCE_EMBEDDINGS = ("current", "initial")
+"""what :func:`run_episodes` embeds the source at: its current pose every step, or its initial pose once."""
+
+
 def _moved(ctx: EpisodeContext, pose: np.ndarray) -> np.ndarray:
     return ((ctx.net_source @ pose[:3, :3].T + pose[:3, 3] - ctx.centre) / ctx.problem.diagonal).astype(np.float32)
 
@@ -374,17 +378,21 @@ def attach_encoder_indices(policy, contexts: list[EpisodeContext], poses: list[n
     return source_idx, target_idx
 
 
-def _act(policy, contexts, states, net, n, source_idx, target_features, mode, step_fn, encoded_cache):
+def _act(policy, contexts, states, net, n, source_idx, target_features, mode, step_fn, encoded_cache,
+         source_features=None):
     """One batched network call for the episodes ``net``: (rotation, translation, value, log-prob) per
     episode. With ``step_fn``, a call at the same episodes and poses as its last (a stop moved only
-    the level) reuses the source embedding held in ``encoded_cache[0]``."""
+    the level) reuses the source embedding held in ``encoded_cache[0]``. ``source_features`` (n, D):
+    the episodes' source embeddings to use instead of embedding the source at its current pose."""
     everyone = len(net) == n
     sel = slice(None) if everyone else torch.as_tensor(net)
     poses = [states[i].target_T_source for i in net]
     encoded = encoded_cache[0]
+    if source_features is not None:
+        encoded = (net, poses, source_features[sel])
     reuse = (step_fn is not None and encoded is not None and encoded[0] == net
-             and all(np.array_equal(a, b) for a, b in zip(encoded[1], poses)))
-    if not reuse:
+             and (source_features is not None or all(np.array_equal(a, b) for a, b in zip(encoded[1], poses))))
+    if not reuse and source_features is None:
         source = torch.from_numpy(np.stack([_moved(contexts[i], pose) for i, pose in zip(net, poses)]))
     idx = source_idx if everyone else [(a[sel], b[sel]) for a, b in source_idx]
     levels = torch.as_tensor([states[i].level for i in net])
@@ -399,7 +407,7 @@ def _act(policy, contexts, states, net, n, source_idx, target_features, mode, st
         rotation_logits, translation_logits = step_fn.heads(encoded[2], target_features[sel], levels, residual)
         out = PolicyOutput(rotation_logits, translation_logits, torch.zeros(len(net)))
     else:
-        feats, _ = policy.encode(source, idx if idx else None)
+        feats = source_features[sel] if source_features is not None else policy.encode(source, idx if idx else None)[0]
         out = policy.heads_from_features(feats, target_features[sel], levels, residual)
     if mode == "sample":
         dist_r = torch.distributions.Categorical(logits=out.rotation_logits)
@@ -417,7 +425,7 @@ def run_episodes(policy: ReaperPolicy, contexts: list[EpisodeContext], inits: li
                  mode: str = "greedy", beta: float = 0.0, rng: np.random.Generator | None = None,
                  record: bool = False, label: bool = False, eta: float = 0.5,
                  keep_trajectories: bool = False, level_budget: int = 0,
-                 soft_temperature: float = 0.0, step_fn=None) -> EpisodeResult:
+                 soft_temperature: float = 0.0, step_fn=None, source_embedding: str = "current") -> EpisodeResult:
     """Run one episode per context in lock-step batches.
 
     ``level_budget`` > 0: after that many moves at one level the agent takes stop (refine) itself,
@@ -429,9 +437,15 @@ def run_episodes(policy: ReaperPolicy, contexts: list[EpisodeContext], inits: li
     rewards (Eq. 2, ``eta``) need scorers.
     ``step_fn`` (greedy mode without records only): a :class:`policies.inference.GreedyStep` of
     ``policy`` that computes the heads' logits of a step instead of the eager modules.
+    ``source_embedding``: "current" (the paper's state, and what the policies are trained on) embeds
+    the source at its current pose every step; "initial" embeds it once, at its initial pose, like the
+    target, and leaves what changes from step to step to the residual branch: one encoder call per
+    episode instead of one per step (docs/reaper.md, "Source embedded once").
     """
     if step_fn is not None and (mode != "greedy" or record):
         raise ValueError("run_episodes: step_fn is for greedy episodes without records (it has no value head)")
+    if source_embedding not in SOURCE_EMBEDDINGS:
+        raise ValueError(f"run_episodes: source_embedding: expected one of {SOURCE_EMBEDDINGS}, got {source_embedding!r}")
     rng = rng or np.random.default_rng(0)
     n = len(contexts)
     states = [RegistrationState(np.asarray(p, dtype=float).copy()) for p in inits]
@@ -446,6 +460,11 @@ def run_episodes(policy: ReaperPolicy, contexts: list[EpisodeContext], inits: li
         target_features = step_fn.encode(target, target_idx or None)
     else:
         target_features = policy.encode(target, target_idx or None)[0]
+    source_features = None
+    if source_embedding == "initial":
+        source = torch.from_numpy(np.stack([_moved(c, s.target_T_source) for c, s in zip(contexts, states)]))
+        source_features = (step_fn.encode(source, source_idx or None) if step_fn is not None
+                           else policy.encode(source, source_idx or None)[0])
     chamfer = [c.scorer(s.target_T_source) if c.scorer is not None else 0.0 for c, s in zip(contexts, states)]
     encoded_cache: list = [None]  # (episodes, their poses, source features) of step_fn's last encoding
     # greedy inference skips the network where the level budget forces the stop anyway
@@ -459,7 +478,7 @@ def run_episodes(policy: ReaperPolicy, contexts: list[EpisodeContext], inits: li
         act_r = act_t = values = logp = np.zeros(0)
         if net:
             act_r, act_t, values, logp = _act(policy, contexts, states, net, n, source_idx, target_features, mode,
-                                              step_fn, encoded_cache)
+                                              step_fn, encoded_cache, source_features)
         for i in active:
             j = position.get(i)
             ctx, state = contexts[i], states[i]

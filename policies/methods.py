@@ -1,19 +1,17 @@
 """Registers the learned methods: ``reaper`` (= ``reaper+gtsam``), ``reaper+gtsam``, ``reaper+energy``.
 
 Entry point ``artpose.methods`` -> :func:`register`. Factories import lazily, so listing methods
-does not load torch. Options: ``checkpoint``, ``max_steps``, ``num_points``, ``seed``, ``ensemble``, ``dense_points``, ... go to the
-:class:`~policies.registrar.ReaperRegistrar`, ``root_points`` to the Estimator; the rest to the child solver.
+does not load torch. Options the :class:`~policies.registrar.ReaperRegistrar` takes (``checkpoint``, ``max_steps``, ``seed``,
+``ensemble``, ``levels``, ``source_embedding``, ...; all but ``name``) go to it, ``root_points`` to the
+Estimator; the rest to the child solver.
 """
 from __future__ import annotations
 
+import inspect
 from functools import partial
 from typing import Any
 
 __all__ = ["register", "make_reaper"]
-
-_REGISTRAR_OPTIONS = ("checkpoint", "max_steps", "num_points", "seed", "threads", "scale", "inlier_frac", "level_budget", "residual_points",
-                      "ensemble", "trace", "dense_points", "point_cloud_checkpoint", "levels")
-
 
 ROOT_POINTS = 8192
 """root-part model samples the Estimator gives the policy (the other methods get 1024): the
@@ -26,7 +24,8 @@ def make_reaper(solver: str = "gtsam", name: str | None = None, **options: Any):
     from artpose.pipeline import Estimator
     from policies.registrar import ReaperRegistrar
 
-    registrar = ReaperRegistrar(**{k: options.pop(k) for k in _REGISTRAR_OPTIONS if k in options})
+    takes = set(inspect.signature(ReaperRegistrar).parameters) - {"name"}  # the Estimator's name is the method's
+    registrar = ReaperRegistrar(**{k: options.pop(k) for k in sorted(takes & set(options))})
     root_points = options.pop("root_points", ROOT_POINTS)
     child = GtsamJointSolver(**options) if solver == "gtsam" else EnergySolver(**options)
     return Estimator(registrar, child, name or f"reaper+{solver}", root_points=root_points)

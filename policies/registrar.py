@@ -19,7 +19,7 @@ from artpose.errors import CheckpointError, ConfigError, RegistrationError
 from artpose.geometry import NearestNeighbours, bounding_box_diagonal, project_to_rigid
 from artpose.registration import RegistrationResult, alignment_scores, check_clouds
 from policies.checkpoint import DEFAULT_CHECKPOINT, POINT_CLOUD_CHECKPOINT, load_policy
-from policies.episodes import Problem, dense_copy, make_context, run_episodes
+from policies.episodes import SOURCE_EMBEDDINGS, Problem, dense_copy, make_context, run_episodes
 from policies.inference import GreedyStep
 
 __all__ = ["ReaperRegistrar", "mean_pose"]
@@ -74,6 +74,12 @@ class ReaperRegistrar:
         denser, the less biased those residuals: give the registrar 8192 source points (the
         ``reaper*`` methods do); with 4096 the shipped policy is ~0.15 deg worse, with 1024 ~1 deg
         (docs/reaper.md, "Dense source").
+    source_embedding: "current" (default, the paper's state and the training one): the encoder
+        embeds the source at its current pose every step; "initial": once, at the initial pose, like
+        the target, so that only the residual branch sees the pose change. One encoder call per
+        episode instead of one per step: about 0.82x the time at the same accuracy with the shipped
+        checkpoint (7 levels, ``level_budget=2``: 0.85 instead of 0.86 deg on the test split;
+        docs/reaper.md, "Source embedded once").
     """
 
     needs_init = True
@@ -85,7 +91,7 @@ class ReaperRegistrar:
                  inlier_frac: float = 0.02, level_budget: int | None = None, name: str = "reaper",
                  residual_points: int | None = None, trace: bool = True, ensemble: int = 1,
                  dense_points: int = 8192, point_cloud_checkpoint: str | Path | None = "auto",
-                 levels: int | None = None):
+                 levels: int | None = None, source_embedding: str = "current"):
         loaded = load_policy(checkpoint)
         self.policy, self.config = loaded.policy, loaded.config
         self.checkpoint = checkpoint
@@ -116,6 +122,10 @@ class ReaperRegistrar:
                               f"an integer in [1, {most}], got {levels!r}")
         self.levels = int(levels)
         self.schedule = MagnitudeSchedule(full.rotation_deg[:self.levels], full.translation_frac[:self.levels])
+        if source_embedding not in SOURCE_EMBEDDINGS:
+            raise ConfigError(f"ReaperRegistrar: source_embedding: expected one of {', '.join(SOURCE_EMBEDDINGS)}, "
+                              f"got {source_embedding!r}")
+        self.source_embedding = source_embedding
         self.name = name
         self._step = GreedyStep.for_policy(self.policy) if trace else GreedyStep(self.policy, trace=False)
         if point_cloud_checkpoint == "auto":
@@ -128,7 +138,8 @@ class ReaperRegistrar:
             self._point_cloud_args = (point_cloud_checkpoint, dict(
                 max_steps=max_steps, num_points=num_points, scale=scale, seed=seed, threads=threads,
                 inlier_frac=inlier_frac, level_budget=level_budget, name=name, residual_points=residual_points,
-                trace=trace, ensemble=ensemble, dense_points=dense_points, point_cloud_checkpoint=None, levels=levels))
+                trace=trace, ensemble=ensemble, dense_points=dense_points, point_cloud_checkpoint=None, levels=levels,
+                source_embedding=source_embedding))
         self._point_cloud: ReaperRegistrar | None = None
 
     def _dense_source(self, source: np.ndarray, normals: np.ndarray | None = None):
@@ -186,7 +197,8 @@ class ReaperRegistrar:
         torch.set_num_threads(self.threads)
         try:
             episode = run_episodes(self.policy, contexts, [init] * self.ensemble, self.max_steps, keep_trajectories=True,
-                                   level_budget=self.level_budget, step_fn=self._step)
+                                   level_budget=self.level_budget, step_fn=self._step,
+                                   source_embedding=self.source_embedding)
         finally:
             torch.set_num_threads(threads)
         finals = episode.final
@@ -210,5 +222,6 @@ class ReaperRegistrar:
 
     def __repr__(self) -> str:
         return (f"ReaperRegistrar(encoder={self.config.encoder!r}, max_steps={self.max_steps}, "
-                f"num_points={self.num_points}, levels={self.levels}, ensemble={self.ensemble}, checkpoint={str(self.checkpoint or 'default')!r}, "
+                f"num_points={self.num_points}, levels={self.levels}, ensemble={self.ensemble}, "
+                f"source_embedding={self.source_embedding!r}, checkpoint={str(self.checkpoint or 'default')!r}, "
                 f"normals={self.config.normals!r})")

@@ -118,3 +118,62 @@ def test_ensemble_registrar_averages_its_episodes(tmp_path):
     assert np.allclose(three.extras["hypothesis_chamfers"], scores) and three.extras["chosen"]
     with pytest.raises(ConfigError, match="ensemble"):
         ReaperRegistrar(checkpoint=path, ensemble=0)
+
+
+def test_source_embedded_once_calls_the_encoder_once_per_episode_batch(tmp_path):
+    from artpose.errors import ConfigError
+    from policies.checkpoint import save_checkpoint
+    from policies.registrar import ReaperRegistrar
+
+    torch.manual_seed(0)
+    config = get_config("tiny")
+    policy = ReaperPolicy(config).eval()
+    problems = []
+    for seed in range(3):
+        d = demo_pair(seed, num_source=512, num_target=256)
+        problems.append(Problem(d.source, d.target, d.true_target_T_source, object_diagonal=d.diagonal))
+    inits = perturbed_inits(problems, np.random.default_rng(5), 25.0, 0.05)
+
+    class Counting(GreedyStep):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            self.encodes = 0
+
+            self.features = []  # the source embeddings the heads got
+
+        def encode(self, *args):
+            self.encodes += 1
+            return super().encode(*args)
+
+        def heads(self, source_features, *args):
+            self.features.append(source_features.clone())
+            return super().heads(source_features, *args)
+
+    def episodes(step_fn, embedding):
+        contexts = [make_context(p, config.num_points, np.random.default_rng(i)) for i, p in enumerate(problems)]
+        return run_episodes(policy, contexts, inits, 12, level_budget=2, step_fn=step_fn, keep_trajectories=True,
+                            source_embedding=embedding)
+
+    once, every = Counting(policy, trace_after=0), Counting(policy, trace_after=0)
+    initial, current = episodes(once, "initial"), episodes(every, "current")
+    assert once.encodes == 2 < every.encodes  # the targets' batch and the sources' batch, once each
+    assert sum(initial.steps_taken) > 3
+    for a, b in zip(initial.trajectories, current.trajectories):  # the first step sees the same embedding
+        assert len(a) > 1 and len(b) > 1 and np.array_equal(a[1], b[1])
+    def rows_of_first(calls):  # whether every call's rows are rows of the first call (the initial poses')
+        return all(any(torch.equal(row, start) for start in calls[0]) for f in calls[1:] for row in f)
+
+    assert len(once.features) > 1 and rows_of_first(once.features) and not rows_of_first(every.features)
+    eager = episodes(None, "initial")  # the eager modules take the same actions
+    for a, b in zip(initial.final, eager.final):
+        assert np.array_equal(a.target_T_source, b.target_T_source) and a.level == b.level
+    with pytest.raises(ValueError, match="source_embedding"):
+        episodes(None, "final")
+
+    path = save_checkpoint(tmp_path / "tiny.pt", policy)
+    d = demo_pair(0, num_source=512, num_target=256)
+    registrar = ReaperRegistrar(checkpoint=path, max_steps=12, source_embedding="initial", ensemble=2)
+    result = registrar.register(d.source, d.target, inits[0])
+    assert result.iterations > 0 and len(result.extras["episode_poses"]) == 2 and "source_embedding='initial'" in repr(registrar)
+    with pytest.raises(ConfigError, match="source_embedding"):
+        ReaperRegistrar(checkpoint=path, source_embedding="final")

@@ -415,6 +415,17 @@ def test_reaper_methods_give_the_policy_a_dense_root_source():
         make_reaper("gtsam", root_points=0)
 
 
+def test_reaper_method_options_reach_the_registrar_and_the_child_solver():
+    from artpose.registry import get_method
+
+    estimator = get_method("reaper+energy", levels=7, source_embedding="initial", ensemble=2, scan_states=12)
+    registrar = estimator.root_registrar
+    assert (registrar.levels, registrar.source_embedding, registrar.ensemble, registrar.name) == (7, "initial", 2, "reaper")
+    assert estimator.child_solver.scan_states == 12 and estimator.name == "reaper+energy"
+    with pytest.raises(ConfigError, match="source_embedding"):
+        get_method("reaper", source_embedding="final")
+
+
 def test_residual_inputs_at_a_repeated_pose_reuse_the_query_and_match_a_fresh_context(problems):
     from policies.episodes import residual_inputs
 

@@ -24,6 +24,7 @@ MEASURED = {  # (ensemble, mesh normals given, other registrar options): (mean r
     (3, True, ()): (0.307, 0.224),  # ensemble=3
     (1, False, ()): (0.843, 0.594),  # no normals given: the point-cloud checkpoint reaper-pca.pt (measured 20:13 UTC, when it was the default)
     (1, True, (("levels", 7), ("level_budget", 2))): (0.583, 0.355),  # the faster variant of docs/reaper.md (measured 2026-12-14 01:04 UTC)
+    (1, True, (("levels", 7), ("level_budget", 2), ("source_embedding", "initial"))): (0.595, 0.353),  # the source embedded once (measured 2026-12-25 02:26 UTC)
 }
 
 
