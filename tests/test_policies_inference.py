@@ -37,7 +37,8 @@ def test_traced_step_gives_the_eager_logits_and_skips_the_value_head(preset, res
                                           with_value=False).value is None
 
 
-def test_traced_episodes_take_the_eager_actions():
+def _tiny_policy_and_problems():
+    """An untrained tiny policy, three demo problems and their perturbed initial poses."""
     torch.manual_seed(0)
     config = get_config("tiny")
     policy = ReaperPolicy(config).eval()
@@ -45,7 +46,11 @@ def test_traced_episodes_take_the_eager_actions():
     for seed in range(3):
         d = demo_pair(seed, num_source=512, num_target=256)
         problems.append(Problem(d.source, d.target, d.true_target_T_source, object_diagonal=d.diagonal))
-    inits = perturbed_inits(problems, np.random.default_rng(5), 25.0, 0.05)
+    return config, policy, problems, perturbed_inits(problems, np.random.default_rng(5), 25.0, 0.05)
+
+
+def test_traced_episodes_take_the_eager_actions():
+    config, policy, problems, inits = _tiny_policy_and_problems()
 
     def episodes(step_fn):
         contexts = [make_context(p, config.num_points, np.random.default_rng(i)) for i, p in enumerate(problems)]
@@ -125,14 +130,7 @@ def test_source_embedded_once_calls_the_encoder_once_per_episode_batch(tmp_path)
     from policies.checkpoint import save_checkpoint
     from policies.registrar import ReaperRegistrar
 
-    torch.manual_seed(0)
-    config = get_config("tiny")
-    policy = ReaperPolicy(config).eval()
-    problems = []
-    for seed in range(3):
-        d = demo_pair(seed, num_source=512, num_target=256)
-        problems.append(Problem(d.source, d.target, d.true_target_T_source, object_diagonal=d.diagonal))
-    inits = perturbed_inits(problems, np.random.default_rng(5), 25.0, 0.05)
+    config, policy, problems, inits = _tiny_policy_and_problems()
 
     class Counting(GreedyStep):
         def __init__(self, *args, **kwargs):
