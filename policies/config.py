@@ -12,7 +12,11 @@ from typing import Any
 from artpose.errors import ConfigError
 from artpose.options import check_kinds, check_ranges
 
-__all__ = ["ReaperConfig", "PRESETS", "get_config", "config_from_dict", "parse_overrides"]
+SOURCE_EMBEDDINGS = ("current", "initial")
+"""what episodes embed the source at: its current pose every step, or its initial pose once
+(policies.episodes.run_episodes)."""
+
+__all__ = ["ReaperConfig", "SOURCE_EMBEDDINGS", "PRESETS", "get_config", "config_from_dict", "parse_overrides"]
 
 
 @dataclass(frozen=True)
@@ -53,6 +57,11 @@ class ReaperConfig:
     max(1024, dense_points) points. Not part of the architecture: ReaperRegistrar takes its own
     (``dense_points``). With 1024 the point-to-plane objective is biased by the sampling (its
     fixed point lies ~1.3 deg from the truth on box-like parts, docs/reaper.md)."""
+    source_embedding: str = "current"
+    """what the encoder embeds the source at in training episodes and batches, and the registrar's
+    default: "current" (its pose at each state, the paper's state) or "initial" (its episode's
+    initial pose, embedded once per episode; policies.episodes.run_episodes). Not part of the
+    architecture."""
     normals: str = "pca"
     """normals of the residual branch's dense copy: "pca" (of each point's 12 nearest source
     points: what a bare point cloud allows) or "mesh" (the sampled triangles' own normals: exact,
@@ -167,6 +176,8 @@ class ReaperConfig:
         check_ranges(self, _RANGES)
         if self.encoder not in ("pointnet2", "pointnet"):
             raise ConfigError(f"encoder: expected 'pointnet2' or 'pointnet', got {self.encoder!r}")
+        if self.source_embedding not in SOURCE_EMBEDDINGS:
+            raise ConfigError(f"source_embedding: expected one of {SOURCE_EMBEDDINGS}, got {self.source_embedding!r}")
         if self.normals not in ("pca", "mesh"):
             raise ConfigError(f"normals: expected 'pca' or 'mesh', got {self.normals!r}")
         if self.expert not in ("truth", "plane", "chamfer") or not 0 <= self.chamfer_expert_from_level < self.num_levels:

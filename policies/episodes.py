@@ -22,6 +22,7 @@ from scipy.spatial import cKDTree
 from artpose.actions import (STOP, ChamferScorer, MagnitudeSchedule, RegistrationState, StepSizes, apply_action,
                              candidate_poses, pose_distance, subsample, subsample_rows)
 from artpose.geometry import bounding_box_diagonal
+from policies.config import SOURCE_EMBEDDINGS
 from policies.heads import NONE
 from policies.model import PolicyOutput, ReaperPolicy
 
@@ -82,6 +83,9 @@ class EpisodeContext:
     """the residual branch's target points in the camera frame (metres), cached by :func:`residual_inputs`."""
     residual_geometry: tuple | None = None
     """(pose, its nearest-neighbour geometry) of the last :func:`residual_inputs` call, for reuse at the same pose."""
+    initial_pose: np.ndarray | None = None
+    """target_T_source the episode started from (set with ``source_idx``): where the source is
+    embedded when it is embedded once (``source_embedding="initial"``)."""
 
 
 class LazyNormals:
@@ -356,10 +360,6 @@ class EpisodeResult:
     trajectories: list[list[np.ndarray]] | None = None
 
 
-SOURCE_EMBEDDINGS = ("current", "initial")
-"""what :func:`run_episodes` embeds the source at: its current pose every step, or its initial pose once."""
-
-
 def _moved(ctx: EpisodeContext, pose: np.ndarray) -> np.ndarray:
     return ((ctx.net_source @ pose[:3, :3].T + pose[:3, 3] - ctx.centre) / ctx.problem.diagonal).astype(np.float32)
 
@@ -373,6 +373,7 @@ def attach_encoder_indices(policy, contexts: list[EpisodeContext], poses: list[n
     source = torch.from_numpy(np.stack([_moved(c, pose) for c, pose in zip(contexts, poses)]))
     target_idx, source_idx = policy.encoder.indices(target), policy.encoder.indices(source)
     for i, c in enumerate(contexts):
+        c.initial_pose = np.array(poses[i], dtype=float)
         c.source_idx = [(a[i:i + 1], b[i:i + 1]) for a, b in source_idx]
         c.target_idx = [(a[i:i + 1], b[i:i + 1]) for a, b in target_idx]
     return source_idx, target_idx

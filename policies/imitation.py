@@ -111,8 +111,14 @@ class LabelledStates:
 def batch_inputs(contexts: list[EpisodeContext], poses: list[np.ndarray], levels: list[int], config: ReaperConfig):
     """Network inputs (source (B,N,3), target (B,N,3), level (B,), residual (B,M+1,13) or None,
     source / target encoder indices or None) of states given by context + pose + level."""
+    embedded_at = poses
+    if config.source_embedding == "initial":  # the source as the episode embedded it, once at its start
+        if any(c.initial_pose is None for c in contexts):
+            raise ValueError("batch_inputs: source_embedding='initial' needs the contexts' initial poses "
+                             "(attach_encoder_indices sets them)")
+        embedded_at = [c.initial_pose for c in contexts]
     source = np.stack([((c.net_source @ p[:3, :3].T + p[:3, 3] - c.centre) / c.problem.diagonal)
-                       for c, p in zip(contexts, poses)]).astype(np.float32)
+                       for c, p in zip(contexts, embedded_at)]).astype(np.float32)
     target = np.stack([c.net_target for c in contexts])
     residual = None
     if config.residual:
@@ -154,7 +160,8 @@ def collect_round(policy: ReaperPolicy, problems: list[Problem], config: ReaperC
     policy.eval()
     result = run_episodes(policy, contexts, inits, config.max_steps, beta=beta, rng=rng, record=True, label=True,
                           soft_temperature=config.soft_label_temperature,
-                          level_budget=config.level_budget if config.dagger_level_budget else 0)
+                          level_budget=config.level_budget if config.dagger_level_budget else 0,
+                          source_embedding=config.source_embedding)
     return contexts, result.records, origin
 
 

@@ -74,9 +74,10 @@ class ReaperRegistrar:
         denser, the less biased those residuals: give the registrar 8192 source points (the
         ``reaper*`` methods do); with 4096 the shipped policy is ~0.15 deg worse, with 1024 ~1 deg
         (docs/reaper.md, "Dense source").
-    source_embedding: "current" (default, the paper's state and the training one): the encoder
-        embeds the source at its current pose every step; "initial": once, at the initial pose, like
-        the target, so that only the residual branch sees the pose change. One encoder call per
+    source_embedding: "current" (the paper's state): the encoder embeds the source at its current
+        pose every step; "initial": once, at the initial pose, like the target, so that only the
+        residual branch sees the pose change. Default: the checkpoint's training value (the shipped
+        one: "current"). One encoder call per
         episode instead of one per step: about 0.82x the time at the same accuracy with the shipped
         checkpoint (7 levels, ``level_budget=2``: 0.85 instead of 0.86 deg on the test split;
         docs/reaper.md, "Source embedded once").
@@ -91,7 +92,7 @@ class ReaperRegistrar:
                  inlier_frac: float = 0.02, level_budget: int | None = None, name: str = "reaper",
                  residual_points: int | None = None, trace: bool = True, ensemble: int = 1,
                  dense_points: int = 8192, point_cloud_checkpoint: str | Path | None = "auto",
-                 levels: int | None = None, source_embedding: str = "current"):
+                 levels: int | None = None, source_embedding: str | None = None):
         loaded = load_policy(checkpoint)
         self.policy, self.config = loaded.policy, loaded.config
         self.checkpoint = checkpoint
@@ -122,6 +123,8 @@ class ReaperRegistrar:
                               f"an integer in [1, {most}], got {levels!r}")
         self.levels = int(levels)
         self.schedule = MagnitudeSchedule(full.rotation_deg[:self.levels], full.translation_frac[:self.levels])
+        if source_embedding is None:
+            source_embedding = self.config.source_embedding
         if source_embedding not in SOURCE_EMBEDDINGS:
             raise ConfigError(f"ReaperRegistrar: source_embedding: expected one of {', '.join(SOURCE_EMBEDDINGS)}, "
                               f"got {source_embedding!r}")

@@ -44,7 +44,8 @@ def ppo_iteration(policy: ReaperPolicy, optimizer: torch.optim.Optimizer, proble
     result = run_episodes(policy, contexts, inits, config.max_steps, mode="sample", rng=rng, record=True,
                           label=config.bc_coef > 0, eta=config.eta,
                           level_budget=config.level_budget if config.rl_level_budget else 0,
-                          soft_temperature=config.soft_label_temperature if config.bc_coef > 0 else 0.0)
+                          soft_temperature=config.soft_label_temperature if config.bc_coef > 0 else 0.0,
+                          source_embedding=config.source_embedding)
     records = result.records
     adv = np.zeros(len(records))
     ret = np.zeros(len(records))

@@ -53,7 +53,7 @@ def evaluate_policy(policy: ReaperPolicy, problems: list[Problem], config: Reape
     contexts = [training_context(p, config, rng, experts=False) for p in problems]
     inits = perturbed_inits(problems, rng, config.init_max_angle_deg, config.init_max_translation)
     result = run_episodes(policy.eval(), contexts, inits, max_steps or config.max_steps,
-                          level_budget=config.level_budget)
+                          level_budget=config.level_budget, source_embedding=config.source_embedding)
     rot, trans = pose_errors(problems, [s.target_T_source for s in result.final])
     return {"eval/rot_mean_deg": float(rot.mean()), "eval/rot_median_deg": float(np.median(rot)),
             "eval/trans_mean_frac": float(trans.mean()), "eval/steps_mean": float(np.mean(result.steps_taken))}

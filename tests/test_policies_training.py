@@ -88,6 +88,34 @@ def test_a_few_seconds_of_imitation_lower_the_loss(problems):
     assert loss_now() < 0.8 * before
 
 
+def test_training_with_the_source_embedded_once_batches_it_at_the_episodes_initial_pose(tmp_path, problems):
+    from policies.imitation import batch_inputs
+    from policies.registrar import ReaperRegistrar
+
+    torch.manual_seed(0)
+    cfg = get_config("tiny", lr=3e-3, source_embedding="initial")
+    policy = ReaperPolicy(cfg)
+    rng = np.random.default_rng(0)
+    contexts, records, _ = collect_round(policy, problems, cfg, 0.5, rng, 4)
+    moved = [r for r in records if not np.array_equal(r.pose, contexts[r.episode].initial_pose)]
+    assert moved  # states away from their episode's start
+    record = moved[0]
+    ctx = contexts[record.episode]
+    once = batch_inputs([ctx], [record.pose], [record.level], cfg)
+    at_start = batch_inputs([ctx], [ctx.initial_pose], [record.level], get_config("tiny"))
+    now = batch_inputs([ctx], [record.pose], [record.level], get_config("tiny"))
+    assert torch.equal(once[0], at_start[0]) and not torch.equal(once[0], now[0])  # the source, embedded at the start
+    assert torch.equal(once[3], now[3])  # the residual branch sees the current pose
+    buffer = LabelledStates(10000, cfg)
+    buffer.add_episodes(contexts, records, None)
+    optimizer = torch.optim.Adam(policy.parameters(), lr=cfg.lr)
+    for _ in range(3):
+        imitation_step(policy, optimizer, buffer, cfg, rng)
+    path = save_checkpoint(tmp_path / "once.pt", policy)
+    assert ReaperRegistrar(checkpoint=path).source_embedding == "initial"  # the registrar follows its training
+    assert ReaperRegistrar(checkpoint=path, source_embedding="current").source_embedding == "current"
+
+
 @pytest.mark.parametrize("dagger_level_budget", [False, True])
 def test_dagger_rollouts_refine_after_the_level_budget_only_when_asked(problems, dagger_level_budget):
     torch.manual_seed(0)
@@ -139,7 +167,8 @@ def test_config_rejects_bad_values():
                                   ("sa_mlps", ((8, "a"), (16,)), "list of lists"), ("residual", 1, "true or false"),
                                   ("lr", float("nan"), "finite number"), ("checkpoint_every", 0, ">= 1"),
                                   ("episodes_per_round", 0, ">= 1"), ("seed", -1, ">= 0"), ("rl_lr", 0.0, "> 0"),
-                                  ("num_levels", 4, "magnitude levels"), ("exclude_categories", ("a", 3), "strings")]:
+                                  ("num_levels", 4, "magnitude levels"), ("exclude_categories", ("a", 3), "strings"),
+                                  ("source_embedding", "final", "source_embedding")]:
         with pytest.raises(ConfigError, match=message):
             get_config("tiny", **{field: value})
     assert get_config("tiny", lr=1, exclude_categories=("oven",)).lr == 1  # an integer is a number
