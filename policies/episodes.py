@@ -26,8 +26,8 @@ from policies.config import SOURCE_EMBEDDINGS
 from policies.heads import NONE
 from policies.model import PolicyOutput, ReaperPolicy
 
-__all__ = ["Problem", "SOURCE_EMBEDDINGS", "EpisodeContext", "make_context", "training_context", "expert_labels", "expert_soft_labels", "StepRecord", "EpisodeResult",
-           "run_episodes", "attach_encoder_indices", "step_state", "residual_inputs", "estimate_normals", "dense_copy", "LazyNormals", "problems_from_split", "perturbed_inits", "pose_errors"]
+__all__ = ["Problem", "EpisodeContext", "make_context", "training_context", "expert_labels", "expert_soft_labels", "StepRecord", "EpisodeResult",
+           "run_episodes", "moved_sources", "attach_encoder_indices", "step_state", "residual_inputs", "estimate_normals", "dense_copy", "LazyNormals", "problems_from_split", "perturbed_inits", "pose_errors"]
 
 
 @dataclass
@@ -360,8 +360,12 @@ class EpisodeResult:
     trajectories: list[list[np.ndarray]] | None = None
 
 
-def _moved(ctx: EpisodeContext, pose: np.ndarray) -> np.ndarray:
-    return ((ctx.net_source @ pose[:3, :3].T + pose[:3, 3] - ctx.centre) / ctx.problem.diagonal).astype(np.float32)
+def moved_sources(contexts: list[EpisodeContext], poses: list[np.ndarray]) -> torch.Tensor:
+    """The network's source clouds (B, N, 3), float32: each context's source points moved by its
+    target_T_source pose, centred and scaled as its target is."""
+    return torch.from_numpy(np.stack([
+        ((c.net_source @ p[:3, :3].T + p[:3, 3] - c.centre) / c.problem.diagonal).astype(np.float32)
+        for c, p in zip(contexts, poses)]))
 
 
 def attach_encoder_indices(policy, contexts: list[EpisodeContext], poses: list[np.ndarray]) -> tuple[list, list]:
@@ -370,7 +374,7 @@ def attach_encoder_indices(policy, contexts: list[EpisodeContext], poses: list[n
     ``target_idx``) so training batches of its states skip FPS and ball query. Returns the batched
     (source_idx, target_idx)."""
     target = torch.from_numpy(np.stack([c.net_target for c in contexts]))
-    source = torch.from_numpy(np.stack([_moved(c, pose) for c, pose in zip(contexts, poses)]))
+    source = moved_sources(contexts, poses)
     target_idx, source_idx = policy.encoder.indices(target), policy.encoder.indices(source)
     for i, c in enumerate(contexts):
         c.initial_pose = np.array(poses[i], dtype=float)
@@ -388,27 +392,27 @@ def _act(policy, contexts, states, net, n, source_idx, target_features, mode, st
     everyone = len(net) == n
     sel = slice(None) if everyone else torch.as_tensor(net)
     poses = [states[i].target_T_source for i in net]
-    encoded = encoded_cache[0]
-    if source_features is not None:
-        encoded = (net, poses, source_features[sel])
-    reuse = (step_fn is not None and encoded is not None and encoded[0] == net
-             and (source_features is not None or all(np.array_equal(a, b) for a, b in zip(encoded[1], poses))))
-    if not reuse and source_features is None:
-        source = torch.from_numpy(np.stack([_moved(contexts[i], pose) for i, pose in zip(net, poses)]))
     idx = source_idx if everyone else [(a[sel], b[sel]) for a, b in source_idx]
+    if source_features is not None:  # embedded once, at the initial poses
+        feats = source_features[sel]
+    elif step_fn is not None:  # a stop leaves every pose as it was: only the level (and the residual zoom) changes
+        encoded = encoded_cache[0]
+        if not (encoded is not None and encoded[0] == net and all(np.array_equal(a, b) for a, b in zip(encoded[1], poses))):
+            source = moved_sources([contexts[i] for i in net], poses)
+            encoded = encoded_cache[0] = (net, [pose.copy() for pose in poses], step_fn.encode(source, idx if idx else None))
+        feats = encoded[2]
+    else:
+        feats = policy.encode(moved_sources([contexts[i] for i in net], poses), idx if idx else None)[0]
     levels = torch.as_tensor([states[i].level for i in net])
     residual = None
     if policy.config.residual:
         residual = torch.from_numpy(np.stack([
             residual_inputs(contexts[i], pose, states[i].level, policy.config.level_scale, policy.coarse_radius)
             for i, pose in zip(net, poses)]))
-    if step_fn is not None:  # a stop leaves every pose as it was: only the level (and the residual zoom) changes
-        if not reuse:
-            encoded = encoded_cache[0] = (net, [pose.copy() for pose in poses], step_fn.encode(source, idx if idx else None))
-        rotation_logits, translation_logits = step_fn.heads(encoded[2], target_features[sel], levels, residual)
+    if step_fn is not None:
+        rotation_logits, translation_logits = step_fn.heads(feats, target_features[sel], levels, residual)
         out = PolicyOutput(rotation_logits, translation_logits, torch.zeros(len(net)))
     else:
-        feats = source_features[sel] if source_features is not None else policy.encode(source, idx if idx else None)[0]
         out = policy.heads_from_features(feats, target_features[sel], levels, residual)
     if mode == "sample":
         dist_r = torch.distributions.Categorical(logits=out.rotation_logits)
@@ -463,7 +467,7 @@ def run_episodes(policy: ReaperPolicy, contexts: list[EpisodeContext], inits: li
         target_features = policy.encode(target, target_idx or None)[0]
     source_features = None
     if source_embedding == "initial":
-        source = torch.from_numpy(np.stack([_moved(c, s.target_T_source) for c, s in zip(contexts, states)]))
+        source = moved_sources(contexts, [s.target_T_source for s in states])
         source_features = (step_fn.encode(source, source_idx or None) if step_fn is not None
                            else policy.encode(source, source_idx or None)[0])
     chamfer = [c.scorer(s.target_T_source) if c.scorer is not None else 0.0 for c, s in zip(contexts, states)]

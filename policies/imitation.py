@@ -15,8 +15,8 @@ import numpy as np
 import torch
 
 from policies.config import ReaperConfig
-from policies.episodes import (EpisodeContext, Problem, attach_encoder_indices, perturbed_inits, residual_inputs,
-                               run_episodes, training_context)
+from policies.episodes import (EpisodeContext, Problem, attach_encoder_indices, moved_sources, perturbed_inits,
+                               residual_inputs, run_episodes, training_context)
 from policies.heads import imitation_loss
 from policies.model import ReaperPolicy
 
@@ -117,8 +117,7 @@ def batch_inputs(contexts: list[EpisodeContext], poses: list[np.ndarray], levels
             raise ValueError("batch_inputs: source_embedding='initial' needs the contexts' initial poses "
                              "(attach_encoder_indices sets them)")
         embedded_at = [c.initial_pose for c in contexts]
-    source = np.stack([((c.net_source @ p[:3, :3].T + p[:3, 3] - c.centre) / c.problem.diagonal)
-                       for c, p in zip(contexts, embedded_at)]).astype(np.float32)
+    source = moved_sources(contexts, embedded_at)
     target = np.stack([c.net_target for c in contexts])
     residual = None
     if config.residual:
@@ -130,7 +129,7 @@ def batch_inputs(contexts: list[EpisodeContext], poses: list[np.ndarray], levels
                       for k in range(len(contexts[0].source_idx))]
         target_idx = [tuple(torch.cat([c.target_idx[k][j] for c in contexts]) for j in range(2))
                       for k in range(len(contexts[0].target_idx))]
-    return (torch.from_numpy(source), torch.from_numpy(target), torch.as_tensor(levels), residual,
+    return (source, torch.from_numpy(target), torch.as_tensor(levels), residual,
             source_idx, target_idx)
 
 

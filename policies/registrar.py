@@ -19,7 +19,8 @@ from artpose.errors import CheckpointError, ConfigError, RegistrationError
 from artpose.geometry import NearestNeighbours, bounding_box_diagonal, project_to_rigid
 from artpose.registration import RegistrationResult, alignment_scores, check_clouds
 from policies.checkpoint import DEFAULT_CHECKPOINT, POINT_CLOUD_CHECKPOINT, load_policy
-from policies.episodes import SOURCE_EMBEDDINGS, Problem, dense_copy, make_context, run_episodes
+from policies.config import SOURCE_EMBEDDINGS
+from policies.episodes import Problem, dense_copy, make_context, run_episodes
 from policies.inference import GreedyStep
 
 __all__ = ["ReaperRegistrar", "mean_pose"]
@@ -77,9 +78,8 @@ class ReaperRegistrar:
     source_embedding: "current" (the paper's state): the encoder embeds the source at its current
         pose every step; "initial": once, at the initial pose, like the target, so that only the
         residual branch sees the pose change. Default: the checkpoint's training value (the shipped
-        one: "current"). One encoder call per
-        episode instead of one per step: about 0.82x the time at the same accuracy with the shipped
-        checkpoint (7 levels, ``level_budget=2``: 0.85 instead of 0.86 deg on the test split;
+        one: "current"). One encoder call per episode instead of one per step: about 0.82x the
+        time at the same accuracy with the shipped checkpoint (7 levels, ``level_budget=2``: 0.85 instead of 0.86 deg on the test split;
         docs/reaper.md, "Source embedded once").
     """
 

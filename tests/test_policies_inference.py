@@ -136,7 +136,6 @@ def test_source_embedded_once_calls_the_encoder_once_per_episode_batch(tmp_path)
         def __init__(self, *args, **kwargs):
             super().__init__(*args, **kwargs)
             self.encodes = 0
-
             self.features = []  # the source embeddings the heads got
 
         def encode(self, *args):
@@ -158,6 +157,7 @@ def test_source_embedded_once_calls_the_encoder_once_per_episode_batch(tmp_path)
     assert sum(initial.steps_taken) > 3
     for a, b in zip(initial.trajectories, current.trajectories):  # the first step sees the same embedding
         assert len(a) > 1 and len(b) > 1 and np.array_equal(a[1], b[1])
+
     def rows_of_first(calls):  # whether every call's rows are rows of the first call (the initial poses')
         return all(any(torch.equal(row, start) for start in calls[0]) for f in calls[1:] for row in f)
 
