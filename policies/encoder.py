@@ -62,11 +62,16 @@ def _fps_numpy(xyz: np.ndarray, npoint: int, first: np.ndarray) -> np.ndarray:
     min_dist = np.full((batch, n), np.inf, dtype=xyz.dtype)
     farthest = first
     if batch * n * n <= _FPS_MATRIX_ELEMENTS:
-        sq = np.zeros((batch, n, n), dtype=xyz.dtype)  # sq[b, f, j]: from point f to point j
+        coords = np.ascontiguousarray(xyz.transpose(0, 2, 1))  # (B, 3, N): contiguous rows broadcast faster
+        sq = np.empty((batch, n, n), dtype=xyz.dtype)  # sq[b, f, j]: from point f to point j
+        diff = np.empty_like(sq)
         for k in range(3):
-            coord = xyz[:, :, k]
-            diff = coord[:, None, :] - coord[:, :, None]
-            sq += diff * diff
+            coord = coords[:, k]
+            out = sq if k == 0 else diff
+            np.subtract(coord[:, None, :], coord[:, :, None], out=out)
+            np.multiply(out, out, out=out)
+            if k:
+                np.add(sq, diff, out=sq)
         for i in range(npoint):
             idx[:, i] = farthest
             np.minimum(min_dist, sq[rows, farthest], out=min_dist)

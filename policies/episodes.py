@@ -375,7 +375,12 @@ def attach_encoder_indices(policy, contexts: list[EpisodeContext], poses: list[n
     (source_idx, target_idx)."""
     target = torch.from_numpy(np.stack([c.net_target for c in contexts]))
     source = moved_sources(contexts, poses)
-    target_idx, source_idx = policy.encoder.indices(target), policy.encoder.indices(source)
+    n = len(contexts)
+    if target.shape == source.shape:  # one batch for both: FPS and ball query treat every cloud on its own
+        both = policy.encoder.indices(torch.cat([target, source]))
+        target_idx, source_idx = [(a[:n], b[:n]) for a, b in both], [(a[n:], b[n:]) for a, b in both]
+    else:
+        target_idx, source_idx = policy.encoder.indices(target), policy.encoder.indices(source)
     for i, c in enumerate(contexts):
         c.initial_pose = np.array(poses[i], dtype=float)
         c.source_idx = [(a[i:i + 1], b[i:i + 1]) for a, b in source_idx]
