@@ -21,13 +21,13 @@ from scipy.spatial import cKDTree
 
 from artpose.actions import (STOP, ChamferScorer, MagnitudeSchedule, RegistrationState, StepSizes, apply_action,
                              candidate_poses, pose_distance, subsample, subsample_rows)
-from artpose.geometry import bounding_box_diagonal
+from artpose.geometry import bounding_box_diagonal, rotvec_to_matrix
 from policies.config import SOURCE_EMBEDDINGS
 from policies.heads import NONE
 from policies.model import PolicyOutput, ReaperPolicy
 
 __all__ = ["Problem", "EpisodeContext", "make_context", "training_context", "expert_labels", "expert_soft_labels", "StepRecord", "EpisodeResult",
-           "run_episodes", "moved_sources", "attach_encoder_indices", "step_state", "residual_inputs", "estimate_normals", "dense_copy", "LazyNormals", "problems_from_split", "perturbed_inits", "pose_errors"]
+           "run_episodes", "moved_sources", "gauss_newton_step", "polish_pose", "attach_encoder_indices", "step_state", "residual_inputs", "estimate_normals", "dense_copy", "LazyNormals", "problems_from_split", "perturbed_inits", "pose_errors"]
 
 
 @dataclass
@@ -245,14 +245,52 @@ def residual_inputs(ctx: EpisodeContext, pose: np.ndarray, level: int, level_sca
     out[:m, 0:3] = lever
     out[:m, 3:6] = plane / radius
     out[:m, 6:13] = np.tanh(np.concatenate([plane / zoom, torque / (0.3 * zoom), (r / zoom)[:, None]], axis=1))
-    # damped, robustly weighted Gauss-Newton step: J = [(x - c) x n, n], J d = -r
-    weight = 1.0 / (1.0 + (dist / (4 * zoom + 0.01)) ** 2)
-    weighted = (jac * weight[:, None]).T
-    jtj = weighted @ jac / m + damping * np.eye(6)
-    step = -np.linalg.solve(jtj, weighted @ r / m)
+    step = gauss_newton_step(jac, r, 1.0 / (1.0 + (dist / (4 * zoom + 0.01)) ** 2), damping)
     rot_step = float(ctx.steps.rotation_rad[level])
     out[m] = np.concatenate([np.tanh(step[:3] / rot_step), np.tanh(step[3:] / (zoom / 2)), np.tanh(10 * step), [1.0]])
     return out
+
+
+def gauss_newton_step(jac: np.ndarray, r: np.ndarray, weight: np.ndarray, damping: float) -> np.ndarray:
+    """The damped, weighted Gauss-Newton step d (6,) of point-to-plane residuals ``r`` (M,) with
+    Jacobian ``jac`` (M, 6) = [(x - c) x n, n]: (J^T W J / M + damping I) d = -J^T W r / M; d[:3] is a
+    rotation about c (radians), d[3:] a translation (the residuals' units)."""
+    weighted = (jac * weight[:, None]).T
+    jtj = weighted @ jac / len(r) + damping * np.eye(6)
+    return -np.linalg.solve(jtj, weighted @ r / len(r))
+
+
+def polish_pose(ctx: EpisodeContext, pose: np.ndarray, iterations: int, sigma: float = 0.005,
+                damping: float = 1e-6, tolerance: float = 1e-4) -> tuple[np.ndarray, int]:
+    """Point-to-plane Gauss-Newton refinement of ``pose`` (target_T_source) on the residual
+    branch's points: each iteration matches the residual target points, moved into the source
+    frame, to their nearest dense source points p (normals n), and solves
+    :func:`gauss_newton_step` for a motion of the source about its centroid c, with Cauchy weights
+    1 / (1 + (d / sigma)^2) of the match distances d. Lengths are in units of the source diagonal
+    (as the network's inputs). Stops after ``iterations`` or once a step is below ``tolerance``
+    (radians and diagonals). Returns the pose and the iterations run."""
+    pose = np.array(pose, dtype=float)
+    diag = ctx.problem.diagonal
+    net_target = ctx.net_target if ctx.residual_target is None else ctx.residual_target
+    if ctx.residual_target_cam is None:
+        ctx.residual_target_cam = net_target.astype(float) * diag + ctx.centre
+    points, pivot = ctx.dense_tree.data, ctx.pivot_source
+    for done in range(int(iterations)):
+        rotation, translation = pose[:3, :3], pose[:3, 3]
+        target_src = (ctx.residual_target_cam - translation) @ rotation
+        dist, nearest = ctx.dense_tree.query(target_src)
+        normals = ctx.dense_normals[nearest]
+        matched = points[nearest]
+        r = np.einsum("ij,ij->i", matched - target_src, normals) / diag
+        jac = np.concatenate([_cross((matched - pivot) / diag, normals), normals], axis=1)
+        step = gauss_newton_step(jac, r, 1.0 / (1.0 + (dist / (diag * sigma)) ** 2), damping)
+        # p -> Rot(w) (p - c) + c + diag * tau in the source frame, then the pose
+        turn = rotvec_to_matrix(step[:3])
+        pose[:3, 3] = rotation @ (pivot - turn @ pivot + diag * step[3:]) + translation
+        pose[:3, :3] = rotation @ turn
+        if np.abs(step).max() < tolerance:
+            return pose, done + 1
+    return pose, int(iterations)
 
 
 def _chamfer_gains(ctx: EpisodeContext, state: RegistrationState) -> np.ndarray:

@@ -20,7 +20,7 @@ from artpose.geometry import NearestNeighbours, bounding_box_diagonal, project_t
 from artpose.registration import RegistrationResult, alignment_scores, check_clouds
 from policies.checkpoint import DEFAULT_CHECKPOINT, POINT_CLOUD_CHECKPOINT, load_policy
 from policies.config import SOURCE_EMBEDDINGS
-from policies.episodes import Problem, dense_copy, make_context, run_episodes
+from policies.episodes import Problem, dense_copy, make_context, polish_pose, run_episodes
 from policies.inference import GreedyStep
 
 __all__ = ["ReaperRegistrar", "mean_pose"]
@@ -81,6 +81,15 @@ class ReaperRegistrar:
         one: "current"). One encoder call per episode instead of one per step: about 0.82x the
         time at the same accuracy with the shipped checkpoint (7 levels, ``level_budget=2``: 0.85 instead of 0.86 deg on the test split;
         docs/reaper.md, "Source embedded once").
+    polish: after the episode, at most this many point-to-plane Gauss-Newton iterations refine the
+        pose (:func:`policies.episodes.polish_pose`: the residual branch's target points matched to
+        the nearest dense source points and their normals, Cauchy weights of scale ``polish_sigma``
+        x the source diagonal; it stops early once a step is below 1e-4 rad / 1e-4 diagonal).
+        0 (default): the policy's own pose, the paper's method. With a polish the policy need only
+        close the coarse part of the error: ``levels=4, level_budget=2, source_embedding="initial",
+        polish=3`` is more accurate than the greedy agent in under a third of its time
+        (docs/reaper.md, "Polish"; each iteration costs about one KD-tree query of 512 points).
+    polish_sigma: scale of the polish's robust weights, a fraction of the source diagonal.
     """
 
     needs_init = True
@@ -92,7 +101,8 @@ class ReaperRegistrar:
                  inlier_frac: float = 0.02, level_budget: int | None = None, name: str = "reaper",
                  residual_points: int | None = None, trace: bool = True, ensemble: int = 1,
                  dense_points: int = 8192, point_cloud_checkpoint: str | Path | None = "auto",
-                 levels: int | None = None, source_embedding: str | None = None):
+                 levels: int | None = None, source_embedding: str | None = None, polish: int = 0,
+                 polish_sigma: float = 0.005):
         loaded = load_policy(checkpoint)
         self.policy, self.config = loaded.policy, loaded.config
         self.checkpoint = checkpoint
@@ -129,6 +139,13 @@ class ReaperRegistrar:
             raise ConfigError(f"ReaperRegistrar: source_embedding: expected one of {', '.join(SOURCE_EMBEDDINGS)}, "
                               f"got {source_embedding!r}")
         self.source_embedding = source_embedding
+        if isinstance(polish, bool) or not isinstance(polish, (int, np.integer)) or polish < 0:
+            raise ConfigError(f"ReaperRegistrar: expected polish, the most Gauss-Newton iterations after the episode, "
+                              f"an integer >= 0, got {polish!r}")
+        if not (isinstance(polish_sigma, (int, float)) and np.isfinite(polish_sigma) and polish_sigma > 0):
+            raise ConfigError(f"ReaperRegistrar: expected polish_sigma > 0 (a fraction of the source diagonal), "
+                              f"got {polish_sigma!r}")
+        self.polish, self.polish_sigma = int(polish), float(polish_sigma)
         self.name = name
         self._step = GreedyStep.for_policy(self.policy) if trace else GreedyStep(self.policy, trace=False)
         if point_cloud_checkpoint == "auto":
@@ -142,7 +159,7 @@ class ReaperRegistrar:
                 max_steps=max_steps, num_points=num_points, scale=scale, seed=seed, threads=threads,
                 inlier_frac=inlier_frac, level_budget=level_budget, name=name, residual_points=residual_points,
                 trace=trace, ensemble=ensemble, dense_points=dense_points, point_cloud_checkpoint=None, levels=levels,
-                source_embedding=source_embedding))
+                source_embedding=source_embedding, polish=polish, polish_sigma=polish_sigma))
         self._point_cloud: ReaperRegistrar | None = None
 
     def _dense_source(self, source: np.ndarray, normals: np.ndarray | None = None):
@@ -214,17 +231,19 @@ class ReaperRegistrar:
             pose = candidates[chosen]
             extras.update({"episode_poses": members, "hypothesis_chamfers": scores.tolist(),
                            "chosen": "mean" if chosen == len(members) else f"episode {chosen}"})
+        if self.polish:
+            pose, extras["polish_iterations"] = polish_pose(contexts[0], pose, self.polish, self.polish_sigma)
         chamfer, rmse, fitness = alignment_scores(NearestNeighbours(contexts[0].net_source), target, pose,
                                                   self.inlier_frac * diagonal)
         undone = [k for k, f in enumerate(finals) if not f.done]
         message = (f"step budget of {self.max_steps} policy steps spent at level "
                    f"{', '.join(str(finals[k].level) for k in undone)}" if undone else "")
-        trajectory = episode.trajectories[0] + ([pose] if self.ensemble > 1 else [])
+        trajectory = episode.trajectories[0] + ([pose] if self.ensemble > 1 or self.polish else [])
         return RegistrationResult(pose, not undone, max(episode.steps_taken), chamfer, rmse, fitness,
                                   time.perf_counter() - start, trajectory, message, extras)
 
     def __repr__(self) -> str:
         return (f"ReaperRegistrar(encoder={self.config.encoder!r}, max_steps={self.max_steps}, "
                 f"num_points={self.num_points}, levels={self.levels}, ensemble={self.ensemble}, "
-                f"source_embedding={self.source_embedding!r}, checkpoint={str(self.checkpoint or 'default')!r}, "
+                f"source_embedding={self.source_embedding!r}, polish={self.polish}, checkpoint={str(self.checkpoint or 'default')!r}, "
                 f"normals={self.config.normals!r})")

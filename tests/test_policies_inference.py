@@ -175,3 +175,76 @@ def test_source_embedded_once_calls_the_encoder_once_per_episode_batch(tmp_path)
     assert result.iterations > 0 and len(result.extras["episode_poses"]) == 2 and "source_embedding='initial'" in repr(registrar)
     with pytest.raises(ConfigError, match="source_embedding"):
         ReaperRegistrar(checkpoint=path, source_embedding="final")
+
+
+def _box_problem(seed: int = 0):
+    """Points on a 0.4 x 0.3 x 0.2 m box with their exact normals, and a partial, noisy view of it
+    (the three faces towards the camera) at a known pose."""
+    rng = np.random.default_rng(seed)
+    half = np.array([0.2, 0.15, 0.1])
+    axis = rng.integers(0, 3, 6000)
+    sign = rng.choice([-1.0, 1.0], 6000)
+    points = rng.uniform(-half, half, (6000, 3))
+    points[np.arange(6000), axis] = sign * half[axis]
+    normals = np.zeros((6000, 3))
+    normals[np.arange(6000), axis] = sign
+    from artpose.geometry import rotvec_to_matrix
+
+    truth = np.eye(4)
+    truth[:3, :3] = rotvec_to_matrix(np.array([0.3, -0.5, 0.2]))
+    truth[:3, 3] = [0.05, -0.02, 0.9]
+    seen = points[(sign < 0) & (axis < 3)][:800]
+    target = seen @ truth[:3, :3].T + truth[:3, 3] + rng.normal(0.0, 0.0005, seen.shape)
+    return Problem(points, target, truth), normals
+
+
+def test_polish_pose_closes_a_small_error_and_stops_at_its_tolerance():
+    from artpose.geometry import rotation_error_deg, rotvec_to_matrix
+    from policies.episodes import dense_copy, polish_pose
+
+    problem, normals = _box_problem()
+    rng = np.random.default_rng(0)
+    context = make_context(problem, 256, rng, dense=dense_copy(problem.source, 6000, rng, normals), residual_points=512)
+    start = problem.target_T_source.copy()
+    start[:3, :3] = rotvec_to_matrix(np.radians(2.0) * np.array([0.6, 0.0, 0.8])) @ start[:3, :3]
+    start[:3, 3] += [0.004, -0.003, 0.002]
+    assert rotation_error_deg(start, problem.target_T_source) > 1.9
+    pose, iterations = polish_pose(context, start, 20)
+    assert 1 < iterations < 20  # it stopped once the step fell below the tolerance
+    assert rotation_error_deg(pose, problem.target_T_source) < 0.1
+    assert np.linalg.norm(pose[:3, 3] - problem.target_T_source[:3, 3]) < 1e-3
+    assert np.allclose(pose[:3, :3] @ pose[:3, :3].T, np.eye(3), atol=1e-12) and np.array_equal(pose[3], [0, 0, 0, 1])
+    one, ran = polish_pose(context, start, 1)
+    assert ran == 1 and rotation_error_deg(one, problem.target_T_source) < rotation_error_deg(start, problem.target_T_source)
+    same, none = polish_pose(context, start, 0)
+    assert none == 0 and np.array_equal(same, start)
+
+
+def test_registrar_polish_refines_the_episode_pose(tmp_path):
+    from artpose.errors import ConfigError
+    from artpose.geometry import rotation_error_deg, rotvec_to_matrix
+    from artpose.registry import get_method
+    from policies.checkpoint import save_checkpoint
+    from policies.registrar import ReaperRegistrar
+
+    config, policy, problems, inits = _tiny_policy_and_problems()
+    path = save_checkpoint(tmp_path / "tiny.pt", policy)
+    d = demo_pair(0, num_source=512, num_target=256)
+    truth = d.true_target_T_source  # 3 deg off and one step of the untrained policy, then the polish
+    start = truth.copy()
+    start[:3, :3] = rotvec_to_matrix(np.radians(3.0) * np.array([0.0, 0.6, 0.8])) @ truth[:3, :3]
+    plain = ReaperRegistrar(checkpoint=path, max_steps=1).register(d.source, d.target, start)
+    polished = ReaperRegistrar(checkpoint=path, max_steps=1, polish=5).register(d.source, d.target, start)
+    assert "polish_iterations" not in plain.extras and 1 <= polished.extras["polish_iterations"] <= 5
+    assert np.array_equal(polished.trajectory[-2], plain.target_T_source)  # the same episode, then the polish
+    assert np.array_equal(polished.trajectory[-1], polished.target_T_source)
+    moved = rotation_error_deg(plain.target_T_source, truth)
+    assert moved > 1.0 and rotation_error_deg(polished.target_T_source, truth) < 0.6 * moved
+    assert polished.chamfer_m < plain.chamfer_m
+    for bad in (-1, True, 2.5):
+        with pytest.raises(ConfigError, match="polish"):
+            ReaperRegistrar(checkpoint=path, polish=bad)
+    with pytest.raises(ConfigError, match="polish_sigma"):
+        ReaperRegistrar(checkpoint=path, polish=2, polish_sigma=0.0)
+    registrar = get_method("reaper", checkpoint=str(path), levels=4, polish=3, polish_sigma=0.01).root_registrar
+    assert (registrar.levels, registrar.polish, registrar.polish_sigma) == (4, 3, 0.01) and "polish=3" in repr(registrar)

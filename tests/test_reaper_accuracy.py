@@ -25,6 +25,7 @@ MEASURED = {  # (ensemble, mesh normals given, other registrar options): (mean r
     (1, False, ()): (0.843, 0.594),  # no normals given: the point-cloud checkpoint reaper-pca.pt (measured 20:13 UTC, when it was the default)
     (1, True, (("levels", 7), ("level_budget", 2))): (0.583, 0.355),  # the faster variant of docs/reaper.md (measured 2026-12-14 01:04 UTC)
     (1, True, (("levels", 7), ("level_budget", 2), ("source_embedding", "initial"))): (0.595, 0.353),  # the source embedded once (measured 2026-12-25 02:26 UTC)
+    (1, True, (("levels", 4), ("level_budget", 2), ("source_embedding", "initial"), ("polish", 3))): (0.395, 0.316),  # four levels and a Gauss-Newton polish (2026-12-25 04:36 UTC; the same four levels unpolished: 1.801 / 0.525)
 }
 
 
