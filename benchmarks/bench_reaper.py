@@ -3,7 +3,7 @@
 Run:  OMP_NUM_THREADS=1 python benchmarks/bench_reaper.py [--split-dir data/builtin] [--split test]
           [--checkpoint NAME=PATH ...] [--max-steps 40,20,10] [--greedy] [--estimate reaper+gtsam,icp+gtsam]
           [--categories a,b] [--seeds 0,1,2] [--ensemble 1,3] [--levels 8,7,6] [--level-budget 2]
-          [--source-embedding current,initial] [--json out.json]
+          [--source-embedding current,initial] [--polish 0,5] [--greedy-polish 4:5] [--json out.json]
 
 Every row gets the same inputs per case: the root part's mesh sampled with ``--source-points``
 points and their triangles' normals (8192, what artpose.pipeline.Estimator gives the reaper
@@ -15,7 +15,10 @@ agent gets the object diagonal as its scale (as in bench_greedy.py); ReAPER norm
 source's bounding-box diagonal, as in training. Errors: rotation (degrees), centroid translation
 (% of the object diagonal); times per registration (ms, wall clock, one run per case: on a shared
 machine read them with the load average printed at the end). ``--estimate`` also times the whole
-``artpose.estimate`` (root + child solver) per case.
+``artpose.estimate`` (root + child solver) per case. ``--polish K`` adds ReAPER rows whose pose gets at
+most K point-to-plane Gauss-Newton iterations after the episode; ``--greedy-polish L:K`` adds a row of
+the greedy agent run over the first L levels only and then polished the same way (the same dense
+source, normals and residual target points as ReAPER's polish), to tell what the policy adds.
 """
 from __future__ import annotations
 
@@ -25,6 +28,7 @@ import json
 import os
 import sys
 import time
+from dataclasses import replace
 from functools import partial
 from pathlib import Path
 
@@ -48,6 +52,36 @@ def run_rows(registrar_factory, problems, give_normals: bool = True) -> list[dic
         elapsed, cpu = time.perf_counter() - start, time.process_time() - cpu_start
         rows.append(problem_row(case, source, target, truth, diagonal, init, result, [elapsed], [cpu]))
     return rows
+
+
+class PolishedGreedy:
+    """The greedy agent over the first ``levels`` magnitude levels, then :func:`policies.episodes.polish_pose`
+    with at most ``iterations`` steps on the context ReAPER's registrar would build (its dense source
+    of 8192 points with the given normals, 512 residual target points, seed 0)."""
+
+    needs_init = True
+    uses_source_normals = True
+
+    def __init__(self, levels: int, iterations: int, sigma: float | None, diagonal: float):
+        from artpose.actions import MagnitudeSchedule
+        from baselines.greedy import GreedyAgent
+
+        full = MagnitudeSchedule()
+        self.agent = GreedyAgent(scale=diagonal, schedule=MagnitudeSchedule(full.rotation_deg[:levels],
+                                                                            full.translation_frac[:levels]))
+        self.iterations, self.sigma = iterations, {} if sigma is None else {"sigma": sigma}
+
+    def register(self, source, target, init, source_normals=None):
+        from artpose.geometry import bounding_box_diagonal
+        from policies.episodes import Problem, dense_copy, make_context, polish_pose
+
+        start = time.perf_counter()
+        result = self.agent.register(source, target, init)
+        rng = np.random.default_rng(0)
+        problem = Problem(source, target, None, diagonal=max(bounding_box_diagonal(source), 1e-9))
+        context = make_context(problem, 256, rng, dense=dense_copy(source, 8192, rng, source_normals), residual_points=512)
+        pose, _ = polish_pose(context, result.target_T_source, self.iterations, **self.sigma)
+        return replace(result, target_T_source=pose, time_s=time.perf_counter() - start)
 
 
 def estimate_times(methods: list[tuple[str, str, dict]], split_dir: str, split: str, categories, passes: int = 1) -> dict:
@@ -86,6 +120,11 @@ def main() -> None:
                         "(the first ones of the schedule; default the checkpoint's 8): one row each")
     parser.add_argument("--source-embedding", default="current", help="comma-separated ReaperRegistrar "
                         "source_embedding values, one row each: current (every step) or initial (once)")
+    parser.add_argument("--polish", default="0", help="comma-separated ReaperRegistrar polish values (most "
+                        "Gauss-Newton iterations after the episode), one row each")
+    parser.add_argument("--polish-sigma", type=float, default=None, help="ReaperRegistrar polish_sigma (default its own)")
+    parser.add_argument("--greedy-polish", default="", help="comma-separated LEVELS:K: a greedy row over the first "
+                        "LEVELS levels, then polished with at most K Gauss-Newton iterations")
     parser.add_argument("--level-budget", type=int, default=None, help="moves per level before refining (default: the checkpoint's)")
     parser.add_argument("--num-points", type=int, default=None, help="points per cloud given to the network (default: the checkpoint's)")
     parser.add_argument("--residual-points", type=int, default=None, help="target points of the residual branch (default: the registrar's, 0 = num_points)")
@@ -122,24 +161,31 @@ def main() -> None:
     ensembles = [int(k) for k in args.ensemble.split(",") if k]
     level_counts = [int(x) for x in args.levels.split(",") if x] or [None]
     embeddings = [x for x in args.source_embedding.split(",") if x] or ["current"]
-    def reaper(path, budget, k, levels, embedding, diagonal):  # a fresh registrar per case, as run_rows expects
+    polishes = [int(x) for x in args.polish.split(",") if x] or [0]
+    sigma = {} if args.polish_sigma is None else {"polish_sigma": args.polish_sigma}
+
+    def reaper(path, budget, k, levels, embedding, polish, diagonal):  # a fresh registrar per case, as run_rows expects
         return ReaperRegistrar(checkpoint=path, max_steps=budget, level_budget=args.level_budget, num_points=args.num_points,
                                residual_points=args.residual_points, ensemble=k, levels=levels,
-                               source_embedding=embedding, **dense)
+                               source_embedding=embedding, polish=polish, **sigma, **dense)
 
     factories = {}
-    for (name, path), budget, k, levels, embedding in itertools.product(checkpoints, budgets, ensembles, level_counts,
-                                                                        embeddings):
+    for (name, path), budget, k, levels, embedding, polish in itertools.product(
+            checkpoints, budgets, ensembles, level_counts, embeddings, polishes):
         label = name if budget is None else f"{name} (max {budget} steps)"
         label += f", ensemble {k}" if k > 1 else ""
         label += f", {levels} levels" if levels is not None else ""
         label += ", source embedded once" if embedding == "initial" else ""
-        factories[label] = partial(reaper, path, budget, k, levels, embedding)
+        label += f", polish {polish}" if polish else ""
+        factories[label] = partial(reaper, path, budget, k, levels, embedding, polish)
     if args.greedy:
         from baselines.greedy import GreedyAgent
 
         greedy_options = {} if args.greedy_source_points is None else {"max_source_points": args.greedy_source_points}
         factories["greedy"] = lambda diag: GreedyAgent(scale=diag, **greedy_options)
+    for spec in [x for x in args.greedy_polish.split(",") if x]:
+        levels, k = (int(x) for x in spec.split(":"))
+        factories[f"greedy, {levels} levels, polish {k}"] = partial(PolishedGreedy, levels, k, args.polish_sigma)
     if args.interleave:  # case by case, every row in turn: a drift of the machine's speed hits all rows alike
         rows = {label: [] for label in factories}
         for problem in problems:
