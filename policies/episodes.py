@@ -197,6 +197,15 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=1)
 
 
+def _residual_targets(ctx: EpisodeContext) -> tuple[np.ndarray, np.ndarray]:
+    """The residual branch's target points: normalised (float32) and in the camera frame (metres,
+    float64; computed once per episode and kept in ``ctx.residual_target_cam``)."""
+    net_target = ctx.net_target if ctx.residual_target is None else ctx.residual_target
+    if ctx.residual_target_cam is None:
+        ctx.residual_target_cam = net_target.astype(float) * ctx.problem.diagonal + ctx.centre
+    return net_target, ctx.residual_target_cam
+
+
 def _residual_geometry(ctx: EpisodeContext, pose: np.ndarray) -> tuple:
     """The pose-dependent part of :func:`residual_inputs`: the nearest dense source point of every
     residual target point and what follows from it alone. Cached in ``ctx`` for the last pose, so a
@@ -206,10 +215,8 @@ def _residual_geometry(ctx: EpisodeContext, pose: np.ndarray) -> tuple:
         return cached[1]
     rotation, translation = pose[:3, :3], pose[:3, 3]
     diag = ctx.problem.diagonal
-    net_target = ctx.net_target if ctx.residual_target is None else ctx.residual_target
-    if ctx.residual_target_cam is None:  # constant over the episode
-        ctx.residual_target_cam = net_target.astype(float) * diag + ctx.centre
-    target_src = (ctx.residual_target_cam - translation) @ rotation  # into the source frame
+    net_target, target_cam = _residual_targets(ctx)
+    target_src = (target_cam - translation) @ rotation  # into the source frame
     dist, nearest = ctx.dense_tree.query(target_src)
     normals = ctx.dense_normals[nearest] @ rotation.T  # camera frame
     matched = ((ctx.dense_tree.data[nearest] @ rotation.T + translation) - ctx.centre) / diag
@@ -271,13 +278,11 @@ def polish_pose(ctx: EpisodeContext, pose: np.ndarray, iterations: int, sigma: f
     (radians and diagonals). Returns the pose and the iterations run."""
     pose = np.array(pose, dtype=float)
     diag = ctx.problem.diagonal
-    net_target = ctx.net_target if ctx.residual_target is None else ctx.residual_target
-    if ctx.residual_target_cam is None:
-        ctx.residual_target_cam = net_target.astype(float) * diag + ctx.centre
+    target_cam = _residual_targets(ctx)[1]
     points, pivot = ctx.dense_tree.data, ctx.pivot_source
     for done in range(int(iterations)):
         rotation, translation = pose[:3, :3], pose[:3, 3]
-        target_src = (ctx.residual_target_cam - translation) @ rotation
+        target_src = (target_cam - translation) @ rotation
         dist, nearest = ctx.dense_tree.query(target_src)
         normals = ctx.dense_normals[nearest]
         matched = points[nearest]
