@@ -17,6 +17,7 @@ import torch
 from artpose.actions import ChamferScorer, MagnitudeSchedule
 from artpose.errors import CheckpointError, ConfigError, RegistrationError
 from artpose.geometry import NearestNeighbours, bounding_box_diagonal, project_to_rigid
+from artpose.options import check_number
 from artpose.registration import RegistrationResult, alignment_scores, check_clouds
 from policies.checkpoint import DEFAULT_CHECKPOINT, POINT_CLOUD_CHECKPOINT, load_policy
 from policies.config import SOURCE_EMBEDDINGS
@@ -139,12 +140,8 @@ class ReaperRegistrar:
             raise ConfigError(f"ReaperRegistrar: source_embedding: expected one of {', '.join(SOURCE_EMBEDDINGS)}, "
                               f"got {source_embedding!r}")
         self.source_embedding = source_embedding
-        if isinstance(polish, bool) or not isinstance(polish, (int, np.integer)) or polish < 0:
-            raise ConfigError(f"ReaperRegistrar: expected polish, the most Gauss-Newton iterations after the episode, "
-                              f"an integer >= 0, got {polish!r}")
-        if not (isinstance(polish_sigma, (int, float)) and np.isfinite(polish_sigma) and polish_sigma > 0):
-            raise ConfigError(f"ReaperRegistrar: expected polish_sigma > 0 (a fraction of the source diagonal), "
-                              f"got {polish_sigma!r}")
+        check_number("polish", polish, integer=True, low=0)  # the most Gauss-Newton iterations after the episode
+        check_number("polish_sigma", polish_sigma, low=0, op=">")  # a fraction of the source diagonal
         self.polish, self.polish_sigma = int(polish), float(polish_sigma)
         self.name = name
         self._step = GreedyStep.for_policy(self.policy) if trace else GreedyStep(self.policy, trace=False)
