@@ -5,6 +5,8 @@ Poses are 4x4 float64 homogeneous matrices named ``a_T_b`` (the pose of frame b 
 """
 from __future__ import annotations
 
+from functools import cached_property
+
 import numpy as np
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
@@ -170,6 +172,12 @@ class NearestNeighbours:
     def __init__(self, points: np.ndarray):
         self.points = np.asarray(points, dtype=float)
         self.tree = cKDTree(self.points, balanced_tree=False)
+
+    @cached_property
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Corners (lower, upper) of the stored points' axis-aligned box: no point outside it lies
+        nearer to a stored point than to the box."""
+        return self.points.min(axis=0), self.points.max(axis=0)
 
     def query(self, queries: np.ndarray, workers: int = 1) -> tuple[np.ndarray, np.ndarray]:
         """Distances (metres) and indices of the nearest stored point for each query point."""

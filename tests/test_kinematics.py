@@ -42,6 +42,24 @@ def test_tree_poses_match_model_forward_kinematics(quirks_model):
     assert tree.subtree(1) == [1, 2, 3]
 
 
+def test_tree_poses_are_kept_for_the_same_values_and_recomputed_for_others(quirks_model):
+    """The factors of one graph evaluation share a forward kinematics: the same (root, q) returns the
+    same read-only arrays, other values fresh ones that match the model's own kinematics."""
+    tree = KinematicTree(quirks_model)
+    camera_T_root = make_pose(axis_angle_matrix(np.array([0.0, 0.6, 0.8]), 0.7), np.array([0.1, 0.0, 2.0]))
+    first = tree.poses(camera_T_root, Q_QUIRKS)
+    assert tree.poses(camera_T_root.copy(), Q_QUIRKS.copy())[0] is first[0]
+    with pytest.raises(ValueError):
+        first[0][1, 0, 3] = 5.0  # read-only: no caller can change what the next one gets
+    for q in (Q_QUIRKS_OFF_PRIOR, Q_QUIRKS):
+        camera_T_part, _ = tree.poses(camera_T_root, q)
+        expected = [camera_T_root @ T for T in quirks_model.part_poses(q)]
+        np.testing.assert_allclose(camera_T_part, np.stack(expected), atol=1e-12)
+    moved_root = camera_T_root.copy()
+    moved_root[0, 3] += 0.5
+    np.testing.assert_allclose(tree.poses(moved_root, Q_QUIRKS)[0][:, 0, 3] - first[0][:, 0, 3], 0.5, atol=1e-12)
+
+
 def _numerical_jacobians(tree, part, camera_T_root, q, x, n, y, scale, plane, eps=1e-6):
     pose = gtsam.Pose3(camera_T_root)
     root = np.zeros((len(part_residual(tree, part, camera_T_root, q, x, n, y, scale, plane)), 6))
@@ -479,6 +497,81 @@ def test_association_prefers_a_facing_point_and_marks_a_match_without_one_as_far
     some[2] = [0.0, 0.0, 1.0]  # the third nearest faces the camera
     dist, idx = associate(NearestNeighbours(points), some, observed, camera, k=6)
     assert idx.tolist() == [2] and dist == pytest.approx([1.9])
+
+
+def test_association_equals_the_rule_over_the_k_nearest_on_a_random_surface():
+    """The nearest point where it faces the camera, else the first facing one of the k nearest, else
+    the k-th: the same matches as taking the k nearest of every point (only the points whose nearest
+    faces away are looked up again)."""
+    from artpose.geometry import NearestNeighbours
+    from artpose.kinematics.gtsam_solver import associate
+
+    rng = np.random.default_rng(5)
+    points = rng.normal(size=(600, 3))
+    normals = rng.normal(size=(600, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    observed = points[rng.integers(0, 600, 300)] + 0.05 * rng.normal(size=(300, 3))
+    camera = np.array([0.3, -0.2, 6.0])
+    tree = NearestNeighbours(points)
+    for k in (1, 3, 6):
+        dist_k, idx_k = tree.tree.query(observed, k=k)
+        dist_k, idx_k = dist_k.reshape(len(observed), k), idx_k.reshape(len(observed), k)
+        facing = np.einsum("mki,mki->mk", normals[idx_k], camera - points[idx_k]) > 0
+        first = np.where(facing.any(axis=1), np.argmax(facing, axis=1), k - 1)
+        rows = np.arange(len(observed))
+        dist, idx = associate(tree, normals, observed, camera, k)
+        np.testing.assert_array_equal(idx, idx_k[rows, first])
+        np.testing.assert_array_equal(dist, dist_k[rows, first])
+        if k > 1:
+            assert 0 < np.count_nonzero(first) < len(observed)  # both branches taken
+
+
+def test_relabelling_hands_points_to_the_part_they_lie_on(quirks_model, monkeypatch):
+    """Door points labelled as the body join the door; the box test that skips the parts too far
+    to be nearer gives the same groups and matches as querying every part (an unbounded box)."""
+    from artpose.geometry import NearestNeighbours
+
+    solver = GtsamJointSolver()
+    samples = part_samples(quirks_model, solver.model_points, solver.seed)
+    tree = KinematicTree(quirks_model)
+    camera_T_root = make_pose(np.eye(3), np.array([0.0, 0.0, 2.0]))
+    camera_T_part, _ = tree.poses(camera_T_root, Q_QUIRKS)
+    rng = np.random.default_rng(2)
+
+    def on(part, count):
+        x = samples.points[part][rng.choice(len(samples.points[part]), count, replace=False)]
+        return x @ camera_T_part[part][:3, :3].T + camera_T_part[part][:3, 3] + 0.002 * rng.normal(size=(count, 3))
+
+    door = on(1, 20)
+    used = [np.concatenate([on(0, 60), door]), on(1, 60), np.zeros((0, 3)), on(3, 30)]
+    groups, matches = solver._associate_all(samples, used, camera_T_part, quirks_model.diagonal)
+    assert {tuple(p) for p in groups[1]} >= {tuple(p) for p in door}
+    assert sum(len(g) for g in groups) == 170
+    everywhere = (np.full(3, -np.inf), np.full(3, np.inf))
+    monkeypatch.setattr(NearestNeighbours, "bounds", property(lambda self: everywhere))
+    groups_all, matches_all = solver._associate_all(samples, used, camera_T_part, quirks_model.diagonal)
+    for a, b in zip(groups, groups_all):
+        np.testing.assert_array_equal(a, b)
+    assert [m[0] for m in matches] == [m[0] for m in matches_all]
+    for (_, idx, dist), (_, idx_all, dist_all) in zip(matches, matches_all):
+        np.testing.assert_array_equal(idx, idx_all)
+        np.testing.assert_array_equal(dist, dist_all)
+
+
+def test_truncated_scan_distances_equal_the_truncated_nearest_distances():
+    """Points farther than the truncation from the model's box are not looked up; the costs are the
+    same as truncating every nearest distance."""
+    from artpose.geometry import NearestNeighbours
+    from artpose.kinematics.scan import _truncated_distances
+
+    rng = np.random.default_rng(4)
+    tree = NearestNeighbours(rng.uniform(-1, 1, size=(500, 3)) * [1.0, 0.5, 0.1])
+    points = rng.uniform(-2, 2, size=(2000, 3))
+    nearest = tree.query(points)[0]
+    for truncate in (0.05, 0.3, 1.0):
+        assert 0 < np.count_nonzero(nearest < truncate) < len(points)
+        np.testing.assert_array_equal(_truncated_distances(tree, points, truncate), np.minimum(nearest, truncate))
+    np.testing.assert_array_equal(_truncated_distances(tree, points, np.inf), nearest)
 
 
 def test_initial_states_clip_bounded_joints_and_wrap_continuous_ones(quirks_model):

@@ -27,7 +27,7 @@ from functools import partial
 import gtsam
 import numpy as np
 
-from artpose.geometry import axis_angle_matrix, invert_pose, make_pose, matrix_to_rotvec, wrap_angle
+from artpose.geometry import axis_angle_matrix, invert_pose, make_pose, rotation_angle, wrap_angle
 from artpose.kinematics import KinematicSolution
 from artpose.kinematics.samples import observed_by_part, part_samples, subsample
 from artpose.kinematics.scan import (FreeSpace, feasible_state, free_space_scan, joint_candidates,
@@ -109,11 +109,10 @@ def part_residual(tree: KinematicTree, part: int, camera_T_root: np.ndarray, q: 
 
 
 def _part_error(tree, part, joints, x_part, normals_part, y_camera, scale, plane, this, values, jacobians):
-    keys = this.keys()
-    camera_T_root = values.atPose3(keys[0]).matrix()
-    q = np.zeros(tree.num_joints)
-    for key, j in zip(keys[1:], joints):
-        q[j] = values.atDouble(key)
+    # every joint state, not only the chain's: the factors of one evaluation then share one
+    # forward kinematics (KinematicTree.poses keeps its last result)
+    camera_T_root = values.atPose3(ROOT_KEY).matrix()
+    q = np.array([values.atDouble(_joint_key(j)) for j in range(tree.num_joints)])
     return part_residual(tree, part, camera_T_root, q, x_part, normals_part, y_camera, scale, plane, jacobians)
 
 
@@ -134,14 +133,20 @@ def associate(tree, normals: np.ndarray, points_part: np.ndarray, camera_in_part
     camera the k-th nearest is taken: its larger distance marks the match as doubtful, so the
     robust loss weighs it less and relabelling may hand the point to another part. (Taking the
     nearest instead was measured worse: docs/benchmarks.md, "Child parts and whole estimates".)"""
-    if k <= 1:
-        return tree.query(points_part)
+    dist, idx = tree.query(points_part)
     k = min(k, len(tree.points))
-    dist, idx = tree.tree.query(points_part, k=k)
-    facing = np.einsum("mki,mki->mk", normals[idx], camera_in_part - tree.points[idx]) > 0
-    first = np.where(facing.any(axis=1), np.argmax(facing, axis=1), k - 1)
-    rows = np.arange(len(points_part))
-    return dist[rows, first], idx[rows, first]
+    if k <= 1:
+        return dist, idx
+    # most nearest points face the camera: only the others need their k nearest
+    away = np.flatnonzero(np.einsum("mi,mi->m", normals[idx], camera_in_part - tree.points[idx]) <= 0)
+    if len(away):
+        dist_k, idx_k = tree.tree.query(points_part[away], k=k)
+        facing = np.einsum("mki,mki->mk", normals[idx_k], camera_in_part - tree.points[idx_k]) > 0
+        first = np.where(facing.any(axis=1), np.argmax(facing, axis=1), k - 1)
+        rows = np.arange(len(away))
+        dist, idx = dist.copy(), idx.copy()
+        dist[away], idx[away] = dist_k[rows, first], idx_k[rows, first]
+    return dist, idx
 
 
 _RANGES = (  # (fields, bound, ">" or ">="): GtsamJointSolver's numbers within their sense
@@ -389,7 +394,7 @@ class GtsamJointSolver:
                 settled = True
                 break
             new_q = wrap_states(model, new_q)
-            step_rot = float(np.linalg.norm(matrix_to_rotvec(camera_T_root[:3, :3].T @ new_root[:3, :3])))
+            step_rot = float(rotation_angle(camera_T_root[:3, :3].T @ new_root[:3, :3]))
             step_trans = float(np.linalg.norm(new_root[:3, 3] - camera_T_root[:3, 3]))
             step_q = float(np.max(np.abs(_state_steps(model, new_q, q)))) if len(q) else 0.0
             camera_T_root, q = new_root, new_q
@@ -459,9 +464,15 @@ class GtsamJointSolver:
                     if r == p:
                         continue
                     in_r = points @ part_T_camera[r][:3, :3].T + part_T_camera[r][:3, 3]
-                    d_r = samples.trees[r].tree.query(in_r, distance_upper_bound=float(best_d.max()))[0]
-                    better = d_r < best_d
-                    best_r[better], best_d[better] = r, d_r[better]
+                    # only points nearer to the box around r's model than to their best part so far can
+                    # be nearer to r's model
+                    lower, upper = samples.trees[r].bounds
+                    near = np.flatnonzero(np.linalg.norm(in_r - np.clip(in_r, lower, upper), axis=1) < best_d)
+                    if len(near) == 0:
+                        continue
+                    d_r = samples.trees[r].tree.query(in_r[near], distance_upper_bound=float(best_d[near].max()))[0]
+                    better = near[d_r < best_d[near]]
+                    best_r[better], best_d[better] = r, d_r[d_r < best_d[near]]
                 leave = np.flatnonzero(far)[best_r != p]
                 if len(leave) == 0:
                     continue

@@ -6,6 +6,8 @@ inside the right basin. Distances are truncated so a few mislabelled points cann
 """
 from __future__ import annotations
 
+from functools import cached_property
+
 import numpy as np
 
 from artpose.geometry import NearestNeighbours, invert_pose, transform_points, wrap_angle
@@ -41,6 +43,20 @@ def _camera_T_parts(model: ArticulatedObject, camera_T_root: np.ndarray, configu
     return np.stack([camera_T_root @ base_T[model.parts[p].frame_link] for p in parts], axis=1)
 
 
+def _truncated_distances(tree: NearestNeighbours, points: np.ndarray, truncate: float) -> np.ndarray:
+    """min(distance to the nearest tree point, truncate) of each point (M, 3); only the points nearer
+    than ``truncate`` to the box around the tree's points are looked up (at a wrong joint state most
+    are not)."""
+    if not np.isfinite(truncate):
+        return tree.tree.query(points)[0]
+    lower, upper = tree.bounds
+    dist = np.full(len(points), float(truncate))
+    near = np.flatnonzero(np.linalg.norm(points - np.clip(points, lower, upper), axis=1) < truncate)
+    if len(near):
+        dist[near] = np.minimum(tree.tree.query(points[near], distance_upper_bound=truncate)[0], truncate)
+    return dist
+
+
 def scan_joint(model: ArticulatedObject, part: int, camera_T_root: np.ndarray, q: np.ndarray,
                model_points: list[np.ndarray], model_trees: list[NearestNeighbours | None],
                observed: list[np.ndarray], scored_parts: list[int], count: int, truncate: float,
@@ -65,9 +81,7 @@ def scan_joint(model: ArticulatedObject, part: int, camera_T_root: np.ndarray, q
             continue
         part_T_camera = invert_pose(camera_T_part[:, s])
         in_part = observed[p][None] @ np.swapaxes(part_T_camera[:, :3, :3], 1, 2) + part_T_camera[:, None, :3, 3]
-        bound = truncate if np.isfinite(truncate) else np.inf
-        dist = model_trees[p].tree.query(in_part.reshape(-1, 3), distance_upper_bound=bound)[0]
-        dist = np.minimum(dist, truncate).reshape(in_part.shape[:2])  # (K, M)
+        dist = _truncated_distances(model_trees[p], in_part.reshape(-1, 3), truncate).reshape(in_part.shape[:2])  # (K, M)
         if two_sided:
             costs += dist.mean(axis=1)
             moved = transform_points(camera_T_part[:, s], model_points[p])  # (K, N, 3)
@@ -127,7 +141,7 @@ def whole_object_cost(model: ArticulatedObject, camera_T_root: np.ndarray, q: np
     total, count = 0.0, 0
     for s, p in enumerate(parts):
         in_part = transform_points(invert_pose(camera_T_part[s]), observed[p])
-        total += float(np.minimum(model_trees[p].query(in_part)[0], truncate).sum())
+        total += float(_truncated_distances(model_trees[p], in_part, truncate).sum())
         count += len(observed[p])
     return total / count
 
@@ -137,16 +151,31 @@ class FreeSpace:
     ranges. A model point facing the camera in front of an observed point on its ray would have
     hidden it, and one on a ray where nothing was observed would have been seen against the
     background (the object is assumed inside the view), so a joint state that puts a part there
-    is ruled out; it tells where an unseen part cannot be."""
+    is ruled out; it tells where an unseen part cannot be. The rays are built at the first query:
+    a solver makes one per observation, and most observations have no part that needs it."""
 
     def __init__(self, points_camera: np.ndarray, margin: float):
-        ranges = np.linalg.norm(points_camera, axis=1)
-        self.directions = points_camera / np.maximum(ranges, 1e-12)[:, None]
-        self.ranges = ranges
-        self.tree = NearestNeighbours(self.directions)
-        spacing = self.tree.tree.query(self.directions, k=2)[0][:, 1] if len(points_camera) > 1 else np.ones(1)
-        self.radius = 2.0 * float(np.median(spacing))
+        self.points_camera = np.asarray(points_camera, dtype=float)
         self.margin = margin
+
+    @cached_property
+    def ranges(self) -> np.ndarray:
+        return np.linalg.norm(self.points_camera, axis=1)
+
+    @cached_property
+    def directions(self) -> np.ndarray:
+        return self.points_camera / np.maximum(self.ranges, 1e-12)[:, None]
+
+    @cached_property
+    def tree(self) -> NearestNeighbours:
+        return NearestNeighbours(self.directions)
+
+    @cached_property
+    def radius(self) -> float:
+        """Twice the median angular spacing (unit-direction distance) of neighbouring observed rays."""
+        if len(self.points_camera) < 2:
+            return 2.0
+        return 2.0 * float(np.median(self.tree.tree.query(self.directions, k=2)[0][:, 1]))
 
     def _rays(self, points_camera: np.ndarray, normals_camera: np.ndarray):
         """Per point (..., N): whether its normal faces the camera, its range, whether an observed

@@ -64,6 +64,7 @@ class KinematicTree:
         self.children: list[list[int]] = [[] for _ in range(self.num_parts)]
         for p in range(1, self.num_parts):
             self.children[self.part_joint[p].parent_part].append(p)
+        self._last_poses: tuple | None = None
 
     def chain_joints(self, part: int) -> list[int]:
         """Joint indices (into q) that move ``part``, root side first."""
@@ -78,7 +79,13 @@ class KinematicTree:
 
     def poses(self, camera_T_root: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """camera_T_part (P, 4, 4) and camera_T_joint (P, 4, 4) of every part (the joint frame before
-        its motion; identity-free root entry equals the root pose)."""
+        its motion; identity-free root entry equals the root pose). Read-only arrays: the last call's
+        are kept and returned again for the same (camera_T_root, q) -- a factor graph evaluates every
+        part's factor at the same values in turn."""
+        camera_T_root = np.asarray(camera_T_root, dtype=float)
+        key = (camera_T_root.tobytes(), np.asarray(q, dtype=float).tobytes())
+        if self._last_poses is not None and self._last_poses[0] == key:
+            return self._last_poses[1]
         camera_T_part = np.empty((self.num_parts, 4, 4))
         camera_T_joint = np.empty((self.num_parts, 4, 4))
         camera_T_part[0] = camera_T_joint[0] = camera_T_root
@@ -94,6 +101,8 @@ class KinematicTree:
                 camera_T_part[p, :3, :3] = camera_T_joint[p, :3, :3]
                 camera_T_part[p, :3, 3] = camera_T_joint[p, :3, :3] @ (qj * pj.axis) + camera_T_joint[p, :3, 3]
             camera_T_part[p, 3] = (0.0, 0.0, 0.0, 1.0)
+        camera_T_part.flags.writeable = camera_T_joint.flags.writeable = False
+        self._last_poses = (key, (camera_T_part, camera_T_joint))
         return camera_T_part, camera_T_joint
 
     def point_jacobians(self, part: int, camera_T_root: np.ndarray, q: np.ndarray, points_part: np.ndarray,
