@@ -66,3 +66,20 @@ def test_shipped_reaper_root_accuracy_holds(problems, ensemble, with_normals, op
     assert len(rot) >= 36
     assert mean_rot <= _allowed(expected_rot, 0.05), f"mean root rotation {mean_rot:.3f} deg, measured {expected_rot:.3f}"
     assert mean_trans <= _allowed(expected_trans, 0.02), f"mean translation {mean_trans:.3f} %, measured {expected_trans:.3f}"
+
+
+def test_reaper_fast_registers_the_measured_fast_setting():
+    """`reaper-fast` is the guarded entry above: its registrar options are one of MEASURED's keys, and
+    its joint solve leaves out the half-turned root candidates (variants override either)."""
+    from artpose.registry import get_method
+    from policies.methods import FAST
+
+    registrar_options = tuple((k, v) for k, v in FAST.items() if k != "flip_candidates")
+    assert (1, True, registrar_options) in MEASURED
+    method = get_method("reaper-fast")
+    assert method.name == "reaper-fast" and method.child_solver.flip_candidates is False
+    for key, value in registrar_options:
+        assert getattr(method.root_registrar, key) == value
+    assert method.root_registrar.ensemble == 1
+    assert get_method("reaper-fast[polish=5;flip_candidates=true]").root_registrar.polish == 5
+    assert get_method("reaper-fast[flip_candidates=true]").child_solver.flip_candidates is True
