@@ -203,7 +203,7 @@ def test_reaper_methods_are_registered_and_estimate(split_dir, tmp_path):
     from policies.model import ReaperPolicy
 
     names = {m.name for m in list_methods()}
-    assert {"reaper", "reaper+gtsam", "reaper+energy"} <= names
+    assert {"reaper", "reaper+gtsam", "reaper+energy", "reaper-fast"} <= names
     ckpt = save_checkpoint(tmp_path / "tiny.pt", ReaperPolicy(get_config("tiny")))
     case = load_split(split_dir, "test")[0]
     model, obs, truth = case.load_model(), case.load_observation(), case.load_ground_truth()
@@ -217,7 +217,8 @@ def test_reaper_methods_are_registered_and_estimate(split_dir, tmp_path):
     from artpose.registry import get_method
     from policies.registrar import ReaperRegistrar
 
-    solvers = {"reaper": GtsamJointSolver, "reaper+gtsam": GtsamJointSolver, "reaper+energy": EnergySolver}
+    solvers = {"reaper": GtsamJointSolver, "reaper+gtsam": GtsamJointSolver, "reaper+energy": EnergySolver,
+               "reaper-fast": GtsamJointSolver}
     estimates = {}
     for method, solver in solvers.items():
         runner = get_method(method, checkpoint=ckpt, max_steps=4)
