@@ -175,9 +175,14 @@ class NearestNeighbours:
 
     @cached_property
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        """Corners (lower, upper) of the stored points' axis-aligned box: no point outside it lies
-        nearer to a stored point than to the box."""
+        """Corners (lower, upper) of the stored points' axis-aligned box."""
         return self.points.min(axis=0), self.points.max(axis=0)
+
+    def box_distances(self, queries: np.ndarray) -> np.ndarray:
+        """Distance (metres) from each query point (M, 3) to the stored points' box: a lower bound of
+        its nearest-neighbour distance, for skipping the points that cannot be near enough."""
+        lower, upper = self.bounds
+        return np.linalg.norm(queries - np.clip(queries, lower, upper), axis=-1)
 
     def query(self, queries: np.ndarray, workers: int = 1) -> tuple[np.ndarray, np.ndarray]:
         """Distances (metres) and indices of the nearest stored point for each query point."""

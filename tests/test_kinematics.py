@@ -113,8 +113,8 @@ def test_custom_factor_linearizes_to_the_analytic_jacobians(quirks_model):
     n /= np.linalg.norm(n, axis=1, keepdims=True)
     scale = np.ones(5)
     joints = tree.chain_joints(3)
-    factor = gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(5), [0, 1, 2, 3],
-                                partial(_part_error, tree, 3, joints, x, n, y, scale, True))
+    factor = gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(5), [0] + [1 + j for j in joints],
+                                partial(_part_error, tree, 3, x, n, y, scale, True))
     values = gtsam.Values()
     values.insert(0, gtsam.Pose3(camera_T_root))
     for j in range(3):

@@ -108,7 +108,7 @@ def part_residual(tree: KinematicTree, part: int, camera_T_root: np.ndarray, q: 
     return r
 
 
-def _part_error(tree, part, joints, x_part, normals_part, y_camera, scale, plane, this, values, jacobians):
+def _part_error(tree, part, x_part, normals_part, y_camera, scale, plane, this, values, jacobians):
     # every joint state, not only the chain's: the factors of one evaluation then share one
     # forward kinematics (KinematicTree.poses keeps its last result)
     camera_T_root = values.atPose3(ROOT_KEY).matrix()
@@ -466,13 +466,12 @@ class GtsamJointSolver:
                     in_r = points @ part_T_camera[r][:3, :3].T + part_T_camera[r][:3, 3]
                     # only points nearer to the box around r's model than to their best part so far can
                     # be nearer to r's model
-                    lower, upper = samples.trees[r].bounds
-                    near = np.flatnonzero(np.linalg.norm(in_r - np.clip(in_r, lower, upper), axis=1) < best_d)
+                    near = np.flatnonzero(samples.trees[r].box_distances(in_r) < best_d)
                     if len(near) == 0:
                         continue
                     d_r = samples.trees[r].tree.query(in_r[near], distance_upper_bound=float(best_d[near].max()))[0]
-                    better = near[d_r < best_d[near]]
-                    best_r[better], best_d[better] = r, d_r[d_r < best_d[near]]
+                    closer = d_r < best_d[near]
+                    best_r[near[closer]], best_d[near[closer]] = r, d_r[closer]
                 leave = np.flatnonzero(far)[best_r != p]
                 if len(leave) == 0:
                     continue
@@ -507,7 +506,7 @@ class GtsamJointSolver:
             joints = tree.chain_joints(p)
             keys = [ROOT_KEY] + [_joint_key(j) for j in joints]
             rows = len(idx) if plane else 3 * len(idx)
-            error = partial(_part_error, tree, p, joints, samples.points[p][idx], samples.normals[p][idx],
+            error = partial(_part_error, tree, p, samples.points[p][idx], samples.normals[p][idx],
                             used[p], scale, plane)
             graph.add(gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(rows), keys, error))
         # a weak root prior keeps the system well posed when the points are few or flat

@@ -49,9 +49,8 @@ def _truncated_distances(tree: NearestNeighbours, points: np.ndarray, truncate: 
     are not)."""
     if not np.isfinite(truncate):
         return tree.tree.query(points)[0]
-    lower, upper = tree.bounds
     dist = np.full(len(points), float(truncate))
-    near = np.flatnonzero(np.linalg.norm(points - np.clip(points, lower, upper), axis=1) < truncate)
+    near = np.flatnonzero(tree.box_distances(points) < truncate)
     if len(near):
         dist[near] = np.minimum(tree.tree.query(points[near], distance_upper_bound=truncate)[0], truncate)
     return dist
