@@ -79,8 +79,9 @@ class EpisodeContext:
     plane_points: np.ndarray | None = None
     """source-frame points (near the observation at the true pose) and their normals, (M, 2, 3):
     the 'plane' truth expert measures only their displacement along the normals."""
-    residual_target_cam: np.ndarray | None = None
-    """the residual branch's target points in the camera frame (metres), cached by :func:`residual_inputs`."""
+    residual_target_cam: tuple[np.ndarray, np.ndarray] | None = None
+    """the residual branch's target points, normalised (float64) and in the camera frame (metres),
+    cached by :func:`residual_inputs`."""
     residual_geometry: tuple | None = None
     """(pose, its nearest-neighbour geometry) of the last :func:`residual_inputs` call, for reuse at the same pose."""
     initial_pose: np.ndarray | None = None
@@ -122,10 +123,17 @@ class LazyNormals:
         return self[np.arange(self.tree.n)]
 
 
+def _dense_tree(points: np.ndarray) -> cKDTree:
+    """The residual branch's KD-tree: sliding-midpoint splits, nodes not shrunk to their points'
+    boxes (``compact_nodes=False``): the same nearest neighbours, built in about 0.85x the time
+    and queried in the same time on 8192 surface samples."""
+    return cKDTree(points, balanced_tree=False, compact_nodes=False)
+
+
 def estimate_normals(points: np.ndarray, k: int = 12) -> tuple[cKDTree, LazyNormals]:
     """A KD-tree over ``points`` and their unit normals (unoriented) from the PCA of k neighbours,
     computed on first read (:class:`LazyNormals`)."""
-    tree = cKDTree(points, balanced_tree=False)
+    tree = _dense_tree(points)
     return tree, LazyNormals(tree, k)
 
 
@@ -137,7 +145,7 @@ def dense_copy(source: np.ndarray, n: int, rng: np.random.Generator,
     rows = subsample_rows(len(source), n, rng)
     if normals is None:
         return estimate_normals(source[rows])
-    return cKDTree(source[rows], balanced_tree=False), np.asarray(normals, dtype=float)[rows]
+    return _dense_tree(source[rows]), np.asarray(normals, dtype=float)[rows]
 
 
 def make_context(problem: Problem, num_points: int, rng: np.random.Generator,
@@ -198,12 +206,18 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def _residual_targets(ctx: EpisodeContext) -> tuple[np.ndarray, np.ndarray]:
-    """The residual branch's target points: normalised (float32) and in the camera frame (metres,
-    float64; computed once per episode and kept in ``ctx.residual_target_cam``)."""
-    net_target = ctx.net_target if ctx.residual_target is None else ctx.residual_target
+    """The residual branch's target points: normalised (the float32 values, held as float64 so that
+    the arithmetic with float64 arrays skips a conversion per step) and in the camera frame (metres,
+    float64); both computed once per episode and kept in ``ctx.residual_target_cam``."""
     if ctx.residual_target_cam is None:
-        ctx.residual_target_cam = net_target.astype(float) * ctx.problem.diagonal + ctx.centre
-    return net_target, ctx.residual_target_cam
+        net_target = (ctx.net_target if ctx.residual_target is None else ctx.residual_target).astype(float)
+        ctx.residual_target_cam = (net_target, net_target * ctx.problem.diagonal + ctx.centre)
+    return ctx.residual_target_cam
+
+
+def _rows(normals: "LazyNormals | np.ndarray", idx: np.ndarray) -> np.ndarray:
+    """``normals[idx]``; an array's rows by ``np.take`` (the same rows, in under half the time of fancy indexing)."""
+    return np.take(normals, idx, axis=0) if isinstance(normals, np.ndarray) else normals[idx]
 
 
 def _residual_geometry(ctx: EpisodeContext, pose: np.ndarray) -> tuple:
@@ -218,8 +232,8 @@ def _residual_geometry(ctx: EpisodeContext, pose: np.ndarray) -> tuple:
     net_target, target_cam = _residual_targets(ctx)
     target_src = (target_cam - translation) @ rotation  # into the source frame
     dist, nearest = ctx.dense_tree.query(target_src)
-    normals = ctx.dense_normals[nearest] @ rotation.T  # camera frame
-    matched = ((ctx.dense_tree.data[nearest] @ rotation.T + translation) - ctx.centre) / diag
+    normals = _rows(ctx.dense_normals, nearest) @ rotation.T  # camera frame
+    matched = ((np.take(ctx.dense_tree.data, nearest, axis=0) @ rotation.T + translation) - ctx.centre) / diag
     r = np.einsum("ij,ij->i", matched - net_target, normals)
     plane = r[:, None] * normals
     centroid = ((rotation @ ctx.pivot_source + translation) - ctx.centre) / diag
@@ -251,7 +265,9 @@ def residual_inputs(ctx: EpisodeContext, pose: np.ndarray, level: int, level_sca
     out = np.empty((m + 1, 13), dtype=np.float32)  # float64 arithmetic, cast once per element
     out[:m, 0:3] = lever
     out[:m, 3:6] = plane / radius
-    out[:m, 6:13] = np.tanh(np.concatenate([plane / zoom, torque / (0.3 * zoom), (r / zoom)[:, None]], axis=1))
+    # torch's vectorised float64 tanh: within an ulp of numpy's, the same float32 values (tested), 1/3 of its time
+    zoomed = torch.from_numpy(np.concatenate([plane / zoom, torque / (0.3 * zoom), (r / zoom)[:, None]], axis=1))
+    out[:m, 6:13] = zoomed.tanh_().numpy()
     step = gauss_newton_step(jac, r, 1.0 / (1.0 + (dist / (4 * zoom + 0.01)) ** 2), damping)
     rot_step = float(ctx.steps.rotation_rad[level])
     out[m] = np.concatenate([np.tanh(step[:3] / rot_step), np.tanh(step[3:] / (zoom / 2)), np.tanh(10 * step), [1.0]])
@@ -284,8 +300,8 @@ def polish_pose(ctx: EpisodeContext, pose: np.ndarray, iterations: int, sigma: f
         rotation, translation = pose[:3, :3], pose[:3, 3]
         target_src = (target_cam - translation) @ rotation
         dist, nearest = ctx.dense_tree.query(target_src)
-        normals = ctx.dense_normals[nearest]
-        matched = points[nearest]
+        normals = _rows(ctx.dense_normals, nearest)
+        matched = np.take(points, nearest, axis=0)
         r = np.einsum("ij,ij->i", matched - target_src, normals) / diag
         jac = np.concatenate([_cross((matched - pivot) / diag, normals), normals], axis=1)
         step = gauss_newton_step(jac, r, 1.0 / (1.0 + (dist / (diag * sigma)) ** 2), damping)
@@ -509,15 +525,21 @@ def run_episodes(policy: ReaperPolicy, contexts: list[EpisodeContext], inits: li
     target = torch.from_numpy(np.stack([c.net_target for c in contexts]))
     # FPS / ball query only: the source features come each step
     source_idx, target_idx = attach_encoder_indices(policy, contexts, [s.target_T_source for s in states])
-    if step_fn is not None:  # the same features, through the (traced) step's encoder
-        target_features = step_fn.encode(target, target_idx or None)
-    else:
-        target_features = policy.encode(target, target_idx or None)[0]
+
+    def encode(clouds, idx):  # the same features through the (traced) step's encoder
+        return step_fn.encode(clouds, idx or None) if step_fn is not None else policy.encode(clouds, idx or None)[0]
+
     source_features = None
     if source_embedding == "initial":
         source = moved_sources(contexts, [s.target_T_source for s in states])
-        source_features = (step_fn.encode(source, source_idx or None) if step_fn is not None
-                           else policy.encode(source, source_idx or None)[0])
+        if source.shape == target.shape:  # one call for both: the encoder embeds every cloud of a batch on its own
+            both = encode(torch.cat([target, source]), [(torch.cat([a, c]), torch.cat([b, d]))
+                                                        for (a, b), (c, d) in zip(target_idx, source_idx)])
+            target_features, source_features = both[:n], both[n:]
+        else:
+            target_features, source_features = encode(target, target_idx), encode(source, source_idx)
+    else:
+        target_features = encode(target, target_idx)
     chamfer = [c.scorer(s.target_T_source) if c.scorer is not None else 0.0 for c, s in zip(contexts, states)]
     encoded_cache: list = [None]  # (episodes, their poses, source features) of step_fn's last encoding
     # greedy inference skips the network where the level budget forces the stop anyway

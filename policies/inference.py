@@ -3,11 +3,12 @@ as a traced TorchScript graph.
 
 At batch size 1 the network is small enough that PyTorch's per-module Python overhead costs more
 than the arithmetic; tracing the step removes most of it (about 1.0 -> 0.65 ms per step on this
-2-core CPU). The traced graph runs the same ATen operations on the same weights (it is not frozen
-or fused), so its logits equal the eager module's exactly and episodes take the same actions.
-Graphs are traced once per input shape and keep referencing the module's parameters;
-:meth:`GreedyStep.for_policy` shares them between every registrar of one (cached) policy, so the
-tracing is paid once per process and input shape, not per registrar.
+2-core CPU). The traced graph is frozen (``torch.jit.freeze``: the weights become constants of
+the graph, about 0.9x its time); it runs the same ATen operations on the same weights, so its
+logits equal the eager module's exactly and episodes take the same actions (tested). A change of
+the weights in place drops the graphs (:meth:`GreedyStep._check_weights`). Graphs are traced once
+per input shape; :meth:`GreedyStep.for_policy` shares them between every registrar of one (cached)
+policy, so the tracing is paid once per process and input shape, not per registrar.
 
 Tracing both graphs costs ~0.14 s and saves ~5 ms per registration (~40 graph calls), so it pays
 only after ~28 registrations. A shape is therefore run eagerly for its first ``trace_after`` calls
@@ -76,7 +77,7 @@ class _Traced:
             try:
                 with torch.no_grad(), warnings.catch_warnings():
                     warnings.simplefilter("ignore")  # TracerWarnings about constants
-                    graph = torch.jit.trace(self.module, args, check_trace=False)
+                    graph = torch.jit.freeze(torch.jit.trace(self.module, args, check_trace=False))
             except Exception as err:  # noqa: BLE001 - tracing is an optimisation only
                 log.warning("tracing the policy step failed (%s); running it eagerly", err)
                 self.trace = False
@@ -84,6 +85,11 @@ class _Traced:
             self.graphs[key] = graph
             self.calls.pop(key, None)
         return graph(*args)
+
+    def clear(self) -> None:
+        """Forget the graphs (traced again, after ``after`` more eager calls per shape)."""
+        self.graphs.clear()
+        self.calls.clear()
 
 
 class GreedyStep:
@@ -102,6 +108,20 @@ class GreedyStep:
         self.policy = policy
         self._encode = _Traced(_EncodeModule(policy), trace, trace_after)
         self._heads = _Traced(_HeadsModule(policy, bool(policy.config.residual)), trace, trace_after)
+        self._parameters = list(policy.parameters())
+        self._weights = self._weight_versions()
+
+    def _weight_versions(self) -> tuple[int, ...]:
+        return tuple(p._version for p in self._parameters)
+
+    def _check_weights(self) -> None:
+        """The graphs are frozen (the weights are constants in them): drop them once any weight of the
+        policy changed in place (an optimiser step, ``load_state_dict``), so no stale graph runs."""
+        versions = self._weight_versions()
+        if versions != self._weights:
+            self._encode.clear()
+            self._heads.clear()
+            self._weights = versions
 
     @property
     def trace(self) -> bool:
@@ -118,6 +138,9 @@ class GreedyStep:
         return step
 
     def encode(self, source: torch.Tensor, idx: list | None) -> torch.Tensor:
+        """Every episode embeds its target first, so the weights are checked here, once per episode
+        (or step) and not once per heads call."""
+        self._check_weights()
         return self._encode(source, *[t for pair in (idx or []) for t in pair])
 
     def heads(self, source_features: torch.Tensor, target_features: torch.Tensor, level: torch.Tensor,

@@ -129,3 +129,13 @@ def test_batched_chamfer_matches_per_candidate(mode):
     got = batched_chamfer(NearestNeighbours(src), NearestNeighbours(tgt), poses, mode=mode)
     want = [chamfer_distance(transform_points(p, src), tgt, mode=mode) for p in poses]
     np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12)
+
+
+def test_bounding_box_is_the_rows_min_and_max():
+    from artpose.geometry import bounding_box, bounding_box_diagonal
+
+    points = np.random.default_rng(4).normal(size=(1000, 3)) * [1.0, 5.0, 0.1]
+    lower, upper = bounding_box(points)
+    assert np.array_equal(lower, points.min(axis=0)) and np.array_equal(upper, points.max(axis=0))
+    assert bounding_box_diagonal(points) == float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
+    assert bounding_box_diagonal(points[:1]) == 0.0

@@ -153,7 +153,7 @@ def test_source_embedded_once_calls_the_encoder_once_per_episode_batch(tmp_path)
 
     once, every = Counting(policy, trace_after=0), Counting(policy, trace_after=0)
     initial, current = episodes(once, "initial"), episodes(every, "current")
-    assert once.encodes == 2 < every.encodes  # the targets' batch and the sources' batch, once each
+    assert once.encodes == 1 < every.encodes  # the targets and the sources in one batch, once
     assert sum(initial.steps_taken) > 3
     for a, b in zip(initial.trajectories, current.trajectories):  # the first step sees the same embedding
         assert len(a) > 1 and len(b) > 1 and np.array_equal(a[1], b[1])
@@ -248,3 +248,25 @@ def test_registrar_polish_refines_the_episode_pose(tmp_path):
         ReaperRegistrar(checkpoint=path, polish=2, polish_sigma=0.0)
     registrar = get_method("reaper", checkpoint=str(path), levels=4, polish=3, polish_sigma=0.01).root_registrar
     assert (registrar.levels, registrar.polish, registrar.polish_sigma) == (4, 3, 0.01) and "polish=3" in repr(registrar)
+
+
+def test_frozen_graphs_are_dropped_when_the_weights_change_in_place():
+    torch.manual_seed(0)
+    config = get_config("tiny", num_points=64)
+    policy = ReaperPolicy(config).eval()
+    rng = torch.Generator().manual_seed(1)
+    source, target = torch.rand(1, 64, 3, generator=rng), torch.rand(1, 64, 3, generator=rng)
+    level, res = torch.tensor([1]), torch.rand(1, 65, 13, generator=rng)
+    step = GreedyStep(policy, trace_after=0)
+    with torch.inference_mode():
+        _, idx = policy.encode(source)
+        before = step(source, idx, policy.encode(target)[0], level, res)
+        assert step._encode.graphs and step._heads.graphs
+        with torch.no_grad():
+            for p in policy.parameters():
+                p.mul_(1.5)
+        target_features = policy.encode(target)[0]
+        eager = policy.heads_from_features(policy.encode(source, idx)[0], target_features, level, res)
+        after = step(source, idx, target_features, level, res)  # re-traced on the new weights
+    assert not torch.equal(before[0], eager.rotation_logits)
+    assert torch.equal(after[0], eager.rotation_logits) and torch.equal(after[1], eager.translation_logits)

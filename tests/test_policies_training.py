@@ -477,6 +477,24 @@ def test_residual_inputs_at_a_repeated_pose_reuse_the_query_and_match_a_fresh_co
     assert cached.residual_geometry[1] is not geometry and np.array_equal(cached.residual_geometry[0], moved)
 
 
+
+def test_residual_inputs_zoomed_columns_are_numpy_tanh_in_float32(problems):
+    """The zoomed columns go through torch's float64 tanh; cast to float32 they are numpy's."""
+    from policies.episodes import residual_inputs
+
+    cfg = get_config("default")
+    for p in problems:
+        ctx = make_context(p, 128, np.random.default_rng(1), residual_points=256)
+        pose = p.target_T_source.copy()
+        pose[:3, 3] += 0.03 * p.diagonal
+        for level in range(8):
+            out = residual_inputs(ctx, pose, level, cfg.level_scale, 0.15)
+            _, r, plane, _, torque, _ = ctx.residual_geometry[1]
+            zoom = 2.0 * cfg.level_scale[level]
+            expected = np.tanh(np.concatenate([plane / zoom, torque / (0.3 * zoom), (r / zoom)[:, None]], axis=1))
+            assert np.array_equal(out[:-1, 6:13], expected.astype(np.float32))
+            assert np.abs(out[:-1, 6:13]).max() > 0.5  # not all near zero: the tanh is exercised
+
 def test_dense_copy_takes_given_normals_at_the_rows_subsample_draws(problems):
     from artpose.actions import subsample
     from policies.episodes import dense_copy, estimate_normals
