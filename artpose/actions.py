@@ -20,6 +20,7 @@ next finer level, and ends the episode when taken at the finest one. The state
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from functools import lru_cache
 
 import numpy as np
 
@@ -84,6 +85,16 @@ class MagnitudeSchedule:
                          np.asarray(self.translation_frac, dtype=float) * float(diagonal), float(diagonal))
 
 
+@lru_cache(maxsize=64)
+def _action_rotations(rotation_rad: tuple[float, ...]) -> np.ndarray:
+    """(L, 6, 3, 3) rotations of actions 0-5 at every level, read-only; the same schedule's are
+    computed once per process (every registration scales one)."""
+    angles = np.array(rotation_rad)[:, None] * _SIGNS[None, :]
+    rot = np.stack([axis_angle_matrix(_AXES[_AXIS_OF[a]], angles[:, a]) for a in range(6)], axis=1)
+    rot.setflags(write=False)
+    return rot
+
+
 @dataclass(frozen=True)
 class StepSizes:
     """A :class:`MagnitudeSchedule` in SI units for one object: rotation_rad (L,), translation_m (L,),
@@ -95,10 +106,7 @@ class StepSizes:
     _rotations: np.ndarray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
-        # (L, 6, 3, 3): rotations of actions 0-5 at every level
-        angles = self.rotation_rad[:, None] * _SIGNS[None, :]
-        rot = np.stack([axis_angle_matrix(_AXES[_AXIS_OF[a]], angles[:, a]) for a in range(6)], axis=1)
-        object.__setattr__(self, "_rotations", rot)
+        object.__setattr__(self, "_rotations", _action_rotations(tuple(np.asarray(self.rotation_rad, dtype=float).tolist())))
 
     @property
     def num_levels(self) -> int:
