@@ -30,10 +30,10 @@ class DistanceField:
     def __init__(self, tree: NearestNeighbours, voxel: float, margin: float, block: int = 4, max_cells: int = 128):
         if not (np.isfinite(voxel) and voxel > 0 and np.isfinite(margin) and margin >= 0 and block >= 1):
             raise ConfigError(f"DistanceField: expected voxel > 0, margin >= 0, block >= 1, got {voxel}, {margin}, {block}")
-        points = tree.points
+        lower, upper = tree.bounds
         self.tree, self.block = tree, int(block)
-        self.origin = points.min(axis=0) - margin
-        extent = points.max(axis=0) + margin - self.origin
+        self.origin = lower - margin
+        extent = upper + margin - self.origin
         self.voxel = float(max(voxel, extent.max() / max_cells))
         cells = np.ceil(extent / self.voxel).astype(np.int64)
         self.num_blocks = cells // self.block + 1
