@@ -427,13 +427,15 @@ def moved_sources(contexts: list[EpisodeContext], poses: list[np.ndarray]) -> to
         for c, p in zip(contexts, poses)]))
 
 
-def attach_encoder_indices(policy, contexts: list[EpisodeContext], poses: list[np.ndarray]) -> tuple[list, list]:
+def attach_encoder_indices(policy, contexts: list[EpisodeContext], poses: list[np.ndarray],
+                           source: torch.Tensor | None = None, target: torch.Tensor | None = None) -> tuple[list, list]:
     """The encoder's sampling and grouping indices (FPS, ball query) of the episodes' sources at
     ``poses`` and of their targets, one batch for all; kept in each context (``source_idx``,
     ``target_idx``) so training batches of its states skip FPS and ball query. Returns the batched
-    (source_idx, target_idx)."""
-    target = torch.from_numpy(np.stack([c.net_target for c in contexts]))
-    source = moved_sources(contexts, poses)
+    (source_idx, target_idx). ``source`` / ``target``: the network's clouds (:func:`moved_sources`
+    at ``poses``, the stacked ``net_target``), when the caller has them already."""
+    target = torch.from_numpy(np.stack([c.net_target for c in contexts])) if target is None else target
+    source = moved_sources(contexts, poses) if source is None else source
     n = len(contexts)
     if target.shape == source.shape:  # one batch for both: FPS and ball query treat every cloud on its own
         both = policy.encoder.indices(torch.cat([target, source]))
@@ -523,21 +525,22 @@ def run_episodes(policy: ReaperPolicy, contexts: list[EpisodeContext], inits: li
     records: list[StepRecord] = []
     trajectories = [[s.target_T_source] for s in states] if keep_trajectories else None
     target = torch.from_numpy(np.stack([c.net_target for c in contexts]))
+    initial = moved_sources(contexts, [s.target_T_source for s in states])
     # FPS / ball query only: the source features come each step
-    source_idx, target_idx = attach_encoder_indices(policy, contexts, [s.target_T_source for s in states])
+    source_idx, target_idx = attach_encoder_indices(policy, contexts, [s.target_T_source for s in states],
+                                                    initial, target)
 
     def encode(clouds, idx):  # the same features through the (traced) step's encoder
         return step_fn.encode(clouds, idx or None) if step_fn is not None else policy.encode(clouds, idx or None)[0]
 
     source_features = None
     if source_embedding == "initial":
-        source = moved_sources(contexts, [s.target_T_source for s in states])
-        if source.shape == target.shape:  # one call for both: the encoder embeds every cloud of a batch on its own
-            both = encode(torch.cat([target, source]), [(torch.cat([a, c]), torch.cat([b, d]))
-                                                        for (a, b), (c, d) in zip(target_idx, source_idx)])
+        if initial.shape == target.shape:  # one call for both: the encoder embeds every cloud of a batch on its own
+            both = encode(torch.cat([target, initial]), [(torch.cat([a, c]), torch.cat([b, d]))
+                                                         for (a, b), (c, d) in zip(target_idx, source_idx)])
             target_features, source_features = both[:n], both[n:]
         else:
-            target_features, source_features = encode(target, target_idx), encode(source, source_idx)
+            target_features, source_features = encode(target, target_idx), encode(initial, source_idx)
     else:
         target_features = encode(target, target_idx)
     chamfer = [c.scorer(s.target_T_source) if c.scorer is not None else 0.0 for c, s in zip(contexts, states)]
