@@ -186,8 +186,8 @@ class ReaperRegistrar:
         if normals.shape != source.shape or not np.all(np.isfinite(normals)):
             raise RegistrationError(f"source_normals: expected finite normals of shape {source.shape} (one per "
                                     f"source point), got shape {normals.shape}")
-        squared = np.einsum("ij,ij->i", normals, normals)  # |n|^2 within 2e-3 of 1: |n| within 1e-3
-        if np.any(np.abs(squared - 1.0) > 2e-3):
+        squared = np.einsum("ij,ij->i", normals, normals)  # |n| within 1e-3 of 1, tested on |n|^2
+        if np.any((squared < (1.0 - 1e-3) ** 2) | (squared > (1.0 + 1e-3) ** 2)):
             length = np.sqrt(squared)
             raise RegistrationError("source_normals: expected unit vectors, found lengths from "
                                     f"{length.min():.3g} to {length.max():.3g}")
