@@ -28,13 +28,25 @@ def _root(verbose: bool = typer.Option(False, "--verbose", "-v", help="Log at IN
 
 # ---------------------------------------------------------------- methods and estimate (artpose.pipeline)
 @app.command("methods")
-def methods_cmd() -> None:
-    """List the registered methods, one line each."""
+def methods_cmd(
+    name: Optional[str] = typer.Argument(None, help="A method: print its whole configuration (every field's value, default and meaning)."),
+    set_fields: Optional[list[str]] = typer.Option(None, "--set", help="KEY=VALUE override (dotted key, e.g. registrar.polish=5; repeatable), shown applied."),
+) -> None:
+    """List the registered methods, one line each; or print one method's configuration."""
     from artpose.registry import list_methods
 
-    for spec in list_methods():
-        mode = "refine+global" if spec.global_mode else "refine"
-        typer.echo(f"{spec.name:<28} [{mode}] {spec.description}")
+    if name is None:
+        for spec in list_methods():
+            mode = "refine+global" if spec.global_mode else "refine"
+            typer.echo(f"{spec.name:<28} [{mode}] {spec.description}")
+        return
+    from artpose.configuration import describe, parse_assignments
+    from artpose.methods import method_config
+    from artpose.registry import method_spec
+
+    spec = method_spec(name)
+    typer.echo(f"{spec.name}: {spec.description}\n")
+    typer.echo(describe(method_config(name, parse_assignments(set_fields or []))))
 
 
 # ---- estimate (artpose.pipeline)
@@ -42,7 +54,8 @@ def methods_cmd() -> None:
 def estimate_cmd(
     model: Path = typer.Argument(..., help="A .urdf file or a PartNet-Mobility folder (its mobility.urdf)."),
     observations: list[Path] = typer.Argument(..., help="Observation .npz files (points, labels, link_names, optional init_root_pose)."),
-    method: str = typer.Option("icp+gtsam", "--method", "-m", help="A registered method (`artpose methods`)."),
+    method: str = typer.Option("auto", "--method", "-m", help="A registered method (`artpose methods`); auto: reaper-fast from an init, keypoint without one."),
+    set_fields: Optional[list[str]] = typer.Option(None, "--set", help="KEY=VALUE override of the method's configuration (dotted key, e.g. registrar.polish=5; repeatable; `artpose methods NAME` lists the keys)."),
     output: Optional[Path] = typer.Option(None, "--output", "-o", help="OUT.json for one observation."),
     output_dir: Optional[Path] = typer.Option(None, "--output-dir", help="Write DIR/<obs stem>.json per observation."),
 ) -> None:
@@ -52,8 +65,10 @@ def estimate_cmd(
 
     from tqdm import tqdm
 
+    from artpose.configuration import parse_assignments
     from artpose.pipeline import estimate_files
 
+    overrides = parse_assignments(set_fields or [])
     # made after the first observation (so a refused run prints no bar), and only on a terminal
     # (disable=None), so a captured stderr holds nothing but the final lines
     bars: list[tqdm] = []
@@ -65,7 +80,7 @@ def estimate_cmd(
             bars[0].update(done - bars[0].n)
 
     try:
-        results = estimate_files(model, observations, method, output, output_dir, progress=progress)
+        results = estimate_files(model, observations, method, output, output_dir, progress=progress, **overrides)
     finally:
         for bar in bars:
             bar.close()

@@ -1,13 +1,16 @@
-"""Methods found by name.
+"""Methods found by name, and the configuration kinds they are made of.
 
 A method is a factory returning an object with ``estimate(model, observation) -> Estimate``
-(see :mod:`artpose.pipeline`). Packages register theirs through the ``artpose.methods`` entry-point
-group (a callable taking no arguments that calls :func:`register_method`), or by calling
-:func:`register_method` on import. The library never imports those packages by name.
+(see :mod:`artpose.pipeline`). The named methods are presets of typed configurations
+(:mod:`artpose.methods`, ``methods.toml``); their factories take overrides by dotted key. Packages
+register the kinds those presets use (:func:`register_kind`) through the ``artpose.methods``
+entry-point group (a callable taking no arguments), and may add methods of their own with
+:func:`register_method`. The library never imports those packages by name.
 """
 from __future__ import annotations
 
 import difflib
+import importlib
 import inspect
 import logging
 import re
@@ -18,7 +21,7 @@ from typing import Any
 
 from artpose.errors import ConfigError, MethodNotFoundError
 
-__all__ = ["MethodSpec", "register_method", "get_method", "method_spec", "list_methods", "load_plugins", "parse_method",
+__all__ = ["MethodSpec", "register_method", "register_kind", "kind_class", "get_method", "method_spec", "list_methods", "load_plugins", "parse_method",
            "accepted_options", "check_method"]
 
 log = logging.getLogger(__name__)
@@ -35,11 +38,17 @@ class MethodSpec:
     global_mode: bool = False
     family: str = ""
 
+    @property
+    def config(self) -> Any:
+        """The method's configuration value (a preset's), or None for a plain factory."""
+        return getattr(self.factory, "config", None)
+
     def __repr__(self) -> str:
         return f"MethodSpec({self.name!r}, global_mode={self.global_mode})"
 
 
 _METHODS: dict[str, MethodSpec] = {}
+_KINDS: dict[tuple[str, str], Any] = {}
 _PLUGINS_LOADED = False
 _NAME = re.compile(r"[A-Za-z0-9_.+\-]+")
 
@@ -55,12 +64,38 @@ def register_method(name: str, factory: Callable[..., Any], description: str, *,
     _METHODS[name] = MethodSpec(name, factory, description, global_mode, family)
 
 
+def register_kind(role: str, kind: str, target: type | str) -> None:
+    """Make configuration class ``target`` (or its ``"module:Class"`` path, imported on first use)
+    the kind ``kind`` of ``role``: "method" (a whole method, ``build(name)``), "registrar" (a root
+    registrar, ``build(seed)``) or "children" (a child solver dataclass)."""
+    if role not in ("method", "registrar", "children"):
+        raise ConfigError(f"register_kind: expected role 'method', 'registrar' or 'children', got {role!r}")
+    _KINDS[(role, kind)] = target
+
+
+def kind_class(role: str, kind: str) -> type:
+    """The configuration class registered as ``kind`` of ``role``."""
+    load_plugins()
+    target = _KINDS.get((role, kind))
+    if target is None:
+        known = sorted(k for r, k in _KINDS if r == role)
+        raise ConfigError(f"{role} kind {kind!r}: expected one of {', '.join(known) or 'none registered'}")
+    if isinstance(target, str):
+        module, _, attr = target.partition(":")
+        target = getattr(importlib.import_module(module), attr)
+        _KINDS[(role, kind)] = target
+    return target
+
+
 def load_plugins() -> None:
-    """Call every ``artpose.methods`` entry point once."""
+    """Register the core's kinds and every preset, then call every ``artpose.methods`` entry point once."""
     global _PLUGINS_LOADED
     if _PLUGINS_LOADED:
         return
     _PLUGINS_LOADED = True
+    from artpose.methods import register_core
+
+    register_core()
     for ep in sorted(entry_points(group="artpose.methods"), key=lambda e: e.name):
         try:
             ep.load()()
@@ -83,8 +118,13 @@ def method_spec(name: str) -> MethodSpec:
 
 
 def accepted_options(spec: MethodSpec) -> list[str] | None:
-    """The option names ``spec``'s factory accepts, the keyword parameters of its signature; None
-    when it takes ``**options`` (unknown until it is built: :func:`get_method` reports a rejected one)."""
+    """The option keys ``spec``'s factory accepts: a preset's configuration keys (dotted), else the
+    keyword parameters of the factory's signature; None when it takes ``**options`` (unknown until
+    it is built: :func:`get_method` reports a rejected one)."""
+    if spec.config is not None:
+        from artpose.configuration import leaves
+
+        return [key for key, _, _ in leaves(spec.config)]
     try:
         params = list(inspect.signature(spec.factory).parameters.values())
     except (TypeError, ValueError):  # a builtin or C callable without a signature
@@ -107,6 +147,14 @@ def check_method(name: str, **options: Any) -> tuple[MethodSpec, dict[str, Any]]
     base, own = parse_method(name)
     spec = method_spec(base)
     merged = {**options, **own}
+    if spec.config is not None:  # the configuration checks keys and values itself
+        from artpose.configuration import apply_overrides
+
+        try:
+            apply_overrides(spec.config, merged)
+        except ConfigError as exc:
+            raise ConfigError(f"method {name!r}: {exc}") from None
+        return spec, merged
     accepted = accepted_options(spec)
     unknown = sorted(set(merged) - set(accepted)) if accepted is not None else []
     if unknown:
@@ -116,26 +164,21 @@ def check_method(name: str, **options: Any) -> tuple[MethodSpec, dict[str, Any]]
 
 def get_method(name: str, **options: Any) -> Any:
     """Build the method registered under ``name``, or a variant ``name[key=value;...]`` whose own
-    options (:func:`parse_method`) win over ``options``; an option the factory does not accept
-    raises ConfigError."""
+    options (:func:`parse_method`) win over ``options``; an unknown key or a bad value raises
+    ConfigError (a preset's configuration checks them before anything is built)."""
     spec, merged = check_method(name, **options)
+    if spec.config is not None or not merged:
+        return spec.factory(**merged)
     try:
         return spec.factory(**merged)
-    except TypeError as exc:  # an option passed on through **options to a callee that lacks it, or one the
-        # method fixes itself (an alias's name, a row's solver): "got multiple values for argument 'x'"
-        found = re.search(r"unexpected keyword argument '(\w+)'", str(exc))
-        if found is not None and found.group(1) in merged:
-            raise _unknown_options(name, [found.group(1)], accepted_options(spec), f" ({exc})") from None
-        fixed = re.search(r"multiple values for (?:keyword )?argument '(\w+)'", str(exc))
-        if fixed is not None and fixed.group(1) in merged:
-            raise ConfigError(f"method {name!r}: option {fixed.group(1)!r} is set by the method itself; "
-                              "expected it left out") from None
-        raise
+    except TypeError as exc:  # a plain factory taking **options: its callee refused one
+        raise ConfigError(f"method {name!r}: its factory refused the options "
+                          f"{', '.join(map(repr, sorted(merged)))} ({exc})") from None
 
 
 def parse_method(spec: str) -> tuple[str, dict[str, Any]]:
-    """``name`` or ``name[key=value;key=value]`` (a variant: options given to the method's
-    factory, e.g. ``icp+gtsam[kernel_scale=1e9;robust_kernel=none]`` or ``reaper[ensemble=3]``)
+    """``name`` or ``name[key=value;key=value]`` (a variant: overrides of the method's configuration
+    by dotted or bare key, e.g. ``reaper-fast[registrar.polish=5]`` or ``icp+gtsam[kernel_scale=1e9]``)
     -> (name, options). Values are numbers, true/false, none, or text."""
     spec = spec.strip()
     if not spec.endswith("]") or "[" not in spec:

@@ -1,57 +1,92 @@
-"""Registers the learned methods: ``reaper`` (= ``reaper+gtsam``), ``reaper+gtsam``, ``reaper+energy``,
-``reaper-fast`` (:data:`FAST`: the policy over its four coarsest levels, a Gauss-Newton polish, the joint
-solve without half-turned root candidates; docs/reaper.md, "reaper-fast").
+"""The learned methods' configuration: :class:`ReaperRegistrarConfig`, the ``reaper`` registrar kind.
 
-Entry point ``artpose.methods`` -> :func:`register`. Factories import lazily, so listing methods
-does not load torch. Options the :class:`~policies.registrar.ReaperRegistrar` takes (``checkpoint``, ``max_steps``, ``seed``,
-``ensemble``, ``levels``, ``source_embedding``, ...; all but ``name``) go to it, ``root_points`` to the
-Estimator; the rest to the child solver.
+Entry point ``artpose.methods`` -> :func:`register`. The named methods that use it (``reaper``,
+``reaper+gtsam``, ``reaper+energy``, ``reaper-fast``) are presets in ``artpose/methods.toml``.
+Nothing here imports torch: the registrar is made by ``build``.
 """
 from __future__ import annotations
 
-import inspect
-from functools import partial
-from typing import Any
+from dataclasses import dataclass, fields
+from typing import Any, ClassVar
 
-__all__ = ["register", "make_reaper", "FAST"]
+from artpose.errors import ConfigError
+from artpose.options import check_number
 
-ROOT_POINTS = 8192
-"""root-part model samples the Estimator gives the policy (the other methods get 1024): the
-residual branch's point-to-plane residuals need a dense source (docs/reaper.md, "Dense source")."""
+__all__ = ["register", "ReaperRegistrarConfig"]
 
-
-FAST = {"levels": 4, "level_budget": 2, "source_embedding": "initial", "polish": 3, "flip_candidates": False}
-"""``reaper-fast``'s options (any of them can be overridden, ``reaper-fast[polish=5]``): the registrar's
-first four magnitude levels at two steps each, the source embedded once, at most three point-to-plane
-Gauss-Newton iterations after the episode; the GTSAM joint solve started from the policy's root and
-the observation's init only (a policy that refines an init within 30 degrees does not end half turned
-round: on the built-in test and val splits the flips never won, and every estimate came out the same)."""
+SOURCE_EMBEDDINGS = ("current", "initial")
 
 
-def make_reaper(solver: str = "gtsam", name: str | None = None, **options: Any):
-    """An Estimator of the ReAPER root registrar and a child solver ('gtsam' or 'energy')."""
-    from artpose.kinematics import EnergySolver, GtsamJointSolver
-    from artpose.pipeline import Estimator
-    from policies.registrar import ReaperRegistrar
+@dataclass(frozen=True)
+class ReaperRegistrarConfig:
+    """The trained ReAPER policy registering the root part from the init
+    (:class:`policies.registrar.ReaperRegistrar`); none means the checkpoint's own value."""
 
-    takes = set(inspect.signature(ReaperRegistrar).parameters) - {"name"}  # the Estimator's name is the method's
-    registrar = ReaperRegistrar(**{k: options.pop(k) for k in sorted(takes & set(options))})
-    root_points = options.pop("root_points", ROOT_POINTS)
-    child = GtsamJointSolver(**options) if solver == "gtsam" else EnergySolver(**options)
-    return Estimator(registrar, child, name or f"reaper+{solver}", root_points=root_points)
+    checkpoint: str | None = None
+    """checkpoint path; none: the shipped policies/checkpoints/reaper-default.pt"""
+    max_steps: int | None = None
+    """policy steps at most (each up to one rotation and one translation move); none: the checkpoint's"""
+    levels: int | None = None
+    """magnitude levels an episode runs, the first ones of the MDP's schedule; none: all of the
+    checkpoint's; fewer end at a coarser step (faster, less accurate without a polish)"""
+    level_budget: int | None = None
+    """moves per level before the agent refines itself (0: only when the network says none twice);
+    none: the checkpoint's"""
+    source_embedding: str | None = None
+    """"current" (the paper's state: the source embedded at its pose every step) or "initial"
+    (embedded once per episode); none: the checkpoint's"""
+    polish: int = 0
+    """point-to-plane Gauss-Newton iterations at most after the episode (0: the policy's own pose)"""
+    polish_sigma: float = 0.005
+    """scale of the polish's Cauchy weights, a fraction of the source diagonal"""
+    num_points: int | None = None
+    """points per cloud given to the network; none: the checkpoint's"""
+    residual_points: int | None = None
+    """target points of the residual branch (0: num_points); none: the checkpoint's"""
+    dense_points: int = 8192
+    """source points of the residual branch's dense copy (its point-to-plane residuals)"""
+    ensemble: int = 1
+    """episodes run side by side on their own subsamples; the lowest-chamfer answer or their mean wins"""
+    point_cloud_checkpoint: str | None = "auto"
+    """the policy of calls without source normals when the main one was trained with mesh normals:
+    "auto" (the shipped PCA-normal policy with the shipped checkpoint), a path, or none"""
+    scale: float | None = None
+    """object size in metres for normalisation and step sizes; none: the source's diagonal"""
+    threads: int = 1
+    """torch threads while registering"""
+    inlier_frac: float = 0.02
+    """inlier distance of the reported fitness, a fraction of the scale"""
+
+    needs_init: ClassVar[bool] = True
+
+    def __post_init__(self) -> None:
+        for name in ("max_steps", "levels", "num_points"):
+            check_number(name, getattr(self, name), integer=True, low=1, allow_none=True)
+        for name in ("level_budget", "residual_points"):
+            check_number(name, getattr(self, name), integer=True, low=0, allow_none=True)
+        check_number("polish", self.polish, integer=True, low=0)
+        check_number("polish_sigma", self.polish_sigma, low=0, op=">")
+        check_number("dense_points", self.dense_points, integer=True, low=16)
+        check_number("ensemble", self.ensemble, integer=True, low=1)
+        check_number("threads", self.threads, integer=True, low=1)
+        check_number("scale", self.scale, low=0, op=">", allow_none=True)
+        check_number("inlier_frac", self.inlier_frac, low=0, op=">")
+        if self.source_embedding not in (None, *SOURCE_EMBEDDINGS):
+            raise ConfigError(f"source_embedding: expected one of {', '.join(SOURCE_EMBEDDINGS)} or none, "
+                              f"got {self.source_embedding!r}")
+        for name in ("checkpoint", "point_cloud_checkpoint"):
+            if getattr(self, name) is not None and not isinstance(getattr(self, name), str):
+                raise ConfigError(f"{name}: expected a path string or none, got {getattr(self, name)!r}")
+
+    def build(self, seed: int) -> Any:
+        from policies.registrar import ReaperRegistrar
+
+        options = {f.name: getattr(self, f.name) for f in fields(self)}
+        return ReaperRegistrar(**options, seed=seed)
 
 
 def register() -> None:
-    from artpose.registry import register_method
+    """Register the ``reaper`` registrar kind."""
+    from artpose.registry import register_kind
 
-    register_method("reaper", partial(make_reaper, "gtsam", "reaper"),
-                    "ReAPER: learned PointNet++ policy in the 12-action MDP (root), GTSAM joint solve (children) "
-                    "(= reaper+gtsam)",
-                    family="learned")
-    register_method("reaper+gtsam", partial(make_reaper, "gtsam"),
-                    "ReAPER policy (root) + GTSAM factor graph over root pose and joint states", family="learned")
-    register_method("reaper+energy", partial(make_reaper, "energy"),
-                    "ReAPER policy (root) + the paper's per-child chamfer energy (Eq. 3)", family="learned")
-    register_method("reaper-fast", partial(make_reaper, "gtsam", "reaper-fast", **FAST),
-                    "ReAPER policy over its 4 coarsest levels + a Gauss-Newton polish (root), GTSAM joint solve "
-                    "without half-turned root candidates (children)", family="learned")
+    register_kind("registrar", "reaper", ReaperRegistrarConfig)

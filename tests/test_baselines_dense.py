@@ -65,7 +65,7 @@ def test_fixed_options_and_seeds_of_the_registered_rows():
 
     with pytest.raises(ConfigError, match="'name' is set by the method"):
         get_method("icp[name=x]")
-    with pytest.raises(ConfigError, match="'solver' is set by the method"):
+    with pytest.raises(ConfigError, match="unknown 'solver'"):  # dense+gtsam and dense+lsq are two presets
         get_method("dense[solver=lsq]")
     fpfh = get_method("fpfh-ransac+icp", seed=7)
     assert fpfh.root_registrar.global_registrar.seed == 7 and fpfh.child_solver.seed == 7

@@ -113,7 +113,7 @@ def test_evaluate_refuses_a_variant_option_the_method_lacks_before_any_case(spli
     # a factory passing **options on undeclared: built once up front, so its TypeError stops the run too
     register_method("test-kwargs", lambda **options: ShiftedInitMethod(**options), "test-shift by **options (tests)")
     result = _evaluate(split, tmp_path / "b", "--methods", "test-kwargs[bogus=1]")
-    assert isinstance(result.exception, ConfigError) and "unknown 'bogus'" in str(result.exception)
+    assert isinstance(result.exception, ConfigError) and "refused the options 'bogus'" in str(result.exception)
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
     _ok(_evaluate(split, tmp_path / "c", "--methods", "test-kwargs[shift=0.01]"))
     records = [json.loads(line) for line in (tmp_path / "c" / "results.jsonl").read_text().splitlines()]

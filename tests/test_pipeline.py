@@ -11,7 +11,7 @@ from artpose.geometry import matrix_to_rotvec, rotation_error_deg
 from artpose.kinematics import EnergySolver, GtsamJointSolver
 from artpose.pipeline import Estimate, Estimator, estimate_files
 from artpose.registration import RegistrationResult
-from artpose.registry import list_methods, method_spec
+from artpose.registry import get_method, list_methods, method_spec
 from kinematics_helpers import synthetic_observation
 
 Q = np.array([0.9, 0.005, 1.2])
@@ -107,15 +107,13 @@ def test_method_combos_are_registered():
 
 
 def test_estimate_with_a_registered_method(quirks_model):
-    from baselines.methods import make_estimator
-
     obs, truth = synthetic_observation(quirks_model, Q, seed=1, init_error=(np.radians(15), 0.03))
     result = artpose.estimate(quirks_model, obs, method="icp+gtsam")
     assert result.method == "icp+gtsam"
     assert rotation_error_deg(result.camera_T_link["base"], truth.camera_T_link["base"]) < 1.5
     assert abs(np.degrees(result.joints["joint_0"] - Q[0])) < 1.5
     # options go to the child solver or the registrar by name
-    estimator = make_estimator("icp", "gtsam", max_outer=2)
+    estimator = get_method("icp+gtsam", max_outer=2)
     assert estimator.child_solver.max_outer == 2 and estimator.name == "icp+gtsam"
 
 

@@ -436,12 +436,12 @@ def test_dense_points_subsample_the_registrars_source_and_are_checked(tmp_path, 
 
 
 def test_reaper_methods_give_the_policy_a_dense_root_source():
-    from policies.methods import ROOT_POINTS, make_reaper
+    from artpose.registry import get_method
 
-    assert make_reaper("energy").root_points == ROOT_POINTS == 8192
-    assert make_reaper("gtsam", root_points=2048).root_points == 2048
+    assert get_method("reaper+energy").root_points == 8192
+    assert get_method("reaper+gtsam", root_points=2048).root_points == 2048
     with pytest.raises(ConfigError, match="root_points"):
-        make_reaper("gtsam", root_points=0)
+        get_method("reaper+gtsam", root_points=0)
 
 
 def test_reaper_method_options_reach_the_registrar_and_the_child_solver():

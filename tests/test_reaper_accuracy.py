@@ -71,10 +71,15 @@ def test_shipped_reaper_root_accuracy_holds(problems, ensemble, with_normals, op
 def test_reaper_fast_registers_the_measured_fast_setting():
     """`reaper-fast` is the guarded entry above: its registrar options are one of MEASURED's keys, and
     its joint solve leaves out the half-turned root candidates (variants override either)."""
+    from artpose.configuration import leaves
+    from artpose.methods import method_config
     from artpose.registry import get_method
-    from policies.methods import FAST
 
-    registrar_options = tuple((k, v) for k, v in FAST.items() if k != "flip_candidates")
+    fast, default = method_config("reaper-fast"), method_config("reaper+gtsam")
+    changed = {k for (k, v, _), (_, d, _) in zip(leaves(fast), leaves(default)) if v != d}
+    assert changed == {"registrar.levels", "registrar.level_budget", "registrar.source_embedding", "registrar.polish",
+                       "children.flip_candidates"}
+    registrar_options = tuple((k, getattr(fast.registrar, k)) for k in ("levels", "level_budget", "source_embedding", "polish"))
     assert (1, True, registrar_options) in MEASURED
     method = get_method("reaper-fast")
     assert method.name == "reaper-fast" and method.child_solver.flip_candidates is False

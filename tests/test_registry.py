@@ -37,7 +37,7 @@ def test_an_unknown_variant_option_is_a_config_error_naming_the_valid_ones():
 
     register_method("unit-test-undeclared", undeclared, "passes **options on")
     assert get_method("unit-test-undeclared[scale=4]") == 4
-    with pytest.raises(ConfigError, match="unknown 'bogus'"):
+    with pytest.raises(ConfigError, match="its factory refused the options 'bogus'"):
         get_method("unit-test-undeclared[bogus=1]")
 
 

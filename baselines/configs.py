@@ -1,0 +1,228 @@
+"""Configurations of the classical methods: one frozen dataclass per registrar and per whole method.
+
+Each validates itself when made (a bad value raises ConfigError naming the field) by building what
+it configures, and builds it with ``build``: registrars take the method's seed, whole methods its
+name. Registered as kinds by :func:`baselines.methods.register`; the named methods that use them
+are presets in ``artpose/methods.toml``.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+__all__ = ["IcpConfig", "KissConfig", "GreedyConfig", "FpfhConfig", "FpfhIcpConfig", "DenseMethodConfig",
+           "KeypointMethodConfig"]
+
+
+def _registrar_options(config: Any) -> dict[str, Any]:
+    return {f.name: getattr(config, f.name) for f in dataclasses.fields(config)}
+
+
+@dataclass(frozen=True)
+class IcpConfig:
+    """Open3D ICP from the init (:class:`baselines.icp.Open3DICP`)."""
+
+    variant: str = "point-to-plane"
+    """"point-to-plane" (model normals from ``normal_neighbours`` nearest points) or "point-to-point"."""
+    robust_kernel: str | None = "tukey"
+    """loss of the point-to-plane stages: "tukey", "huber" or none (plain least squares)."""
+    scale: float | None = None
+    """object size in metres that distances are relative to; none: the source cloud's diagonal."""
+    max_iterations: int | None = None
+    """ICP iterations at most over all stages; none: the stages' sum."""
+    tolerance_deg: float = 0.05
+    """convergence: the last iteration turned the pose less than this (degrees) ..."""
+    tolerance: float = 1e-3
+    """... and moved it less than this fraction of the scale."""
+    normal_neighbours: int = 20
+    """nearest points of each model normal estimate (point-to-plane)."""
+    direction: str = "target-to-source"
+    """correspondences from each observed point to the model ("target-to-source") or back."""
+    max_points: int | None = 1024
+    """observed points used at most (even stride); none keeps all."""
+    divergence_ratio: float | None = 1.1
+    """a final pose whose chamfer exceeds this times the best visited one is replaced by it; none: off."""
+    restart_deg: float | None = None
+    """a run that did not converge restarts from six starts turned by +-this angle (degrees); none: off."""
+
+    needs_init: ClassVar[bool] = True
+
+    def __post_init__(self) -> None:
+        self.build(0)
+
+    def build(self, seed: int) -> Any:
+        from baselines.icp import Open3DICP
+
+        return Open3DICP(**_registrar_options(self))
+
+
+@dataclass(frozen=True)
+class KissConfig:
+    """KISS-ICP's registration from the init (:class:`baselines.kiss.KissICPRegistrar`)."""
+
+    scale: float | None = None
+    """object size in metres that voxels are relative to; none: the source cloud's diagonal."""
+    max_iterations: int | None = None
+    """KISS-ICP iterations at most over all stages; none: the stages' sum."""
+    chunk: int = 2
+    """KISS-ICP iterations per call; a chunk moving the pose less than the tolerances ends a stage."""
+    max_points_per_voxel: int = 10
+    """points kept per voxel of the model's map."""
+    tolerance_deg: float = 0.1
+    """a chunk turning the pose less than this (degrees) ..."""
+    tolerance: float = 1e-3
+    """... and moving it less than this fraction of the scale ends its stage."""
+    max_threads: int = 1
+    """KISS-ICP's threads."""
+    frame_voxel: float = 1.0
+    """voxel of the observed frame's downsampling, relative to the stage's voxel."""
+    direction: str = "target-to-source"
+    """the map is made of the model ("target-to-source") or of the observed points."""
+
+    needs_init: ClassVar[bool] = True
+
+    def __post_init__(self) -> None:
+        self.build(0)
+
+    def build(self, seed: int) -> Any:
+        from baselines.kiss import KissICPRegistrar
+
+        return KissICPRegistrar(**_registrar_options(self))
+
+
+@dataclass(frozen=True)
+class GreedyConfig:
+    """Greedy chamfer descent over the MDP's 12 moves (:class:`baselines.greedy.GreedyAgent`)."""
+
+    max_steps: int = 400
+    """moves at most; running out gives converged false."""
+    chamfer_mode: str = "target-to-source"
+    """the descended cost: "target-to-source" (minimal at the true pose of a partial view) or "two-sided"."""
+    num_points: int | tuple[int, ...] | None = None
+    """observed points scored per candidate move, one count or one per magnitude level; none: 256 on
+    the coarse half of the levels, 1024 on the fine half."""
+    max_source_points: int = 4096
+    """model points in the nearest-neighbour structure."""
+    distance: str = "field"
+    """"field" (a distance field, target-to-source only) or "exact" (KD-tree)."""
+    field_resolution: tuple[float, ...] | None = None
+    """voxels per scale of the distance field, one per level (0: exact at that level); none: 16 on
+    the first two levels, 32 after."""
+    scale: float | None = None
+    """object size in metres the moves are scaled by; none: the source cloud's diagonal."""
+    inlier_frac: float = 0.02
+    """inlier distance of the reported fitness, a fraction of the scale."""
+
+    needs_init: ClassVar[bool] = True
+
+    def __post_init__(self) -> None:
+        self.build(0)
+
+    def build(self, seed: int) -> Any:
+        from baselines.greedy import GreedyAgent
+
+        return GreedyAgent(**_registrar_options(self), seed=seed)
+
+
+@dataclass(frozen=True)
+class FpfhConfig:
+    """FPFH features + RANSAC global registration (:class:`baselines.fpfh.FPFHRansac`)."""
+
+    scale: float | None = None
+    """object size in metres; none: the source cloud's diagonal."""
+    voxel: float = 0.05
+    """downsampling voxel, a fraction of the scale; feature radii and thresholds follow it."""
+    max_iterations: int = 100_000
+    """RANSAC hypotheses at most."""
+    confidence: float = 0.999
+    """RANSAC's stopping confidence."""
+    min_fitness: float = 0.3
+    """a best pose with a smaller inlier fraction is reported as not converged."""
+    mutual_filter: bool = False
+    """keep only mutual feature matches."""
+    threads: int = 1
+    """Open3D threads of RANSAC (1: the same seed gives the same pose; 0: Open3D's default)."""
+
+    needs_init: ClassVar[bool] = False
+
+    def __post_init__(self) -> None:
+        self.build(0)
+
+    def build(self, seed: int) -> Any:
+        from baselines.fpfh import FPFHRansac
+
+        return FPFHRansac(seed, **_registrar_options(self))
+
+
+@dataclass(frozen=True)
+class FpfhIcpConfig:
+    """A global FPFH+RANSAC pose refined by point-to-plane ICP (:class:`artpose.registration.GlobalThenLocal`)."""
+
+    fpfh: FpfhConfig = field(default_factory=FpfhConfig)
+    """the global registration"""
+    icp: IcpConfig = field(default_factory=IcpConfig)
+    """the local refinement from its pose"""
+
+    needs_init: ClassVar[bool] = False
+
+    def build(self, seed: int) -> Any:
+        from artpose.registration import GlobalThenLocal
+
+        return GlobalThenLocal(self.fpfh.build(seed), self.icp.build(seed))
+
+
+@dataclass(frozen=True)
+class DenseMethodConfig:
+    """Dense FPFH correspondences, per-part RANSAC, joint-constrained refinement
+    (:class:`baselines.dense.DenseEstimator`): by a child solver, or by its own least squares when
+    ``children`` is none."""
+
+    dense: Any = None
+    """the correspondence and RANSAC settings (:class:`baselines.dense.DenseConfig`); none: its defaults"""
+    children: Any = field(default=None, metadata={"role": "children"})
+    """the refinement's child solver, started from the chosen candidate; none: scipy least squares"""
+    seed: int = 0
+    """seeds RANSAC, the samples and the child solver"""
+
+    needs_init: ClassVar[bool] = False
+
+    def __post_init__(self) -> None:
+        from baselines.dense import DenseConfig
+
+        dense = self.dense if self.dense is not None else DenseConfig()
+        object.__setattr__(self, "dense", dataclasses.replace(dense, seed=self.seed))
+
+    def build(self, name: str) -> Any:
+        from baselines.dense import DenseEstimator
+
+        children = None if self.children is None else dataclasses.replace(self.children, seed=self.seed)
+        estimator = DenseEstimator(self.dense, child_solver=children)
+        estimator.name = name
+        return estimator
+
+
+@dataclass(frozen=True)
+class KeypointMethodConfig:
+    """FPS keypoints with FPFH descriptors and a torch joint optimisation of root pose and joint
+    states (:class:`baselines.keypoint.KeypointEstimator`)."""
+
+    keypoint: Any = None
+    """the method's settings (:class:`baselines.keypoint.KeypointConfig`); none: its defaults"""
+    seed: int = 0
+    """seeds the samples and RANSAC"""
+
+    needs_init: ClassVar[bool] = False
+
+    def __post_init__(self) -> None:
+        from baselines.keypoint import KeypointConfig
+
+        keypoint = self.keypoint if self.keypoint is not None else KeypointConfig()
+        object.__setattr__(self, "keypoint", dataclasses.replace(keypoint, seed=self.seed))
+
+    def build(self, name: str) -> Any:
+        from baselines.keypoint import KeypointEstimator
+
+        estimator = KeypointEstimator(self.keypoint)
+        estimator.name = name
+        return estimator
