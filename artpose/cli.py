@@ -395,6 +395,25 @@ def robustness_cmd(
     typer.echo(f"{out}: {len(records)} records; {', '.join(str(p) for p in written.values())}")
 
 
+# ---- docs (evaluation.benchmarks_page)
+docs_app = typer.Typer(no_args_is_help=True, help="Pages of docs/ generated from run folders.")
+app.add_typer(docs_app, name="docs")
+
+
+@docs_app.command("benchmarks")
+def docs_benchmarks_cmd(
+    run: Path = typer.Option(Path("runs/benchmark"), "--run", help="Benchmark run folder (`artpose benchmark`)."),
+    robustness: Optional[Path] = typer.Option(None, "--robustness", help="Robustness run folder (`artpose robustness`)."),
+    speed: Optional[Path] = typer.Option(None, "--speed", help="pytest-benchmark JSON (`pytest benchmarks/ --benchmark-only --benchmark-json FILE`)."),
+    out: Path = typer.Option(Path("docs/benchmarks.md"), "--out", help="The page to write (replaced whole)."),
+    img_dir: Optional[Path] = typer.Option(None, "--img-dir", help="Where the page's PNGs go (default: img/ beside the page)."),
+) -> None:
+    """Rebuild the benchmarks page from run folders: tables, plots, environment and date."""
+    from evaluation.benchmarks_page import write_benchmarks_page
+
+    typer.echo(str(write_benchmarks_page(run, out, robustness, speed, img_dir)))
+
+
 # ---- shapes (artpose.shapes)
 shapes_app = typer.Typer(no_args_is_help=True, help="Procedural articulated objects as PartNet-Mobility folders.")
 app.add_typer(shapes_app, name="shapes")

@@ -1,0 +1,244 @@
+"""The benchmarks page (docs/benchmarks.md), rebuilt whole from run folders.
+
+Its parts, each read from a folder or file that a command wrote:
+
+- a header: the commands that regenerate the page, the date of the run and the environment it ran in
+  (``environment.json`` of the benchmark run folder);
+- the Table-1 analog of the benchmark run, per protocol: an overview (root part over all categories)
+  and every category (the tables of :mod:`evaluation.report`), the accuracy-against-time plot and the
+  error CDFs (the run's PNGs, copied into the image folder);
+- robustness curves and tables when a robustness run folder (``artpose robustness``) is given;
+- a speed table when a pytest-benchmark JSON file (``pytest benchmarks/ --benchmark-only
+  --benchmark-json FILE``) is given: per benchmark the median, minimum, mean and standard deviation
+  of one round in milliseconds, and the number of rounds.
+
+The page is written atomically; images go to ``img_dir`` (default: ``img/`` beside the page) and are
+linked relative to the page.
+"""
+from __future__ import annotations
+
+import datetime as dt
+import json
+import logging
+import os
+import tempfile
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from artpose.errors import DataError
+from artpose.observation import atomic_write_bytes, atomic_write_text
+
+from evaluation.environment import read_environment
+from evaluation.regression import load_summary
+from evaluation.report import format_table
+from evaluation.stats import ALL_CATEGORIES
+
+__all__ = ["write_benchmarks_page", "overview_tables", "speed_table", "environment_text", "run_date"]
+
+log = logging.getLogger(__name__)
+
+BENCHMARK_PLOTS = (("accuracy_vs_time.png", "accuracy against time"),
+                   ("cdf_refine.png", "error CDFs, refine protocol"),
+                   ("cdf_global.png", "error CDFs, global protocol"))
+"""PNGs of a benchmark run folder (evaluation.report.write_report), with their captions."""
+
+LEGEND = (
+    "Means over the cases; per-part lists are root first, then the children in model part order. "
+    "Translation is the distance between estimated and true part centres in metres; joint errors are "
+    "degrees (revolute) or metres (prismatic). 5°/5 cm: share of cases whose every part is within 5° and "
+    "5 cm; 5°/5 %: the same with 5 % of the object's diagonal (5 cm is a tenth of a pair of scissors and a "
+    "twentieth of a dishwasher). Time: the method's own estimate time per object (model loading excluded), "
+    "inside parallel workers: compare times within one table. n: cases (failed cases count against "
+    "success, not in the error means).")
+
+
+def run_date(run_dir: str | Path) -> str:
+    """The UTC date (YYYY-MM-DD) a run folder's results were last written: the modification time of
+    its newest results file."""
+    run_dir = Path(run_dir)
+    times = [p.stat().st_mtime for p in (run_dir / "results.jsonl", run_dir / "summary.json") if p.is_file()]
+    if not times:
+        raise DataError(f"{run_dir}: expected a run folder with results.jsonl or summary.json")
+    return dt.datetime.fromtimestamp(max(times), dt.timezone.utc).date().isoformat()
+
+
+def environment_text(environment: Mapping[str, Any] | None) -> str:
+    """One sentence naming Python, the CPU (model, SIMD extensions) and the numerical packages'
+    versions of an environment record (evaluation.environment.describe)."""
+    if not environment:
+        return "The run folder records no environment."
+    cpu = environment.get("cpu", {})
+    simd = " ".join(cpu.get("simd", [])) or "no SIMD flags read"
+    versions = ", ".join(f"{name} {version}" for name, version in sorted(environment.get("packages", {}).items()))
+    return (f"Python {environment.get('python', '?')} on {cpu.get('model') or cpu.get('machine') or 'an unknown CPU'} "
+            f"({simd}), {environment.get('system', 'unknown system')}; {versions}.")
+
+
+def _protocols(summary: Mapping[str, Any]) -> list[str]:
+    return [p for p in ("refine", "global") if p in summary] + sorted(set(summary) - {"refine", "global"})
+
+
+def overview_tables(summary: Mapping[str, Any]) -> dict[str, str]:
+    """Per protocol, the Table-1 analog restricted to the root part over all categories."""
+    return {p: format_table({p: {ALL_CATEGORIES: summary[p][ALL_CATEGORIES]}}, p)
+            for p in _protocols(summary) if ALL_CATEGORIES in summary[p]}
+
+
+def _protocol_notes(run_dir: Path) -> dict[str, list[str]]:
+    """The notes a run's table.md states above each protocol's table (init perturbation, preset,
+    aliases, methods not run), by protocol."""
+    path = run_dir / "table.md"
+    notes: dict[str, list[str]] = {}
+    current = None
+    for line in path.read_text(encoding="utf-8").splitlines() if path.is_file() else []:
+        if line.startswith("## Protocol: "):
+            current = notes.setdefault(line.removeprefix("## Protocol: ").strip(), [])
+        elif current is not None and line.strip() and not line.startswith(("|", "#")):
+            current.append(line.strip())
+    return notes
+
+
+def _copy_image(source: Path, img_dir: Path, name: str, page_dir: Path) -> str:
+    """Copy ``source`` to ``img_dir/name`` (unless it is that file) and return its link from the page."""
+    target = img_dir / name
+    if source.resolve() != target.resolve():
+        atomic_write_bytes(target, source.read_bytes())
+    return Path(os.path.relpath(target, page_dir)).as_posix()
+
+
+def _record_counts(run_dir: Path) -> str:
+    try:
+        data = json.loads((run_dir / "summary.json").read_text(encoding="utf-8"))
+        return f"{data['n_records']} records, {len(data.get('failures', []))} failed"
+    except (OSError, ValueError, KeyError, TypeError):
+        return "record count unknown"
+
+
+def _benchmark_section(run_dir: Path, img_dir: Path, page_dir: Path) -> list[str]:
+    summary = load_summary(run_dir)
+    notes = _protocol_notes(run_dir)
+    lines = ["## Overview: root part, all categories", "", LEGEND, ""]
+    for protocol, table in overview_tables(summary).items():
+        lines += [f"### Protocol: {protocol}", "", *notes.get(protocol, []), "", table]
+    for source, caption in BENCHMARK_PLOTS:
+        if (run_dir / source).is_file():
+            link = _copy_image(run_dir / source, img_dir, f"benchmark_{source}", page_dir)
+            lines += [f"![{caption}]({link})", ""]
+    for protocol in _protocols(summary):
+        lines += [f"## Every category: protocol {protocol}", "", format_table(summary, protocol)]
+    return lines
+
+
+def _robustness_images(run_dir: Path, axes: Sequence[str], img_dir: Path, page_dir: Path) -> dict[str, str]:
+    """Links to the robustness PNG of every axis: the run folder's (copied into ``img_dir``), the one
+    already in ``img_dir``, or, when neither exists, drawn again from the run's records."""
+    from evaluation.robustness import write_curves
+
+    found = {axis: next((p for p in (run_dir / f"robustness_{axis}.png", img_dir / f"robustness_{axis}.png")
+                         if p.is_file()), None) for axis in axes}
+    if any(path is None for path in found.values()) and (run_dir / "results.jsonl").is_file():
+        from evaluation.evaluator import read_records
+
+        with tempfile.TemporaryDirectory() as scratch:  # write_curves' CSV and summary are not wanted here
+            drawn = write_curves(read_records(run_dir / "results.jsonl"), scratch, img_dir)
+        found.update({axis: drawn[axis] for axis in axes if axis in drawn and found[axis] is None})
+    return {axis: _copy_image(path, img_dir, f"robustness_{axis}.png", page_dir)
+            for axis, path in found.items() if path is not None}
+
+
+def _robustness_section(run_dir: Path, img_dir: Path, page_dir: Path) -> list[str]:
+    from evaluation.robustness import AXES, format_tables
+
+    path = run_dir / "summary.json"
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+        rows = data["rows"]
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise DataError(f"{path}: expected the summary.json of a robustness run ({exc})") from None
+    axes = [a for a in AXES if any(r["axis"] == a for r in rows)]
+    lines = ["## Robustness", "",
+             f"Robustness run of {run_date(run_dir)}. Part success: the share of parts within 5° and 5 cm; an "
+             "estimate that raises counts as a failure. [The robustness page](robustness.md) describes the axes.", ""]
+    target = data.get("target") or {}
+    if target.get("measured"):
+        lines += [f"{target['method']} under 20 % outliers + 10 % label flips keeps {target['ratio']:.1%} of its "
+                  f"clean part success ({target['perturbed']:.3f} against {target['clean']:.3f}, "
+                  f"{target['cases']} cases).", ""]
+    for axis, link in _robustness_images(run_dir, axes, img_dir, page_dir).items():
+        lines += [f"![robustness: {axis}]({link})", ""]
+    lines.append(format_tables(rows).replace("### ", "#### "))
+    return lines
+
+
+def speed_table(data: Mapping[str, Any]) -> str:
+    """A Markdown table of a pytest-benchmark JSON document: per benchmark (in file order) the median,
+    minimum, mean and standard deviation of one round in milliseconds, and the rounds."""
+    lines = ["| benchmark | median (ms) | min (ms) | mean (ms) | std (ms) | rounds |",
+             "|---|---:|---:|---:|---:|---:|"]
+    for bench in data.get("benchmarks", []):
+        stats = bench["stats"]
+        ms = [f"{1000 * float(stats[k]):.3f}" for k in ("median", "min", "mean", "stddev")]
+        extra = "; ".join(f"{k} {v}" for k, v in sorted((bench.get("extra_info") or {}).items()))
+        name = bench.get("fullname") or bench["name"]
+        lines.append(f"| `{name}`{f' ({extra})' if extra else ''} | " + " | ".join(ms) + f" | {stats['rounds']} |")
+    return "\n".join(lines) + "\n"
+
+
+def _speed_section(path: Path) -> list[str]:
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+        data["benchmarks"][0]["stats"]["median"]
+    except (OSError, ValueError, KeyError, IndexError, TypeError) as exc:
+        raise DataError(f"{path}: expected a pytest-benchmark JSON file with benchmarks ({exc})") from None
+    machine = data.get("machine_info", {})
+    cpu = (machine.get("cpu") or {}).get("brand_raw") or machine.get("processor") or "an unknown CPU"
+    when = str(data.get("datetime", ""))[:10] or "an unknown date"
+    return ["## Speed", "",
+            f"pytest-benchmark, {when}, Python {machine.get('python_version', '?')} on {cpu}. One round is one "
+            "call of the benchmarked function; `pytest-benchmark compare` compares such files across commits.", "",
+            speed_table(data)]
+
+
+def default_commands(benchmark_run: Path, out: Path, robustness_run: Path | None, speed_json: Path | None,
+                     img_dir: Path | None) -> list[str]:
+    """The commands that remake the inputs and this page, as stated in its header."""
+    docs = f"artpose docs benchmarks --run {benchmark_run}"
+    docs += f" --robustness {robustness_run}" if robustness_run else ""
+    docs += f" --speed {speed_json}" if speed_json else ""
+    docs += f" --img-dir {img_dir}" if img_dir else ""
+    commands = [f"artpose benchmark --out {benchmark_run}"]
+    if robustness_run:
+        commands.append(f"artpose robustness --out {robustness_run}")
+    if speed_json:
+        commands.append(f"pytest benchmarks/ --benchmark-only --benchmark-json {speed_json}")
+    return commands + [f"{docs} --out {out}"]
+
+
+def write_benchmarks_page(benchmark_run: str | Path, out: str | Path, robustness_run: str | Path | None = None,
+                          speed_json: str | Path | None = None, img_dir: str | Path | None = None,
+                          commands: Sequence[str] | None = None) -> Path:
+    """Write the benchmarks page ``out`` whole from a benchmark run folder (``artpose benchmark``),
+    optionally a robustness run folder and a pytest-benchmark JSON file; ``commands``: the commands
+    stated in its header (default: those that remake it from the given paths). Returns ``out``."""
+    benchmark_run, out = Path(benchmark_run), Path(out)
+    robustness_run = Path(robustness_run) if robustness_run else None
+    speed_json = Path(speed_json) if speed_json else None
+    images = Path(img_dir) if img_dir else out.parent / "img"
+    images.mkdir(parents=True, exist_ok=True)
+    stated = list(commands) if commands else default_commands(benchmark_run, out, robustness_run, speed_json,
+                                                                Path(img_dir) if img_dir else None)
+    lines = ["# Benchmarks", "",
+             "This page is generated from run folders; edit the code, not the page. These commands remake it:", "",
+             "```", *stated, "```", "",
+             f"Benchmark run of {run_date(benchmark_run)} ({_record_counts(benchmark_run)}). Environment: "
+             f"{environment_text(read_environment(benchmark_run))}", ""]
+    lines += _benchmark_section(benchmark_run, images, out.parent)
+    if robustness_run is not None:
+        lines += _robustness_section(robustness_run, images, out.parent)
+    if speed_json is not None:
+        lines += _speed_section(speed_json)
+    text = "\n".join(lines).rstrip("\n") + "\n"
+    atomic_write_text(out, text)
+    log.info("wrote %s (%d lines)", out, text.count("\n"))
+    return out

@@ -1,0 +1,122 @@
+"""The benchmarks page: rebuilt whole from a run folder (tables, plots, environment, date), with
+robustness and speed sections when their inputs are given; bad inputs are refused."""
+from __future__ import annotations
+
+import json
+
+import pytest
+from typer.testing import CliRunner
+
+from _eval_helpers import register_test_methods, tiny_split
+from artpose.cli import app
+from artpose.errors import DataError
+from evaluation.benchmarks_page import run_date, speed_table, write_benchmarks_page
+from evaluation.benchmark import evaluate_split
+from evaluation.regression import load_summary
+from evaluation.report import format_table
+from evaluation.robustness import format_tables
+
+PNG = b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    """A benchmark-like run folder: two test methods, both protocols, on a tiny split (2 categories x 2 views)."""
+    register_test_methods()
+    out = tmp_path_factory.mktemp("run")
+    evaluate_split(tiny_split(tmp_path_factory), ["test-init", "test-centroid"], out, protocols=("refine", "global"),
+                   worst_k=0, notes=["Preset test: two views per category."], workers=1)
+    return out
+
+
+ROBUSTNESS_ROWS = [
+    {"method": "test-init", "axis": "outliers", "level": level, "cases": 2, "failed": 0,
+     "part_success_5deg_5cm": success, "part_success_5deg_5pct": success, "rot_err_deg": 1.0,
+     "trans_err_m": 0.01, "n_points": 100.0}
+    for level, success in ((0.0, 1.0), (0.25, 0.5))]
+
+SPEED = {"datetime": "2026-12-20T10:00:00", "machine_info": {"python_version": "3.11.7", "cpu": {"brand_raw": "Test CPU"}},
+         "benchmarks": [{"name": "test_render[sphere20k]", "fullname": "benchmarks/bench_render.py::test_render[sphere20k]",
+                         "stats": {"min": 0.0021, "max": 0.004, "mean": 0.0025, "median": 0.00245, "stddev": 0.0001,
+                                   "rounds": 60}, "extra_info": {"points": 2048}}]}
+
+
+def test_page_holds_the_command_date_environment_tables_and_plots(run_dir, tmp_path):
+    out = tmp_path / "docs" / "benchmarks.md"
+    assert write_benchmarks_page(run_dir, out) == out
+    text = out.read_text()
+    assert f"artpose docs benchmarks --run {run_dir} --out {out}" in text
+    assert f"Benchmark run of {run_date(run_dir)} (12 records, 0 failed)" in text
+    assert "Environment: Python " in text and "numpy " in text
+    assert "Preset test: two views per category." in text
+    summary = load_summary(run_dir)
+    for protocol in ("refine", "global"):
+        assert format_table(summary, protocol) in text  # the report's own tables, every category
+    overview = text.split("## Every category")[0]
+    assert "| all (root part) | test-centroid |" in overview and "|  | test-init |" in overview
+    assert "| oven |" not in overview and "Not run (no global mode): test-init." in overview
+    for name in ("accuracy_vs_time.png", "cdf_refine.png", "cdf_global.png"):
+        image = tmp_path / "docs" / "img" / f"benchmark_{name}"
+        assert image.read_bytes() == (run_dir / name).read_bytes() and image.read_bytes()[:8] == PNG
+        assert f"(img/benchmark_{name})" in text
+
+
+def test_page_is_replaced_whole_and_the_same_inputs_give_the_same_page(run_dir, tmp_path):
+    out = tmp_path / "benchmarks.md"
+    out.write_text("# Benchmarks\n\nan appended log of earlier runs\n")
+    write_benchmarks_page(run_dir, out, img_dir=tmp_path / "pictures")
+    first = out.read_text()
+    assert "appended log" not in first and "(pictures/benchmark_cdf_refine.png)" in first
+    write_benchmarks_page(run_dir, out, img_dir=tmp_path / "pictures")
+    assert out.read_text() == first
+
+
+def test_robustness_and_speed_sections(run_dir, tmp_path):
+    robustness = tmp_path / "robustness"
+    robustness.mkdir()
+    (robustness / "summary.json").write_text(json.dumps({"rows": ROBUSTNESS_ROWS, "target": {"measured": False}}))
+    (robustness / "robustness_outliers.png").write_bytes(PNG + b"curve")
+    speed = tmp_path / "speed.json"
+    speed.write_text(json.dumps(SPEED))
+    out = tmp_path / "docs" / "benchmarks.md"
+    write_benchmarks_page(run_dir, out, robustness_run=robustness, speed_json=speed,
+                          commands=["artpose benchmark", "artpose docs benchmarks --out docs/benchmarks.md"])
+    text = out.read_text()
+    assert "```\nartpose benchmark\nartpose docs benchmarks --out docs/benchmarks.md\n```" in text
+    assert format_tables(ROBUSTNESS_ROWS).replace("### ", "#### ") in text
+    assert "| test-init | 1.00 | 0.50 |" in text
+    assert (tmp_path / "docs" / "img" / "robustness_outliers.png").read_bytes() == PNG + b"curve"
+    assert "(img/robustness_outliers.png)" in text
+    assert "| `benchmarks/bench_render.py::test_render[sphere20k]` (points 2048) | 2.450 | 2.100 | 2.500 | 0.100 | 60 |" in text
+    assert "2026-12-20, Python 3.11.7 on Test CPU" in text
+
+
+def test_speed_table_lists_every_benchmark_in_milliseconds():
+    doc = {"benchmarks": [dict(SPEED["benchmarks"][0], fullname=None, extra_info={}),
+                          {"name": "b", "stats": {"min": 1.0, "max": 2.0, "mean": 1.5, "median": 1.25, "stddev": 0.5,
+                                                  "rounds": 3}}]}
+    lines = speed_table(doc).splitlines()
+    assert lines[2] == "| `test_render[sphere20k]` | 2.450 | 2.100 | 2.500 | 0.100 | 60 |"
+    assert lines[3] == "| `b` | 1250.000 | 1000.000 | 1500.000 | 500.000 | 3 |"
+
+
+def test_bad_inputs_are_refused_with_what_was_expected(run_dir, tmp_path):
+    with pytest.raises(DataError, match="summary.json"):
+        write_benchmarks_page(tmp_path / "missing", tmp_path / "page.md")
+    speed = tmp_path / "speed.json"
+    speed.write_text(json.dumps({"benchmarks": []}))
+    with pytest.raises(DataError, match="pytest-benchmark JSON"):
+        write_benchmarks_page(run_dir, tmp_path / "page.md", speed_json=speed)
+    robustness = tmp_path / "robustness"
+    robustness.mkdir()
+    (robustness / "summary.json").write_text("{}")
+    with pytest.raises(DataError, match="robustness run"):
+        write_benchmarks_page(run_dir, tmp_path / "page.md", robustness_run=robustness)
+
+
+def test_cli_writes_the_page(run_dir, tmp_path):
+    out = tmp_path / "benchmarks.md"
+    result = CliRunner().invoke(app, ["docs", "benchmarks", "--run", str(run_dir), "--out", str(out)])
+    assert result.exit_code == 0, (result.output, result.exception)
+    assert result.output.strip() == str(out)
+    assert "## Every category: protocol refine" in out.read_text()
