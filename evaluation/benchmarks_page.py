@@ -10,7 +10,7 @@ Its parts, each read from a folder or file that a command wrote:
 - robustness curves and tables when a robustness run folder (``artpose robustness``) is given;
 - a speed table when a pytest-benchmark JSON file (``pytest benchmarks/ --benchmark-only
   --benchmark-json FILE``) is given: per benchmark the median, minimum, mean and standard deviation
-  of one round in milliseconds, and the number of rounds.
+  of one call in milliseconds, and the number of rounds.
 
 The page is written atomically; images go to ``img_dir`` (default: ``img/`` beside the page) and are
 linked relative to the page.
@@ -167,13 +167,14 @@ def _robustness_section(run_dir: Path, img_dir: Path, page_dir: Path) -> list[st
                   f"{target['cases']} cases).", ""]
     for axis, link in _robustness_images(run_dir, axes, img_dir, page_dir).items():
         lines += [f"![robustness: {axis}]({link})", ""]
-    lines.append(format_tables(rows).replace("### ", "#### "))
+    lines.append(format_tables(rows))
     return lines
 
 
 def speed_table(data: Mapping[str, Any]) -> str:
     """A Markdown table of a pytest-benchmark JSON document: per benchmark (in file order) the median,
-    minimum, mean and standard deviation of one round in milliseconds, and the rounds."""
+    minimum, mean and standard deviation of one call in milliseconds (pytest-benchmark's statistics
+    over its rounds), and the number of rounds."""
     lines = ["| benchmark | median (ms) | min (ms) | mean (ms) | std (ms) | rounds |",
              "|---|---:|---:|---:|---:|---:|"]
     for bench in data.get("benchmarks", []):
@@ -195,8 +196,8 @@ def _speed_section(path: Path) -> list[str]:
     cpu = (machine.get("cpu") or {}).get("brand_raw") or machine.get("processor") or "an unknown CPU"
     when = str(data.get("datetime", ""))[:10] or "an unknown date"
     return ["## Speed", "",
-            f"pytest-benchmark, {when}, Python {machine.get('python_version', '?')} on {cpu}. One round is one "
-            "call of the benchmarked function; `pytest-benchmark compare` compares such files across commits.", "",
+            f"pytest-benchmark, {when}, Python {machine.get('python_version', '?')} on {cpu}. Times are per call "
+            "of the benchmarked function; `pytest-benchmark compare` compares such files across commits.", "",
             speed_table(data)]
 
 

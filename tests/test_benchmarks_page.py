@@ -83,7 +83,7 @@ def test_robustness_and_speed_sections(run_dir, tmp_path):
                           commands=["artpose benchmark", "artpose docs benchmarks --out docs/benchmarks.md"])
     text = out.read_text()
     assert "```\nartpose benchmark\nartpose docs benchmarks --out docs/benchmarks.md\n```" in text
-    assert format_tables(ROBUSTNESS_ROWS).replace("### ", "#### ") in text
+    assert format_tables(ROBUSTNESS_ROWS) in text
     assert "| test-init | 1.00 | 0.50 |" in text
     assert (tmp_path / "docs" / "img" / "robustness_outliers.png").read_bytes() == PNG + b"curve"
     assert "(img/robustness_outliers.png)" in text
