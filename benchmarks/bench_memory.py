@@ -1,38 +1,48 @@
-"""Peak memory (max RSS) of `artpose estimate` on large observations.
+"""Peak memory (max RSS) and wall time of an ``artpose estimate`` process on large observations.
 
-Run:  OMP_NUM_THREADS=1 python benchmarks/bench_memory.py [--points 2048,100000,1000000]
-          [--methods icp+gtsam] [--category oven] [--json out.json] [--no-downsample]
+For each point count an observation of a built-in model (the instance of the first ``oven`` case
+of data/builtin's test split) is written: N points sampled uniformly on the posed surface (seeded,
+labelled with their links), 2 diagonals in front of the camera, an init 10 degrees / 2 % of the
+diagonal off.
+One round runs ``artpose estimate MODEL OBS --method icp+gtsam --output OUT.json`` as its own
+process, under a small parent process that reports its child's ``resource.getrusage`` maximum
+resident set size; ``extra_info["peak_rss_mb"]`` holds it (MiB; imports included: the 2048-point
+row is the floor), the timed figure is the whole process's wall time (imports included).
+Above ``artpose.pipeline.MAX_OBSERVED_POINTS`` the CLI voxel-downsamples the cloud with a warning;
+``extra_info["downsampled_to"]`` holds the count it kept (None when it kept all).
+The smoke run (benchmarks disabled, or ``--quick``) takes the 2048-point row only.
 
-For each point count an observation of a procedural instance (seed 0) is written: N points sampled
-uniformly on the posed surface (seeded, labels of their links), 2 diagonals in front of the camera,
-an init 10 degrees / 2 % of the diagonal off. Then `artpose estimate MODEL OBS --method M --output
-OUT.json` runs as its own process under ``/usr/bin/time -v``; its "Maximum resident set size" is
-the figure (imports included: the 2048-point row is the floor). Above
-``artpose.pipeline.MAX_OBSERVED_POINTS`` the CLI voxel-downsamples the cloud with a warning (shown
-in the "downsampled" column). Wall time is the whole process.
+A test rather than a script because the figure is one process's own: every round is a fresh
+process, so the peak of one row never leaks into another, and pytest-benchmark stores the peaks
+beside the times in its JSON for ``pytest-benchmark compare``.
 """
 from __future__ import annotations
 
-import argparse
-import json
 import re
 import subprocess
 import sys
-import tempfile
-import time
-from pathlib import Path
 
 import numpy as np
+import pytest
 
-from artpose.geometry import make_pose, perturb_pose, transform_points
-from artpose.observation import Observation
-from artpose.shapes import make_instance
-from artpose.urdf import load_model
+pytestmark = pytest.mark.benchmark(group="estimate process (memory)")
 
-ARTPOSE = Path(sys.executable).with_name("artpose")
+METHOD = "icp+gtsam"
+CATEGORY = "oven"
+ROUNDS = 1
+CLI = [sys.executable, "-c", "from artpose.cli import main; main()"]
+PEAK = ("import resource, subprocess, sys\n"
+        "code = subprocess.call(sys.argv[1:])\n"
+        "print('peak_rss_kib', resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss, file=sys.stderr)\n"
+        "sys.exit(code)\n")
 
 
-def make_observation(model, n: int, path: Path, seed: int = 0) -> None:
+def write_observation(model, n: int, path, seed: int = 0) -> None:
+    """N labelled points on ``model``'s surface at a seeded configuration, 2 diagonals in front of
+    the camera, with an init 10 degrees / 2 % of the diagonal off the true root pose."""
+    from artpose.geometry import make_pose, perturb_pose, transform_points
+    from artpose.observation import Observation
+
     rng = np.random.default_rng(seed)
     q = model.sample_configuration(rng)
     camera_T_base = make_pose(None, [0.0, 0.0, 2.0 * model.diagonal])
@@ -44,53 +54,29 @@ def make_observation(model, n: int, path: Path, seed: int = 0) -> None:
     Observation(transform_points(camera_T_base, points_base), labels, names, init).save(path)
 
 
-def peak_rss_mb(argv: list[str]) -> tuple[float, float, str]:
-    start = time.perf_counter()
-    proc = subprocess.run(["/usr/bin/time", "-v", *argv], capture_output=True, text=True)
-    wall = time.perf_counter() - start
+def peak_rss_run(argv: list[str]) -> tuple[float, str]:
+    """Run ``argv`` as a child of a fresh parent process; (its peak RSS in MiB, its stderr)."""
+    proc = subprocess.run([sys.executable, "-c", PEAK, *argv], capture_output=True, text=True)
     if proc.returncode != 0:
         raise RuntimeError(f"{' '.join(argv)} failed:\n{proc.stderr[-2000:]}")
-    rss_kb = float(re.search(r"Maximum resident set size \(kbytes\): (\d+)", proc.stderr).group(1))
-    return rss_kb / 1024.0, wall, proc.stderr
+    return float(re.search(r"peak_rss_kib (\d+)", proc.stderr).group(1)) / 1024.0, proc.stderr
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--points", default="2048,100000,1000000")
-    parser.add_argument("--methods", default="icp+gtsam")
-    parser.add_argument("--category", default="oven")
-    parser.add_argument("--json", default=None)
-    parser.add_argument("--no-downsample", action="store_true",
-                        help="also run artpose.estimate(..., max_observed_points=None) in its own process (no voxel step)")
-    args = parser.parse_args()
-    rows = []
-    with tempfile.TemporaryDirectory() as tmp:
-        tmp = Path(tmp)
-        model_dir = make_instance(args.category, 0, tmp / "model")
-        model = load_model(model_dir)
-        print("| method | points | peak RSS (MB) | wall (s) | downsampled |")
-        print("|---|---:|---:|---:|---|")
-        for n in [int(x) for x in args.points.split(",")]:
-            obs = tmp / f"obs_{n}.npz"
-            make_observation(model, n, obs)
-            for method in args.methods.split(","):
-                rss, wall, err = peak_rss_mb([str(ARTPOSE), "estimate", str(model_dir), str(obs), "--method", method,
-                                              "--output", str(tmp / "out.json")])
-                found = re.search(r"voxel-downsampled per label to (\d+) points", err)
-                row = {"method": method, "points": n, "peak_rss_mb": round(rss, 1), "wall_s": round(wall, 2),
-                       "downsampled_to": int(found.group(1)) if found else None}
-                rows.append(row)
-                print(f"| {method} | {n} | {rss:.0f} | {wall:.1f} | {row['downsampled_to'] or 'no'} |", flush=True)
-                if args.no_downsample and n > 200_000:
-                    code = ("import artpose; artpose.estimate(%r, %r, method=%r, max_observed_points=None)"
-                            % (str(model_dir), str(obs), method))
-                    rss, wall, _ = peak_rss_mb([sys.executable, "-c", code])
-                    rows.append({"method": method, "points": n, "peak_rss_mb": round(rss, 1), "wall_s": round(wall, 2),
-                                 "downsampled_to": None, "library_without_downsampling": True})
-                    print(f"| {method} (library, max_observed_points=None) | {n} | {rss:.0f} | {wall:.1f} | no |", flush=True)
-    if args.json:
-        Path(args.json).write_text(json.dumps(rows, indent=1))
+@pytest.mark.parametrize("points", [2048, 100_000, 1_000_000])
+def test_estimate_process(benchmark, builtin_dir, quick, tmp_path, points):
+    from artpose.data import load_split
 
+    if quick and points > 2048:
+        pytest.skip("large observations only in a timed run without --quick")
+    case = load_split(builtin_dir, split="test", categories=[CATEGORY])[0]
+    model = case.load_model()
+    observation = tmp_path / f"obs_{points}.npz"
+    write_observation(model, points, observation)
+    argv = [*CLI, "estimate", str(case.model_path), str(observation), "--method", METHOD,
+            "--output", str(tmp_path / "out.json")]
 
-if __name__ == "__main__":
-    main()
+    rss_mb, stderr = benchmark.pedantic(peak_rss_run, args=(argv,), rounds=ROUNDS, iterations=1)
+    found = re.search(r"voxel-downsampled per label to (\d+) points", stderr)
+    benchmark.extra_info.update(method=METHOD, model=case.instance, points=points, links=len(model.link_names),
+                                peak_rss_mb=round(rss_mb, 1), downsampled_to=int(found.group(1)) if found else None)
+    assert rss_mb > 0 and (tmp_path / "out.json").is_file()

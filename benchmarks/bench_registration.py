@@ -1,6 +1,17 @@
-"""Root-part registration on a benchmark split: accuracy and time of each Registrar.
+"""Root-part registration by each Registrar: speed (pytest-benchmark) and an accuracy table (script).
 
-Run:  OMP_NUM_THREADS=1 nice python benchmarks/bench_registration.py [--split-dir data/builtin]
+Speed, ``pytest benchmarks/bench_registration.py --benchmark-only``: the rows of ``SPEED_ROWS``
+(factories of :func:`default_registrars`) on the root parts of the bench cases (conftest.py,
+``bench_problems``: the root part's mesh sampled with 4096 points, the observed root points, the
+refine protocol's init; global registrars get no init). ``test_register_cold``: one round is the
+first call of a registrar built per problem before the round (it prepares the source: normals,
+KD-tree, voxel maps, features); ``test_register_warm``: one round is a later call of registrars
+that have seen their problem once.
+
+Accuracy, as a script (these registrar variants are no registered method, so the evaluator does
+not score them):
+
+    OMP_NUM_THREADS=1 nice python benchmarks/bench_registration.py [--split-dir data/builtin]
       [--split test] [--trials 3] [--seed 0] [--methods icp,icp-p2p,kiss-icp,fpfh-ransac,...]
       [--scale object|source] [--json out.json]
 
@@ -10,11 +21,10 @@ links (<= 2048 in the built-in split). Local registrars start from the evaluator
 perturbation (evaluation.protocols: rotation up to 30 degrees, translation up to 5 % of the object
 diagonal, seeded by (seed + trial, case id)); global ones get no initial pose (and run at most twice,
 the second time warm). One registrar is built per case, so its first call (cold) prepares the source
-(normals, KD-tree, voxel maps, features) and later calls reuse it; times are medians over the warm
-calls, the cold median beside them. Reported: rotation
-error (degrees), translation error of the part's centroid (% of the object diagonal), success at
-5 degrees and 5 % of the diagonal, time per ``register`` call (ms, median over calls: wall clock,
-and CPU time of this process, which a machine shared with other jobs inflates less).
+and later calls reuse it; times are medians over the warm calls, the cold median beside them.
+Reported: rotation error (degrees), translation error of the part's centroid (% of the object
+diagonal), success at 5 degrees and 5 % of the diagonal, time per ``register`` call (ms, median over
+calls: wall clock, and CPU time of this process).
 
 ``run(split_dir, registrars, ...)`` is the library entry: ``registrars`` maps a row name to a
 factory ``scale -> Registrar`` (scale = the object diagonal, or None with ``scale="source"`` so the
@@ -32,6 +42,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from artpose.geometry import rotation_error_deg, transform_points
 from artpose.registration import GlobalThenLocal, Registrar
@@ -86,6 +97,45 @@ def default_registrars() -> dict[str, Callable[[float | None], Registrar]]:
     }
 
 
+# --------------------------------------------------------------------------- speed (pytest-benchmark)
+SPEED_ROWS = ("icp", "icp-plain", "icp-p2p", "kiss-icp", "fpfh-ransac", "fpfh-ransac+icp")
+SPEED_ROUNDS = 3
+SPEED_SOURCE_POINTS = 4096
+
+
+def _register_all(registrars, problems) -> list:
+    return [registrar.register(source, target, init if registrar.needs_init else None)
+            for registrar, (_, source, target, _, _, init) in zip(registrars, problems)]
+
+
+@pytest.mark.benchmark(group="root registration, cold")
+@pytest.mark.parametrize("row", SPEED_ROWS)
+def test_register_cold(benchmark, bench_problems, row):
+    problems = bench_problems(SPEED_SOURCE_POINTS)
+    factory = default_registrars()[row]
+
+    def fresh():
+        return ([factory(diagonal) for _, _, _, _, diagonal, _ in problems], problems), {}
+
+    benchmark.extra_info.update(method=row, **problems.sizes())
+    results = benchmark.pedantic(_register_all, setup=fresh, rounds=SPEED_ROUNDS, iterations=1)
+    assert len(results) == len(problems)
+
+
+@pytest.mark.benchmark(group="root registration, warm")
+@pytest.mark.parametrize("row", SPEED_ROWS)
+def test_register_warm(benchmark, bench_problems, row):
+    problems = bench_problems(SPEED_SOURCE_POINTS)
+    factory = default_registrars()[row]
+    registrars = [factory(diagonal) for _, _, _, _, diagonal, _ in problems]
+    _register_all(registrars, problems)  # the cold calls
+
+    benchmark.extra_info.update(method=row, **problems.sizes())
+    results = benchmark.pedantic(_register_all, args=(registrars, problems), rounds=SPEED_ROUNDS, iterations=1)
+    assert len(results) == len(problems)
+
+
+# --------------------------------------------------------------------------- accuracy table (script)
 def run(split_dir: str | Path = "data/builtin", registrars: dict[str, Callable[[float | None], Registrar]] | None = None,
         seed: int = 0, trials: int = 1, split: str = "test", source_points: int = 4096,
         scale: str = "object") -> dict:

@@ -1,6 +1,4 @@
-"""Rendering cost of one partial observation (pytest-benchmark).
-
-Run:  OMP_NUM_THREADS=1 nice .venv/bin/python -m pytest benchmarks/bench_render.py --benchmark-enable -q -p no:randomly
+"""Rendering cost of one partial observation.
 
 Two ~20k-triangle objects: a UV sphere (19,880 triangles, one link) and a procedural washing
 machine whose meshes are subdivided twice (4 x 4 more triangles per face, two parts). A 320 x 240
@@ -11,21 +9,25 @@ seeded subsampling to 2048 points, default noise, ground truth).
 from __future__ import annotations
 
 import numpy as np
-import open3d as o3d
 import pytest
-import trimesh
 
 from artpose.model import ArticulatedObject, Link, Mesh
 from artpose.render import Camera, RaycastScene, RenderNoise, look_at, render
 
+pytestmark = pytest.mark.benchmark(group="render")
+
 
 def _sphere_object() -> ArticulatedObject:
+    import open3d as o3d
+
     sphere = o3d.geometry.TriangleMesh.create_sphere(radius=0.5, resolution=71)
     mesh = Mesh(np.asarray(sphere.vertices), np.asarray(sphere.triangles, dtype=np.int64))
     return ArticulatedObject("sphere20k", [Link("base", mesh)], [])
 
 
 def _subdivided_washing_machine(tmp_path_factory) -> ArticulatedObject:
+    import trimesh
+
     from artpose.shapes import make_instance
     from artpose.urdf import load_model
 

@@ -1,6 +1,9 @@
 """How biased is the residual branch's point-to-plane objective by the density of the source?
 
-Run:  OMP_NUM_THREADS=1 python benchmarks/bench_plane_bias.py [--split-dir data/builtin] [--split test]
+An accuracy analysis the evaluator does not make (it scores methods, not an objective's fixed
+point), so a plain script, not a benchmark:
+
+Run:  OMP_NUM_THREADS=1 python benchmarks/accuracy/plane_bias.py [--split-dir data/builtin] [--split test]
           [--dense 1024,4096] [--iterations 30] [--normals pca,mesh]
 
 For every root-part problem of the split (refine protocol cases, the root mesh sampled with the
@@ -14,7 +17,7 @@ scale 1 % of the source diagonal, as at the policy's finest levels). Printed: th
 step from the truth (what the policy's Gauss-Newton row says at the truth) and where
 ``--iterations`` steps end (the objective's fixed point), mean per category, in degrees. With a
 sparse source that fixed point lies well away from the truth: the residual branch then points the
-policy away from it (docs/reaper.md, "Dense source").
+policy away from it.
 """
 from __future__ import annotations
 
