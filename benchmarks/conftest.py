@@ -13,8 +13,8 @@ Compare two runs (of two commits, say)::
     pytest-benchmark compare runs/speed-a.json runs/speed-b.json     # files of --benchmark-json work too
 
 Without ``--benchmark-only`` (or ``--benchmark-enable``) the project's ``--benchmark-disable``
-holds: ``pytest benchmarks/`` runs every benchmark once on quick inputs, a smoke test of a few
-tens of seconds. ``--quick`` gives the quick inputs to a timed run too (to try a benchmark out).
+holds: ``pytest benchmarks/`` runs every benchmark once on quick inputs, a smoke test.
+``--quick`` gives the quick inputs to a timed run too (to try a benchmark out).
 ``--benchmark-only`` here implies ``--benchmark-enable``, overriding the ``--benchmark-disable`` of
 the project's pytest options. ``pytest benchmarks/bench_render.py -k cast`` picks benchmarks as usual.
 
