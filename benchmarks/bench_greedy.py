@@ -13,9 +13,9 @@ import pytest
 
 pytestmark = pytest.mark.benchmark(group="greedy root registration")
 
-ROUNDS = 3
 SOURCE_POINTS = 4096
 VARIANTS = {"field": {}, "exact": {"distance": "exact"}, "two-sided": {"chamfer_mode": "two-sided"}}
+ROUNDS = {"field": 3, "exact": 3, "two-sided": 1}  # the two-sided pass is by far the slowest: one round
 
 
 @pytest.mark.parametrize("variant", list(VARIANTS))
@@ -33,5 +33,5 @@ def test_greedy_register(benchmark, bench_problems, variant):
                 for agent, (_, source, target, _, _, init) in zip(agents, problems)]
 
     benchmark.extra_info.update(method="greedy", variant=variant, options=options, **problems.sizes())
-    results = benchmark.pedantic(one_pass, setup=fresh, rounds=ROUNDS, iterations=1)
+    results = benchmark.pedantic(one_pass, setup=fresh, rounds=ROUNDS[variant], iterations=1)
     assert len(results) == len(problems)
