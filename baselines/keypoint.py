@@ -35,9 +35,9 @@ from artpose.geometry import NearestNeighbours, make_pose, rotation_error_deg, r
 from artpose.model import ArticulatedObject, JointType
 from artpose.observation import Observation
 from artpose.pipeline import Estimate
-from baselines.dense import KinematicFit, joint_offset
 from baselines.dense_features import (_configure, describe, farthest_point_sampling, feature_matches, kabsch,
                                       model_features, observed_parts)
+from baselines.kinematic_fit import KinematicFit, joint_offset
 
 __all__ = ["KeypointConfig", "KeypointEstimator", "TorchKinematics", "rotvec_to_matrix_torch"]
 

@@ -11,7 +11,8 @@ from artpose.errors import ArtposeError, ConfigError, ObservationError
 from artpose.geometry import is_rigid, make_pose, perturb_pose, rotation_error_deg, rotvec_to_matrix
 from artpose.model import Joint, JointType
 from artpose.observation import Observation
-from baselines.dense import DenseConfig, DenseEstimator, joint_state_from_relative_pose
+from baselines.dense import DenseConfig, DenseEstimator
+from baselines.kinematic_fit import joint_state_from_relative_pose
 from baselines.dense_features import feature_matches, kabsch, synthetic_observation
 
 FAST = dict(points_per_part=600, ransac_iterations=3000, joint_grid=12, refine_rounds=4, max_points=500)
