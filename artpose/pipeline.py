@@ -20,7 +20,8 @@ from artpose.model import ArticulatedObject
 from artpose.observation import Observation, atomic_write_text, load_observation
 from artpose.registration import register_with_normals
 
-__all__ = ["Estimate", "Method", "Estimator", "estimate", "downsample_large", "MAX_OBSERVED_POINTS"]
+__all__ = ["Estimate", "Method", "MethodRun", "Estimator", "estimate", "estimate_files", "downsample_large",
+           "MAX_OBSERVED_POINTS"]
 
 log = logging.getLogger(__name__)
 
@@ -156,6 +157,40 @@ def _as_observation(observation: Observation | str | Path) -> Observation:
     return load_observation(observation)
 
 
+def _checked_observation(observation: Observation, model: ArticulatedObject,
+                         max_points: int | None) -> Observation:
+    """``observation`` downsampled to at most ``max_points`` points (:func:`downsample_large`) and
+    checked against ``model``'s link names."""
+    observation = downsample_large(observation, max_points)
+    observation.check_against(model.link_names)
+    return observation
+
+
+@dataclass
+class MethodRun:
+    """One method bound to one model: estimates one observation at a time, times the method's
+    ``estimate`` alone (``time_s``, seconds), names the result after ``name`` (the registered
+    name the method was built from; None keeps the method's own) and checks the result against
+    the estimate contract."""
+
+    model: ArticulatedObject
+    method: Method
+    name: str | None = None
+
+    @property
+    def needs_init(self) -> bool:
+        """Whether the method refines an initial root pose (cannot run in global mode)."""
+        return bool(getattr(self.method, "needs_init", False))
+
+    def __call__(self, observation: Observation) -> Estimate:
+        start = time.perf_counter()
+        result = self.method.estimate(self.model, observation)
+        result.time_s = time.perf_counter() - start
+        if self.name is not None:
+            result.method = self.name
+        return result.check_contract(self.model)
+
+
 def estimate(model: ArticulatedObject | str | Path, observation: Observation | str | Path,
              method: str | Method = "icp+gtsam", **options: Any) -> Estimate:
     """Estimate every link's camera_T_link and every joint state of ``model`` seen in ``observation``.
@@ -166,15 +201,11 @@ def estimate(model: ArticulatedObject | str | Path, observation: Observation | s
     from artpose.registry import get_method
 
     model = _as_model(model)
-    observation = downsample_large(_as_observation(observation), options.pop("max_observed_points", MAX_OBSERVED_POINTS))
-    observation.check_against(model.link_names)
-    runner = get_method(method, **options) if isinstance(method, str) else method
-    start = time.perf_counter()
-    result = runner.estimate(model, observation)
-    result.time_s = time.perf_counter() - start
+    max_observed = options.pop("max_observed_points", MAX_OBSERVED_POINTS)
+    observation = _checked_observation(_as_observation(observation), model, max_observed)
     if isinstance(method, str):
-        result.method = method
-    return result.check_contract(model)
+        return MethodRun(model, get_method(method, **options), method)(observation)
+    return MethodRun(model, method)(observation)
 
 
 def _no_init_error(name: str, where: str = "") -> Exception:
@@ -306,19 +337,13 @@ class Estimator:
 
 
 # ---------------------------------------------------------------- files in, files out (the `artpose estimate` contract)
-def estimate_files(model_path: str | Path, observation_paths: list[str | Path], method: str = "icp+gtsam",
-                   output: str | Path | None = None, output_dir: str | Path | None = None,
-                   progress: Any = None, **options: Any) -> list[tuple[Path, Estimate]]:
-    """Load the model once, estimate every observation with ``method`` and write the contract's
-    OUT.json: to ``output`` (one observation only), or ``output_dir/<obs stem>.json`` per
-    observation, or nowhere (the caller prints). Every observation is loaded and checked against
-    the model before the first is estimated. ``time_s`` counts the estimation alone.
-    ``progress(done, total)`` is called after each observation."""
-    from artpose.errors import ConfigError
-    from artpose.registry import get_method
-    from artpose.urdf import load_model
+def _output_targets(paths: list[Path], output: str | Path | None,
+                    output_dir: str | Path | None) -> list[Path | None]:
+    """Where each observation's OUT.json goes (None: nowhere), checked before anything is estimated:
+    at least one observation, ``output`` (one observation only) or ``output_dir`` (distinct
+    stems), never both, and no target that is a folder."""
+    from artpose.errors import ConfigError, OutputError
 
-    paths = [Path(p) for p in observation_paths]
     if not paths:
         raise ConfigError("observations: expected at least one OBS.npz")
     if output is not None and output_dir is not None:
@@ -330,28 +355,37 @@ def estimate_files(model_path: str | Path, observation_paths: list[str | Path], 
         targets = [Path(output_dir) / f"{p.stem}.json" for p in paths]
         if len(set(targets)) != len(targets):
             raise ConfigError("--output-dir: expected observations with distinct file names, some share a stem")
-    from artpose.errors import OutputError
-
     for target in targets:
         if target is not None and target.is_dir():
             raise OutputError(f"{target}: expected an OUT.json file path, found a folder")
+    return targets
+
+
+def estimate_files(model_path: str | Path, observation_paths: list[str | Path], method: str = "icp+gtsam",
+                   output: str | Path | None = None, output_dir: str | Path | None = None,
+                   progress: Any = None, **options: Any) -> list[tuple[Path, Estimate]]:
+    """Load the model once, estimate every observation with ``method`` and write the contract's
+    OUT.json: to ``output`` (one observation only), or ``output_dir/<obs stem>.json`` per
+    observation, or nowhere (the caller prints). Every observation is loaded and checked against
+    the model before the first is estimated. ``time_s`` counts the estimation alone.
+    ``progress(done, total)`` is called after each observation."""
+    from artpose.registry import get_method
+    from artpose.urdf import load_model
+
+    paths = [Path(p) for p in observation_paths]
+    targets = _output_targets(paths, output, output_dir)
     max_observed = options.pop("max_observed_points", MAX_OBSERVED_POINTS)
     model = load_model(model_path)
-    runner = get_method(method, **options)
+    run = MethodRun(model, get_method(method, **options), method)
     observations = []  # every observation is loaded and checked before any is estimated: a bad one leaves nothing written
     for path in paths:
-        observation = downsample_large(load_observation(path), max_observed)
-        observation.check_against(model.link_names)
-        if observation.init_root_pose is None and getattr(runner, "needs_init", False):
+        observation = _checked_observation(load_observation(path), model, max_observed)
+        if observation.init_root_pose is None and run.needs_init:
             raise _no_init_error(method, f"{path}: ")
         observations.append(observation)
     out = []
     for done, (path, target, observation) in enumerate(zip(paths, targets, observations), start=1):
-        start = time.perf_counter()
-        result = runner.estimate(model, observation)
-        result.time_s = time.perf_counter() - start
-        result.method = method
-        result.check_contract(model)
+        result = run(observation)
         if target is not None:
             result.save(target)
         out.append((path, result))
