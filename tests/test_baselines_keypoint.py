@@ -11,8 +11,9 @@ from artpose.errors import ConfigError, ObservationError
 from artpose.geometry import is_rigid, make_pose, perturb_pose, rotation_error_deg, rotvec_to_matrix
 from artpose.observation import Observation
 from baselines.dense_features import farthest_point_sampling, synthetic_observation
-from baselines.keypoint import (KeypointConfig, KeypointEstimator, TorchKinematics, cube_rotations,
-                                rotvec_to_matrix_torch)
+from baselines.keypoint import KeypointConfig, KeypointEstimator
+from baselines.keypoint_starts import cube_rotations
+from baselines.torch_kinematics import TorchKinematics, rotvec_to_matrix_torch
 
 FAST = dict(keypoints_per_part=24, chamfer_points=300, screen_iterations=12, screen_keep=6, screen2_steps=15,
             keep=2, steps=60, polish_rounds=2, points_per_part=600)
