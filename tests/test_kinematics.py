@@ -13,7 +13,7 @@ import trimesh
 from artpose.errors import ConfigError
 from artpose.geometry import axis_angle_matrix, make_pose, rotation_error_deg, wrap_angle
 from artpose.kinematics import ChildSolver, EnergySolver, GtsamJointSolver, KinematicSolution
-from artpose.kinematics.gtsam_solver import _part_error, part_residual
+from artpose.kinematics.gtsam_factors import part_error, part_residual
 from artpose.kinematics.samples import part_samples, subsample
 from artpose.kinematics.scan import FreeSpace, feasible_state, free_space_scan, joint_candidates, prior_state, refine_scan
 from artpose.kinematics.tree import KinematicTree
@@ -114,7 +114,7 @@ def test_custom_factor_linearizes_to_the_analytic_jacobians(quirks_model):
     scale = np.ones(5)
     joints = tree.chain_joints(3)
     factor = gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(5), [0] + [1 + j for j in joints],
-                                partial(_part_error, tree, 3, x, n, y, scale, True))
+                                partial(part_error, tree, 3, x, n, y, scale, True))
     values = gtsam.Values()
     values.insert(0, gtsam.Pose3(camera_T_root))
     for j in range(3):
@@ -483,7 +483,7 @@ def test_association_prefers_a_facing_point_and_marks_a_match_without_one_as_far
     """Among the k nearest model points the first that faces the camera wins; when none faces it,
     the k-th nearest does, so its distance marks the match as doubtful."""
     from artpose.geometry import NearestNeighbours
-    from artpose.kinematics.gtsam_solver import associate
+    from artpose.kinematics.association import associate
 
     points = np.array([[float(i), 0.0, 0.0] for i in range(6)])
     camera = np.array([0.0, 0.0, 10.0])
@@ -504,7 +504,7 @@ def test_association_equals_the_rule_over_the_k_nearest_on_a_random_surface():
     the k-th: the same matches as taking the k nearest of every point (only the points whose nearest
     faces away are looked up again)."""
     from artpose.geometry import NearestNeighbours
-    from artpose.kinematics.gtsam_solver import associate
+    from artpose.kinematics.association import associate
 
     rng = np.random.default_rng(5)
     points = rng.normal(size=(600, 3))
@@ -530,6 +530,7 @@ def test_relabelling_hands_points_to_the_part_they_lie_on(quirks_model, monkeypa
     """Door points labelled as the body join the door; the box test that skips the parts too far
     to be nearer gives the same groups and matches as querying every part (an unbounded box)."""
     from artpose.geometry import NearestNeighbours
+    from artpose.kinematics.association import associate_all
 
     solver = GtsamJointSolver()
     samples = part_samples(quirks_model, solver.model_points, solver.seed)
@@ -544,12 +545,14 @@ def test_relabelling_hands_points_to_the_part_they_lie_on(quirks_model, monkeypa
 
     door = on(1, 20)
     used = [np.concatenate([on(0, 60), door]), on(1, 60), np.zeros((0, 3)), on(3, 30)]
-    groups, matches = solver._associate_all(samples, used, camera_T_part, quirks_model.diagonal)
+    groups, matches = associate_all(samples, used, camera_T_part, quirks_model.diagonal, solver.relabel_margin,
+                                    solver.association_k)
     assert {tuple(p) for p in groups[1]} >= {tuple(p) for p in door}
     assert sum(len(g) for g in groups) == 170
     everywhere = (np.full(3, -np.inf), np.full(3, np.inf))
     monkeypatch.setattr(NearestNeighbours, "bounds", property(lambda self: everywhere))
-    groups_all, matches_all = solver._associate_all(samples, used, camera_T_part, quirks_model.diagonal)
+    groups_all, matches_all = associate_all(samples, used, camera_T_part, quirks_model.diagonal,
+                                            solver.relabel_margin, solver.association_k)
     for a, b in zip(groups, groups_all):
         np.testing.assert_array_equal(a, b)
     assert [m[0] for m in matches] == [m[0] for m in matches_all]
@@ -575,7 +578,7 @@ def test_truncated_scan_distances_equal_the_truncated_nearest_distances():
 
 
 def test_initial_states_clip_bounded_joints_and_wrap_continuous_ones(quirks_model):
-    from artpose.kinematics.gtsam_solver import initial_states
+    from artpose.kinematics.states import initial_states
 
     model = quirks_model
     kinds = [j.bounded for j in model.movable_joints]

@@ -27,32 +27,22 @@ from functools import partial
 import gtsam
 import numpy as np
 
-from artpose.geometry import axis_angle_matrix, invert_pose, make_pose, rotation_angle, wrap_angle
+from artpose.geometry import rotation_angle, wrap_angle
 from artpose.kinematics import KinematicSolution
+from artpose.kinematics.association import associate_all
+from artpose.kinematics.gtsam_factors import ROOT_KEY, joint_key, limit_error, part_error
+from artpose.kinematics.root_candidates import root_candidates
 from artpose.kinematics.samples import observed_by_part, part_samples, subsample
 from artpose.kinematics.scan import (FreeSpace, feasible_state, free_space_scan, joint_candidates,
                                      refine_scan, scan_joint, whole_object_cost)
-from artpose.kinematics.states import initial_states, unobserved_parts, wrap_states  # noqa: F401  (re-exported)
+from artpose.kinematics.states import initial_states, unobserved_parts, wrap_states
 from artpose.kinematics.tree import KinematicTree
 from artpose.model import ArticulatedObject
 from artpose.observation import Observation
 
-__all__ = ["GtsamJointSolver", "part_residual", "initial_states", "unobserved_parts"]
+__all__ = ["GtsamJointSolver"]
 
 log = logging.getLogger(__name__)
-
-ROOT_KEY = 0
-
-
-def _joint_key(j: int) -> int:
-    return 1 + j
-
-
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Row-wise cross products of (N, 3) arrays (or one (3,) with (N, 3)); faster than np.cross."""
-    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
-    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
-    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
 
 
 def _state_steps(model: ArticulatedObject, new_q: np.ndarray, q: np.ndarray) -> np.ndarray:
@@ -62,91 +52,6 @@ def _state_steps(model: ArticulatedObject, new_q: np.ndarray, q: np.ndarray) -> 
         if joint.is_circular:
             steps[j] = wrap_angle(steps[j])
     return steps
-
-
-def part_residual(tree: KinematicTree, part: int, camera_T_root: np.ndarray, q: np.ndarray,
-                  x_part: np.ndarray, normals_part: np.ndarray, y_camera: np.ndarray, scale: np.ndarray,
-                  plane: bool, jacobians: list | None = None) -> np.ndarray:
-    """Stacked residual of one part's correspondences (model x_part <-> observed y_camera), each
-    row multiplied by ``scale`` (N,) (sqrt weight / sigma). Point-to-plane: n(q)^T (T(q) x - y), one
-    row per point, n the model normal moved with the part; point-to-point: T(q) x - y, three rows.
-    Fills ``jacobians`` [d/d root (R, 6), d/d each chain joint (R, 1)...] when given (root perturbed
-    on the right, tangent order rotation then translation, as gtsam.Pose3)."""
-    if not plane:
-        y, j_root, j_q = tree.point_jacobians(part, camera_T_root, q, x_part)
-        r = (scale[:, None] * (y - y_camera)).reshape(-1)
-        if jacobians is not None:
-            jacobians[0] = (scale[:, None, None] * j_root).reshape(-1, 6)
-            for c in range(j_q.shape[2]):
-                jacobians[1 + c] = (scale[:, None] * j_q[:, :, c]).reshape(-1, 1)
-        return r
-    camera_T_part, camera_T_joint = tree.poses(camera_T_root, q)
-    rotation = camera_T_part[part][:3, :3]
-    y = x_part @ rotation.T + camera_T_part[part][:3, 3]
-    n = normals_part @ rotation.T
-    d = y - y_camera
-    r = scale * np.einsum("ni,ni->n", n, d)
-    if jacobians is None:
-        return r
-    # d r = dn . d + n . dy; root (right perturbation): dy = -[u]x R w + R v with u = y - t_root,
-    # dn = -[n]x R w, so dr/dw = (n x (d - u)) R and dr/dv = n R
-    rot_root = camera_T_root[:3, :3]
-    u = y - camera_T_root[:3, 3]
-    jr = np.empty((len(y), 6))
-    jr[:, :3] = _cross(n, d - u) @ rot_root
-    jr[:, 3:] = n @ rot_root
-    jacobians[0] = scale[:, None] * jr
-    for c, p in enumerate(tree.chain[part]):
-        pj = tree.part_joint[p]
-        axis = camera_T_joint[p][:3, :3] @ pj.axis
-        if pj.angular:  # dy = a x (y - o) dq, dn = a x n dq
-            jq = np.einsum("ni,ni->n", n, _cross(axis, y - camera_T_joint[p][:3, 3])) \
-                + np.einsum("ni,ni->n", d, _cross(axis, n))
-        else:  # dy = a dq
-            jq = n @ axis
-        jacobians[1 + c] = (scale * jq)[:, None]
-    return r
-
-
-def _part_error(tree, part, x_part, normals_part, y_camera, scale, plane, this, values, jacobians):
-    # every joint state, not only the chain's: the factors of one evaluation then share one
-    # forward kinematics (KinematicTree.poses keeps its last result)
-    camera_T_root = values.atPose3(ROOT_KEY).matrix()
-    q = np.array([values.atDouble(_joint_key(j)) for j in range(tree.num_joints)])
-    return part_residual(tree, part, camera_T_root, q, x_part, normals_part, y_camera, scale, plane, jacobians)
-
-
-def _limit_error(lower, upper, sigma, this, values, jacobians):
-    """Zero inside [lower, upper], linear outside: a soft barrier at the joint limits."""
-    q = values.atDouble(this.keys()[0])
-    outside = q - min(max(q, lower), upper)
-    if jacobians is not None:
-        jacobians[0] = np.array([[1.0 / sigma if outside != 0.0 else 0.0]])
-    return np.array([outside / sigma])
-
-
-def associate(tree, normals: np.ndarray, points_part: np.ndarray, camera_in_part: np.ndarray,
-              k: int) -> tuple[np.ndarray, np.ndarray]:
-    """Nearest model point of each observed point (both in the part frame), preferring among the
-    k nearest the first whose surface faces the camera: a back face cannot be seen, and matching
-    to it holds a thin plate (a door, a screen) one thickness off. Where none of the k faces the
-    camera the k-th nearest is taken: its larger distance marks the match as doubtful, so the
-    robust loss weighs it less and relabelling may hand the point to another part. (Taking the
-    nearest instead was measured worse: docs/benchmarks.md, "Child parts and whole estimates".)"""
-    dist, idx = tree.query(points_part)
-    k = min(k, len(tree.points))
-    if k <= 1:
-        return dist, idx
-    # most nearest points face the camera: only the others need their k nearest
-    away = np.flatnonzero(np.einsum("mi,mi->m", normals[idx], camera_in_part - tree.points[idx]) <= 0)
-    if len(away):
-        dist_k, idx_k = tree.tree.query(points_part[away], k=k)
-        facing = np.einsum("mki,mki->mk", normals[idx_k], camera_in_part - tree.points[idx_k]) > 0
-        first = np.where(facing.any(axis=1), np.argmax(facing, axis=1), k - 1)
-        rows = np.arange(len(away))
-        dist, idx = dist.copy(), idx.copy()
-        dist[away], idx[away] = dist_k[rows, first], idx_k[rows, first]
-    return dist, idx
 
 
 _RANGES = (  # (fields, bound, ">" or ">="): GtsamJointSolver's numbers within their sense
@@ -223,38 +128,6 @@ class GtsamJointSolver:
         check_ranges(self, _RANGES)
 
     # ---------------------------------------------------------------- start selection
-    def _root_candidates(self, model, samples, observed, camera_T_root_init, observation, truncate):
-        bases = [np.asarray(camera_T_root_init, dtype=float)]
-        if observation.init_root_pose is not None:
-            other = observation.init_root_pose
-            if not np.allclose(other, bases[0], atol=1e-9):
-                bases.append(other)
-        if not self.flip_candidates or not samples.has_geometry(0):
-            return bases
-        points = samples.points[0]
-        centre = points.mean(axis=0)
-        _, _, axes = np.linalg.svd(points - centre, full_matrices=False)
-        flips = []
-        for axis in axes:
-            flip = make_pose(axis_angle_matrix(axis, np.pi), centre - axis_angle_matrix(axis, np.pi) @ centre)
-            flips.append(flip)
-        candidates = []
-        for base in bases:
-            candidates.append(base)
-            candidates.extend(base @ f for f in flips)
-        # keep the given poses, and the flips that fit the observed root about as well as they do
-        root_obs = subsample(observed[0], self.scan_points)
-        if len(root_obs) < self.few_points:
-            return candidates
-        fits = []
-        for c in candidates:
-            in_root = root_obs @ invert_pose(c)[:3, :3].T + invert_pose(c)[:3, 3]
-            fits.append(float(np.minimum(samples.trees[0].query(in_root)[0], truncate).mean()))
-        stride = len(flips) + 1
-        best_base = min(fits[i * stride] for i in range(len(bases)))
-        return [c for k, (c, f) in enumerate(zip(candidates, fits))
-                if k % stride == 0 or f <= self.flip_fit * best_base + self.flip_slack * model.diagonal]
-
     def _scan_all(self, model, tree, samples, observed_scan, camera_T_root, q, truncate, fine=True,
                   free_space: FreeSpace | None = None):
         """Every joint set by a scan, parents before children, each scored on its subtree's points;
@@ -310,7 +183,7 @@ class GtsamJointSolver:
         observed_scan = [subsample(o, self.scan_points) for o in observed]
 
         # 1. the start: root candidates completed by joint scans, the best whole-object fit wins
-        candidates = self._root_candidates(model, samples, observed, camera_T_root_init, observation, truncate) \
+        candidates = root_candidates(model, samples, observed, camera_T_root_init, observation, truncate, self) \
             if self.refine_root else [np.asarray(camera_T_root_init, dtype=float)]
         scan_truncate = self.scan_truncate * diagonal
         scored = []
@@ -378,7 +251,8 @@ class GtsamJointSolver:
         rounds, settled = 0, False
         for rounds in range(1, max_rounds + 1):
             camera_T_part, _ = tree.poses(camera_T_root, q)
-            groups, matches = self._associate_all(samples, used, camera_T_part, diagonal)
+            groups, matches = associate_all(samples, used, camera_T_part, diagonal, self.relabel_margin,
+                                            self.association_k)
             if not matches:
                 settled = True
                 break
@@ -413,7 +287,7 @@ class GtsamJointSolver:
         """One LM solve; joints that leave their range are pinned at the limit they crossed and the
         solve is repeated (an active set), so the root does not absorb a clamped joint's motion."""
         result = self._lm(graph, values)
-        new_q = np.array([result.atDouble(_joint_key(j)) for j in range(model.num_joints)])
+        new_q = np.array([result.atDouble(joint_key(j)) for j in range(model.num_joints)])
         crossed = {}
         for j, joint in enumerate(model.movable_joints):
             if joint.bounded:
@@ -423,76 +297,15 @@ class GtsamJointSolver:
         if crossed:
             for j, bound in crossed.items():
                 width = max(np.ptp(model.movable_joints[j].range), 1e-6)
-                graph.add(gtsam.PriorFactorDouble(_joint_key(j), float(bound),
+                graph.add(gtsam.PriorFactorDouble(joint_key(j), float(bound),
                                                   gtsam.noiseModel.Isotropic.Sigma(1, 1e-4 * width)))
             start = gtsam.Values(values)
             for j, bound in crossed.items():
-                start.update(_joint_key(j), float(bound))
+                start.update(joint_key(j), float(bound))
             result = self._lm(graph, start)
-            new_q = np.array([result.atDouble(_joint_key(j)) for j in range(model.num_joints)])
+            new_q = np.array([result.atDouble(joint_key(j)) for j in range(model.num_joints)])
         new_root = result.atPose3(ROOT_KEY).matrix() if self.refine_root else camera_T_root
         return new_root, new_q
-
-    def _associate_all(self, samples, used, camera_T_part, diagonal):
-        """Observed points grouped by part and matched to model points: (groups, [(part, model
-        index, distance)]). With ``relabel_margin``, a point lying farther than the margin from its
-        own part's model joins another part whose model is closer by the margin -- a segmentation
-        blurs part boundaries, and a wrong label pulls a part away. Only those points are tested
-        against the other parts, so regrouping costs little."""
-        part_T_camera = [invert_pose(T) for T in camera_T_part]
-
-        def match(r, points):
-            in_part = points @ part_T_camera[r][:3, :3].T + part_T_camera[r][:3, 3]
-            return associate(samples.trees[r], samples.normals[r], in_part, part_T_camera[r][:3, 3], self.association_k)
-
-        parts = range(len(used))
-        found = {p: match(p, used[p]) for p in parts if len(used[p])}
-        groups = {p: used[p] for p in found}
-        margin = self.relabel_margin * diagonal
-        others = [r for r in parts if samples.trees[r] is not None]
-        if margin > 0 and len(others) > 1:
-            moved: dict[int, list[np.ndarray]] = {r: [] for r in others}
-            for p in list(found):
-                dist, idx = found[p]
-                far = dist > margin
-                if not far.any():
-                    continue
-                points = groups[p][far]
-                best_r = np.full(len(points), p)
-                best_d = dist[far] - margin
-                for r in others:
-                    if r == p:
-                        continue
-                    in_r = points @ part_T_camera[r][:3, :3].T + part_T_camera[r][:3, 3]
-                    # only points nearer to the box around r's model than to their best part so far can
-                    # be nearer to r's model
-                    near = np.flatnonzero(samples.trees[r].box_distances(in_r) < best_d)
-                    if len(near) == 0:
-                        continue
-                    d_r = samples.trees[r].tree.query(in_r[near], distance_upper_bound=float(best_d[near].max()))[0]
-                    closer = d_r < best_d[near]
-                    best_r[near[closer]], best_d[near[closer]] = r, d_r[closer]
-                leave = np.flatnonzero(far)[best_r != p]
-                if len(leave) == 0:
-                    continue
-                for r in np.unique(best_r[best_r != p]):
-                    moved[int(r)].append(points[best_r == r])
-                keep = np.ones(len(dist), bool)
-                keep[leave] = False
-                groups[p], found[p] = groups[p][keep], (dist[keep], idx[keep])
-            for r, chunks in moved.items():
-                if not chunks:
-                    continue
-                points = np.concatenate(chunks)
-                d_new, i_new = match(r, points)
-                if r in found:
-                    groups[r] = np.concatenate([groups[r], points])
-                    found[r] = (np.concatenate([found[r][0], d_new]), np.concatenate([found[r][1], i_new]))
-                else:
-                    groups[r], found[r] = points, (d_new, i_new)
-        out_groups = [groups.get(p, used[p][:0]) for p in parts]
-        matches = [(p, found[p][1], found[p][0]) for p in parts if p in found and len(found[p][0])]
-        return out_groups, matches
 
     def _graph(self, model, tree, samples, used, matches, sigma, point_sigma, camera_T_root, q, q_prior,
                subtree_points, diagonal):
@@ -504,9 +317,9 @@ class GtsamJointSolver:
             weight = (sigma[p]**2 / (sigma[p]**2 + dist**2)) ** 2  # Geman-McClure IRLS weight
             scale = np.sqrt(weight) / point_sigma
             joints = tree.chain_joints(p)
-            keys = [ROOT_KEY] + [_joint_key(j) for j in joints]
+            keys = [ROOT_KEY] + [joint_key(j) for j in joints]
             rows = len(idx) if plane else 3 * len(idx)
-            error = partial(_part_error, tree, p, samples.points[p][idx], samples.normals[p][idx],
+            error = partial(part_error, tree, p, samples.points[p][idx], samples.normals[p][idx],
                             used[p], scale, plane)
             graph.add(gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(rows), keys, error))
         # a weak root prior keeps the system well posed when the points are few or flat
@@ -516,7 +329,7 @@ class GtsamJointSolver:
         graph.add(gtsam.PriorFactorPose3(ROOT_KEY, gtsam.Pose3(camera_T_root),
                                          gtsam.noiseModel.Diagonal.Sigmas(root_sigmas)))
         for j, joint in enumerate(model.movable_joints):
-            key = _joint_key(j)
+            key = joint_key(j)
             values.insert(key, float(q[j]))
             lo, hi = joint.range
             width = max(hi - lo, 1e-6)
@@ -533,5 +346,5 @@ class GtsamJointSolver:
                 # soft: a stiff barrier is invisible to LM's linear model inside the range and makes
                 # it reject every step that crosses a limit; the states are clamped after each solve
                 graph.add(gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(1), [key],
-                                             partial(_limit_error, lo, hi, limit_sigma)))
+                                             partial(limit_error, lo, hi, limit_sigma)))
         return graph, values

@@ -1,0 +1,96 @@
+"""Correspondences of the joint solve: each observed point matched to a camera-facing model point
+of its part at the current estimate, and points regrouped to another part whose model is clearly
+closer (segmentations blur part boundaries). Distances in metres."""
+from __future__ import annotations
+
+import numpy as np
+
+from artpose.geometry import invert_pose
+
+__all__ = ["associate", "associate_all"]
+
+
+def associate(tree, normals: np.ndarray, points_part: np.ndarray, camera_in_part: np.ndarray,
+              k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest model point of each observed point (both in the part frame), preferring among the
+    k nearest the first whose surface faces the camera: a back face cannot be seen, and matching
+    to it holds a thin plate (a door, a screen) one thickness off. Where none of the k faces the
+    camera the k-th nearest is taken: its larger distance marks the match as doubtful, so the
+    robust loss weighs it less and relabelling may hand the point to another part."""
+    dist, idx = tree.query(points_part)
+    k = min(k, len(tree.points))
+    if k <= 1:
+        return dist, idx
+    # most nearest points face the camera: only the others need their k nearest
+    away = np.flatnonzero(np.einsum("mi,mi->m", normals[idx], camera_in_part - tree.points[idx]) <= 0)
+    if len(away):
+        dist_k, idx_k = tree.tree.query(points_part[away], k=k)
+        facing = np.einsum("mki,mki->mk", normals[idx_k], camera_in_part - tree.points[idx_k]) > 0
+        first = np.where(facing.any(axis=1), np.argmax(facing, axis=1), k - 1)
+        rows = np.arange(len(away))
+        dist, idx = dist.copy(), idx.copy()
+        dist[away], idx[away] = dist_k[rows, first], idx_k[rows, first]
+    return dist, idx
+
+
+def associate_all(samples, used, camera_T_part, diagonal, relabel_margin: float, association_k: int):
+    """Observed points grouped by part and matched to model points (``association_k``: see
+    :func:`associate`): (groups, [(part, model index, distance)]). With ``relabel_margin`` (a
+    fraction of ``diagonal``), a point lying farther than the margin from its
+    own part's model joins another part whose model is closer by the margin -- a segmentation
+    blurs part boundaries, and a wrong label pulls a part away. Only those points are tested
+    against the other parts, so regrouping costs little."""
+    part_T_camera = [invert_pose(T) for T in camera_T_part]
+
+    def match(r, points):
+        in_part = points @ part_T_camera[r][:3, :3].T + part_T_camera[r][:3, 3]
+        return associate(samples.trees[r], samples.normals[r], in_part, part_T_camera[r][:3, 3], association_k)
+
+    parts = range(len(used))
+    found = {p: match(p, used[p]) for p in parts if len(used[p])}
+    groups = {p: used[p] for p in found}
+    margin = relabel_margin * diagonal
+    others = [r for r in parts if samples.trees[r] is not None]
+    if margin > 0 and len(others) > 1:
+        moved: dict[int, list[np.ndarray]] = {r: [] for r in others}
+        for p in list(found):
+            dist, idx = found[p]
+            far = dist > margin
+            if not far.any():
+                continue
+            points = groups[p][far]
+            best_r = np.full(len(points), p)
+            best_d = dist[far] - margin
+            for r in others:
+                if r == p:
+                    continue
+                in_r = points @ part_T_camera[r][:3, :3].T + part_T_camera[r][:3, 3]
+                # only points nearer to the box around r's model than to their best part so far can
+                # be nearer to r's model
+                near = np.flatnonzero(samples.trees[r].box_distances(in_r) < best_d)
+                if len(near) == 0:
+                    continue
+                d_r = samples.trees[r].tree.query(in_r[near], distance_upper_bound=float(best_d[near].max()))[0]
+                closer = d_r < best_d[near]
+                best_r[near[closer]], best_d[near[closer]] = r, d_r[closer]
+            leave = np.flatnonzero(far)[best_r != p]
+            if len(leave) == 0:
+                continue
+            for r in np.unique(best_r[best_r != p]):
+                moved[int(r)].append(points[best_r == r])
+            keep = np.ones(len(dist), bool)
+            keep[leave] = False
+            groups[p], found[p] = groups[p][keep], (dist[keep], idx[keep])
+        for r, chunks in moved.items():
+            if not chunks:
+                continue
+            points = np.concatenate(chunks)
+            d_new, i_new = match(r, points)
+            if r in found:
+                groups[r] = np.concatenate([groups[r], points])
+                found[r] = (np.concatenate([found[r][0], d_new]), np.concatenate([found[r][1], i_new]))
+            else:
+                groups[r], found[r] = points, (d_new, i_new)
+    out_groups = [groups.get(p, used[p][:0]) for p in parts]
+    matches = [(p, found[p][1], found[p][0]) for p in parts if p in found and len(found[p][0])]
+    return out_groups, matches
