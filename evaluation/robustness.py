@@ -267,7 +267,7 @@ def _score(reference: Any, estimate: Any, truth: GroundTruth) -> dict[str, Any]:
 def _run_task(task: _Task) -> list[dict[str, Any]]:
     """Every perturbation of one (method, case); a failing estimate is a record with status failed."""
     from artpose.urdf import load_model
-    from evaluation.evaluator import round_floats
+    from evaluation.case_task import round_floats
     from evaluation.metrics import ModelReference
 
     model, reference = _cached(task.model_path, lambda: (lambda m: (m, ModelReference(m)))(load_model(task.model_path)))
@@ -323,7 +323,7 @@ def run_robustness(split_dir: str | Path, methods: Sequence[str], out_dir: str |
     from artpose.registry import method_spec
     from evaluation.benchmark import subsample
     from evaluation.environment import ENVIRONMENT_FILE, record_environment
-    from evaluation.evaluator import RUN_FILE, RunLock, check_run_settings, read_records
+    from evaluation.run_folder import RUN_FILE, RunLock, check_run_settings, read_records
 
     axes = list(axes or AXES)
     for axis in axes:

@@ -9,7 +9,8 @@ import pytest
 
 from _eval_helpers import make_cases, register_test_methods, strip_times
 from artpose.errors import ConfigError, MethodNotFoundError, OutputError
-from evaluation.evaluator import RESULTS_FILE, RunLock, evaluate, read_records
+from evaluation.evaluator import evaluate
+from evaluation.run_folder import RESULTS_FILE, RunLock, read_records
 
 
 @pytest.fixture(scope="module")

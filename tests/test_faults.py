@@ -16,7 +16,8 @@ import pytest
 
 from _eval_helpers import strip_times, tiny_split
 from artpose.errors import OutputError
-from evaluation.evaluator import RESULTS_FILE, evaluate, read_records
+from evaluation.evaluator import evaluate
+from evaluation.run_folder import RESULTS_FILE, read_records
 
 METHODS = ["icp+gtsam", "icp+energy"]
 ARTPOSE = Path(sys.executable).with_name("artpose")
@@ -131,7 +132,7 @@ def test_atomic_writes_leave_the_old_file_or_the_new_one(tmp_path, monkeypatch):
     assert target.stat().st_mode & 0o777 == 0o666 & ~umask
     # every writer of results, reports, curves and checkpoints goes through the atomic helpers
     root = Path(__file__).resolve().parents[1]
-    for name in ("evaluation/evaluator.py", "evaluation/report.py", "evaluation/robustness.py",
+    for name in ("evaluation/run_folder.py", "evaluation/report.py", "evaluation/robustness.py",
                  "policies/checkpoint.py", "artpose/pipeline.py"):
         source = (root / name).read_text()
         assert "atomic_write_" in source, name
