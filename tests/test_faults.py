@@ -133,6 +133,7 @@ def test_atomic_writes_leave_the_old_file_or_the_new_one(tmp_path, monkeypatch):
     # every writer of results, reports, curves and checkpoints goes through the atomic helpers
     root = Path(__file__).resolve().parents[1]
     for name in ("evaluation/run_folder.py", "evaluation/report.py", "evaluation/robustness.py",
+                 "evaluation/robustness_curves.py",
                  "policies/checkpoint.py", "artpose/pipeline.py"):
         source = (root / name).read_text()
         assert "atomic_write_" in source, name

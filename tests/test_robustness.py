@@ -7,8 +7,9 @@ import pytest
 
 from artpose.errors import ConfigError
 from artpose.geometry import rotation_error_deg
-from evaluation.robustness import AXES, Perturbation, clean_render, parse_method, perturb, summarise, target_check, \
-    write_curves
+from artpose.registry import parse_method
+from evaluation.perturbations import AXES, Perturbation, clean_render, perturb
+from evaluation.robustness_curves import summarise, target_check, write_curves
 
 
 @pytest.fixture(scope="module")
