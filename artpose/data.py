@@ -267,6 +267,50 @@ def _part_meta(model: ArticulatedObject, visible_points: dict[str, int]) -> dict
     return {"parts": [p.name for p in model.parts], "root_part": model.root_part.name, "visible_points_part": per_part}
 
 
+def _checked_categories(categories: Sequence[str] | None,
+                        instance_factory: InstanceFactory | None) -> tuple[list[str], InstanceFactory]:
+    """The categories to make (default: every procedural one) and the factory that makes an
+    instance (default: :func:`artpose.shapes.make_instance`), checked: known names, each once."""
+    if instance_factory is None:
+        from artpose.shapes import CATEGORIES, make_instance
+
+        instance_factory = make_instance
+        categories = list(CATEGORIES) if categories is None else list(categories)
+        unknown = [c for c in categories if c not in CATEGORIES]
+        if unknown:
+            raise ConfigError(f"categories {unknown}: expected names from {', '.join(CATEGORIES)}")
+    elif categories is None:
+        raise ConfigError("categories: expected a list when an instance factory is given")
+    if not categories or len(set(categories)) != len(categories):
+        raise ConfigError(f"categories: expected at least one category, each once, got {list(categories)}")
+    return categories, instance_factory
+
+
+def _finished_manifest(out: Path, config: dict[str, Any]) -> dict[str, Any]:
+    """The manifest of the complete benchmark at ``out``, which must have been made with ``config``."""
+    existing = load_manifest(out)
+    if existing.get("config") != config:
+        raise OutputError(f"{out}: holds a benchmark made with other settings; expected an empty folder or one "
+                          "made with the same settings (choose another --out)")
+    log.info("%s: already complete, nothing to do", out)
+    return existing
+
+
+def _start_or_resume(out: Path, config: dict[str, Any], categories: Sequence[str], instances: int, views: int,
+                     counts: tuple[int, int, int]) -> None:
+    """Mark ``out`` as an unfinished benchmark made with ``config``: a new one in an empty or
+    missing folder, or the resume of one made with the same settings (its temporaries removed)."""
+    partial_path = out / PARTIAL
+    if partial_path.is_file():
+        if json.loads(partial_path.read_text()) != config:
+            raise OutputError(f"{out}: holds an unfinished benchmark made with other settings; expected the same "
+                              "settings to resume it (choose another --out)")
+        _remove_temporaries(out, categories, instances, views, counts)
+    elif out.is_dir() and any(out.iterdir()):
+        raise OutputError(f"{out}: expected an empty or missing folder for a new benchmark, it holds other files")
+    atomic_write_text(partial_path, _dumps(config))
+
+
 def make_split(
     out: str | Path,
     categories: Sequence[str] | None = None,
@@ -290,18 +334,7 @@ def make_split(
     drawn uniformly over every joint's range. Resumable: finished models and cases are kept, the
     manifest is written last; a folder made with other settings is refused.
     """
-    if instance_factory is None:
-        from artpose.shapes import CATEGORIES, make_instance
-
-        instance_factory = make_instance
-        categories = list(CATEGORIES) if categories is None else list(categories)
-        unknown = [c for c in categories if c not in CATEGORIES]
-        if unknown:
-            raise ConfigError(f"categories {unknown}: expected names from {', '.join(CATEGORIES)}")
-    elif categories is None:
-        raise ConfigError("categories: expected a list when an instance factory is given")
-    if not categories or len(set(categories)) != len(categories):
-        raise ConfigError(f"categories: expected at least one category, each once, got {list(categories)}")
+    categories, instance_factory = _checked_categories(categories, instance_factory)
     view_ranges = {"distance_range": distance_range, "elevation_range": elevation_range, "azimuth_range": azimuth_range}
     counts = _check_settings(instances, views, seed, max_points, view_ranges)
     out = Path(out)
@@ -309,20 +342,8 @@ def make_split(
                           elevation_range, azimuth_range)
     manifest_path, partial_path = out / MANIFEST, out / PARTIAL
     if manifest_path.is_file():
-        existing = load_manifest(out)
-        if existing.get("config") != config:
-            raise OutputError(f"{out}: holds a benchmark made with other settings; expected an empty folder or one "
-                              "made with the same settings (choose another --out)")
-        log.info("%s: already complete, nothing to do", out)
-        return existing
-    if partial_path.is_file():
-        if json.loads(partial_path.read_text()) != config:
-            raise OutputError(f"{out}: holds an unfinished benchmark made with other settings; expected the same "
-                              "settings to resume it (choose another --out)")
-        _remove_temporaries(out, categories, instances, views, counts)
-    elif out.is_dir() and any(out.iterdir()):
-        raise OutputError(f"{out}: expected an empty or missing folder for a new benchmark, it holds other files")
-    atomic_write_text(partial_path, _dumps(config))
+        return _finished_manifest(out, config)
+    _start_or_resume(out, config, categories, instances, views, counts)
 
     total, done, entries = len(categories) * instances * views, 0, []
     for category in categories:

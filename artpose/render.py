@@ -322,6 +322,34 @@ def _flip_boundary_labels(hits: Hits, keep: np.ndarray, part_of_link: np.ndarray
     return out
 
 
+def _with_depth_noise(points: np.ndarray, noise: RenderNoise, diagonal: float,
+                      rng: np.random.Generator) -> np.ndarray:
+    """Camera-frame ``points`` moved by depth noise along each pixel's ray (scaling a point scales
+    its depth); the points themselves when the noise has no depth term."""
+    if noise.depth_sigma_diag > 0 or noise.metric:
+        sigma = noise.depth_sigma_diag * diagonal
+        if noise.metric:
+            sigma = sigma + noise.depth_sigma_m + noise.depth_sigma_z2 * points[:, 2] ** 2
+        depth_noise = rng.normal(0.0, sigma, size=len(points))
+        # a point never crosses half way to the camera (a large metric std could put it behind it;
+        # at the built-in benchmark's noise this would take a 375-sigma draw)
+        depth_noise = np.maximum(depth_noise, -0.5 * points[:, 2])
+        points = points * (1.0 + depth_noise / points[:, 2])[:, None]
+    return points
+
+
+def _with_outliers(points: np.ndarray, labels: np.ndarray, n_outliers: int, scene: RaycastScene,
+                   camera_T_base: np.ndarray, noise: RenderNoise,
+                   rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """``points`` and ``labels`` followed by ``n_outliers`` points uniform in the object's box grown
+    by ``noise.outlier_margin`` diagonals, each labelled like its nearest surface point."""
+    margin = noise.outlier_margin * scene.diagonal
+    lo, hi = scene.bbox_min_base - margin, scene.bbox_max_base + margin
+    outliers_camera = transform_points(camera_T_base, rng.uniform(lo, hi, size=(n_outliers, 3)))
+    nearest = cKDTree(points, balanced_tree=False, compact_nodes=False).query(outliers_camera)[1]
+    return np.concatenate([points, outliers_camera]), np.concatenate([labels, labels[nearest]])
+
+
 def render(
     model: ArticulatedObject,
     q: np.ndarray | None,
@@ -364,27 +392,11 @@ def render(
     points = hits.points_camera[keep]
     true_links = hits.link_index[keep]
 
-    # depth noise along each pixel's ray: scaling the point scales its depth
-    if noise.depth_sigma_diag > 0 or noise.metric:
-        sigma = noise.depth_sigma_diag * scene.diagonal
-        if noise.metric:
-            sigma = sigma + noise.depth_sigma_m + noise.depth_sigma_z2 * points[:, 2] ** 2
-        depth_noise = rng.normal(0.0, sigma, size=len(points))
-        # a point never crosses half way to the camera (a large metric std could put it behind it;
-        # at the built-in benchmark's noise this would take a 375-sigma draw)
-        depth_noise = np.maximum(depth_noise, -0.5 * points[:, 2])
-        points = points * (1.0 + depth_noise / points[:, 2])[:, None]
-
+    points = _with_depth_noise(points, noise, scene.diagonal, rng)
     part_of_link = np.array([model.part_of_link[n] for n in model.link_names])
     labels = _flip_boundary_labels(hits, keep, part_of_link, camera, noise, rng)
-
     if n_outliers > 0:
-        margin = noise.outlier_margin * scene.diagonal
-        lo, hi = scene.bbox_min_base - margin, scene.bbox_max_base + margin
-        outliers_camera = transform_points(camera_T_base, rng.uniform(lo, hi, size=(n_outliers, 3)))
-        nearest = cKDTree(points, balanced_tree=False, compact_nodes=False).query(outliers_camera)[1]
-        points = np.concatenate([points, outliers_camera])
-        labels = np.concatenate([labels, labels[nearest]])
+        points, labels = _with_outliers(points, labels, n_outliers, scene, camera_T_base, noise, rng)
 
     camera_T_link = {name: camera_T_base @ base_T for name, base_T in scene.base_T_link.items()}
     visible = np.bincount(true_links, minlength=len(model.link_names))
