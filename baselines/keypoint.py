@@ -7,8 +7,9 @@ shape without a trained network:
 1. keypoints: farthest-point samples of every model part (q = 0, part frame) and of every observed
    part, described by the FPFH of their neighbourhood, matched by nearest descriptor in each part;
 2. a differentiable forward kinematics in torch
-   (:class:`~baselines.torch_kinematics.TorchKinematics`, vectorised over restarts and points) maps root pose (axis-angle + translation) and joint states (limits by a
-   sigmoid reparametrisation) to every part's camera pose;
+   (:class:`~baselines.torch_kinematics.TorchKinematics`, vectorised over restarts and points) maps
+   root pose (axis-angle + translation) and joint states (limits by a sigmoid reparametrisation) to
+   every part's camera pose;
 3. starts: in global mode 144 root rotations (the cube's 24, the icosahedron's 60 twice) plus
    rotations from a seeded RANSAC on the keypoint matches, each placed behind the observed root
    points; in refine mode the given init and six 25-degree turns of it, each with three joint
