@@ -100,7 +100,7 @@ class KeypointConfig:
 @lru_cache(maxsize=1)
 def _import_optimisers() -> None:
     """Build a throw-away Adam once per process: a process's first torch optimiser imports
-    torch._dynamo (~1 s here). Done when the method is built, so an estimate's time leaves the
+    torch._dynamo, which takes a while. Done when the method is built, so an estimate's time leaves the
     import out, as the estimate contract says."""
     torch.optim.Adam([torch.nn.Parameter(torch.zeros(1))])
 
