@@ -123,15 +123,16 @@ def test_no_import_cycle_among_the_modules_imports_at_import_time():
     modules = _modules()
     assert "baselines.dense" in modules and "artpose.pipeline" in modules
     graph = {name: _imported_modules(name, path, modules, top_level_only=True) for name, path in modules.items()}
-    assert "baselines.kinematic_fit" in graph["baselines.keypoint"]
+    assert "artpose.model" in graph["artpose.pipeline"]  # the graph sees the imports
     assert _cycles(graph) == []
 
 
-def test_the_dense_and_keypoint_rows_do_not_import_each_other_at_any_level():
+def test_the_dense_and_keypoint_rows_share_the_kinematic_fit_and_do_not_import_each_other():
     modules = _modules()
-    dense = _imported_modules("baselines.dense", modules["baselines.dense"], modules, top_level_only=False)
+    dense = _imported_modules("baselines.dense", modules["baselines.dense"], modules, top_level_only=True)
     keypoint = _imported_modules("baselines.keypoint", modules["baselines.keypoint"], modules, top_level_only=False)
-    assert "baselines.keypoint" in dense  # the registration builds the keypoint row lazily
+    assert "baselines.kinematic_fit" in dense and "baselines.kinematic_fit" in keypoint
+    assert "baselines.keypoint" not in dense  # at most lazily, where the rows are registered
     assert "baselines.dense" not in keypoint
 
 
