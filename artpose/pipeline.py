@@ -10,6 +10,7 @@ import json
 import logging
 import time
 import weakref
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
@@ -192,10 +193,13 @@ class MethodRun:
 
 
 def estimate(model: ArticulatedObject | str | Path, observation: Observation | str | Path,
-             method: str | Method = "icp+gtsam", **options: Any) -> Estimate:
+             method: str | Method = "auto", overrides: Mapping[str, Any] | None = None, **options: Any) -> Estimate:
     """Estimate every link's camera_T_link and every joint state of ``model`` seen in ``observation``.
 
-    ``method`` is a registered name (``artpose methods`` lists them) or a method object. Without
+    ``method`` is a registered name (``artpose methods`` lists them; the default ``auto`` refines
+    an ``init_root_pose`` with reaper-fast and searches with keypoint without one) or a method
+    object. ``overrides`` change the named method's configuration by dotted key
+    (``{"registrar.polish": 5}``), as keyword ``options`` do by bare key. Without
     ``observation.init_root_pose`` the method must work in global mode or raise ArtposeError.
     """
     from artpose.registry import get_method
@@ -204,7 +208,7 @@ def estimate(model: ArticulatedObject | str | Path, observation: Observation | s
     max_observed = options.pop("max_observed_points", MAX_OBSERVED_POINTS)
     observation = _checked_observation(_as_observation(observation), model, max_observed)
     if isinstance(method, str):
-        return MethodRun(model, get_method(method, **options), method)(observation)
+        return MethodRun(model, get_method(method, **options, **dict(overrides or {})), method)(observation)
     return MethodRun(model, method)(observation)
 
 
@@ -361,7 +365,7 @@ def _output_targets(paths: list[Path], output: str | Path | None,
     return targets
 
 
-def estimate_files(model_path: str | Path, observation_paths: list[str | Path], method: str = "icp+gtsam",
+def estimate_files(model_path: str | Path, observation_paths: list[str | Path], method: str = "auto",
                    output: str | Path | None = None, output_dir: str | Path | None = None,
                    progress: Any = None, **options: Any) -> list[tuple[Path, Estimate]]:
     """Load the model once, estimate every observation with ``method`` and write the contract's
