@@ -8,8 +8,10 @@ from __future__ import annotations
 
 import logging
 import sys
+from contextlib import contextmanager
+from enum import Enum
 from pathlib import Path
-from typing import Optional
+from typing import Iterator, Optional
 
 import typer
 
@@ -20,8 +22,110 @@ data_app = typer.Typer(no_args_is_help=True, help="Make and inspect benchmark sp
 app.add_typer(data_app, name="data")
 
 
+# ---------------------------------------------------------------- choices of the options
+# the library's own names (evaluation.protocols.PROTOCOLS, evaluation.evaluator.BACKENDS,
+# artpose.data.SPLITS, evaluation.benchmark.PRESETS), written out so that `artpose --help` imports none
+# of those modules; the library functions take the plain strings (`.value`)
+class Protocol(str, Enum):
+    """Evaluation protocol: refine (from a perturbed ground-truth pose), global (from scratch) or both."""
+
+    refine = "refine"
+    global_ = "global"
+    both = "both"
+
+
+class Backend(str, Enum):
+    """Where the evaluator runs its cases."""
+
+    process = "process"
+    serial = "serial"
+    dask = "dask"
+
+
+class Split(str, Enum):
+    """A benchmark split."""
+
+    train = "train"
+    val = "val"
+    test = "test"
+
+
+class SplitOrAll(str, Enum):
+    """A benchmark split, or all of them."""
+
+    train = "train"
+    val = "val"
+    test = "test"
+    all = "all"
+
+
+class Preset(str, Enum):
+    """The built-in benchmark's presets."""
+
+    default = "default"
+    full = "full"
+
+
+# ---------------------------------------------------------------- progress bars
+class _Bar:
+    """A tqdm bar (stderr) made on its first update, so that a run refused before its first step
+    prints none; see :func:`_progress`."""
+
+    def __init__(self, desc: str, unit: str, min_total: int, options: dict) -> None:
+        self.desc, self.unit, self.min_total, self.options = desc, unit, min_total, options
+        self.bar = None
+
+    def __call__(self, done: int, total: int, postfix: Optional[str] = None) -> None:
+        """``done`` of ``total`` steps are done; ``postfix`` is shown after the counts."""
+        if self.bar is None:
+            if total < self.min_total:
+                return
+            from tqdm import tqdm
+
+            # the step just reported counts towards the rate
+            self.bar = tqdm(total=total, desc=self.desc, unit=self.unit, initial=max(done - 1, 0), **self.options)
+        if postfix is not None:
+            self.bar.set_postfix_str(postfix, refresh=False)
+        self.bar.update(done - self.bar.n)
+
+    def step(self, postfix: Optional[str] = None) -> None:
+        """One more step is done (nothing before the bar is made by a first call)."""
+        if self.bar is not None:
+            self(self.bar.n + 1, self.bar.total, postfix)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+@contextmanager
+def _progress(desc: str, unit: str = "it", *, min_total: int = 0, leave: bool = False,
+              disable: Optional[bool] = False, **options) -> Iterator[_Bar]:
+    """A progress callback for a library function: ``bar(done, total, postfix=None)`` shows ``done`` of
+    ``total`` steps (``unit``: what a step is), ``bar.step(postfix=None)`` one more. The tqdm bar is
+    made on the first call, and only when ``total >= min_total``; it is closed when the block is left,
+    and cleared from the terminal unless ``leave``. ``disable=None`` draws it only when stderr is a
+    terminal; other keyword arguments go to tqdm."""
+    bar = _Bar(desc, unit, min_total, dict(leave=leave, disable=disable, **options))
+    try:
+        yield bar
+    finally:
+        bar.close()
+
+
+# ---------------------------------------------------------------- the root options
+def _print_version(value: bool) -> None:
+    if value:
+        from artpose import __version__
+
+        typer.echo(f"artpose {__version__}")
+        raise typer.Exit()
+
+
 @app.callback()
-def _root(verbose: bool = typer.Option(False, "--verbose", "-v", help="Log at INFO level.")) -> None:
+def _root(verbose: bool = typer.Option(False, "--verbose", "-v", help="Log at INFO level."),
+          version: bool = typer.Option(False, "--version", callback=_print_version, is_eager=True,
+                                       help="Print the version and exit.")) -> None:
     logging.basicConfig(level=logging.INFO if verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
 
@@ -93,26 +197,15 @@ def data_make_cmd(
     """Generate a benchmark split folder: models, observations, ground truth and a manifest."""
     from dataclasses import replace
 
-    from tqdm import tqdm
-
     from artpose.data import make_split
     from artpose.render import RenderNoise
 
     names = [c.strip() for text in categories for c in text.split(",") if c.strip()] if categories else None
-    bars: list[tqdm] = []  # made on the first case, so a refused run prints no bar
-
-    def progress(done: int, total: int, case_id: str) -> None:
-        if not bars:
-            bars.append(tqdm(total=total, desc="data make", unit="case", leave=False))
-        bars[0].update(done - bars[0].n)
-
-    try:
+    with _progress("data make", "case") as bar:
         noise = replace(RenderNoise.default(), depth_sigma_diag=depth_noise_diag, depth_sigma_m=depth_noise_m,
                         depth_sigma_z2=depth_noise_z2)
-        manifest = make_split(out, names, instances, views, seed, max_points=max_points, noise=noise, progress=progress)
-    finally:
-        for bar in bars:
-            bar.close()
+        manifest = make_split(out, names, instances, views, seed, max_points=max_points, noise=noise,
+                              progress=lambda done, total, case_id: bar(done, total))
     splits = {s: sum(c["split"] == s for c in manifest["cases"]) for s in ("train", "val", "test")}
     typer.echo(f"{out}: {len(manifest['cases'])} cases ({', '.join(f'{k} {v}' for k, v in splits.items())}) "
                f"of {len(manifest['config']['categories'])} categories")
@@ -121,7 +214,7 @@ def data_make_cmd(
 @data_app.command("show")
 def data_show_cmd(
     directory: Path = typer.Argument(..., help="A benchmark folder made by `artpose data make`."),
-    split: str = typer.Option("test", "--split", help="train, val, test or all."),
+    split: SplitOrAll = typer.Option(SplitOrAll.test, "--split", help="The split to summarise, or all."),
     case: Optional[str] = typer.Option(None, "--case", help="Case id to preview (default: the split's first)."),
     out: Optional[Path] = typer.Option(None, "--out", help="Preview PNG (default: DIR/preview.png)."),
 ) -> None:
@@ -129,12 +222,12 @@ def data_show_cmd(
     from artpose.data import format_summary, load_split, summarise_split, write_preview
     from artpose.errors import DataError
 
-    which = None if split == "all" else split
+    which = None if split is SplitOrAll.all else split.value
     typer.echo(format_summary(summarise_split(directory, which)))
     cases = load_split(directory, which)
     chosen = next((c for c in cases if c.id == case), None) if case else cases[0]
     if chosen is None:
-        raise DataError(f"--case {case!r}: expected a case id of split {split!r}, e.g. {cases[0].id!r}")
+        raise DataError(f"--case {case!r}: expected a case id of split {split.value!r}, e.g. {cases[0].id!r}")
     typer.echo(f"preview of {chosen.id}: {write_preview(chosen, out or Path(directory) / 'preview.png')}")
 
 
@@ -143,27 +236,8 @@ def _eval_methods(text: Optional[str]) -> Optional[list[str]]:
     return [m.strip() for m in text.split(",") if m.strip()] if text else None
 
 
-def _eval_progress(desc: str):
-    """tqdm callbacks (on_start, on_record) for the evaluator, and the bar to close."""
-    from tqdm import tqdm
-
-    # the bar is made when the run starts, so a refused run prints nothing but its error line
-    bars: list = []
-
-    def on_start(total: int) -> None:
-        bars.append(tqdm(desc=desc, unit="case", leave=False, total=total))
-
-    def on_record(record: dict) -> None:
-        if bars:
-            bars[0].set_postfix_str(f"{record['method']} {record['case']}", refresh=False)
-            bars[0].update(1)
-
-    class _Closer:
-        def close(self) -> None:
-            for bar in bars:
-                bar.close()
-
-    return on_start, on_record, _Closer()
+def _record_postfix(record: dict) -> str:
+    return f"{record['method']} {record['case']}"
 
 
 def _eval_threads() -> None:
@@ -178,17 +252,17 @@ def _eval_threads() -> None:
 def evaluate_cmd(
     split_dir: Path = typer.Argument(..., help="A benchmark folder (manifest.json), e.g. data/builtin."),
     methods: str = typer.Option(..., "--methods", help="Comma-separated method names (`artpose methods`), or variants NAME\\[key=value;...], e.g. reaper\\[ensemble=3]."),
-    protocol: str = typer.Option("refine", "--protocol", help="refine, global or both."),
+    protocol: Protocol = typer.Option(Protocol.refine, "--protocol", help="Refine from a perturbed pose, global from scratch, or both."),
     name: Optional[str] = typer.Option(None, "--name", help="Run name: writes runs/NAME (default: the split folder's name)."),
     out: Optional[Path] = typer.Option(None, "--out", help="Run folder (overrides --name)."),
-    split: str = typer.Option("test", "--split", help="train, val or test."),
+    split: Split = typer.Option(Split.test, "--split", help="The split to evaluate."),
     categories: Optional[str] = typer.Option(None, "--categories", help="Comma-separated categories (default all)."),
     per_category: Optional[int] = typer.Option(None, "--per-category", help="At most N cases per category."),
     seed: int = typer.Option(0, "--seed", help="Seed of the refine protocol's perturbations."),
     max_angle_deg: float = typer.Option(30.0, "--max-angle-deg", help="Refine: largest initial rotation error (deg)."),
     max_trans_frac: float = typer.Option(0.05, "--max-trans-frac", help="Refine: largest initial translation error (fraction of the diagonal)."),
     workers: Optional[int] = typer.Option(None, "--workers", help="Worker processes (default: number of cores)."),
-    backend: str = typer.Option("process", "--backend", help="process, serial or dask."),
+    backend: Backend = typer.Option(Backend.process, "--backend", help="Worker processes here, this process alone, or a dask cluster."),
     scheduler: Optional[str] = typer.Option(None, "--scheduler", help="dask: scheduler address (default: a local cluster)."),
     worst: int = typer.Option(2, "--worst", help="Pictures of the N worst cases per method and protocol (0: none)."),
     fresh: bool = typer.Option(False, "--fresh", help="Start over instead of resuming the run folder."),
@@ -200,16 +274,16 @@ def evaluate_cmd(
     from evaluation.protocols import parse_protocols
 
     out_dir = out or Path("runs") / (name or Path(split_dir).resolve().name)
-    on_start, on_record, bar = _eval_progress("evaluate")
-    try:
-        run, report = evaluate_split(split_dir, _eval_methods(methods) or [], out_dir, protocols=parse_protocols(protocol),
-                                     split=split, categories=_eval_methods(categories), per_category=per_category,
+    # the bar is made when the run starts, so a refused run prints nothing but its error line
+    with _progress("evaluate", "case") as bar:
+        run, report = evaluate_split(split_dir, _eval_methods(methods) or [], out_dir,
+                                     protocols=parse_protocols(protocol.value), split=split.value,
+                                     categories=_eval_methods(categories), per_category=per_category,
                                      worst_k=worst, seed=seed, max_angle_deg=max_angle_deg,
-                                     max_translation_frac=max_trans_frac, workers=workers, backend=backend,
+                                     max_translation_frac=max_trans_frac, workers=workers, backend=backend.value,
                                      scheduler=scheduler, fresh=fresh, retry_failed=retry_failed,
-                                     on_start=on_start, on_record=on_record)
-    finally:
-        bar.close()
+                                     on_start=lambda total: bar(0, total),
+                                     on_record=lambda record: bar.step(_record_postfix(record)))
     for table in report.tables.values():
         typer.echo(table)
     typer.echo(f"{out_dir}: {len(run.records)} results ({run.n_new} new) in {run.wall_s:.1f} s; report {out_dir / 'report.md'}")
@@ -217,9 +291,9 @@ def evaluate_cmd(
 
 @app.command("benchmark")
 def benchmark_cmd(
-    preset: str = typer.Option("default", "--preset", help="default (3 test cases per category, about 1 min on 2 cores) or full (every test case)."),
+    preset: Preset = typer.Option(Preset.default, "--preset", help="default (3 test cases per category, about 1 min on 2 cores) or full (every test case)."),
     methods: Optional[str] = typer.Option(None, "--methods", help="Comma-separated methods or variants NAME\\[key=value;...] (default: every registered one)."),
-    protocol: str = typer.Option("both", "--protocol", help="refine, global or both."),
+    protocol: Protocol = typer.Option(Protocol.both, "--protocol", help="Refine from a perturbed pose, global from scratch, or both."),
     data: Path = typer.Option(Path("data/builtin"), "--data", help="Benchmark folder; made with defaults when missing."),
     out: Path = typer.Option(Path("runs/benchmark"), "--out", help="Run folder (resumed when it holds a run)."),
     workers: Optional[int] = typer.Option(None, "--workers", help="Worker processes (default: number of cores)."),
@@ -229,28 +303,16 @@ def benchmark_cmd(
 ) -> None:
     """The built-in benchmark (Table 1 analog): make data/builtin if missing, run every method, print the table."""
     _eval_threads()
-    from tqdm import tqdm
-
     from evaluation.benchmark import run_benchmark
     from evaluation.protocols import parse_protocols
 
-    data_bars: list[tqdm] = []  # made on the first case, so a refused run prints no bar
-
-    def data_progress(done: int, total: int, case_id: str) -> None:
-        if not data_bars:
-            data_bars.append(tqdm(desc="data make", unit="case", leave=False, total=total))
-        data_bars[0].update(done - data_bars[0].n)
-
-    on_start, on_record, bar = _eval_progress("benchmark")
-    try:
-        run, report = run_benchmark(preset=preset, methods=_eval_methods(methods), protocols=parse_protocols(protocol),
-                                    data_dir=data, out_dir=out, workers=workers, seed=seed, fresh=fresh,
-                                    retry_failed=retry_failed,
-                                    on_data_progress=data_progress, on_start=on_start, on_record=on_record)
-    finally:
-        for data_bar in data_bars:
-            data_bar.close()
-        bar.close()
+    with _progress("data make", "case") as data_bar, _progress("benchmark", "case") as bar:
+        run, report = run_benchmark(preset=preset.value, methods=_eval_methods(methods),
+                                    protocols=parse_protocols(protocol.value), data_dir=data, out_dir=out,
+                                    workers=workers, seed=seed, fresh=fresh, retry_failed=retry_failed,
+                                    on_data_progress=lambda done, total, case_id: data_bar(done, total),
+                                    on_start=lambda total: bar(0, total),
+                                    on_record=lambda record: bar.step(_record_postfix(record)))
     for name, table in report.tables.items():
         typer.echo(f"## {name}\n\n{table}")
     typer.echo(f"{out}: {len(run.records)} results ({run.n_new} new) in {run.wall_s:.1f} s; report {out / 'report.md'}")
@@ -302,7 +364,7 @@ def regress_cmd(
 # ---- train (policies.training)
 @app.command("train")
 def train_cmd(
-    config: str = typer.Option("default", "--config", help="Preset of policies.config.PRESETS (default, pointnet, paper, tiny)."),
+    config: str = typer.Option("default", "--config", help="A training preset, a name in policies.config.PRESETS (an unknown name is refused with the list)."),
     out: Path = typer.Option(Path("runs/reaper"), "--out", help="Output folder: checkpoint.pt, policy.pt, curves.csv/png."),
     data: Path = typer.Option(Path("data/builtin"), "--data", help="Benchmark split folder (its train and val splits)."),
     seed: Optional[int] = typer.Option(None, "--seed", help="Seed of every generator (default: the preset's)."),
@@ -314,8 +376,6 @@ def train_cmd(
     set_fields: Optional[list[str]] = typer.Option(None, "--set", help="FIELD=VALUE override of any ReaperConfig field, VALUE as JSON (repeatable), e.g. --set dagger_rounds=12."),
 ) -> None:
     """Train the ReAPER policy: DAgger imitation (Eq. 1), then PPO (Eq. 2)."""
-    from tqdm import tqdm
-
     from artpose.errors import OutputError
     from artpose.observation import atomic_write_bytes
     from policies.config import get_config, parse_overrides
@@ -328,25 +388,21 @@ def train_cmd(
     cfg = get_config(config, **overrides)
     if export is not None and export.is_dir():
         raise OutputError(f"--export {export}: expected a file path for the policy, found a folder")
-    bars: dict[str, tqdm] = {}
-
-    def progress(phase: str, step: int, total: int, stats: dict) -> None:
-        bar = bars.get(phase)
-        if bar is None:
-            bar = bars[phase] = tqdm(total=total, desc=phase, initial=step - 1, dynamic_ncols=True)
-        bar.update(step - bar.n)
-        key = "imitation/loss" if phase == "imitation" else "rl/episode_return"
-        if key in stats:
-            bar.set_postfix({key.split("/")[1]: f"{stats[key]:.3f}"}, refresh=False)
-
     command = (f"artpose train --config {config} --out {out} --data {data} --seed {cfg.seed} "
                f"--imitation-steps {cfg.imitation_steps} --rl-steps {cfg.rl_steps}"
                + "".join(f" --exclude-category {c}" for c in cfg.exclude_categories)
                + "".join(f" --set {s}" for s in (set_fields or [])))
-    result = train(cfg, data, out, resume=resume, progress=progress,
-                   meta={"command": command, "preset": config, "data": str(data)})
-    for bar in bars.values():
-        bar.close()
+    # one bar per phase, made when the phase starts and kept on the terminal; closed in the order made
+    with _progress("rl", leave=True, dynamic_ncols=True) as rl, \
+            _progress("imitation", leave=True, dynamic_ncols=True) as imitation:
+        bars = {"imitation": imitation, "rl": rl}
+
+        def progress(phase: str, step: int, total: int, stats: dict) -> None:
+            key = "imitation/loss" if phase == "imitation" else "rl/episode_return"
+            bars[phase](step, total, f"{key.split('/')[1]}={stats[key]:.3f}" if key in stats else None)
+
+        result = train(cfg, data, out, resume=resume, progress=progress,
+                       meta={"command": command, "preset": config, "data": str(data)})
     if export is not None:
         atomic_write_bytes(export, Path(result.policy).read_bytes())
     typer.echo(f"checkpoint {result.checkpoint}; curves {result.curves_csv}, {result.curves_png}")
@@ -370,22 +426,15 @@ def robustness_cmd(
     """Robustness curves: accuracy of each method against depth noise, outliers, label flips,
     occlusion, point count and initial error; CSV + one PNG per axis."""
     _eval_threads()
-    from tqdm import tqdm
-
     from artpose.registry import list_methods
     from evaluation.benchmark import distinct_methods
     from evaluation.robustness import run_robustness, target_check, summarise, write_curves
 
     names = _eval_methods(methods) or distinct_methods(list_methods())[0]
-    bars: list[tqdm] = []  # made when the run starts, so a refused run prints no bar
-    try:
+    with _progress("robustness", "task") as bar:  # made when the run starts, so a refused run prints no bar
         records = run_robustness(data, names, out, axes=_eval_methods(axes), per_category=cases,
                                  categories=_eval_methods(categories), seed=seed, workers=workers, fresh=fresh,
-                                 on_start=lambda total: bars.append(tqdm(total=total, desc="robustness", unit="task", leave=False)),
-                                 on_record=lambda recs: bars[0].update(1))
-    finally:
-        for bar in bars:
-            bar.close()
+                                 on_start=lambda total: bar(0, total), on_record=lambda recs: bar.step())
     written = write_curves(records, out, img_dir)
     target = target_check(summarise(records))
     if target.get("measured"):

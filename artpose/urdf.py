@@ -229,6 +229,12 @@ def _load_trimesh(path: str):
     options = dict(force="mesh", process=False, skip_materials=True)
     suffix = Path(path).suffix.lower()
     if suffix != ".obj":
+        if suffix == ".dae":
+            try:
+                import collada  # noqa: F401  (trimesh's COLLADA reader)
+            except ImportError:
+                raise ModelError(f'mesh {path}: reading COLLADA (.dae) meshes needs pycollada: '
+                                 f'pip install "artpose[collada]"') from None
         loaded = trimesh.load(path, **options)
         if suffix == ".dae":
             loaded = _in_metres(loaded, path)

@@ -1,0 +1,5 @@
+"""``python -m artpose``: the artpose command line (:mod:`artpose.cli`)."""
+from artpose.cli import main
+
+if __name__ == "__main__":  # not when a spawned worker process imports this module as __mp_main__
+    main()
