@@ -16,6 +16,8 @@ if [ ${#need_apt[@]} -gt 0 ]; then
 fi
 
 PY=${PYTHON:-python3.11}
+# PyTorch's own index of CPU-only wheels
+TORCH_INDEX=${TORCH_INDEX:-https://download.pytorch.org/whl/cpu}
 command -v "$PY" >/dev/null 2>&1 || PY=python3
 # a full install ends at 2.0 GB in .venv (torch 0.75 GB of it) and peaked at 2.2 GB while pip
 # unpacked (measured on a fresh machine); no pip cache is written, so nothing is stored twice
@@ -53,8 +55,14 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ] || [ "$env_rc" -ne 0 ];
   rm -rf "$TMPDIR" && mkdir -p "$TMPDIR"
   echo "setup: installing torch (CPU build) and artpose into .venv"
   .venv/bin/python -m pip install -q --upgrade pip
-  # the CPU build first: a later 'torch' requirement is then already satisfied
-  .venv/bin/python -m pip install -q "torch==2.13.0"
+  # the CPU build first, so the 'torch' requirement below is already satisfied. PyPI's torch is the
+  # CUDA build on Linux x86_64 (several GB of nvidia-* wheels); the CPU build comes from PyTorch's CPU
+  # wheel index, pinned there to its +cpu version so that an index out of reach is an error, not a
+  # CUDA download. One page is asked for (--no-deps: torch's dependencies come with artpose below),
+  # so where that host is unreachable and pip's own sources hold the wheel the index costs ~0 s.
+  torch_req="torch==2.13.0"
+  if [ "$(uname -s)-$(uname -m)" = Linux-x86_64 ]; then torch_req="torch==2.13.0+cpu"; fi
+  .venv/bin/python -m pip install -q --no-deps --extra-index-url "$TORCH_INDEX" --retries 2 --timeout 30 "$torch_req"
   # an older .venv may hold the full Open3D build, which shares the module with open3d-cpu
   if [ "$(uname -s)-$(uname -m)" = Linux-x86_64 ] && .venv/bin/python -m pip show -q open3d >/dev/null 2>&1; then
     .venv/bin/python -m pip uninstall -y -q open3d
