@@ -1,12 +1,11 @@
 """Registration of artpose's gymnasium environment, ``artpose/Registration-v0``, without importing
 gymnasium: :func:`install` (called by ``import artpose``) registers it at once when gymnasium is
 already imported, else the moment gymnasium is (a finder on ``sys.meta_path`` wraps gymnasium's
-loader and removes itself). ``gymnasium.make`` then imports artpose.mdp through the entry point
-string. ``import artpose`` stays free of gymnasium and numpy, so ``artpose --help`` stays fast.
+loader). ``gymnasium.make`` then imports artpose.mdp through the entry point string.
+``import artpose`` stays free of gymnasium and numpy, so ``artpose --help`` stays fast.
 """
 from __future__ import annotations
 
-import importlib.abc
 import importlib.util
 import sys
 
@@ -22,7 +21,8 @@ def register_env() -> None:
         gymnasium.register(id=ENV_ID, entry_point=ENTRY_POINT)
 
 
-class _RegisteringLoader(importlib.abc.Loader):
+# plain classes with the protocol's methods (importlib.abc would add ~80 ms to ``import artpose``)
+class _RegisteringLoader:
     """gymnasium's own loader, followed by :func:`register_env` once the package has run."""
 
     def __init__(self, loader) -> None:
@@ -39,14 +39,22 @@ class _RegisteringLoader(importlib.abc.Loader):
         return getattr(self._loader, name)
 
 
-class _GymnasiumFinder(importlib.abc.MetaPathFinder):
-    """Finds gymnasium through the other finders, once, and hands it a registering loader."""
+class _GymnasiumFinder:
+    """Finds gymnasium through the other finders and hands it a registering loader. It stays on
+    ``sys.meta_path``: a probe (``importlib.util.find_spec``) that loads nothing registers nothing,
+    and the import after it is seen too."""
+
+    def __init__(self) -> None:
+        self._finding = False
 
     def find_spec(self, name, path=None, target=None):
-        if name != "gymnasium":
+        if name != "gymnasium" or self._finding:
             return None
-        sys.meta_path.remove(self)
-        spec = importlib.util.find_spec(name)
+        self._finding = True  # the search below goes through sys.meta_path, this finder included
+        try:
+            spec = importlib.util.find_spec(name)
+        finally:
+            self._finding = False
         if spec is not None and spec.loader is not None:
             spec.loader = _RegisteringLoader(spec.loader)
         return spec

@@ -23,47 +23,24 @@ app.add_typer(data_app, name="data")
 
 
 # ---------------------------------------------------------------- choices of the options
+def _choices(name: str, values: tuple[str, ...], doc: str) -> type[Enum]:
+    """A choice-typed option's type: a str Enum whose members are named as their values, so the
+    parser refuses any other value with the list of these."""
+    choices = Enum(name, {value: value for value in values}, type=str, module=__name__)
+    choices.__doc__ = doc
+    return choices
+
+
 # the library's own names (evaluation.protocols.PROTOCOLS, evaluation.evaluator.BACKENDS,
 # artpose.data.SPLITS, evaluation.benchmark.PRESETS), written out so that `artpose --help` imports none
 # of those modules; the library functions take the plain strings (`.value`)
-class Protocol(str, Enum):
-    """Evaluation protocol: refine (from a perturbed ground-truth pose), global (from scratch) or both."""
-
-    refine = "refine"
-    global_ = "global"
-    both = "both"
-
-
-class Backend(str, Enum):
-    """Where the evaluator runs its cases."""
-
-    process = "process"
-    serial = "serial"
-    dask = "dask"
-
-
-class Split(str, Enum):
-    """A benchmark split."""
-
-    train = "train"
-    val = "val"
-    test = "test"
-
-
-class SplitOrAll(str, Enum):
-    """A benchmark split, or all of them."""
-
-    train = "train"
-    val = "val"
-    test = "test"
-    all = "all"
-
-
-class Preset(str, Enum):
-    """The built-in benchmark's presets."""
-
-    default = "default"
-    full = "full"
+_SPLITS = ("train", "val", "test")
+Protocol = _choices("Protocol", ("refine", "global", "both"),
+                    "Evaluation protocol: refine (from a perturbed ground-truth pose), global (from scratch) or both.")
+Backend = _choices("Backend", ("process", "serial", "dask"), "Where the evaluator runs its cases.")
+Split = _choices("Split", _SPLITS, "A benchmark split.")
+SplitOrAll = _choices("SplitOrAll", (*_SPLITS, "all"), "A benchmark split, or all of them.")
+Preset = _choices("Preset", ("default", "full"), "The built-in benchmark's presets.")
 
 
 # ---------------------------------------------------------------- progress bars

@@ -215,6 +215,7 @@ print(type(env.unwrapped).__name__, float(reward) in (0.5, -0.5))
 @pytest.mark.parametrize("imports", [
     "import artpose\nassert 'gymnasium' not in sys.modules and 'numpy' not in sys.modules\nimport gymnasium",
     "import gymnasium\nimport artpose",
+    "import importlib.util, artpose\nassert importlib.util.find_spec('gymnasium')  # a probe loads nothing\nimport gymnasium",
 ])
 def test_gymnasium_makes_the_environment_after_import_artpose(imports):
     result = _run(sys.executable, "-c", GYM_MAKE.format(imports=imports))
