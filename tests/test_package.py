@@ -111,6 +111,7 @@ def test_a_missing_pycollada_names_the_extra(tmp_path, monkeypatch):
     from artpose.errors import ModelError
     from artpose.urdf import read_mesh
 
+    import trimesh  # noqa: F401  (imported before collada is hidden: its COLLADA reader keeps pycollada)
     path = tmp_path / "m.dae"
     path.write_text("<COLLADA/>")
     monkeypatch.setitem(sys.modules, "collada", None)  # import collada -> ImportError
