@@ -21,4 +21,11 @@ def estimate(*args, **kwargs):
     return _estimate(*args, **kwargs)
 
 
-__all__ = ["ArtposeError", "estimate", "__version__"]
+def method_config(name: str, overrides: dict | None = None):
+    """See :func:`artpose.methods.method_config`: the configuration value of a named method."""
+    from artpose.methods import method_config as _method_config
+
+    return _method_config(name, overrides)
+
+
+__all__ = ["ArtposeError", "estimate", "method_config", "__version__"]

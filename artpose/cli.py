@@ -144,27 +144,13 @@ def estimate_cmd(
     indented object for one observation, one compact line per observation for several)."""
     import json
 
-    from tqdm import tqdm
-
     from artpose.configuration import parse_assignments
     from artpose.pipeline import estimate_files
 
     overrides = parse_assignments(set_fields or [])
-    # made after the first observation (so a refused run prints no bar), and only on a terminal
-    # (disable=None), so a captured stderr holds nothing but the final lines
-    bars: list[tqdm] = []
-
-    def progress(done: int, total: int) -> None:
-        if total > 1 and not bars:
-            bars.append(tqdm(total=total, desc="estimate", unit="obs", leave=False, disable=None))
-        if bars:
-            bars[0].update(done - bars[0].n)
-
-    try:
-        results = estimate_files(model, observations, method, output, output_dir, progress=progress, **overrides)
-    finally:
-        for bar in bars:
-            bar.close()
+    # only for several observations and only on a terminal, so a captured stderr holds nothing but the final lines
+    with _progress("estimate", "obs", min_total=2, disable=None) as bar:
+        results = estimate_files(model, observations, method, output, output_dir, progress=bar, **overrides)
     if output is None and output_dir is None:
         for _, result in results:
             typer.echo(json.dumps(result.to_json(), indent=1 if len(results) == 1 else None))
