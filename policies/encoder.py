@@ -15,9 +15,10 @@ from collections.abc import Sequence
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["farthest_point_sample", "ball_query", "gather_points", "shared_mlp", "max_pool", "SetAbstraction",
+__all__ = ["farthest_point_sample", "ball_query", "gather_points", "SharedMLP", "shared_mlp", "max_pool", "SetAbstraction",
            "PointNet2Encoder", "PointNetEncoder", "make_encoder"]
 
 
@@ -116,14 +117,29 @@ def max_pool(x: torch.Tensor, dim: int) -> torch.Tensor:
     return x.amax(dim) if not torch.is_grad_enabled() else x.max(dim=dim).values
 
 
-def shared_mlp(widths: Sequence[int], last_relu: bool = True) -> nn.Sequential:
-    """Linear + ReLU layers applied to the last dimension (a 'shared' MLP over points)."""
+class SharedMLP(nn.Sequential):
+    """Linear and ReLU layers applied to the last dimension (a 'shared' MLP over points).
+
+    ``forward`` calls the layers' functions itself (``F.linear`` on each Linear's weight and bias,
+    ReLU): the same operations as running the modules one after another, without their per-call
+    dispatch, which costs more than the arithmetic at an episode's batch of one. Without autograd
+    the ReLUs run in place (the same values, one allocation fewer)."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        relu = torch.relu if torch.is_grad_enabled() else torch.relu_
+        for layer in self:
+            x = F.linear(x, layer.weight, layer.bias) if isinstance(layer, nn.Linear) else relu(x)
+        return x
+
+
+def shared_mlp(widths: Sequence[int], last_relu: bool = True) -> SharedMLP:
+    """Linear + ReLU layers of ``widths`` (no ReLU after the last Linear unless ``last_relu``)."""
     layers: list[nn.Module] = []
     for i, (a, b) in enumerate(zip(widths[:-1], widths[1:])):
         layers.append(nn.Linear(a, b))
         if last_relu or i < len(widths) - 2:
             layers.append(nn.ReLU())
-    return nn.Sequential(*layers)
+    return SharedMLP(*layers)
 
 
 class SetAbstraction(nn.Module):

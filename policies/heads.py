@@ -12,6 +12,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from policies.encoder import shared_mlp
+
 __all__ = ["NONE", "NUM_HEAD_ACTIONS", "STOP_ACTION", "to_mdp_actions", "from_mdp_action",
            "PolicyHeads", "imitation_loss"]
 
@@ -46,16 +48,17 @@ class PolicyHeads(nn.Module):
 
     def __init__(self, state_dim: int, hidden: int):
         super().__init__()
-        self.trunk = nn.Sequential(nn.Linear(state_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU())
+        self.trunk = shared_mlp([state_dim, hidden, hidden])
         self.rotation = nn.Linear(hidden, NUM_HEAD_ACTIONS)
         self.translation = nn.Linear(hidden, NUM_HEAD_ACTIONS)
-        self.value = nn.Sequential(nn.Linear(state_dim, hidden), nn.ReLU(), nn.Linear(hidden, 1))
+        self.value = shared_mlp([state_dim, hidden, 1], last_relu=False)
 
     def forward(self, state: torch.Tensor, with_value: bool = True):
         """``with_value=False`` skips the value head (greedy inference) and returns None for it."""
         h = self.trunk(state)
         value = self.value(state).squeeze(-1) if with_value else None
-        return self.rotation(h), self.translation(h), value
+        rotation, translation = self.rotation, self.translation
+        return F.linear(h, rotation.weight, rotation.bias), F.linear(h, translation.weight, translation.bias), value
 
 
 def imitation_loss(rotation_logits: torch.Tensor, translation_logits: torch.Tensor,

@@ -43,8 +43,7 @@ class ReaperPolicy(nn.Module):
             self.residual_norm = nn.LayerNorm(2 * config.residual_mlp[-1])
             dim += 2 * config.residual_mlp[-1] + 13
             # the Gauss-Newton row, alone and per level, straight to both heads' logits
-            self.direct = nn.Sequential(nn.Linear(13 * (config.num_levels + 1) + config.num_levels, 128), nn.ReLU(),
-                                        nn.Linear(128, 2 * 7))
+            self.direct = shared_mlp([13 * (config.num_levels + 1) + config.num_levels, 128, 2 * 7], last_relu=False)
             # structured prior: the logit of "move along +/- axis a" is +/- alpha_level * (zoomed GN step)_a,
             # the logit of "none" beta_level; initialised so that moves start where one GN step of at
             # least half this level's step size points (a hand policy), imitation then corrects it

@@ -53,10 +53,8 @@ class ReaperRegistrar:
     residual_points: target points of the residual branch (point-to-plane residuals and the
         Gauss-Newton row) when more than num_points; default (None) the checkpoint's training value
         (the shipped one: 512); 0 = num_points, faster but less accurate (docs/reaper.md).
-    trace: run each policy step as a traced TorchScript graph (:mod:`policies.inference`; same
-        logits as the eager network, ~1/3 less time in the network, ~11 % less per registration),
-        from the third registration of the process or so on (the first ones run eagerly, so a single
-        estimate does not pay the ~0.14 s of tracing); False runs the eager modules throughout.
+    trace: no effect (kept so that existing calls still work): every policy step runs the eager
+        network (:mod:`policies.inference`).
     ensemble: episodes run side by side (one batched network call per step), each on its own
         subsample of the source and target (seeds ``seed``, ``seed + 1``, ...). The result is the
         hypothesis of lowest target-to-source chamfer (all given points) among the K final poses
@@ -144,7 +142,7 @@ class ReaperRegistrar:
         check_number("polish_sigma", polish_sigma, low=0, op=">")  # a fraction of the source diagonal
         self.polish, self.polish_sigma = int(polish), float(polish_sigma)
         self.name = name
-        self._step = GreedyStep.for_policy(self.policy) if trace else GreedyStep(self.policy, trace=False)
+        self._step = GreedyStep(self.policy)
         if point_cloud_checkpoint == "auto":
             shipped = checkpoint is None or Path(checkpoint).resolve() == DEFAULT_CHECKPOINT
             point_cloud_checkpoint = POINT_CLOUD_CHECKPOINT if shipped else None

@@ -148,3 +148,23 @@ def test_encoder_indices_are_forwards_without_the_mlps():
         _, idx = encoder(xyz)
         got = encoder.indices(xyz)
         assert len(got) == len(idx) and all(torch.equal(a, c) and torch.equal(b, d) for (a, b), (c, d) in zip(got, idx))
+
+
+@pytest.mark.parametrize("last_relu", [True, False])
+def test_shared_mlp_computes_what_its_layers_compute_one_after_another(last_relu):
+    from policies.encoder import shared_mlp
+
+    torch.manual_seed(0)
+    mlp = shared_mlp([5, 8, 4], last_relu=last_relu)
+    assert [type(m).__name__ for m in mlp] == ["Linear", "ReLU", "Linear"] + (["ReLU"] if last_relu else [])
+    x = torch.randn(2, 7, 5, requires_grad=True)
+    layered = x
+    for layer in mlp:  # the modules' own forward passes
+        layered = layer(layered)
+    out = mlp(x)
+    assert torch.equal(out, layered)
+    grads = torch.autograd.grad(out.sum(), [x, *mlp.parameters()])
+    expected = torch.autograd.grad(layered.sum(), [x, *mlp.parameters()])
+    assert all(torch.equal(a, b) for a, b in zip(grads, expected))
+    with torch.inference_mode():  # in-place ReLUs, the same values
+        assert torch.equal(mlp(x.detach()), layered.detach())

@@ -1,5 +1,7 @@
-"""The traced greedy step (policies.inference) against the eager network."""
+"""The greedy step (policies.inference) against the network's own forward pass."""
 from __future__ import annotations
+
+import warnings
 
 import numpy as np
 import pytest
@@ -13,7 +15,7 @@ from policies.model import ReaperPolicy
 
 
 @pytest.mark.parametrize("preset,residual", [("tiny", True), ("tiny", False), ("pointnet", True)])
-def test_traced_step_gives_the_eager_logits_and_skips_the_value_head(preset, residual):
+def test_greedy_step_gives_the_networks_logits_and_skips_the_value_head(preset, residual):
     torch.manual_seed(0)
     config = get_config(preset, residual=residual, num_points=64) if preset == "tiny" else get_config(preset)
     policy = ReaperPolicy(config).eval()
@@ -22,17 +24,15 @@ def test_traced_step_gives_the_eager_logits_and_skips_the_value_head(preset, res
     source, target = torch.rand(1, n, 3, generator=rng), torch.rand(1, n, 3, generator=rng)
     level = torch.tensor([2])
     res = torch.rand(1, n + 1, 13, generator=rng) if residual else None
-    step = GreedyStep(policy, trace_after=2)
-    with torch.inference_mode():
+    step = GreedyStep(policy)
+    with torch.inference_mode(), warnings.catch_warnings():
+        warnings.simplefilter("error", DeprecationWarning)  # no deprecated path (TorchScript) runs
         target_features, _ = policy.encode(target)
         _, idx = policy.encode(source)
         eager = policy.heads_from_features(policy.encode(source, idx or None)[0], target_features, level, res)
-        for call in range(4):  # eager twice, then traced once and reused
+        for _ in range(4):
             rotation, translation = step(source, idx or None, target_features, level, res)
             assert torch.equal(rotation, eager.rotation_logits) and torch.equal(translation, eager.translation_logits)
-            assert len(step._encode.graphs) == len(step._heads.graphs) == (call >= 2)
-        assert step.trace and not step._encode.calls and not step._heads.calls
-        assert GreedyStep.for_policy(policy) is GreedyStep.for_policy(policy)
         assert policy.heads_from_features(policy.encode(source, idx or None)[0], target_features, level, res,
                                           with_value=False).value is None
 
@@ -49,7 +49,7 @@ def _tiny_policy_and_problems():
     return config, policy, problems, perturbed_inits(problems, np.random.default_rng(5), 25.0, 0.05)
 
 
-def test_traced_episodes_take_the_eager_actions():
+def test_greedy_step_episodes_take_the_networks_actions():
     config, policy, problems, inits = _tiny_policy_and_problems()
 
     def episodes(step_fn):
@@ -67,8 +67,8 @@ def test_traced_episodes_take_the_eager_actions():
             self.calls["heads"] += 1
             return super().heads(*args)
 
-    eager, traced = episodes(None), episodes(GreedyStep(policy, trace_after=0))
-    assert eager.steps_taken == traced.steps_taken and sum(eager.steps_taken) > 3
+    eager, stepped = episodes(None), episodes(GreedyStep(policy))
+    assert eager.steps_taken == stepped.steps_taken and sum(eager.steps_taken) > 3
     # alone, an episode's step after a stop (pose unchanged) reuses the source embedding, and a stop
     # the level budget forces calls no network at all
     context = make_context(problems[0], config.num_points, np.random.default_rng(0))
@@ -80,11 +80,8 @@ def test_traced_episodes_take_the_eager_actions():
     forced = sum(r.forced for r in recorded.records)
     assert forced > 0 and len(recorded.records) == alone.steps_taken[0]
     assert 0 < Counting.calls["encode"] < Counting.calls["heads"] == alone.steps_taken[0] - forced
-    midway = GreedyStep(policy, trace_after=5)  # eager for 5 calls per shape, traced mid-episode
-    for a, b, c in zip(eager.final, traced.final, episodes(midway).final):
+    for a, b in zip(eager.final, stepped.final):
         assert np.array_equal(a.target_T_source, b.target_T_source) and a.level == b.level
-        assert np.array_equal(a.target_T_source, c.target_T_source) and a.level == c.level
-    assert midway._encode.graphs and midway._heads.graphs
     with pytest.raises(ValueError, match="greedy episodes"):
         run_episodes(policy, [make_context(problems[0], config.num_points, np.random.default_rng(0))], inits[:1], 3,
                      mode="sample", step_fn=GreedyStep(policy))
@@ -151,7 +148,7 @@ def test_source_embedded_once_calls_the_encoder_once_per_episode_batch(tmp_path)
         return run_episodes(policy, contexts, inits, 12, level_budget=2, step_fn=step_fn, keep_trajectories=True,
                             source_embedding=embedding)
 
-    once, every = Counting(policy, trace_after=0), Counting(policy, trace_after=0)
+    once, every = Counting(policy), Counting(policy)
     initial, current = episodes(once, "initial"), episodes(every, "current")
     assert once.encodes == 1 < every.encodes  # the targets and the sources in one batch, once
     assert sum(initial.steps_taken) > 3
@@ -250,23 +247,22 @@ def test_registrar_polish_refines_the_episode_pose(tmp_path):
     assert (registrar.levels, registrar.polish, registrar.polish_sigma) == (4, 3, 0.01) and "polish=3" in repr(registrar)
 
 
-def test_frozen_graphs_are_dropped_when_the_weights_change_in_place():
+def test_greedy_step_follows_weights_changed_in_place():
     torch.manual_seed(0)
     config = get_config("tiny", num_points=64)
     policy = ReaperPolicy(config).eval()
     rng = torch.Generator().manual_seed(1)
     source, target = torch.rand(1, 64, 3, generator=rng), torch.rand(1, 64, 3, generator=rng)
     level, res = torch.tensor([1]), torch.rand(1, 65, 13, generator=rng)
-    step = GreedyStep(policy, trace_after=0)
+    step = GreedyStep(policy)
     with torch.inference_mode():
         _, idx = policy.encode(source)
         before = step(source, idx, policy.encode(target)[0], level, res)
-        assert step._encode.graphs and step._heads.graphs
         with torch.no_grad():
             for p in policy.parameters():
                 p.mul_(1.5)
         target_features = policy.encode(target)[0]
         eager = policy.heads_from_features(policy.encode(source, idx)[0], target_features, level, res)
-        after = step(source, idx, target_features, level, res)  # re-traced on the new weights
+        after = step(source, idx, target_features, level, res)  # an optimiser step or load_state_dict alike
     assert not torch.equal(before[0], eager.rotation_logits)
     assert torch.equal(after[0], eager.rotation_logits) and torch.equal(after[1], eager.translation_logits)
