@@ -1,7 +1,11 @@
-"""The registration MDP's non-gym core: actions, step magnitudes, state and batched chamfer scoring.
+"""The registration MDP's non-gym core: actions, step magnitudes, state, batched chamfer scoring,
+the reward of Eq. 2 and the expert's costs and labels.
 
-This is the fast part that the greedy agent (:mod:`baselines.greedy`), the learned policy
-(:mod:`policies`) and the gymnasium environment (:mod:`artpose.mdp`) all share.
+This is the fast part that the greedy agent (:mod:`baselines.greedy`), the learned policy's
+episodes (:mod:`policies`, training and inference) and the gymnasium environment
+(:mod:`artpose.mdp`) all share: each of them moves its state with :func:`apply_action` /
+:func:`apply_actions`, scores transitions with :class:`ChamferReward` and asks the expert through
+:func:`expert_costs` and :func:`head_labels`.
 
 Actions (13): 0-5 rotate about camera +x, -x, +y, -y, +z, -z; 6-11 translate along camera +x, -x,
 +y, -y, +z, -z; 12 ``stop``. A move changes the estimate ``target_T_source`` by a delta applied
@@ -30,7 +34,9 @@ from artpose.geometry import NearestNeighbours, axis_angle_matrix, batched_chamf
 __all__ = [
     "ACTION_NAMES", "NUM_ACTIONS", "NUM_MOVES", "STOP", "ROTATION_ACTIONS", "TRANSLATION_ACTIONS",
     "CHAMFER_MODES", "MagnitudeSchedule", "StepSizes", "RegistrationState", "action_delta",
-    "candidate_poses", "apply_action", "check_action", "ChamferScorer", "pose_distance", "subsample", "subsample_rows", "encode_observation",
+    "candidate_poses", "apply_action", "apply_actions", "check_action", "ChamferScorer", "pose_distance", "subsample",
+    "subsample_rows", "encode_observation", "step_reward", "ChamferReward", "expert_costs", "best_action", "head_labels",
+    "NO_MOVE",
 ]
 
 ACTION_NAMES: tuple[str, ...] = (
@@ -49,6 +55,9 @@ CHAMFER_MODES = ("target-to-source", "two-sided")
 _AXES = np.eye(3)
 _SIGNS = np.array([1.0, -1.0] * 3)
 _AXIS_OF = np.repeat(np.arange(3), 2)
+
+NO_MOVE = 6
+"""what :func:`head_labels` gives a kind of move (rotation or translation) none of whose six moves gets closer."""
 
 
 @dataclass(frozen=True)
@@ -198,6 +207,14 @@ def apply_action(state: RegistrationState, action: int, steps: StepSizes,
     return replace(state, target_T_source=pose, step=state.step + 1)
 
 
+def apply_actions(state: RegistrationState, actions, steps: StepSizes, pivot_source: np.ndarray) -> RegistrationState:
+    """The state after ``actions`` taken in turn: one policy step of the paper's trajectory, a
+    rotation and / or a translation move (``[STOP]`` for neither)."""
+    for action in actions:
+        state = apply_action(state, action, steps, pivot_source)
+    return state
+
+
 def _move(target_T_source: np.ndarray, action: int, level: int, steps: StepSizes, pivot_source: np.ndarray) -> np.ndarray:
     """``candidate_poses(...)[action]`` computed alone, with the same arithmetic (bit-identical, tested)."""
     level = _check_level(level, steps)
@@ -298,3 +315,58 @@ def encode_observation(source_points: np.ndarray, target_points: np.ndarray, sta
         "level": int(state.level),
         "step": int(state.step),
     }
+
+
+# ---------------------------------------------------------------- reward (Eq. 2)
+def step_reward(action: int, chamfer_before: float, chamfer_after: float, eta: float = 0.5) -> float:
+    """Eq. 2: ``+eta`` when a move strictly lowers the chamfer distance, ``-eta`` otherwise and on stop."""
+    if action == STOP:
+        return -float(eta)
+    return float(eta) if chamfer_after < chamfer_before else -float(eta)
+
+
+class ChamferReward:
+    """Eq. 2 along one episode. Holds ``chamfer``, the chamfer distance (metres, ``scorer``) of the
+    current pose, from ``start`` (target_T_source) on; :meth:`step` scores one transition."""
+
+    def __init__(self, scorer: ChamferScorer, start: np.ndarray, eta: float = 0.5):
+        self.scorer, self.eta = scorer, eta
+        self.chamfer = scorer(start)
+
+    def step(self, stopped: bool, pose: np.ndarray) -> float:
+        """The reward of a transition to ``pose``: after stop (``stopped``; the pose is not scored
+        again) or after one or more moves (``pose`` scored, ``chamfer`` updated)."""
+        if stopped:
+            return step_reward(STOP, self.chamfer, self.chamfer, self.eta)
+        before, self.chamfer = self.chamfer, self.scorer(pose)
+        return step_reward(0, before, self.chamfer, self.eta)
+
+    def __repr__(self) -> str:
+        return f"ChamferReward(eta={self.eta}, chamfer_m={self.chamfer:.6g})"
+
+
+# ---------------------------------------------------------------- expert (imitation labels, Eq. 1)
+def expert_costs(state: RegistrationState, true_target_T_source: np.ndarray, steps: StepSizes,
+                 pivot_source: np.ndarray, points_source: np.ndarray) -> np.ndarray:
+    """Pose distance (metres, :func:`pose_distance` over ``points_source``) to the truth after each of
+    the 13 actions from ``state``; stop keeps the current pose, so its cost is the current distance."""
+    costs = np.empty(NUM_ACTIONS)
+    costs[:NUM_MOVES] = pose_distance(candidate_poses(state.target_T_source, state.level, steps, pivot_source),
+                                      true_target_T_source, points_source)
+    costs[STOP] = pose_distance(state.target_T_source, true_target_T_source, points_source)
+    return costs
+
+
+def best_action(costs: np.ndarray) -> int:
+    """The move of lowest cost (13 :func:`expert_costs`), or stop (= refine) when none costs less than staying."""
+    best = int(np.argmin(costs[:NUM_MOVES]))
+    return best if costs[best] < costs[STOP] else STOP
+
+
+def head_labels(costs: np.ndarray) -> tuple[int, int]:
+    """(rotation label, translation label) of 13 costs (:func:`expert_costs`) for Eq. 1's two
+    cross-entropy terms: the rotation action 0-5 of lowest cost and the translation action 6-11 of
+    lowest cost shifted to 0-5; :data:`NO_MOVE` (6) where no move of that kind costs less than stop."""
+    rot = int(np.argmin(costs[0:6]))
+    trans = int(np.argmin(costs[6:12]))
+    return (rot if costs[rot] < costs[STOP] else NO_MOVE), (trans if costs[6 + trans] < costs[STOP] else NO_MOVE)

@@ -1,8 +1,10 @@
 """Registration as a Markov decision process (paper section 3.2): a gymnasium environment, the
 reward of Eq. 2 and an expert that labels the best action (Eq. 1's imitation targets).
 
-The fast non-gym core (actions, magnitudes, state, batched chamfer) lives in :mod:`artpose.actions`
-and is re-exported here, so ``from artpose.mdp import candidate_poses, ChamferScorer`` works.
+The fast non-gym core (actions, magnitudes, state, batched chamfer, the reward's bookkeeping
+:class:`ChamferReward` and the expert's costs and labels) lives in :mod:`artpose.actions`, where
+the learned policy's batched episodes use the same functions; it is re-exported here, so
+``from artpose.mdp import candidate_poses, ChamferScorer, step_reward`` works.
 
 - State: the source cloud moved by the current estimate ``target_T_source``, the target cloud,
   the magnitude ``level`` and the ``step`` counter (observation: :func:`encode_observation`).
@@ -27,8 +29,9 @@ from gymnasium import spaces
 
 from artpose.actions import (  # noqa: F401  (re-exported core)
     ACTION_NAMES, CHAMFER_MODES, NUM_ACTIONS, NUM_MOVES, ROTATION_ACTIONS, STOP, TRANSLATION_ACTIONS,
-    ChamferScorer, MagnitudeSchedule, RegistrationState, StepSizes, action_delta, apply_action,
-    candidate_poses, check_action, encode_observation, pose_distance, subsample,
+    ChamferReward, ChamferScorer, MagnitudeSchedule, RegistrationState, StepSizes, action_delta, apply_action,
+    best_action, candidate_poses, check_action, encode_observation, expert_costs, head_labels, pose_distance,
+    step_reward, subsample,
 )
 from artpose.errors import ConfigError, DataError
 from artpose.geometry import (
@@ -38,7 +41,7 @@ from artpose.geometry import (
 __all__ = [
     "ACTION_NAMES", "NUM_ACTIONS", "NUM_MOVES", "STOP", "ROTATION_ACTIONS", "TRANSLATION_ACTIONS",
     "MagnitudeSchedule", "StepSizes", "RegistrationState", "action_delta", "candidate_poses", "apply_action",
-    "ChamferScorer", "pose_distance", "encode_observation", "subsample",
+    "ChamferScorer", "ChamferReward", "pose_distance", "encode_observation", "subsample", "head_labels",
     "step_reward", "expert_costs", "expert_action", "Expert", "EpisodeSource", "RegistrationEnv", "demo_pair",
     "ENV_ID",
 ]
@@ -51,32 +54,11 @@ ENV_ID = "artpose/Registration-v0"
 OBS_BOUND = 16.0
 
 
-# ---------------------------------------------------------------- reward (Eq. 2)
-def step_reward(action: int, chamfer_before: float, chamfer_after: float, eta: float = 0.5) -> float:
-    """Eq. 2: ``+eta`` when a move strictly lowers the chamfer distance, ``-eta`` otherwise and on stop."""
-    if action == STOP:
-        return -float(eta)
-    return float(eta) if chamfer_after < chamfer_before else -float(eta)
-
-
 # ---------------------------------------------------------------- expert (imitation labels, Eq. 1)
-def expert_costs(state: RegistrationState, true_target_T_source: np.ndarray, steps: StepSizes,
-                 pivot_source: np.ndarray, points_source: np.ndarray) -> np.ndarray:
-    """Pose distance (metres, :func:`pose_distance` over ``points_source``) to the truth after each of
-    the 13 actions from ``state``; stop keeps the current pose, so its cost is the current distance."""
-    costs = np.empty(NUM_ACTIONS)
-    costs[:NUM_MOVES] = pose_distance(candidate_poses(state.target_T_source, state.level, steps, pivot_source),
-                                      true_target_T_source, points_source)
-    costs[STOP] = pose_distance(state.target_T_source, true_target_T_source, points_source)
-    return costs
-
-
 def expert_action(state: RegistrationState, true_target_T_source: np.ndarray, steps: StepSizes,
                   pivot_source: np.ndarray, points_source: np.ndarray) -> int:
     """The move that brings the estimate nearest the truth, or stop (= refine) when none gets closer."""
-    costs = expert_costs(state, true_target_T_source, steps, pivot_source, points_source)
-    best = int(np.argmin(costs[:NUM_MOVES]))
-    return best if costs[best] < costs[STOP] else STOP
+    return best_action(expert_costs(state, true_target_T_source, steps, pivot_source, points_source))
 
 
 class Expert:
@@ -105,10 +87,7 @@ class Expert:
         """(rotation label, translation label) for Eq. 1's two cross-entropy terms: the best rotation
         action 0-5 and the best translation action 6-11 shifted to 0-5; 6 in either means that no
         move of that kind gets closer to the truth."""
-        costs = self.costs(state)
-        rot = int(np.argmin(costs[0:6]))
-        trans = int(np.argmin(costs[6:12]))
-        return (rot if costs[rot] < costs[STOP] else 6, trans if costs[6 + trans] < costs[STOP] else 6)
+        return head_labels(self.costs(state))
 
     def rollout(self, state: RegistrationState, max_steps: int = 500) -> list[tuple[RegistrationState, int]]:
         """(state, expert action) pairs from ``state`` until stop at the finest level or ``max_steps``."""
@@ -305,8 +284,8 @@ class RegistrationEnv(gym.Env):
         self.pivot_source = self.source_points.mean(axis=0)
         self.obs_source = subsample(self.source_points, self.num_points, rng, replace_if_short=True)
         self.obs_target = subsample(self.target_points, self.num_points, rng, replace_if_short=True)
-        self.scorer = ChamferScorer(self.source_points, subsample(self.target_points, self.scorer_points, rng),
-                                    self.chamfer_mode)
+        scorer = ChamferScorer(self.source_points, subsample(self.target_points, self.scorer_points, rng),
+                               self.chamfer_mode)
         self.expert = Expert(ep.true_target_T_source, self.source_points, self.steps, self.pivot_source)
         options = options or {}
         if options.get("init_target_T_source") is not None:
@@ -321,21 +300,32 @@ class RegistrationEnv(gym.Env):
             shift = (start[:3, 3] - ep.true_target_T_source[:3, 3])
             start[:3, 3] += centre_true + shift - centre_start
         self.state = RegistrationState(start, 0, 0)
-        self.chamfer = self.scorer(start)
+        self._reward = ChamferReward(scorer, start, self.eta)
         return self._observation(), self._info()
 
     def step(self, action):
         if self.state is None:
             raise ConfigError("step: expected reset() before step()")
         action = check_action(action)
-        before = self.chamfer
         self.state = apply_action(self.state, action, self.steps, self.pivot_source)
-        if action != STOP:
-            self.chamfer = self.scorer(self.state.target_T_source)
-        reward = step_reward(action, before, self.chamfer, self.eta)
+        reward = self._reward.step(action == STOP, self.state.target_T_source)
         terminated = self.state.done
         truncated = not terminated and self.state.step >= self.max_steps
         return self._observation(), reward, terminated, truncated, self._info()
+
+    @property
+    def scorer(self) -> ChamferScorer:
+        """The episode's chamfer scorer (``chamfer_mode``, ``scorer_points`` per cloud)."""
+        return self._reward.scorer
+
+    @property
+    def chamfer(self) -> float:
+        """Chamfer distance (metres) of the current estimate, the one Eq. 2 compares."""
+        return self._reward.chamfer
+
+    @chamfer.setter
+    def chamfer(self, value: float) -> None:
+        self._reward.chamfer = value
 
     # ------------------------------------------------------------ helpers
     def _observation(self) -> dict[str, Any]:

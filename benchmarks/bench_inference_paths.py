@@ -5,7 +5,7 @@ Run:  OMP_NUM_THREADS=1 python benchmarks/bench_inference_paths.py [--split-dir 
 On the root parts of every sixth test case (8192 surface samples; 512 of the observed root points
 at the refine init, in the source frame, as the residual branch queries them): the KD-tree split
 at medians (scipy's default) and at sliding midpoints (``balanced_tree=False``, what
-artpose.geometry.NearestNeighbours and policies.episodes use), and farthest point sampling of 32 of
+artpose.geometry.NearestNeighbours and policies.context use), and farthest point sampling of 32 of
 256 points (the encoder's first level) by the per-pick loop and from the precomputed distance
 matrix (policies.encoder._fps_numpy). Times are medians over the cases of the best of 5 repeats,
 in ms; the results of both paths are checked to be the same.

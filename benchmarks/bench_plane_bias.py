@@ -5,7 +5,7 @@ Run:  OMP_NUM_THREADS=1 python benchmarks/bench_plane_bias.py [--split-dir data/
 
 For every root-part problem of the split (refine protocol cases, the root mesh sampled with the
 largest ``--dense`` count, seeded by the case id) and each dense count: a seeded subsample of the
-source with PCA normals (``policies.episodes.estimate_normals``, what the residual branch of a
+source with PCA normals (``policies.context.estimate_normals``, what the residual branch of a
 policy trained with ``normals="pca"`` uses) or, with ``--normals mesh``, the normals of the mesh
 triangles the points were sampled on (``normals="mesh"``, the shipped policy's), and all observed
 root points as the target. Starting AT the true pose it runs Gauss-Newton
@@ -27,7 +27,7 @@ from scipy.spatial.transform import Rotation
 from artpose.actions import subsample_rows
 from artpose.geometry import NearestNeighbours, bounding_box_diagonal, rotation_error_deg
 from evaluation.protocols import root_problems
-from policies.episodes import estimate_normals
+from policies.context import estimate_normals
 
 
 def gauss_newton(source: np.ndarray, target: np.ndarray, pose: np.ndarray, iterations: int,

@@ -55,7 +55,7 @@ def run_rows(registrar_factory, problems, give_normals: bool = True) -> list[dic
 
 
 class PolishedGreedy:
-    """The greedy agent over the first ``levels`` magnitude levels, then :func:`policies.episodes.polish_pose`
+    """The greedy agent over the first ``levels`` magnitude levels, then :func:`policies.polish.polish_pose`
     with at most ``iterations`` steps on the context ReAPER's registrar would build (its dense source
     of 8192 points with the given normals, 512 residual target points, seed 0)."""
 
@@ -73,13 +73,16 @@ class PolishedGreedy:
 
     def register(self, source, target, init, source_normals=None):
         from artpose.geometry import bounding_box_diagonal
-        from policies.episodes import Problem, dense_copy, make_context, polish_pose
+        from policies.context import ContextOptions, dense_copy, make_context
+        from policies.polish import polish_pose
+        from policies.problems import Problem
 
         start = time.perf_counter()
         result = self.agent.register(source, target, init)
         rng = np.random.default_rng(0)
         problem = Problem(source, target, None, diagonal=max(bounding_box_diagonal(source), 1e-9))
-        context = make_context(problem, 256, rng, dense=dense_copy(source, 8192, rng, source_normals), residual_points=512)
+        context = make_context(problem, 256, rng, ContextOptions(residual_points=512),
+                               dense=dense_copy(source, 8192, rng, source_normals))
         pose, _ = polish_pose(context, result.target_T_source, self.iterations, **self.sigma)
         return replace(result, target_T_source=pose, time_s=time.perf_counter() - start)
 

@@ -14,7 +14,7 @@ from artpose.options import check_kinds, check_ranges
 
 SOURCE_EMBEDDINGS = ("current", "initial")
 """what episodes embed the source at: its current pose every step, or its initial pose once
-(policies.episodes.run_episodes)."""
+(policies.rollout.run_episodes)."""
 
 __all__ = ["ReaperConfig", "SOURCE_EMBEDDINGS", "PRESETS", "get_config", "config_from_dict", "parse_overrides"]
 
@@ -60,7 +60,7 @@ class ReaperConfig:
     source_embedding: str = "current"
     """what the encoder embeds the source at in training episodes and batches, and the registrar's
     default: "current" (its pose at each state, the paper's state) or "initial" (its episode's
-    initial pose, embedded once per episode; policies.episodes.run_episodes). Not part of the
+    initial pose, embedded once per episode; policies.rollout.run_episodes). Not part of the
     architecture."""
     normals: str = "pca"
     """normals of the residual branch's dense copy: "pca" (of each point's 12 nearest source

@@ -12,6 +12,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from artpose.actions import NO_MOVE
 from policies.encoder import shared_mlp
 
 __all__ = ["NONE", "NUM_HEAD_ACTIONS", "STOP_ACTION", "to_mdp_actions", "from_mdp_action",
@@ -19,8 +20,8 @@ __all__ = ["NONE", "NUM_HEAD_ACTIONS", "STOP_ACTION", "to_mdp_actions", "from_md
 
 NUM_HEAD_ACTIONS = 7
 """classes per head: 6 primitives + none."""
-NONE = 6
-"""head index meaning 'no primitive of this kind this step'."""
+NONE = NO_MOVE
+"""head index (6) meaning 'no primitive of this kind this step' (the expert's label for it)."""
 STOP_ACTION = 12
 
 

@@ -15,8 +15,10 @@ import numpy as np
 import torch
 
 from policies.config import ReaperConfig
-from policies.episodes import (EpisodeContext, Problem, attach_encoder_indices, moved_sources, perturbed_inits,
-                               residual_inputs, run_episodes, training_context)
+from policies.context import EpisodeContext, attach_encoder_indices, moved_sources, training_context
+from policies.problems import Problem, perturbed_inits
+from policies.residual import residual_inputs
+from policies.rollout import RolloutSettings, run_episodes
 from policies.heads import imitation_loss
 from policies.model import ReaperPolicy
 
@@ -157,10 +159,11 @@ def collect_round(policy: ReaperPolicy, problems: list[Problem], config: ReaperC
     origin = {"rng": rng.bit_generator.state, "episodes": int(num_episodes)}
     contexts, inits = round_contexts(problems, config, rng, num_episodes)
     policy.eval()
-    result = run_episodes(policy, contexts, inits, config.max_steps, beta=beta, rng=rng, record=True, label=True,
-                          soft_temperature=config.soft_label_temperature,
-                          level_budget=config.level_budget if config.dagger_level_budget else 0,
-                          source_embedding=config.source_embedding)
+    settings = RolloutSettings(config.max_steps, beta=beta, record=True, label=True,
+                               soft_temperature=config.soft_label_temperature,
+                               level_budget=config.level_budget if config.dagger_level_budget else 0,
+                               source_embedding=config.source_embedding)
+    result = run_episodes(policy, contexts, inits, settings, rng=rng)
     return contexts, result.records, origin
 
 

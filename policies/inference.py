@@ -4,7 +4,7 @@ head), run eagerly.
 A step comes in two halves, ``encode`` and ``heads``, so that a step at an unchanged pose (after a
 stop, only the level moves on) reuses the source embedding. The halves run the policy's own
 modules, so their logits are the network's; greedy episodes call them under
-``torch.inference_mode()`` (:func:`policies.episodes.run_episodes`).
+``torch.inference_mode()`` (:func:`policies.rollout.run_episodes`).
 """
 from __future__ import annotations
 

@@ -5,7 +5,7 @@ state of Eq. 1's heads.
 Residual branch (``config.residual``): per target point, the point-to-plane residual to the nearest
 point of a dense copy of the moved source, its lever arm and torque about the source centroid,
 in coarse units and zoomed by the current level's step size
-(:func:`policies.episodes.residual_inputs`), go through a shared MLP and are max- and mean-pooled.
+(:func:`policies.residual.residual_inputs`), go through a shared MLP and are max- and mean-pooled.
 The zoom makes the decision "does one step this way help?" look alike at every level; the network
 still scores no candidate move (the greedy agent's per-step cost).
 """
@@ -89,6 +89,6 @@ class ReaperPolicy(nn.Module):
                 target_idx: list | None = None) -> PolicyOutput:
         """source (B, N, 3) model points moved by the current estimate, target (B, M, 3) observed
         points, both normalised; level (B,) magnitude level; residual (B, M + 1, 13) residual inputs
-        (:func:`policies.episodes.residual_inputs`); optional encoder indices to skip FPS/ball query."""
+        (:func:`policies.residual.residual_inputs`); optional encoder indices to skip FPS/ball query."""
         return self.heads_from_features(self.encode(source, source_idx)[0], self.encode(target, target_idx)[0],
                                         level, residual)

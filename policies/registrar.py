@@ -21,7 +21,10 @@ from artpose.options import check_number
 from artpose.registration import RegistrationResult, alignment_scores, check_clouds
 from policies.checkpoint import DEFAULT_CHECKPOINT, POINT_CLOUD_CHECKPOINT, load_policy
 from policies.config import SOURCE_EMBEDDINGS
-from policies.episodes import Problem, dense_copy, make_context, polish_pose, run_episodes
+from policies.context import ContextOptions, dense_copy, make_context
+from policies.polish import polish_pose
+from policies.problems import Problem
+from policies.rollout import RolloutSettings, run_episodes
 from policies.inference import GreedyStep
 
 __all__ = ["ReaperRegistrar", "mean_pose"]
@@ -81,7 +84,7 @@ class ReaperRegistrar:
         time at the same accuracy with the shipped checkpoint (7 levels, ``level_budget=2``: 0.85 instead of 0.86 deg on the test split;
         docs/reaper.md, "Source embedded once").
     polish: after the episode, at most this many point-to-plane Gauss-Newton iterations refine the
-        pose (:func:`policies.episodes.polish_pose`: the residual branch's target points matched to
+        pose (:func:`policies.polish.polish_pose`: the residual branch's target points matched to
         the nearest dense source points and their normals, Cauchy weights of scale ``polish_sigma``
         x the source diagonal; it stops early once a step is below 1e-4 rad / 1e-4 diagonal).
         0 (default): the policy's own pose, the paper's method. With a polish the policy need only
@@ -158,7 +161,7 @@ class ReaperRegistrar:
         self._point_cloud: ReaperRegistrar | None = None
 
     def _dense_source(self, source: np.ndarray, normals: np.ndarray | None = None):
-        """(KD-tree, normals) of the residual branch's dense source (:func:`policies.episodes.dense_copy`):
+        """(KD-tree, normals) of the residual branch's dense source (:func:`policies.context.dense_copy`):
         the given ``normals``' rows, or PCA normals computed as they are read. Shared by every
         registrar of the process (by source and normals bytes, subsample size and seed; the last
         16 sources), so later registrations of the same model's samples, e.g. one
@@ -207,14 +210,15 @@ class ReaperRegistrar:
         diagonal = float(self.scale) if self.scale else max(bounding_box_diagonal(source), 1e-9)
         problem = Problem(source, target, None, diagonal=diagonal)
         dense = self._dense_source(source, normals)
-        contexts = [make_context(problem, self.num_points, np.random.default_rng(self.seed + k), self.schedule,
-                                 dense=dense, residual_points=self.residual_points) for k in range(self.ensemble)]
+        options = ContextOptions(schedule=self.schedule, residual_points=self.residual_points)
+        contexts = [make_context(problem, self.num_points, np.random.default_rng(self.seed + k), options, dense)
+                    for k in range(self.ensemble)]
         threads = torch.get_num_threads()
         torch.set_num_threads(self.threads)
         try:
-            episode = run_episodes(self.policy, contexts, [init] * self.ensemble, self.max_steps, keep_trajectories=True,
-                                   level_budget=self.level_budget, step_fn=self._step,
-                                   source_embedding=self.source_embedding)
+            settings = RolloutSettings(self.max_steps, keep_trajectories=True, level_budget=self.level_budget,
+                                       source_embedding=self.source_embedding)
+            episode = run_episodes(self.policy, contexts, [init] * self.ensemble, settings, step_fn=self._step)
         finally:
             torch.set_num_threads(threads)
         finals = episode.final

@@ -1,9 +1,9 @@
 """Reinforcement learning (paper 3.2): PPO fine-tuning of the imitation policy.
 
 Rollouts sample both heads (the joint log-probability is the sum of the two heads'); the reward is
-Eq. 2 on the chamfer distance (target-to-source, :class:`artpose.actions.ChamferScorer`):
-+eta when a step lowers it, -eta when it does not (a tie included, as :func:`artpose.mdp.step_reward`)
-and on stop (eta 0.5). Advantages by GAE;
+Eq. 2 on the chamfer distance (target-to-source, :class:`artpose.actions.ChamferScorer`), scored
+as the environment scores it (:class:`artpose.actions.ChamferReward`): +eta when a step lowers it,
+-eta when it does not (a tie included) and on stop (eta 0.5). Advantages by GAE;
 the loss is the clipped surrogate + value loss - entropy bonus, plus ``bc_coef`` x Eq. 1 on the
 expert's labels of the visited states, so fine-tuning does not drift from the expert.
 """
@@ -13,7 +13,9 @@ import numpy as np
 import torch
 
 from policies.config import ReaperConfig
-from policies.episodes import Problem, perturbed_inits, run_episodes, training_context
+from policies.context import training_context
+from policies.problems import Problem, perturbed_inits
+from policies.rollout import RolloutSettings, run_episodes
 from policies.heads import imitation_loss
 from policies.imitation import batch_inputs
 from policies.model import ReaperPolicy
@@ -41,11 +43,11 @@ def ppo_iteration(policy: ReaperPolicy, optimizer: torch.optim.Optimizer, proble
     contexts = [training_context(p, config, rng, with_scorer=True) for p in chosen]
     inits = perturbed_inits(chosen, rng, config.init_max_angle_deg, config.init_max_translation)
     policy.eval()
-    result = run_episodes(policy, contexts, inits, config.max_steps, mode="sample", rng=rng, record=True,
-                          label=config.bc_coef > 0, eta=config.eta,
-                          level_budget=config.level_budget if config.rl_level_budget else 0,
-                          soft_temperature=config.soft_label_temperature if config.bc_coef > 0 else 0.0,
-                          source_embedding=config.source_embedding)
+    settings = RolloutSettings(config.max_steps, mode="sample", record=True, label=config.bc_coef > 0, eta=config.eta,
+                               level_budget=config.level_budget if config.rl_level_budget else 0,
+                               soft_temperature=config.soft_label_temperature if config.bc_coef > 0 else 0.0,
+                               source_embedding=config.source_embedding)
+    result = run_episodes(policy, contexts, inits, settings, rng=rng)
     records = result.records
     adv = np.zeros(len(records))
     ret = np.zeros(len(records))

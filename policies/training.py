@@ -25,7 +25,9 @@ from artpose.errors import CheckpointError, DataError, OutputError
 from artpose.observation import atomic_write_bytes, atomic_write_text
 from policies.checkpoint import load_checkpoint, save_checkpoint
 from policies.config import ReaperConfig
-from policies.episodes import Problem, perturbed_inits, pose_errors, problems_from_split, run_episodes, training_context
+from policies.context import training_context
+from policies.problems import Problem, perturbed_inits, pose_errors, problems_from_split
+from policies.rollout import RolloutSettings, run_episodes
 from policies.imitation import LabelledStates, collect_round, generator_at, imitation_step
 from policies.model import ReaperPolicy
 from policies.rl import ppo_iteration
@@ -52,8 +54,9 @@ def evaluate_policy(policy: ReaperPolicy, problems: list[Problem], config: Reape
     rng = np.random.default_rng(seed)
     contexts = [training_context(p, config, rng, experts=False) for p in problems]
     inits = perturbed_inits(problems, rng, config.init_max_angle_deg, config.init_max_translation)
-    result = run_episodes(policy.eval(), contexts, inits, max_steps or config.max_steps,
-                          level_budget=config.level_budget, source_embedding=config.source_embedding)
+    settings = RolloutSettings(max_steps or config.max_steps, level_budget=config.level_budget,
+                               source_embedding=config.source_embedding)
+    result = run_episodes(policy.eval(), contexts, inits, settings)
     rot, trans = pose_errors(problems, [s.target_T_source for s in result.final])
     return {"eval/rot_mean_deg": float(rot.mean()), "eval/rot_median_deg": float(np.median(rot)),
             "eval/trans_mean_frac": float(trans.mean()), "eval/steps_mean": float(np.mean(result.steps_taken))}

@@ -9,7 +9,9 @@ import torch
 
 from artpose.mdp import demo_pair
 from policies.config import get_config
-from policies.episodes import Problem, make_context, perturbed_inits, run_episodes
+from policies.context import ContextOptions, make_context
+from policies.problems import Problem, perturbed_inits
+from policies.rollout import RolloutSettings, run_episodes
 from policies.inference import GreedyStep
 from policies.model import ReaperPolicy
 
@@ -54,7 +56,7 @@ def test_greedy_step_episodes_take_the_networks_actions():
 
     def episodes(step_fn):
         contexts = [make_context(p, config.num_points, np.random.default_rng(i)) for i, p in enumerate(problems)]
-        return run_episodes(policy, contexts, inits, 12, level_budget=2, step_fn=step_fn)
+        return run_episodes(policy, contexts, inits, RolloutSettings(12, level_budget=2), step_fn=step_fn)
 
     class Counting(GreedyStep):
         calls = {"encode": 0, "heads": 0}
@@ -72,9 +74,9 @@ def test_greedy_step_episodes_take_the_networks_actions():
     # alone, an episode's step after a stop (pose unchanged) reuses the source embedding, and a stop
     # the level budget forces calls no network at all
     context = make_context(problems[0], config.num_points, np.random.default_rng(0))
-    alone = run_episodes(policy, [context], inits[:1], 12, level_budget=2, step_fn=Counting(policy))
+    alone = run_episodes(policy, [context], inits[:1], RolloutSettings(12, level_budget=2), step_fn=Counting(policy))
     recorded = run_episodes(policy, [make_context(problems[0], config.num_points, np.random.default_rng(0))], inits[:1],
-                            12, level_budget=2, record=True)
+                            RolloutSettings(12, level_budget=2, record=True))
     assert np.array_equal(alone.final[0].target_T_source, eager.final[0].target_T_source)
     assert np.array_equal(recorded.final[0].target_T_source, eager.final[0].target_T_source)
     forced = sum(r.forced for r in recorded.records)
@@ -83,8 +85,8 @@ def test_greedy_step_episodes_take_the_networks_actions():
     for a, b in zip(eager.final, stepped.final):
         assert np.array_equal(a.target_T_source, b.target_T_source) and a.level == b.level
     with pytest.raises(ValueError, match="greedy episodes"):
-        run_episodes(policy, [make_context(problems[0], config.num_points, np.random.default_rng(0))], inits[:1], 3,
-                     mode="sample", step_fn=GreedyStep(policy))
+        run_episodes(policy, [make_context(problems[0], config.num_points, np.random.default_rng(0))], inits[:1],
+                     RolloutSettings(3, mode="sample"), step_fn=GreedyStep(policy))
 
 
 def test_mean_pose_averages_rotations_and_translations():
@@ -145,8 +147,8 @@ def test_source_embedded_once_calls_the_encoder_once_per_episode_batch(tmp_path)
 
     def episodes(step_fn, embedding):
         contexts = [make_context(p, config.num_points, np.random.default_rng(i)) for i, p in enumerate(problems)]
-        return run_episodes(policy, contexts, inits, 12, level_budget=2, step_fn=step_fn, keep_trajectories=True,
-                            source_embedding=embedding)
+        settings = RolloutSettings(12, level_budget=2, keep_trajectories=True, source_embedding=embedding)
+        return run_episodes(policy, contexts, inits, settings, step_fn=step_fn)
 
     once, every = Counting(policy), Counting(policy)
     initial, current = episodes(once, "initial"), episodes(every, "current")
@@ -197,11 +199,13 @@ def _box_problem(seed: int = 0):
 
 def test_polish_pose_closes_a_small_error_and_stops_at_its_tolerance():
     from artpose.geometry import rotation_error_deg, rotvec_to_matrix
-    from policies.episodes import dense_copy, polish_pose
+    from policies.context import dense_copy
+    from policies.polish import polish_pose
 
     problem, normals = _box_problem()
     rng = np.random.default_rng(0)
-    context = make_context(problem, 256, rng, dense=dense_copy(problem.source, 6000, rng, normals), residual_points=512)
+    context = make_context(problem, 256, rng, ContextOptions(residual_points=512),
+                           dense=dense_copy(problem.source, 6000, rng, normals))
     start = problem.target_T_source.copy()
     start[:3, :3] = rotvec_to_matrix(np.radians(2.0) * np.array([0.6, 0.0, 0.8])) @ start[:3, :3]
     start[:3, 3] += [0.004, -0.003, 0.002]

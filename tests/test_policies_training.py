@@ -14,7 +14,10 @@ from artpose.geometry import is_rigid, rotation_error_deg
 from artpose.mdp import demo_pair
 from policies.checkpoint import CHECKPOINT_VERSION, load_checkpoint, save_checkpoint
 from policies.config import get_config
-from policies.episodes import Problem, expert_labels, make_context, perturbed_inits, run_episodes
+from policies.context import ContextOptions, make_context
+from policies.experts import expert_labels
+from policies.problems import Problem, perturbed_inits
+from policies.rollout import RolloutSettings, run_episodes
 from policies.heads import NONE, imitation_loss, to_mdp_actions
 from policies.imitation import LabelledStates, collect_round, imitation_step
 from policies.model import ReaperPolicy
@@ -61,7 +64,7 @@ def test_expert_episodes_reach_the_truth(problems):
     rng = np.random.default_rng(0)
     ctxs = [make_context(p, 64, rng) for p in problems]
     inits = perturbed_inits(problems, rng, 30.0, 0.05)
-    result = run_episodes(ReaperPolicy(cfg), ctxs, inits, 60, beta=1.0, rng=rng)
+    result = run_episodes(ReaperPolicy(cfg), ctxs, inits, RolloutSettings(60, beta=1.0), rng=rng)
     errors = [rotation_error_deg(p.target_T_source, s.target_T_source) for p, s in zip(problems, result.final)]
     assert max(errors) < 1.0
 
@@ -227,7 +230,7 @@ def test_registrar_levels_runs_the_first_magnitude_levels_only(tmp_path, problem
 
 
 def test_gauss_newton_row_points_back_to_the_truth(problems):
-    from policies.episodes import residual_inputs
+    from policies.residual import residual_inputs
 
     p = problems[1]
     ctx = make_context(p, 256, np.random.default_rng(0))
@@ -252,7 +255,7 @@ def test_shipped_checkpoint_loads_and_is_small():
 
 def test_soft_labels_peak_on_the_expert_label_and_train(problems):
     from artpose.actions import RegistrationState
-    from policies.episodes import expert_soft_labels
+    from policies.experts import expert_soft_labels
 
     p = problems[0]
     ctx = make_context(p, 64, np.random.default_rng(0))
@@ -309,10 +312,10 @@ def test_lr_schedule_and_overrides():
 def test_residual_points_widen_only_the_residual_branch(problems):
     p = problems[0]
     base = make_context(p, 64, np.random.default_rng(0))
-    wide = make_context(p, 64, np.random.default_rng(0), residual_points=200)
+    wide = make_context(p, 64, np.random.default_rng(0), ContextOptions(residual_points=200))
     assert np.array_equal(base.net_target, wide.net_target) and np.array_equal(base.net_source, wide.net_source)
     assert base.residual_target is None and wide.residual_target.shape == (200, 3)
-    from policies.episodes import residual_inputs
+    from policies.residual import residual_inputs
 
     cfg = get_config("tiny")
     assert residual_inputs(base, p.target_T_source, 0, cfg.level_scale, 0.15).shape == (65, 13)
@@ -335,10 +338,11 @@ def test_ppo_iteration_updates_the_policy_and_skips_forced_stops(problems, level
     stats = ppo_iteration(policy, optimizer, problems, cfg, np.random.default_rng(0))
     assert all(np.isfinite(v) for v in stats.values()) and stats["rl/entropy"] > 0
     assert any(not torch.equal(a, b) for a, b in zip(before, policy.parameters()))
-    contexts = [make_context(p, cfg.num_points, np.random.default_rng(i), with_scorer=True) for i, p in enumerate(problems)]
+    contexts = [make_context(p, cfg.num_points, np.random.default_rng(i), ContextOptions(with_scorer=True)) for i, p in enumerate(problems)]
     inits = perturbed_inits(problems, np.random.default_rng(1), 20.0, 0.03)
-    result = run_episodes(policy.eval(), contexts, inits, 10, mode="sample", rng=np.random.default_rng(2), record=True,
-                          level_budget=1 if level_budget else 0)
+    result = run_episodes(policy.eval(), contexts, inits,
+                          RolloutSettings(10, mode="sample", record=True, level_budget=1 if level_budget else 0),
+                          rng=np.random.default_rng(2))
     forced = [r for r in result.records if r.forced]
     assert bool(forced) == level_budget and all(r.action == (NONE, NONE) for r in forced)
     assert all(r.reward in (-cfg.eta, cfg.eta) for r in result.records)
@@ -348,10 +352,10 @@ def test_ppo_iteration_updates_the_policy_and_skips_forced_stops(problems, level
 
 def test_chamfer_expert_labels_the_move_that_lowers_the_chamfer_most(problems):
     from artpose.actions import RegistrationState, candidate_poses
-    from policies.episodes import expert_soft_labels
+    from policies.experts import expert_soft_labels
 
     p = problems[0]
-    ctx = make_context(p, 64, np.random.default_rng(0), chamfer_expert_from=2)
+    ctx = make_context(p, 64, np.random.default_rng(0), ContextOptions(chamfer_expert_from=2))
     assert ctx.scorer is not None
     shifted = p.target_T_source.copy()
     shifted[0, 3] -= 0.1 * p.diagonal
@@ -371,10 +375,10 @@ def test_chamfer_expert_labels_the_move_that_lowers_the_chamfer_most(problems):
 
 def test_plane_expert_ignores_sliding_along_the_surface(problems):
     from artpose.actions import RegistrationState
-    from policies.episodes import _plane_distance
+    from policies.experts import _plane_distance
 
     p = problems[0]
-    ctx = make_context(p, 64, np.random.default_rng(0), plane_expert=True)
+    ctx = make_context(p, 64, np.random.default_rng(0), ContextOptions(plane_expert=True))
     assert ctx.plane_points is not None and ctx.plane_points.shape[1:] == (2, 3)
     assert np.allclose(np.linalg.norm(ctx.plane_points[:, 1], axis=1), 1.0)
     assert _plane_distance(ctx, p.target_T_source) == 0.0
@@ -390,7 +394,7 @@ def test_plane_expert_ignores_sliding_along_the_surface(problems):
         moved = p.target_T_source.copy()
         moved[:3, 3] += 0.05 * direction
         assert np.isclose(_plane_distance(ctx, moved), expected, atol=1e-12)
-    ctx = make_context(p, 64, np.random.default_rng(0), plane_expert=True)
+    ctx = make_context(p, 64, np.random.default_rng(0), ContextOptions(plane_expert=True))
     assert expert_labels(ctx, RegistrationState(p.target_T_source.copy())) == (NONE, NONE)
     assert get_config("tiny", expert="plane").expert == "plane"
 
@@ -398,7 +402,7 @@ def test_plane_expert_ignores_sliding_along_the_surface(problems):
 def test_lazy_normals_equal_the_normals_computed_all_at_once():
     from scipy.spatial import cKDTree
 
-    from policies.episodes import estimate_normals
+    from policies.context import estimate_normals
 
     points = demo_pair(4, num_source=700, num_target=64).source
     tree = cKDTree(points)
@@ -456,19 +460,19 @@ def test_reaper_method_options_reach_the_registrar_and_the_child_solver():
 
 
 def test_residual_inputs_at_a_repeated_pose_reuse_the_query_and_match_a_fresh_context(problems):
-    from policies.episodes import residual_inputs
+    from policies.residual import residual_inputs
 
     p = problems[0]
     cfg = get_config("default")
     shifted = p.target_T_source.copy()
     shifted[0, 3] += 0.02 * p.diagonal
-    cached = make_context(p, 128, np.random.default_rng(0), residual_points=256)
+    cached = make_context(p, 128, np.random.default_rng(0), ContextOptions(residual_points=256))
     first = residual_inputs(cached, shifted, 1, cfg.level_scale, 0.15)
     geometry = cached.residual_geometry[1]
     for level in (1, 2, 5):  # a stop: the same pose at the next levels
         again = residual_inputs(cached, shifted, level, cfg.level_scale, 0.15)
         assert cached.residual_geometry[1] is geometry  # no new KD-tree query
-        fresh = make_context(p, 128, np.random.default_rng(0), residual_points=256)
+        fresh = make_context(p, 128, np.random.default_rng(0), ContextOptions(residual_points=256))
         assert np.array_equal(again, residual_inputs(fresh, shifted, level, cfg.level_scale, 0.15))
     assert not np.array_equal(first, again)  # the zoom follows the level
     moved = shifted.copy()
@@ -480,11 +484,11 @@ def test_residual_inputs_at_a_repeated_pose_reuse_the_query_and_match_a_fresh_co
 
 def test_residual_inputs_zoomed_columns_are_numpy_tanh_in_float32(problems):
     """The zoomed columns go through torch's float64 tanh; cast to float32 they are numpy's."""
-    from policies.episodes import residual_inputs
+    from policies.residual import residual_inputs
 
     cfg = get_config("default")
     for p in problems:
-        ctx = make_context(p, 128, np.random.default_rng(1), residual_points=256)
+        ctx = make_context(p, 128, np.random.default_rng(1), ContextOptions(residual_points=256))
         pose = p.target_T_source.copy()
         pose[:3, 3] += 0.03 * p.diagonal
         for level in range(8):
@@ -497,7 +501,7 @@ def test_residual_inputs_zoomed_columns_are_numpy_tanh_in_float32(problems):
 
 def test_dense_copy_takes_given_normals_at_the_rows_subsample_draws(problems):
     from artpose.actions import subsample
-    from policies.episodes import dense_copy, estimate_normals
+    from policies.context import dense_copy, estimate_normals
 
     p = problems[0]
     normals = np.random.default_rng(1).normal(size=p.source.shape)

@@ -1,0 +1,268 @@
+"""Batched episodes of the policy in the MDP core (:mod:`artpose.actions`).
+
+An episode starts from an initial pose and, at every step, applies the rotation primitive and the
+translation primitive the policy chose (both "none" = the MDP's stop, which refines the magnitude
+level and, at the finest level, ends the episode). Episodes run in batches: one network call per
+step for all of them, with the source's sampling/grouping indices and the target's embedding
+computed once per episode. Transitions and their Eq. 2 rewards are the environment's
+(:func:`artpose.actions.apply_actions`, :class:`artpose.actions.ChamferReward`).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+from artpose.actions import ChamferReward, RegistrationState, apply_actions
+from policies.config import SOURCE_EMBEDDINGS
+from policies.context import EpisodeContext, attach_encoder_indices, moved_sources
+from policies.experts import expert_labels, expert_soft_labels
+from policies.heads import NONE, to_mdp_actions
+from policies.model import PolicyOutput, ReaperPolicy
+from policies.residual import residual_inputs
+
+__all__ = ["RolloutSettings", "StepRecord", "EpisodeResult", "run_episodes", "step_state"]
+
+
+@dataclass(frozen=True)
+class RolloutSettings:
+    """How :func:`run_episodes` runs its episodes."""
+
+    max_steps: int
+    """policy steps per episode at most (each: up to one rotation and one translation primitive)."""
+    mode: str = "greedy"
+    """"greedy": the argmax of each head; "sample": both heads sampled (PPO rollouts)."""
+    beta: float = 0.0
+    """DAgger mixing: the probability that the expert acts instead of the policy, at each step."""
+    record: bool = False
+    """keep a :class:`StepRecord` of every visited state."""
+    label: bool = False
+    """add the expert's labels to the records."""
+    eta: float = 0.5
+    """reward magnitude of Eq. 2 (rewards need the contexts' scorers; 0 without)."""
+    keep_trajectories: bool = False
+    """keep every episode's poses, the initial one and one after each move."""
+    level_budget: int = 0
+    """> 0: after that many moves at one level the agent takes stop (refine) itself, so an episode
+    ends within levels x level_budget steps even where the network keeps moving."""
+    soft_temperature: float = 0.0
+    """> 0 (with ``label``): soft labels too (:func:`policies.experts.expert_soft_labels`)."""
+    source_embedding: str = "current"
+    """"current" (the paper's state, and what the policies are trained on) embeds the source at its
+    current pose every step; "initial" embeds it once, at its initial pose, like the target, and
+    leaves what changes from step to step to the residual branch (one encoder call per episode)."""
+
+    def __post_init__(self) -> None:
+        if self.source_embedding not in SOURCE_EMBEDDINGS:
+            raise ValueError(f"run_episodes: source_embedding: expected one of {SOURCE_EMBEDDINGS}, "
+                             f"got {self.source_embedding!r}")
+        if self.mode not in ("greedy", "sample"):
+            raise ValueError(f"run_episodes: mode: expected 'greedy' or 'sample', got {self.mode!r}")
+
+
+def step_state(ctx: EpisodeContext, state: RegistrationState, rotation: int, translation: int) -> RegistrationState:
+    """Apply one policy step (rotation primitive, then translation primitive; both none = stop)."""
+    return apply_actions(state, to_mdp_actions(rotation, translation), ctx.steps, ctx.pivot_source)
+
+
+@dataclass
+class StepRecord:
+    """One visited state of one episode (what imitation and PPO train on)."""
+
+    episode: int
+    pose: np.ndarray
+    level: int
+    action: tuple[int, int]
+    label: tuple[int, int] | None = None
+    log_prob: float = 0.0
+    value: float = 0.0
+    reward: float = 0.0
+    done: bool = False
+    soft: tuple[np.ndarray, np.ndarray] | None = None
+    """soft labels (7,) per head (:attr:`RolloutSettings.soft_temperature` > 0)."""
+    forced: bool = False
+    """the stop was the level budget's, not the policy's (its ``log_prob`` is of the overridden action)."""
+
+
+@dataclass
+class EpisodeResult:
+    final: list[RegistrationState]
+    steps_taken: list[int]
+    records: list[StepRecord] = field(default_factory=list)
+    trajectories: list[list[np.ndarray]] | None = None
+
+
+@dataclass
+class _Network:
+    """The network's side of a batch of episodes: the encoder indices of the sources, the targets'
+    (and, embedded once, the sources') features, and one batched call per step (:meth:`act`).
+    With ``step_fn`` (a :class:`policies.inference.GreedyStep`), a call at the same episodes and
+    poses as its last (a stop moved only the level) reuses the source embedding (``encoded``)."""
+
+    policy: ReaperPolicy
+    contexts: list[EpisodeContext]
+    source_idx: list
+    target_features: torch.Tensor
+    source_features: torch.Tensor | None
+    step_fn: Any
+    mode: str
+    encoded: tuple | None = None
+    """(episodes, their poses, source features) of step_fn's last encoding."""
+
+    @classmethod
+    def start(cls, policy: ReaperPolicy, contexts: list[EpisodeContext], states: list[RegistrationState],
+              source_embedding: str, step_fn, mode: str) -> "_Network":
+        """Encoder indices (FPS / ball query) of every source at its initial pose and target, the
+        targets' features, and with ``source_embedding="initial"`` the sources' (one batch for both)."""
+        n = len(contexts)
+        target = torch.from_numpy(np.stack([c.net_target for c in contexts]))
+        initial = moved_sources(contexts, [s.target_T_source for s in states])
+        source_idx, target_idx = attach_encoder_indices(policy, contexts, [s.target_T_source for s in states],
+                                                        initial, target)
+
+        def encode(clouds, idx):  # the same features through the greedy step's encoder
+            return step_fn.encode(clouds, idx or None) if step_fn is not None else policy.encode(clouds, idx or None)[0]
+
+        source_features = None
+        if source_embedding == "initial":
+            if initial.shape == target.shape:  # one call for both: the encoder embeds every cloud of a batch on its own
+                both = encode(torch.cat([target, initial]), [(torch.cat([a, c]), torch.cat([b, d]))
+                                                             for (a, b), (c, d) in zip(target_idx, source_idx)])
+                target_features, source_features = both[:n], both[n:]
+            else:
+                target_features, source_features = encode(target, target_idx), encode(initial, source_idx)
+        else:
+            target_features = encode(target, target_idx)
+        return cls(policy, contexts, source_idx, target_features, source_features, step_fn, mode)
+
+    def _source_features(self, net: list[int], poses: list[np.ndarray], sel, idx) -> torch.Tensor:
+        if self.source_features is not None:  # embedded once, at the initial poses
+            return self.source_features[sel]
+        if self.step_fn is None:
+            return self.policy.encode(moved_sources([self.contexts[i] for i in net], poses), idx if idx else None)[0]
+        encoded = self.encoded  # a stop leaves every pose as it was: only the level (and the residual zoom) changes
+        if not (encoded is not None and encoded[0] == net and all(np.array_equal(a, b) for a, b in zip(encoded[1], poses))):
+            source = moved_sources([self.contexts[i] for i in net], poses)
+            encoded = self.encoded = (net, [pose.copy() for pose in poses], self.step_fn.encode(source, idx if idx else None))
+        return encoded[2]
+
+    def act(self, states: list[RegistrationState], net: list[int]):
+        """One batched network call for the episodes ``net``: (rotation, translation, value, log-prob)
+        per episode."""
+        everyone = len(net) == len(self.contexts)
+        sel = slice(None) if everyone else torch.as_tensor(net)
+        poses = [states[i].target_T_source for i in net]
+        idx = self.source_idx if everyone else [(a[sel], b[sel]) for a, b in self.source_idx]
+        feats = self._source_features(net, poses, sel, idx)
+        policy = self.policy
+        levels = torch.as_tensor([states[i].level for i in net])
+        residual = None
+        if policy.config.residual:
+            residual = torch.from_numpy(np.stack([
+                residual_inputs(self.contexts[i], pose, states[i].level, policy.config.level_scale, policy.coarse_radius)
+                for i, pose in zip(net, poses)]))
+        if self.step_fn is not None:
+            rotation_logits, translation_logits = self.step_fn.heads(feats, self.target_features[sel], levels, residual)
+            out = PolicyOutput(rotation_logits, translation_logits, torch.zeros(len(net)))
+        else:
+            out = policy.heads_from_features(feats, self.target_features[sel], levels, residual)
+        if self.mode == "sample":
+            dist_r = torch.distributions.Categorical(logits=out.rotation_logits)
+            dist_t = torch.distributions.Categorical(logits=out.translation_logits)
+            act_r, act_t = dist_r.sample(), dist_t.sample()
+            logp = (dist_r.log_prob(act_r) + dist_t.log_prob(act_t)).numpy()
+        else:
+            act_r, act_t = out.rotation_logits.argmax(-1), out.translation_logits.argmax(-1)
+            logp = np.zeros(len(net))
+        return act_r.numpy(), act_t.numpy(), out.value.numpy(), logp
+
+
+@dataclass
+class _Episodes:
+    """The MDP's side of a batch of episodes: their states, Eq. 2 rewards, step counts, level
+    budgets, records and trajectories."""
+
+    contexts: list[EpisodeContext]
+    states: list[RegistrationState]
+    settings: RolloutSettings
+    rng: np.random.Generator
+    rewards: list[ChamferReward | None] = field(default_factory=list)
+    taken: list[int] = field(default_factory=list)
+    at_level: list[int] = field(default_factory=list)
+    records: list[StepRecord] = field(default_factory=list)
+    trajectories: list[list[np.ndarray]] | None = None
+
+    def __post_init__(self) -> None:
+        eta, n = self.settings.eta, len(self.states)
+        self.rewards = [ChamferReward(c.scorer, s.target_T_source, eta) if c.scorer is not None else None
+                        for c, s in zip(self.contexts, self.states)]
+        self.taken, self.at_level = [0] * n, [0] * n
+        if self.settings.keep_trajectories:
+            self.trajectories = [[s.target_T_source] for s in self.states]
+
+    def forced(self, i: int) -> bool:
+        """Whether the level budget makes episode ``i`` stop (refine) now."""
+        budget = self.settings.level_budget
+        return bool(budget and self.at_level[i] >= budget)
+
+    def step(self, i: int, chosen: tuple[int, int], log_prob: float, value: float) -> None:
+        """One policy step of episode ``i``: the network's ``chosen`` (rotation, translation) pair,
+        or the expert's (DAgger mixing), or the level budget's stop; its reward and record."""
+        ctx, state, settings = self.contexts[i], self.states[i], self.settings
+        labels = expert_labels(ctx, state) if (settings.label or settings.beta > 0) else None
+        action = chosen
+        if settings.beta > 0 and self.rng.random() < settings.beta:
+            action = labels
+        forced = self.forced(i)
+        if forced:
+            action = (NONE, NONE)
+        new_state = step_state(ctx, state, *action)
+        self.at_level[i] = 0 if new_state.level != state.level else self.at_level[i] + 1
+        stopped = action == (NONE, NONE)
+        reward = self.rewards[i].step(stopped, new_state.target_T_source) if self.rewards[i] is not None else 0.0
+        self.taken[i] += 1
+        if settings.record:
+            soft = (expert_soft_labels(ctx, state, settings.soft_temperature)
+                    if (settings.label and settings.soft_temperature > 0) else None)
+            self.records.append(StepRecord(i, state.target_T_source, state.level, action, labels, log_prob, value,
+                                           reward, new_state.done, soft, forced))
+        self.states[i] = new_state
+        if self.trajectories is not None and not stopped:
+            self.trajectories[i].append(new_state.target_T_source)
+
+
+@torch.inference_mode()
+def run_episodes(policy: ReaperPolicy, contexts: list[EpisodeContext], inits: list[np.ndarray],
+                 settings: RolloutSettings, rng: np.random.Generator | None = None, step_fn=None) -> EpisodeResult:
+    """Run one episode per context, from its initial pose in ``inits``, in lock-step batches.
+
+    ``rng`` draws the DAgger mixing (sampled actions use torch's generator). ``step_fn`` (greedy
+    mode without records only): a :class:`policies.inference.GreedyStep` of ``policy`` that computes
+    the heads' logits of a step (no value head) and reuses the source embedding after a stop; the
+    network is then skipped where the level budget forces the stop anyway.
+    """
+    if step_fn is not None and (settings.mode != "greedy" or settings.record):
+        raise ValueError("run_episodes: step_fn is for greedy episodes without records (it has no value head)")
+    states = [RegistrationState(np.asarray(p, dtype=float).copy()) for p in inits]
+    network = _Network.start(policy, contexts, states, settings.source_embedding, step_fn, settings.mode)
+    episodes = _Episodes(contexts, states, settings, rng or np.random.default_rng(0))
+    # greedy inference skips the network where the level budget forces the stop anyway
+    skip_forced = step_fn is not None and bool(settings.level_budget) and settings.beta == 0 and not settings.label
+    for _ in range(settings.max_steps):
+        active = [i for i in range(len(contexts)) if not states[i].done]
+        if not active:
+            break
+        net = [i for i in active if not (skip_forced and episodes.forced(i))]
+        position = {i: j for j, i in enumerate(net)}
+        act_r = act_t = values = logp = np.zeros(0)
+        if net:
+            act_r, act_t, values, logp = network.act(states, net)
+        for i in active:
+            j = position.get(i)
+            if j is None:  # the level budget's stop, no network call
+                episodes.step(i, (NONE, NONE), 0.0, 0.0)
+            else:
+                episodes.step(i, (int(act_r[j]), int(act_t[j])), float(logp[j]), float(values[j]))
+    return EpisodeResult(states, episodes.taken, episodes.records, episodes.trajectories)
