@@ -241,9 +241,19 @@ def config_from_dict(data: dict[str, Any]) -> ReaperConfig:
     return ReaperConfig(**{k: _tuplify(v) for k, v in data.items()})
 
 
+_SHIPPED_RECIPE = dict(imitation_steps=4000, rl_steps=0, dagger_rounds=8, episodes_per_round=128, lr_final_frac=0.05,
+                       soft_label_temperature=0.25, dense_points=4096, residual_points=512)
+"""the training recipe of both shipped checkpoints over the default network: imitation only (4000
+steps, 8 DAgger rounds of 128 episodes, cosine decay to 5 % of the learning rate, soft labels),
+a 4096-point dense source and 512 residual target points."""
+
 PRESETS: dict[str, ReaperConfig] = {
-    # small network that runs fast on a CPU: the shipped checkpoint
+    # small network that runs fast on a CPU
     "default": ReaperConfig(),
+    # the shipped policies/checkpoints/reaper-default.pt: the default network, the shipped recipe, mesh normals
+    "reaper-default": ReaperConfig(**_SHIPPED_RECIPE, normals="mesh"),
+    # the shipped policies/checkpoints/reaper-pca.pt (bare point clouds): the same recipe with PCA normals
+    "reaper-pca": ReaperConfig(**_SHIPPED_RECIPE),
     # plain PointNet encoder (ablation)
     "pointnet": ReaperConfig(encoder="pointnet"),
     # the paper's width: 2048-d final layer (exists as config; not trained here)

@@ -575,3 +575,16 @@ def test_registrar_refuses_bad_options(option, value):
 
     with pytest.raises(ConfigError, match=option):
         ReaperRegistrar(**{option: value})
+
+
+@pytest.mark.parametrize("preset,checkpoint", [("reaper-default", "reaper-default.pt"), ("reaper-pca", "reaper-pca.pt")])
+def test_shipped_presets_are_the_configs_the_shipped_checkpoints_were_trained_with(preset, checkpoint):
+    """`artpose train --config reaper-default --out DIR` trains the shipped checkpoint's recipe: every
+    field of the preset equals the config stored in the checkpoint."""
+    from policies.checkpoint import DEFAULT_CHECKPOINT
+
+    stored = load_checkpoint(DEFAULT_CHECKPOINT.parent / checkpoint).config
+    config = get_config(preset)
+    for field, value in stored.to_dict().items():
+        assert config.to_dict()[field] == value, field
+    assert config == stored
