@@ -15,7 +15,7 @@ import logging
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -149,19 +149,9 @@ def _restore_imitation(saved: dict, ckpt_path: Path, within_round: bool, config:
     return buffer, rng
 
 
-def train(config: ReaperConfig, data_dir: str | Path, out_dir: str | Path, resume: bool = False,
-          progress: Progress | None = None, meta: dict | None = None,
-          problems: list[Problem] | None = None, val_problems: list[Problem] | None = None) -> TrainResult:
-    """Train a policy with ``config`` on ``data_dir``'s train split; outputs under ``out_dir``."""
-    out_dir = Path(out_dir)
-    if out_dir.exists() and not out_dir.is_dir():
-        raise OutputError(f"{out_dir}: expected an output folder, found a file")
-    ckpt_path, policy_path = out_dir / "checkpoint.pt", out_dir / "policy.pt"
-    csv_path, png_path = out_dir / "curves.csv", out_dir / "curves.png"
-    progress = progress or (lambda phase, step, total, stats: None)
-    started = time.perf_counter()
-
-    # 1. data: root-part problems of the train split, a few val problems for the curves
+def _load_problems(config: ReaperConfig, data_dir: str | Path, problems: list[Problem] | None,
+                   val_problems: list[Problem] | None) -> tuple[list[Problem], list[Problem]]:
+    """Root-part problems of the train split (or the given ones) and a few val problems for the curves."""
     if problems is None:
         problems = problems_from_split(data_dir, "train", exclude_categories=config.exclude_categories,
                                        num_source=max(1024, config.dense_points), limit=config.num_train_cases)
@@ -170,100 +160,150 @@ def train(config: ReaperConfig, data_dir: str | Path, out_dir: str | Path, resum
     if val_problems is None:
         val_problems = problems_from_split(data_dir, "val", exclude_categories=config.exclude_categories,
                                           num_source=max(1024, config.dense_points), limit=48)
-    val_problems = val_problems or problems[:16]
+    return problems, val_problems or problems[:16]
+
+
+@dataclass
+class _Run:
+    """One training run: the policy and its optimiser, the phase ("imitation" or "rl") and its step,
+    the curves' rows and what :meth:`save` writes into checkpoints."""
+
+    config: ReaperConfig
+    out_dir: Path
+    problems: list[Problem]
+    val_problems: list[Problem]
+    progress: Progress
+    meta: dict
+    policy: ReaperPolicy
+    optimizer: torch.optim.Optimizer
+    step: int = 0
+    phase: str = "imitation"
+    rows: list[dict] = field(default_factory=list)
+    elapsed_before: float = 0.0
+    """training seconds of the runs this one resumed."""
+    started: float = field(default_factory=time.perf_counter)
+
+    @property
+    def checkpoint(self) -> Path:
+        return self.out_dir / "checkpoint.pt"
+
+    def save(self, path: Path, with_optimizer: bool = True, imitation: dict | None = None) -> None:
+        """A checkpoint at ``path``: resumable (the optimiser, the curves, the DAgger state
+        ``imitation``) with ``with_optimizer``, else weights only."""
+        self.meta.update({"train_time_s": self.elapsed_before + time.perf_counter() - self.started,
+                          "train_cases": len(self.problems), "categories": sorted({p.category for p in self.problems})})
+        extra = None
+        if with_optimizer:
+            extra = {"curves": self.rows} if imitation is None else {"curves": self.rows, "imitation": imitation}
+        save_checkpoint(path, self.policy, step=self.step, phase=self.phase,
+                        optimizer=self.optimizer if with_optimizer else None, meta=self.meta, extra=extra)
+
+    def resume(self) -> dict | None:
+        """Go on from the run's checkpoint: its weights, optimiser, phase, step and curves. Returns
+        the DAgger state a resumed imitation phase goes on with (None after it)."""
+        ckpt = load_checkpoint(self.checkpoint, expect=self.config)
+        self.policy.load_state_dict(ckpt.policy.state_dict())  # the weights; the config is this run's
+        self.step, self.phase = ckpt.step, ckpt.phase
+        lr = self.config.lr if self.phase == "imitation" else self.config.rl_lr
+        self.optimizer = torch.optim.Adam(self.policy.parameters(), lr=lr)
+        if ckpt.optimizer:
+            self.optimizer.load_state_dict(ckpt.optimizer)
+        # the final evaluation of an ended run is made again at the end of this one
+        self.rows = [r for r in ckpt.extra.get("curves", []) if r.get("phase") != "final"]
+        self.elapsed_before = float(ckpt.meta.get("train_time_s", 0.0))
+        log.info("resumed at %s step %d", self.phase, self.step)
+        return ckpt.extra.get("imitation") if self.phase == "imitation" else None
+
+
+def _imitation(run: _Run, saved: dict | None) -> None:
+    """DAgger rounds, Eq. 1 minibatches. A checkpoint keeps the buffer (and, within a round, the
+    round's generator), so a resumed run goes on exactly as an uninterrupted one."""
+    config, total = run.config, run.config.imitation_steps
+    per_round = max(1, math.ceil(total / max(1, config.dagger_rounds)))
+    buffer = LabelledStates(config.buffer_size, config)
+    buffer_key = _buffer_key(config, run.problems)  # the buffer refers to problems by position
+    while run.phase == "imitation" and run.step < total:
+        round_index = run.step // per_round
+        beta = config.dagger_beta_decay ** round_index
+        rng = None
+        if saved is not None:
+            buffer, rng = _restore_imitation(saved, run.checkpoint, run.step % per_round != 0, config, run.policy,
+                                             run.problems, buffer_key)
+            saved = None
+        if rng is None:
+            rng = np.random.default_rng([config.seed, 1, round_index, run.step])
+            # a buffer lost on resume (a checkpoint of an older artpose): collect the current round again
+            for _ in range(2 if len(buffer) == 0 and round_index > 0 else 1):
+                buffer.add_episodes(*collect_round(run.policy, run.problems, config, beta, rng, config.episodes_per_round))
+        round_end = min(total, (round_index + 1) * per_round)
+        while run.step < round_end:
+            if config.lr_final_frac != 1.0:
+                for group in run.optimizer.param_groups:
+                    group["lr"] = imitation_lr(config, run.step)
+            stats = imitation_step(run.policy, run.optimizer, buffer, config, rng)
+            run.step += 1
+            if run.step % 10 == 0 or run.step == round_end:
+                run.rows.append({"phase": "imitation", "step": run.step, "imitation/beta": beta, **stats})
+            run.progress("imitation", run.step, total, stats)
+            if run.step % config.checkpoint_every == 0 and run.step < round_end:  # a round's end is saved after its evaluation
+                run.save(run.checkpoint, imitation={"buffer": buffer.state_dict(), "rng": rng.bit_generator.state,
+                                                    **buffer_key})
+        evaluation = evaluate_policy(run.policy, run.val_problems, config)
+        run.rows.append({"phase": "imitation", "step": run.step, **evaluation})
+        log.info("imitation step %d: %s", run.step, evaluation)
+        run.save(run.checkpoint, imitation={"buffer": buffer.state_dict(), **buffer_key})
+    if run.phase == "imitation":
+        run.save(run.out_dir / "policy-imitation.pt", with_optimizer=False)  # the imitation-only policy (ablation)
+        run.phase, run.step = "rl", 0
+        run.optimizer = torch.optim.Adam(run.policy.parameters(), lr=config.rl_lr)
+
+
+def _ppo(run: _Run) -> None:
+    """PPO iterations from the imitation policy, reward of Eq. 2."""
+    config = run.config
+    while run.step < config.rl_steps:
+        rng = np.random.default_rng([config.seed, 2, run.step])
+        # the rollouts sample actions with torch's generator: seeded per iteration, so a resumed
+        # run repeats an uninterrupted one
+        torch.manual_seed(int(np.random.default_rng([config.seed, 3, run.step]).integers(2**62)))
+        stats = ppo_iteration(run.policy, run.optimizer, run.problems, config, rng)
+        run.step += 1
+        row = {"phase": "rl", "step": config.imitation_steps + run.step, **stats}
+        if run.step % 5 == 0 or run.step == config.rl_steps:
+            row.update(evaluate_policy(run.policy, run.val_problems, config))
+        run.rows.append(row)
+        run.progress("rl", run.step, config.rl_steps, stats)
+        if run.step % max(1, config.checkpoint_every // 10) == 0:
+            run.save(run.checkpoint)
+
+
+def train(config: ReaperConfig, data_dir: str | Path, out_dir: str | Path, resume: bool = False,
+          progress: Progress | None = None, meta: dict | None = None,
+          problems: list[Problem] | None = None, val_problems: list[Problem] | None = None) -> TrainResult:
+    """Train a policy with ``config`` on ``data_dir``'s train split; outputs under ``out_dir``."""
+    out_dir = Path(out_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise OutputError(f"{out_dir}: expected an output folder, found a file")
+    started = time.perf_counter()
+    # 1. data: root-part problems of the train split, a few val problems for the curves
+    problems, val_problems = _load_problems(config, data_dir, problems, val_problems)
     log.info("training on %d problems, evaluating on %d", len(problems), len(val_problems))
     out_dir.mkdir(parents=True, exist_ok=True)  # after the data checks: a refused run leaves no folder
-
     # 2. model, optimiser, resume
     torch.manual_seed(config.seed)
     policy = ReaperPolicy(config)
-    optimizer = torch.optim.Adam(policy.parameters(), lr=config.lr)
-    step, phase, rows, elapsed_before = 0, "imitation", [], 0.0
-    saved_imitation = None  # the DAgger buffer and generator a resumed imitation phase goes on with
-    if resume and ckpt_path.is_file():
-        ckpt = load_checkpoint(ckpt_path, expect=config)
-        policy.load_state_dict(ckpt.policy.state_dict())  # the weights; the config is this run's
-        step, phase = ckpt.step, ckpt.phase
-        optimizer = torch.optim.Adam(policy.parameters(), lr=config.lr if phase == "imitation" else config.rl_lr)
-        if ckpt.optimizer:
-            optimizer.load_state_dict(ckpt.optimizer)
-        # the final evaluation of an ended run is made again at the end of this one
-        rows = [r for r in ckpt.extra.get("curves", []) if r.get("phase") != "final"]
-        elapsed_before = float(ckpt.meta.get("train_time_s", 0.0))
-        saved_imitation = ckpt.extra.get("imitation") if phase == "imitation" else None
-        log.info("resumed at %s step %d", phase, step)
-    meta = dict(meta or {})
-
-    def save(path: Path, with_optimizer: bool = True, imitation: dict | None = None) -> None:
-        meta.update({"train_time_s": elapsed_before + time.perf_counter() - started, "train_cases": len(problems),
-                     "categories": sorted({p.category for p in problems})})
-        extra = None
-        if with_optimizer:
-            extra = {"curves": rows} if imitation is None else {"curves": rows, "imitation": imitation}
-        save_checkpoint(path, policy, step=step, phase=phase, optimizer=optimizer if with_optimizer else None,
-                        meta=meta, extra=extra)
-
-    # 3. imitation: DAgger rounds, Eq. 1 minibatches. A checkpoint keeps the buffer (and, within a
-    # round, the round's generator), so a resumed run goes on exactly as an uninterrupted one.
-    total = config.imitation_steps
-    per_round = max(1, math.ceil(total / max(1, config.dagger_rounds)))
-    buffer = LabelledStates(config.buffer_size, config)
-    buffer_key = _buffer_key(config, problems)  # the buffer refers to problems by position
-    while phase == "imitation" and step < total:
-        round_index = step // per_round
-        beta = config.dagger_beta_decay ** round_index
-        rng = None
-        if saved_imitation is not None:
-            buffer, rng = _restore_imitation(saved_imitation, ckpt_path, step % per_round != 0, config, policy, problems,
-                                             buffer_key)
-            saved_imitation = None
-        if rng is None:
-            rng = np.random.default_rng([config.seed, 1, round_index, step])
-            # a buffer lost on resume (a checkpoint of an older artpose): collect the current round again
-            for _ in range(2 if len(buffer) == 0 and round_index > 0 else 1):
-                buffer.add_episodes(*collect_round(policy, problems, config, beta, rng, config.episodes_per_round))
-        round_end = min(total, (round_index + 1) * per_round)
-        while step < round_end:
-            if config.lr_final_frac != 1.0:
-                for group in optimizer.param_groups:
-                    group["lr"] = imitation_lr(config, step)
-            stats = imitation_step(policy, optimizer, buffer, config, rng)
-            step += 1
-            if step % 10 == 0 or step == round_end:
-                rows.append({"phase": "imitation", "step": step, "imitation/beta": beta, **stats})
-            progress("imitation", step, total, stats)
-            if step % config.checkpoint_every == 0 and step < round_end:  # a round's end is saved after its evaluation
-                save(ckpt_path, imitation={"buffer": buffer.state_dict(), "rng": rng.bit_generator.state, **buffer_key})
-        evaluation = evaluate_policy(policy, val_problems, config)
-        rows.append({"phase": "imitation", "step": step, **evaluation})
-        log.info("imitation step %d: %s", step, evaluation)
-        save(ckpt_path, imitation={"buffer": buffer.state_dict(), **buffer_key})
-    if phase == "imitation":
-        save(out_dir / "policy-imitation.pt", with_optimizer=False)  # the imitation-only policy (ablation)
-        phase, step = "rl", 0
-        optimizer = torch.optim.Adam(policy.parameters(), lr=config.rl_lr)
-
-    # 4. PPO from the imitation policy, reward of Eq. 2
-    while step < config.rl_steps:
-        rng = np.random.default_rng([config.seed, 2, step])
-        # the rollouts sample actions with torch's generator: seeded per iteration, so a resumed
-        # run repeats an uninterrupted one
-        torch.manual_seed(int(np.random.default_rng([config.seed, 3, step]).integers(2**62)))
-        stats = ppo_iteration(policy, optimizer, problems, config, rng)
-        step += 1
-        row = {"phase": "rl", "step": total + step, **stats}
-        if step % 5 == 0 or step == config.rl_steps:
-            row.update(evaluate_policy(policy, val_problems, config))
-        rows.append(row)
-        progress("rl", step, config.rl_steps, stats)
-        if step % max(1, config.checkpoint_every // 10) == 0:
-            save(ckpt_path)
-
+    run = _Run(config, out_dir, problems, val_problems, progress or (lambda phase, step, total, stats: None),
+               dict(meta or {}), policy, torch.optim.Adam(policy.parameters(), lr=config.lr), started=started)
+    saved_imitation = run.resume() if resume and run.checkpoint.is_file() else None
+    # 3. imitation (DAgger), 4. PPO
+    _imitation(run, saved_imitation)
+    _ppo(run)
     # 5. outputs
     final = evaluate_policy(policy, val_problems, config)
-    rows.append({"phase": "final", "step": total + config.rl_steps, **final})
-    meta["val_metrics"] = final
-    save(ckpt_path)
-    save(policy_path, with_optimizer=False)
-    _write_curves(rows, csv_path, png_path)
-    return TrainResult(ckpt_path, policy_path, csv_path, png_path, final)
+    run.rows.append({"phase": "final", "step": config.imitation_steps + config.rl_steps, **final})
+    run.meta["val_metrics"] = final
+    run.save(run.checkpoint)
+    policy_path, csv_path, png_path = out_dir / "policy.pt", out_dir / "curves.csv", out_dir / "curves.png"
+    run.save(policy_path, with_optimizer=False)
+    _write_curves(run.rows, csv_path, png_path)
+    return TrainResult(run.checkpoint, policy_path, csv_path, png_path, final)

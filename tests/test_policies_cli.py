@@ -190,7 +190,7 @@ def test_train_rejects_an_unknown_preset(tmp_path):
 
     result = CliRunner().invoke(app, ["train", "--config", "huge", "--out", str(tmp_path)])
     assert isinstance(result.exception, ConfigError), repr(result.exception)
-    assert "preset 'huge': expected one of ['default', 'paper', 'pointnet', 'tiny']" in str(result.exception)
+    assert "preset 'huge': expected one of ['default', 'paper', 'pointnet', 'reaper-default', 'reaper-pca', 'tiny']" in str(result.exception)
 
 
 def test_reaper_methods_are_registered_and_estimate(split_dir, tmp_path):
