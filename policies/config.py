@@ -55,8 +55,8 @@ class ReaperConfig:
     """source points of the residual branch's dense copy in training (its points and normals give
     the point-to-plane residuals); training problems sample the root mesh with
     max(1024, dense_points) points. Not part of the architecture: ReaperRegistrar takes its own
-    (``dense_points``). With 1024 the point-to-plane objective is biased by the sampling (its
-    fixed point lies ~1.3 deg from the truth on box-like parts, docs/reaper.md)."""
+    (``dense_points``). The sparser the copy, the more the sampling biases the point-to-plane
+    objective (its fixed point moves off the truth on box-like parts)."""
     source_embedding: str = "current"
     """what the encoder embeds the source at in training episodes and batches, and the registrar's
     default: "current" (its pose at each state, the paper's state) or "initial" (its episode's

@@ -88,7 +88,7 @@ class LazyNormals:
 
 def _dense_tree(points: np.ndarray) -> cKDTree:
     """The residual branch's KD-tree: sliding-midpoint splits, nodes not shrunk to their points'
-    boxes (``compact_nodes=False``): the same nearest neighbours, built in about 0.85x the time
+    boxes (``compact_nodes=False``): the same nearest neighbours as a median-split tree, built faster
     and queried in the same time on 8192 surface samples."""
     return cKDTree(points, balanced_tree=False, compact_nodes=False)
 

@@ -55,8 +55,7 @@ def _fps_numpy(xyz: np.ndarray, npoint: int, first: np.ndarray) -> np.ndarray:
 
     The squared distances are those of ``((xyz - xyz[f]) ** 2).sum(-1)``, summed x, y, z in that
     order in float32; small clouds (B x N x N <= 4M) get them all at once as a matrix first, so each
-    pick costs two array operations instead of a dozen (about 0.65x the time picking 32 of 256 points;
-    docs/benchmarks.md, "ReAPER")."""
+    pick costs two array operations instead of a dozen."""
     batch, n, _ = xyz.shape
     idx = np.empty((batch, npoint), dtype=np.int64)
     rows = np.arange(batch)
@@ -111,9 +110,9 @@ def ball_query(xyz: torch.Tensor, centres: torch.Tensor, radius: float, nsample:
 
 
 def max_pool(x: torch.Tensor, dim: int) -> torch.Tensor:
-    """Max over ``dim``. Without autograd it is ``amax`` (about 3x faster here: no argmax indices);
+    """Max over ``dim``. Without autograd it is ``amax`` (faster: no argmax indices);
     with it, ``max(dim).values``, whose gradient goes to one element of a tie (ball-query groups
-    repeat points), so training stays bit-for-bit what it was. Both give the same values."""
+    repeat points). Both give the same values."""
     return x.amax(dim) if not torch.is_grad_enabled() else x.max(dim=dim).values
 
 

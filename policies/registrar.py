@@ -49,48 +49,42 @@ class ReaperRegistrar:
     scale: object size in metres for input normalisation and step sizes (default: the source's
         bounding-box diagonal, as in training).
     seed: seeds the point subsampling, so the same inputs give the same pose.
-    threads: torch threads during ``register`` (1 is fastest for this small network).
+    threads: torch threads during ``register`` (1 suits this small network best).
     level_budget: moves per level before the agent refines itself (default the checkpoint config's;
         0 = refine only when the network says none twice).
     inlier_frac: inlier threshold of the reported fitness / RMSE, as a fraction of ``scale``.
     residual_points: target points of the residual branch (point-to-plane residuals and the
         Gauss-Newton row) when more than num_points; default (None) the checkpoint's training value
-        (the shipped one: 512); 0 = num_points, faster but less accurate (docs/reaper.md).
+        (the shipped one: 512); 0 = num_points, faster but less accurate.
     trace: no effect (kept so that existing calls still work): every policy step runs the eager
         network (:mod:`policies.inference`).
     ensemble: episodes run side by side (one batched network call per step), each on its own
         subsample of the source and target (seeds ``seed``, ``seed + 1``, ...). The result is the
         hypothesis of lowest target-to-source chamfer (all given points) among the K final poses
         and their mean pose (chordal L2 mean of the rotations, mean translation). 1 = one episode,
-        the policy's own answer; 3 is more accurate (docs/reaper.md) at about twice the time.
+        the policy's own answer; more are more accurate and take longer.
     point_cloud_checkpoint: the policy of calls without ``source_normals`` when the main one was
         trained with mesh normals. "auto" (default): the shipped ``reaper-pca.pt`` (trained with
         PCA normals) when ``checkpoint`` is the shipped default, otherwise none; None: the main
-        policy with PCA normals, which it was not trained with (docs/reaper.md, "Mesh normals").
+        policy with PCA normals, which it was not trained with.
     levels: magnitude levels an episode runs, the first ones of the MDP's schedule (default: all 8,
         down to 0.125 deg / 0.025 % steps); stop at the last one ends it. Fewer end at a coarser
-        step: faster and less accurate (7 levels with ``level_budget=2``: 0.65x the default's time,
-        half the greedy agent's, 0.86 instead of 0.69 deg on the test split; docs/reaper.md,
-        "The agent's level budget").
+        step: faster and less accurate.
     dense_points: source points (at most: a seeded subsample of the given source) of the residual
         branch's dense copy, whose points and normals give the point-to-plane residuals. The
         denser, the less biased those residuals: give the registrar 8192 source points (the
-        ``reaper*`` methods do); with 4096 the shipped policy is ~0.15 deg worse, with 1024 ~1 deg
-        (docs/reaper.md, "Dense source").
+        ``reaper*`` methods do).
     source_embedding: "current" (the paper's state): the encoder embeds the source at its current
         pose every step; "initial": once, at the initial pose, like the target, so that only the
-        residual branch sees the pose change. Default: the checkpoint's training value (the shipped
-        one: "current"). One encoder call per episode instead of one per step: about 0.82x the
-        time at the same accuracy with the shipped checkpoint (7 levels, ``level_budget=2``: 0.85 instead of 0.86 deg on the test split;
-        docs/reaper.md, "Source embedded once").
+        residual branch sees the pose change (one encoder call per episode instead of one per
+        step). Default: the checkpoint's training value (the shipped one: "current").
     polish: after the episode, at most this many point-to-plane Gauss-Newton iterations refine the
         pose (:func:`policies.polish.polish_pose`: the residual branch's target points matched to
         the nearest dense source points and their normals, Cauchy weights of scale ``polish_sigma``
         x the source diagonal; it stops early once a step is below 1e-4 rad / 1e-4 diagonal).
         0 (default): the policy's own pose, the paper's method. With a polish the policy need only
-        close the coarse part of the error: ``levels=4, level_budget=2, source_embedding="initial",
-        polish=3`` is more accurate than the greedy agent in under a third of its time
-        (docs/reaper.md, "Polish"; each iteration costs about one KD-tree query of 512 points).
+        close the coarse part of the error (``policies.methods.FAST``: four levels, two moves each,
+        the source embedded once, three iterations).
     polish_sigma: scale of the polish's robust weights, a fraction of the source diagonal.
     """
 

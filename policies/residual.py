@@ -77,7 +77,7 @@ def residual_inputs(ctx: EpisodeContext, pose: np.ndarray, level: int, level_sca
     out = np.empty((m + 1, 13), dtype=np.float32)  # float64 arithmetic, cast once per element
     out[:m, 0:3] = lever
     out[:m, 3:6] = plane / radius
-    # torch's vectorised float64 tanh: within an ulp of numpy's, the same float32 values (tested), 1/3 of its time
+    # torch's vectorised float64 tanh: within an ulp of numpy's, the same float32 values, faster
     zoomed = torch.from_numpy(np.concatenate([plane / zoom, torque / (0.3 * zoom), (r / zoom)[:, None]], axis=1))
     out[:m, 6:13] = zoomed.tanh_().numpy()
     step = gauss_newton_step(jac, r, 1.0 / (1.0 + (dist / (4 * zoom + 0.01)) ** 2), damping)
