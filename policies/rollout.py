@@ -33,7 +33,7 @@ class RolloutSettings:
     max_steps: int
     """policy steps per episode at most (each: up to one rotation and one translation primitive)."""
     mode: str = "greedy"
-    """"greedy": the argmax of each head; "sample": both heads sampled (PPO rollouts)."""
+    """how actions are chosen: "greedy" (the argmax of each head) or "sample" (both heads sampled, PPO rollouts)."""
     beta: float = 0.0
     """DAgger mixing: the probability that the expert acts instead of the policy, at each step."""
     record: bool = False
@@ -50,9 +50,9 @@ class RolloutSettings:
     soft_temperature: float = 0.0
     """> 0 (with ``label``): soft labels too (:func:`policies.experts.expert_soft_labels`)."""
     source_embedding: str = "current"
-    """"current" (the paper's state, and what the policies are trained on) embeds the source at its
-    current pose every step; "initial" embeds it once, at its initial pose, like the target, and
-    leaves what changes from step to step to the residual branch (one encoder call per episode)."""
+    """what the encoder embeds the source at: "current" (the paper's state, and what the policies are
+    trained on), its current pose every step; "initial", its initial pose, once per episode like the
+    target, leaving what changes from step to step to the residual branch."""
 
     def __post_init__(self) -> None:
         if self.source_embedding not in SOURCE_EMBEDDINGS:

@@ -254,3 +254,26 @@ def test_subsample_keeps_the_rows_subsample_rows_draws(count, n, short):
     got = subsample(points, n, np.random.default_rng(4), short)
     assert np.array_equal(got, points[rows]) and len(got) == (n if short or count > n else count)
     assert count <= n or (np.all(np.diff(rows) > 0) and len(set(rows)) == n)
+
+
+def test_the_expert_and_the_reward_are_the_cores(pair):
+    """The environment's expert labels and rewards come from artpose.actions (which the learned
+    policy's training episodes call too): head_labels / best_action of expert_costs, ChamferReward."""
+    from artpose.actions import ChamferReward, best_action, expert_costs, head_labels
+
+    env = small_env(pair)
+    env.reset(seed=4)
+    env.action_space.seed(0)
+    for _ in range(12):
+        costs = expert_costs(env.state, env.expert.true_target_T_source, env.steps, env.pivot_source, env.expert.points)
+        assert np.array_equal(env.expert.costs(env.state), costs)
+        assert env.expert.labels(env.state) == head_labels(costs) and env.expert_action() == best_action(costs)
+        action = int(env.action_space.sample()) if env.state.level < 2 else env.expert_action()
+        tracker = ChamferReward(env.scorer, env.state.target_T_source, env.eta)
+        tracker.chamfer = env.chamfer
+        _, reward, terminated, truncated, info = env.step(action)
+        assert reward == tracker.step(action == STOP, info["target_T_source"]) and info["chamfer_m"] == tracker.chamfer
+        if terminated or truncated:
+            break
+    rot, trans = head_labels(np.array([3.0] * 6 + [1.0] + [3.0] * 5 + [2.0]))
+    assert (rot, trans) == (6, 0)  # no rotation gets closer than staying; translation 0 does

@@ -588,3 +588,34 @@ def test_shipped_presets_are_the_configs_the_shipped_checkpoints_were_trained_wi
     for field, value in stored.to_dict().items():
         assert config.to_dict()[field] == value, field
     assert config == stored
+
+
+def test_rollouts_label_and_reward_as_the_environment_does(problems):
+    """The training episodes' expert is the environment's (artpose.mdp.Expert on the same points,
+    steps and pivot) and their Eq. 2 rewards are artpose.actions.ChamferReward's, replayed step by step."""
+    from artpose.actions import ChamferReward, RegistrationState
+    from artpose.mdp import Expert
+
+    cfg = get_config("tiny")
+    torch.manual_seed(0)
+    policy = ReaperPolicy(cfg).eval()
+    contexts = [make_context(p, cfg.num_points, np.random.default_rng(i), ContextOptions(with_scorer=True))
+                for i, p in enumerate(problems)]
+    inits = perturbed_inits(problems, np.random.default_rng(1), 20.0, 0.03)
+    result = run_episodes(policy, contexts, inits, RolloutSettings(10, mode="sample", record=True, label=True),
+                          rng=np.random.default_rng(2))
+    rewards = [ChamferReward(c.scorer, init, cfg.eta) for c, init in zip(contexts, inits)]
+    by_episode: dict[int, list] = {}
+    for r in result.records:
+        by_episode.setdefault(r.episode, []).append(r)
+    checked = 0
+    for e, records in by_episode.items():
+        ctx = contexts[e]
+        expert = Expert(ctx.problem.target_T_source, ctx.net_source, ctx.steps, ctx.pivot_source)
+        poses = [r.pose for r in records[1:]] + [result.final[e].target_T_source]
+        for r, after in zip(records, poses):
+            assert r.label == expert.labels(RegistrationState(r.pose, r.level)) == expert_labels(ctx, RegistrationState(r.pose, r.level))
+            assert r.reward == rewards[e].step(r.action == (NONE, NONE), after)
+            checked += 1
+    assert checked == len(result.records) > 10
+    assert {r.reward for r in result.records} == {-cfg.eta, cfg.eta}
