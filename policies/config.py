@@ -14,7 +14,7 @@ from artpose.options import check_kinds, check_ranges
 
 SOURCE_EMBEDDINGS = ("current", "initial")
 """what episodes embed the source at: its current pose every step, or its initial pose once
-(policies.episodes.run_episodes)."""
+(policies.rollout.run_episodes)."""
 
 __all__ = ["ReaperConfig", "SOURCE_EMBEDDINGS", "PRESETS", "get_config", "config_from_dict", "parse_overrides"]
 
@@ -55,12 +55,12 @@ class ReaperConfig:
     """source points of the residual branch's dense copy in training (its points and normals give
     the point-to-plane residuals); training problems sample the root mesh with
     max(1024, dense_points) points. Not part of the architecture: ReaperRegistrar takes its own
-    (``dense_points``). With 1024 the point-to-plane objective is biased by the sampling (its
-    fixed point lies ~1.3 deg from the truth on box-like parts, docs/reaper.md)."""
+    (``dense_points``). The sparser the copy, the more the sampling biases the point-to-plane
+    objective (its fixed point moves off the truth on box-like parts)."""
     source_embedding: str = "current"
     """what the encoder embeds the source at in training episodes and batches, and the registrar's
     default: "current" (its pose at each state, the paper's state) or "initial" (its episode's
-    initial pose, embedded once per episode; policies.episodes.run_episodes). Not part of the
+    initial pose, embedded once per episode; policies.rollout.run_episodes). Not part of the
     architecture."""
     normals: str = "pca"
     """normals of the residual branch's dense copy: "pca" (of each point's 12 nearest source
@@ -241,9 +241,19 @@ def config_from_dict(data: dict[str, Any]) -> ReaperConfig:
     return ReaperConfig(**{k: _tuplify(v) for k, v in data.items()})
 
 
+_SHIPPED_RECIPE = dict(imitation_steps=4000, rl_steps=0, dagger_rounds=8, episodes_per_round=128, lr_final_frac=0.05,
+                       soft_label_temperature=0.25, dense_points=4096, residual_points=512)
+"""the training recipe of both shipped checkpoints over the default network: imitation only (4000
+steps, 8 DAgger rounds of 128 episodes, cosine decay to 5 % of the learning rate, soft labels),
+a 4096-point dense source and 512 residual target points."""
+
 PRESETS: dict[str, ReaperConfig] = {
-    # small network that runs fast on a CPU: the shipped checkpoint
+    # small network that runs fast on a CPU
     "default": ReaperConfig(),
+    # the shipped policies/checkpoints/reaper-default.pt: the default network, the shipped recipe, mesh normals
+    "reaper-default": ReaperConfig(**_SHIPPED_RECIPE, normals="mesh"),
+    # the shipped policies/checkpoints/reaper-pca.pt (bare point clouds): the same recipe with PCA normals
+    "reaper-pca": ReaperConfig(**_SHIPPED_RECIPE),
     # plain PointNet encoder (ablation)
     "pointnet": ReaperConfig(encoder="pointnet"),
     # the paper's width: 2048-d final layer (exists as config; not trained here)

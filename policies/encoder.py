@@ -15,9 +15,10 @@ from collections.abc import Sequence
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["farthest_point_sample", "ball_query", "gather_points", "shared_mlp", "max_pool", "SetAbstraction",
+__all__ = ["farthest_point_sample", "ball_query", "gather_points", "SharedMLP", "shared_mlp", "max_pool", "SetAbstraction",
            "PointNet2Encoder", "PointNetEncoder", "make_encoder"]
 
 
@@ -54,8 +55,7 @@ def _fps_numpy(xyz: np.ndarray, npoint: int, first: np.ndarray) -> np.ndarray:
 
     The squared distances are those of ``((xyz - xyz[f]) ** 2).sum(-1)``, summed x, y, z in that
     order in float32; small clouds (B x N x N <= 4M) get them all at once as a matrix first, so each
-    pick costs two array operations instead of a dozen (about 0.65x the time picking 32 of 256 points;
-    docs/benchmarks.md, "ReAPER")."""
+    pick costs two array operations instead of a dozen."""
     batch, n, _ = xyz.shape
     idx = np.empty((batch, npoint), dtype=np.int64)
     rows = np.arange(batch)
@@ -110,20 +110,35 @@ def ball_query(xyz: torch.Tensor, centres: torch.Tensor, radius: float, nsample:
 
 
 def max_pool(x: torch.Tensor, dim: int) -> torch.Tensor:
-    """Max over ``dim``. Without autograd it is ``amax`` (about 3x faster here: no argmax indices);
+    """Max over ``dim``. Without autograd it is ``amax`` (faster: no argmax indices);
     with it, ``max(dim).values``, whose gradient goes to one element of a tie (ball-query groups
-    repeat points), so training stays bit-for-bit what it was. Both give the same values."""
+    repeat points). Both give the same values."""
     return x.amax(dim) if not torch.is_grad_enabled() else x.max(dim=dim).values
 
 
-def shared_mlp(widths: Sequence[int], last_relu: bool = True) -> nn.Sequential:
-    """Linear + ReLU layers applied to the last dimension (a 'shared' MLP over points)."""
+class SharedMLP(nn.Sequential):
+    """Linear and ReLU layers applied to the last dimension (a 'shared' MLP over points).
+
+    ``forward`` calls the layers' functions itself (``F.linear`` on each Linear's weight and bias,
+    ReLU): the same operations as running the modules one after another, without their per-call
+    dispatch, which costs more than the arithmetic at an episode's batch of one. Without autograd
+    the ReLUs run in place (the same values, one allocation fewer)."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        relu = torch.relu if torch.is_grad_enabled() else torch.relu_
+        for layer in self:
+            x = F.linear(x, layer.weight, layer.bias) if isinstance(layer, nn.Linear) else relu(x)
+        return x
+
+
+def shared_mlp(widths: Sequence[int], last_relu: bool = True) -> SharedMLP:
+    """Linear + ReLU layers of ``widths`` (no ReLU after the last Linear unless ``last_relu``)."""
     layers: list[nn.Module] = []
     for i, (a, b) in enumerate(zip(widths[:-1], widths[1:])):
         layers.append(nn.Linear(a, b))
         if last_relu or i < len(widths) - 2:
             layers.append(nn.ReLU())
-    return nn.Sequential(*layers)
+    return SharedMLP(*layers)
 
 
 class SetAbstraction(nn.Module):

@@ -5,7 +5,7 @@ state of Eq. 1's heads.
 Residual branch (``config.residual``): per target point, the point-to-plane residual to the nearest
 point of a dense copy of the moved source, its lever arm and torque about the source centroid,
 in coarse units and zoomed by the current level's step size
-(:func:`policies.episodes.residual_inputs`), go through a shared MLP and are max- and mean-pooled.
+(:func:`policies.residual.residual_inputs`), go through a shared MLP and are max- and mean-pooled.
 The zoom makes the decision "does one step this way help?" look alike at every level; the network
 still scores no candidate move (the greedy agent's per-step cost).
 """
@@ -43,8 +43,7 @@ class ReaperPolicy(nn.Module):
             self.residual_norm = nn.LayerNorm(2 * config.residual_mlp[-1])
             dim += 2 * config.residual_mlp[-1] + 13
             # the Gauss-Newton row, alone and per level, straight to both heads' logits
-            self.direct = nn.Sequential(nn.Linear(13 * (config.num_levels + 1) + config.num_levels, 128), nn.ReLU(),
-                                        nn.Linear(128, 2 * 7))
+            self.direct = shared_mlp([13 * (config.num_levels + 1) + config.num_levels, 128, 2 * 7], last_relu=False)
             # structured prior: the logit of "move along +/- axis a" is +/- alpha_level * (zoomed GN step)_a,
             # the logit of "none" beta_level; initialised so that moves start where one GN step of at
             # least half this level's step size points (a hand policy), imitation then corrects it
@@ -90,6 +89,6 @@ class ReaperPolicy(nn.Module):
                 target_idx: list | None = None) -> PolicyOutput:
         """source (B, N, 3) model points moved by the current estimate, target (B, M, 3) observed
         points, both normalised; level (B,) magnitude level; residual (B, M + 1, 13) residual inputs
-        (:func:`policies.episodes.residual_inputs`); optional encoder indices to skip FPS/ball query."""
+        (:func:`policies.residual.residual_inputs`); optional encoder indices to skip FPS/ball query."""
         return self.heads_from_features(self.encode(source, source_idx)[0], self.encode(target, target_idx)[0],
                                         level, residual)

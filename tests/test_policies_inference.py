@@ -1,5 +1,7 @@
-"""The traced greedy step (policies.inference) against the eager network."""
+"""The greedy step (policies.inference) against the network's own forward pass."""
 from __future__ import annotations
+
+import warnings
 
 import numpy as np
 import pytest
@@ -7,13 +9,15 @@ import torch
 
 from artpose.mdp import demo_pair
 from policies.config import get_config
-from policies.episodes import Problem, make_context, perturbed_inits, run_episodes
+from policies.context import ContextOptions, make_context
+from policies.problems import Problem, perturbed_inits
+from policies.rollout import RolloutSettings, run_episodes
 from policies.inference import GreedyStep
 from policies.model import ReaperPolicy
 
 
 @pytest.mark.parametrize("preset,residual", [("tiny", True), ("tiny", False), ("pointnet", True)])
-def test_traced_step_gives_the_eager_logits_and_skips_the_value_head(preset, residual):
+def test_greedy_step_gives_the_networks_logits_and_skips_the_value_head(preset, residual):
     torch.manual_seed(0)
     config = get_config(preset, residual=residual, num_points=64) if preset == "tiny" else get_config(preset)
     policy = ReaperPolicy(config).eval()
@@ -22,17 +26,15 @@ def test_traced_step_gives_the_eager_logits_and_skips_the_value_head(preset, res
     source, target = torch.rand(1, n, 3, generator=rng), torch.rand(1, n, 3, generator=rng)
     level = torch.tensor([2])
     res = torch.rand(1, n + 1, 13, generator=rng) if residual else None
-    step = GreedyStep(policy, trace_after=2)
-    with torch.inference_mode():
+    step = GreedyStep(policy)
+    with torch.inference_mode(), warnings.catch_warnings():
+        warnings.simplefilter("error", DeprecationWarning)  # no deprecated path (TorchScript) runs
         target_features, _ = policy.encode(target)
         _, idx = policy.encode(source)
         eager = policy.heads_from_features(policy.encode(source, idx or None)[0], target_features, level, res)
-        for call in range(4):  # eager twice, then traced once and reused
+        for _ in range(4):
             rotation, translation = step(source, idx or None, target_features, level, res)
             assert torch.equal(rotation, eager.rotation_logits) and torch.equal(translation, eager.translation_logits)
-            assert len(step._encode.graphs) == len(step._heads.graphs) == (call >= 2)
-        assert step.trace and not step._encode.calls and not step._heads.calls
-        assert GreedyStep.for_policy(policy) is GreedyStep.for_policy(policy)
         assert policy.heads_from_features(policy.encode(source, idx or None)[0], target_features, level, res,
                                           with_value=False).value is None
 
@@ -49,12 +51,12 @@ def _tiny_policy_and_problems():
     return config, policy, problems, perturbed_inits(problems, np.random.default_rng(5), 25.0, 0.05)
 
 
-def test_traced_episodes_take_the_eager_actions():
+def test_greedy_step_episodes_take_the_networks_actions():
     config, policy, problems, inits = _tiny_policy_and_problems()
 
     def episodes(step_fn):
         contexts = [make_context(p, config.num_points, np.random.default_rng(i)) for i, p in enumerate(problems)]
-        return run_episodes(policy, contexts, inits, 12, level_budget=2, step_fn=step_fn)
+        return run_episodes(policy, contexts, inits, RolloutSettings(12, level_budget=2), step_fn=step_fn)
 
     class Counting(GreedyStep):
         calls = {"encode": 0, "heads": 0}
@@ -67,27 +69,24 @@ def test_traced_episodes_take_the_eager_actions():
             self.calls["heads"] += 1
             return super().heads(*args)
 
-    eager, traced = episodes(None), episodes(GreedyStep(policy, trace_after=0))
-    assert eager.steps_taken == traced.steps_taken and sum(eager.steps_taken) > 3
+    eager, stepped = episodes(None), episodes(GreedyStep(policy))
+    assert eager.steps_taken == stepped.steps_taken and sum(eager.steps_taken) > 3
     # alone, an episode's step after a stop (pose unchanged) reuses the source embedding, and a stop
     # the level budget forces calls no network at all
     context = make_context(problems[0], config.num_points, np.random.default_rng(0))
-    alone = run_episodes(policy, [context], inits[:1], 12, level_budget=2, step_fn=Counting(policy))
+    alone = run_episodes(policy, [context], inits[:1], RolloutSettings(12, level_budget=2), step_fn=Counting(policy))
     recorded = run_episodes(policy, [make_context(problems[0], config.num_points, np.random.default_rng(0))], inits[:1],
-                            12, level_budget=2, record=True)
+                            RolloutSettings(12, level_budget=2, record=True))
     assert np.array_equal(alone.final[0].target_T_source, eager.final[0].target_T_source)
     assert np.array_equal(recorded.final[0].target_T_source, eager.final[0].target_T_source)
     forced = sum(r.forced for r in recorded.records)
     assert forced > 0 and len(recorded.records) == alone.steps_taken[0]
     assert 0 < Counting.calls["encode"] < Counting.calls["heads"] == alone.steps_taken[0] - forced
-    midway = GreedyStep(policy, trace_after=5)  # eager for 5 calls per shape, traced mid-episode
-    for a, b, c in zip(eager.final, traced.final, episodes(midway).final):
+    for a, b in zip(eager.final, stepped.final):
         assert np.array_equal(a.target_T_source, b.target_T_source) and a.level == b.level
-        assert np.array_equal(a.target_T_source, c.target_T_source) and a.level == c.level
-    assert midway._encode.graphs and midway._heads.graphs
     with pytest.raises(ValueError, match="greedy episodes"):
-        run_episodes(policy, [make_context(problems[0], config.num_points, np.random.default_rng(0))], inits[:1], 3,
-                     mode="sample", step_fn=GreedyStep(policy))
+        run_episodes(policy, [make_context(problems[0], config.num_points, np.random.default_rng(0))], inits[:1],
+                     RolloutSettings(3, mode="sample"), step_fn=GreedyStep(policy))
 
 
 def test_mean_pose_averages_rotations_and_translations():
@@ -148,10 +147,10 @@ def test_source_embedded_once_calls_the_encoder_once_per_episode_batch(tmp_path)
 
     def episodes(step_fn, embedding):
         contexts = [make_context(p, config.num_points, np.random.default_rng(i)) for i, p in enumerate(problems)]
-        return run_episodes(policy, contexts, inits, 12, level_budget=2, step_fn=step_fn, keep_trajectories=True,
-                            source_embedding=embedding)
+        settings = RolloutSettings(12, level_budget=2, keep_trajectories=True, source_embedding=embedding)
+        return run_episodes(policy, contexts, inits, settings, step_fn=step_fn)
 
-    once, every = Counting(policy, trace_after=0), Counting(policy, trace_after=0)
+    once, every = Counting(policy), Counting(policy)
     initial, current = episodes(once, "initial"), episodes(every, "current")
     assert once.encodes == 1 < every.encodes  # the targets and the sources in one batch, once
     assert sum(initial.steps_taken) > 3
@@ -200,11 +199,13 @@ def _box_problem(seed: int = 0):
 
 def test_polish_pose_closes_a_small_error_and_stops_at_its_tolerance():
     from artpose.geometry import rotation_error_deg, rotvec_to_matrix
-    from policies.episodes import dense_copy, polish_pose
+    from policies.context import dense_copy
+    from policies.polish import polish_pose
 
     problem, normals = _box_problem()
     rng = np.random.default_rng(0)
-    context = make_context(problem, 256, rng, dense=dense_copy(problem.source, 6000, rng, normals), residual_points=512)
+    context = make_context(problem, 256, rng, ContextOptions(residual_points=512),
+                           dense=dense_copy(problem.source, 6000, rng, normals))
     start = problem.target_T_source.copy()
     start[:3, :3] = rotvec_to_matrix(np.radians(2.0) * np.array([0.6, 0.0, 0.8])) @ start[:3, :3]
     start[:3, 3] += [0.004, -0.003, 0.002]
@@ -250,23 +251,22 @@ def test_registrar_polish_refines_the_episode_pose(tmp_path):
     assert (registrar.levels, registrar.polish, registrar.polish_sigma) == (4, 3, 0.01) and "polish=3" in repr(registrar)
 
 
-def test_frozen_graphs_are_dropped_when_the_weights_change_in_place():
+def test_greedy_step_follows_weights_changed_in_place():
     torch.manual_seed(0)
     config = get_config("tiny", num_points=64)
     policy = ReaperPolicy(config).eval()
     rng = torch.Generator().manual_seed(1)
     source, target = torch.rand(1, 64, 3, generator=rng), torch.rand(1, 64, 3, generator=rng)
     level, res = torch.tensor([1]), torch.rand(1, 65, 13, generator=rng)
-    step = GreedyStep(policy, trace_after=0)
+    step = GreedyStep(policy)
     with torch.inference_mode():
         _, idx = policy.encode(source)
         before = step(source, idx, policy.encode(target)[0], level, res)
-        assert step._encode.graphs and step._heads.graphs
         with torch.no_grad():
             for p in policy.parameters():
                 p.mul_(1.5)
         target_features = policy.encode(target)[0]
         eager = policy.heads_from_features(policy.encode(source, idx)[0], target_features, level, res)
-        after = step(source, idx, target_features, level, res)  # re-traced on the new weights
+        after = step(source, idx, target_features, level, res)  # an optimiser step or load_state_dict alike
     assert not torch.equal(before[0], eager.rotation_logits)
     assert torch.equal(after[0], eager.rotation_logits) and torch.equal(after[1], eager.translation_logits)
