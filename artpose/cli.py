@@ -342,7 +342,7 @@ def regress_cmd(
 # ---- train (policies.training)
 @app.command("train")
 def train_cmd(
-    config: str = typer.Option("default", "--config", help="A training preset, a name in policies.config.PRESETS (an unknown name is refused with the list)."),
+    config: str = typer.Option("default", "--config", help="A training preset of policies.config.PRESETS: reaper-default and reaper-pca are the shipped checkpoints' recipes, tiny trains in seconds (an unknown name is refused with the list)."),
     out: Path = typer.Option(Path("runs/reaper"), "--out", help="Output folder: checkpoint.pt, policy.pt, curves.csv/png."),
     data: Path = typer.Option(Path("data/builtin"), "--data", help="Benchmark split folder (its train and val splits)."),
     seed: Optional[int] = typer.Option(None, "--seed", help="Seed of every generator (default: the preset's)."),
@@ -406,7 +406,8 @@ def robustness_cmd(
     _eval_threads()
     from artpose.registry import list_methods
     from evaluation.benchmark import distinct_methods
-    from evaluation.robustness import run_robustness, target_check, summarise, write_curves
+    from evaluation.robustness import run_robustness
+    from evaluation.robustness_curves import summarise, target_check, write_curves
 
     names = _eval_methods(methods) or distinct_methods(list_methods())[0]
     with _progress("robustness", "task") as bar:  # made when the run starts, so a refused run prints no bar

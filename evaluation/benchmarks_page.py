@@ -133,12 +133,12 @@ def _benchmark_section(run_dir: Path, img_dir: Path, page_dir: Path) -> list[str
 def _robustness_images(run_dir: Path, axes: Sequence[str], img_dir: Path, page_dir: Path) -> dict[str, str]:
     """Links to the robustness PNG of every axis: the run folder's (copied into ``img_dir``), the one
     already in ``img_dir``, or, when neither exists, drawn again from the run's records."""
-    from evaluation.robustness import write_curves
+    from evaluation.robustness_curves import write_curves
 
     found = {axis: next((p for p in (run_dir / f"robustness_{axis}.png", img_dir / f"robustness_{axis}.png")
                          if p.is_file()), None) for axis in axes}
     if any(path is None for path in found.values()) and (run_dir / "results.jsonl").is_file():
-        from evaluation.evaluator import read_records
+        from evaluation.run_folder import read_records
 
         with tempfile.TemporaryDirectory() as scratch:  # write_curves' CSV and summary are not wanted here
             drawn = write_curves(read_records(run_dir / "results.jsonl"), scratch, img_dir)
@@ -148,7 +148,8 @@ def _robustness_images(run_dir: Path, axes: Sequence[str], img_dir: Path, page_d
 
 
 def _robustness_section(run_dir: Path, img_dir: Path, page_dir: Path) -> list[str]:
-    from evaluation.robustness import AXES, format_tables
+    from evaluation.perturbations import AXES
+    from evaluation.robustness_curves import format_tables
 
     path = run_dir / "summary.json"
     try:

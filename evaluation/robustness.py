@@ -27,10 +27,8 @@ from artpose.observation import GroundTruth, atomic_write_text
 from artpose.registry import parse_method
 
 from evaluation.perturbations import AXES, Perturbation, clean_render, perturb
-from evaluation.robustness_curves import summarise, target_check, write_curves
 
-# summarise, target_check, write_curves: re-exported for the CLI
-__all__ = ["RESULTS_FILE", "run_robustness", "summarise", "target_check", "write_curves"]
+__all__ = ["RESULTS_FILE", "run_robustness"]
 
 log = logging.getLogger(__name__)
 

@@ -14,7 +14,7 @@ from evaluation.benchmarks_page import run_date, speed_table, write_benchmarks_p
 from evaluation.benchmark import evaluate_split
 from evaluation.regression import load_summary
 from evaluation.report import format_table
-from evaluation.robustness import format_tables
+from evaluation.robustness_curves import format_tables
 
 PNG = b"\x89PNG\r\n\x1a\n"
 
