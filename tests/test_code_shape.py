@@ -11,14 +11,7 @@ PACKAGES = ("artpose", "baselines", "policies", "evaluation")
 #: the core's modules allowed to import from the packages built on it (the CLI wires them together)
 CORE_WIRING = {"artpose.cli"}
 #: where functions are held to MAX_FUNCTION_LINES: packages (folder names) or single files, relative to ROOT
-SHAPE_CHECKED = (
-    "baselines/dense.py", "baselines/keypoint.py", "baselines/keypoint_objective.py", "baselines/keypoint_starts.py",
-    "baselines/torch_kinematics.py", "baselines/kinematic_fit.py", "baselines/dense_features.py", "baselines/fpfh.py",
-    "baselines/icp.py", "baselines/kiss.py", "baselines/greedy.py", "baselines/_common.py",
-    "baselines/distance_field.py", "artpose/kinematics", "evaluation", "artpose/pipeline.py", "artpose/geometry.py",
-    "artpose/model.py", "artpose/urdf.py", "artpose/render.py", "artpose/data.py", "artpose/observation.py",
-    "artpose/shapes",
-)
+SHAPE_CHECKED = ("artpose", "baselines", "policies", "evaluation", "benchmarks", "examples", "scripts")
 #: longest function (``def`` line to last line) outside tests
 MAX_FUNCTION_LINES = 80
 #: {"module:qualified.name": why it may stay longer}; nothing in SHAPE_CHECKED may need an entry
