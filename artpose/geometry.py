@@ -160,7 +160,7 @@ def perturb_pose(
 def bounding_box(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Corners (lower (3,), upper (3,)) of the axis-aligned box of (N, 3) points. Reduced column by
     column: the same values as ``points.min(axis=0)`` / ``max(axis=0)``, whose strided reduction
-    over rows of 3 runs several times slower here (about 0.1 instead of 0.75 ms for 8192 points)."""
+    over rows of 3 is slower."""
     points = np.asarray(points)
     columns = [points[:, k] for k in range(points.shape[1])]
     return np.array([c.min() for c in columns]), np.array([c.max() for c in columns])
@@ -176,8 +176,7 @@ class NearestNeighbours:
     """A KD-tree over fixed points; queries accept any leading batch shape (..., 3).
 
     The tree is split at sliding midpoints (``balanced_tree=False``) instead of medians: the same
-    nearest neighbours, built in about 0.67x the time and queried in the same time, on surface
-    samples of 8192 points (benchmarks/bench_inference_paths.py; docs/benchmarks.md, "ReAPER")."""
+    nearest neighbours, built faster and queried as fast on surface samples."""
 
     def __init__(self, points: np.ndarray):
         self.points = np.asarray(points, dtype=float)

@@ -7,14 +7,14 @@ full model part (every observed point has a counterpart there, so the inlier fra
 pose is near 1) and the pose is inverted. The model side (down-sampled cloud, features, KD-tree) is
 computed once per source and cached. Runs are seeded (``o3d.utility.random.seed``). Open3D's
 RANSAC shares its iterations out between threads as they come free, so with more than one thread
-the pose depends on the machine's load (measured: the same seed gave different poses beside other
-busy processes); RANSAC therefore runs on ``threads`` (default 1) Open3D threads, which repeats.
+the pose depends on the machine's load (the same seed can give different poses beside other busy
+processes); RANSAC therefore runs on ``threads`` (default 1) Open3D threads, which repeats.
 
 Symmetric parts (boxes, plates) have several poses that fit equally well; RANSAC picks one of them,
 which counts as a failure against the ground truth. An optional local Registrar composes through
 :class:`artpose.registration.GlobalThenLocal`. :class:`FPFHHypotheses` goes further: several seeds'
 poses and their 180-degree flips, each refined by ICP, the one kept that fits best while putting
-the fewest model points in space the camera saw through (docs/benchmarks.md, "Root registration").
+the fewest model points in space the camera saw through.
 """
 from __future__ import annotations
 

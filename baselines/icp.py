@@ -5,12 +5,12 @@ its *target* the model part), where every observed point has a true counterpart;
 model_T_observed, is inverted into target_T_source. Point-to-plane then needs normals only on the
 model cloud, estimated once per source and cached. ``direction="source-to-target"`` does the
 opposite (full model onto the partial view, normals estimated on the observation each call); it is
-kept for comparison (docs/benchmarks.md, "Root registration").
+kept for comparison: the model's unseen faces find false counterparts in the view.
 
 Correspondence thresholds and robust-kernel widths shrink over a few stages (fractions of the object
 scale). The loop is ours, the solve Open3D's: each iteration pairs every moving point with its
-nearest fixed point within the stage's threshold (an Open3D KNN index built once per source and cached;
-Open3D's ``registration_icp`` rebuilds its tree on every call, about a fifth of the time), then
+nearest fixed point within the stage's threshold (an Open3D KNN index built once per source and cached,
+where Open3D's ``registration_icp`` rebuilds its tree on every call), then
 ``TransformationEstimationPointToPlane`` (with the stage's robust kernel) or ``...PointToPoint``
 computes the update. A stage ends after its iterations or as soon as one iteration moves the pose
 less than the tolerance; the registration has converged when the very last iteration did. A run
@@ -65,8 +65,8 @@ DEFAULT_STAGES = (IcpStage(0.2, 10), IcpStage(0.1, 10, 0.02), IcpStage(0.05, 10,
 @dataclass
 class _Fixed:
     """The cloud ICP moves onto, per stage stride: Open3D cloud (with normals for point-to-plane)
-    and a nearest-neighbour index over its points (Open3D's tensor KNN, ~25 % faster per batch
-    query than SciPy's cKDTree here), built once and queried every iteration."""
+    and a nearest-neighbour index over its points (Open3D's tensor KNN, faster per batch
+    query than SciPy's cKDTree), built once and queried every iteration."""
 
     cloud: o3d.geometry.PointCloud
     index: o3d.core.nns.NearestNeighborSearch
@@ -132,10 +132,9 @@ class Open3DICP:
         starts, its pose turned by +-this angle (degrees) about the camera x, y, z axes through
         the view's centre; the answer with the lowest chamfer is kept, ``extras["restarts"]`` says
         how many ran and ``iterations`` counts them all. None (the default) or a ``max_iterations``
-        below the stages' sum (a short run was asked for) turns restarts off. 15 degrees took the
-        standalone root registration's mean error from 1.12 to 0.87 degrees (built-in test split);
-        inside icp+gtsam, whose joint solve searches root candidates itself, they cost time and
-        no accuracy (docs/benchmarks.md, "Root registration"), hence off by default.
+        below the stages' sum (a short run was asked for) turns restarts off. Restarts (15 degrees,
+        say) help a standalone root registration; off by default: inside icp+gtsam, whose joint
+        solve searches root candidates itself, they add time and no accuracy.
     """
 
     needs_init = True

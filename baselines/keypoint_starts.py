@@ -76,7 +76,7 @@ def root_starts(model: ArticulatedObject, problem: dict, init: np.ndarray | None
     rotations = np.stack(rotations)
     # the observed root points lie on its near side: put the root's box centre a fifth of its
     # depth (along the viewing ray, for each rotation) behind their centroid (the fraction
-    # that lands closest on the built-in split: median error 6 % of the diagonal)
+    # that lands closest to the true root on the built-in split)
     ray = obs_centroid / max(np.linalg.norm(obs_centroid), 1e-12)
     depth = np.einsum("bij,nj,i->bn", rotations, base_points - model_centroid, ray)
     behind = 0.2 * (depth.max(axis=1) - depth.min(axis=1))

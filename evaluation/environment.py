@@ -2,9 +2,8 @@
 
 The same code and data give different figures for some methods on another CPU or library version:
 FPFH features differ in their last bits, a feature-space nearest neighbour flips, and RANSAC returns
-another hypothesis (docs/benchmarks.md, "Across machines"). A run folder keeps this record
-(``environment.json``) and an accepted baseline carries the one it was made in, so `artpose regress`
-can say when the two differ.
+another hypothesis. A run folder keeps this record (``environment.json``) and an accepted baseline
+carries the one it was made in, so `artpose regress` can say when the two differ.
 """
 from __future__ import annotations
 

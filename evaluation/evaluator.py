@@ -125,8 +125,8 @@ def evaluate(cases: Iterable[Any], methods: Sequence[str], out_dir: str | Path, 
             ordered = [records[k] for k in sorted(records, key=lambda k: (k[1], k[0], k[2], k[3]))]
             write_records(results, ordered)
     # the file keeps every record the folder ever got; the run (and so its tables) holds this run's tasks
-    # alone: an earlier run's other categories or methods used to join its tables, so that methods
-    # were compared on different cases
+    # alone: an earlier run's other categories or methods in its tables would compare methods on
+    # different cases
     asked = {t.key for t in tasks}
     return EvaluationRun(out_dir, [r for r in ordered if record_key(r) in asked], len(new),
                          time.perf_counter() - start, skipped)

@@ -1,4 +1,4 @@
-"""The ReAPER paper's reported numbers (reference/reaper-paper.md), for context beside ours.
+"""The ReAPER paper's reported numbers (its Tables 1 and 2), for context beside ours.
 
 Table 1 is on PartNet-Mobility, Table 2 on ArtImage (rotation and translation only); both on real
 dataset objects with the authors' own protocol, so they are not comparable one-to-one with the

@@ -102,8 +102,9 @@ class RegressionResult:
             named = ", ".join(f"{m} ({n} cells)" for m, n in sorted(self.missing_by_method().items()))
             lines.append(f"not in the run ({'FAILED: --require-all' if self.require_all else 'not counted'}): {named}")
         if self.environment_changes:
-            lines.append("the run's environment differs from the baseline's (FPFH/RANSAC rows move with it, "
-                         "docs/benchmarks.md 'Across machines'): " + "; ".join(self.environment_changes))
+            lines.append("the run's environment differs from the baseline's (FPFH/RANSAC rows move with it: "
+                         "FPFH features differ in their last bits on another CPU or library version, and "
+                         "RANSAC then picks another hypothesis): " + "; ".join(self.environment_changes))
         lines.append(f"{len(self.rows)} figures compared, {len(self.regressions)} regressed"
                      + (f", {len(self.missing)} baseline cells not in the run" if self.missing else ""))
         return "\n".join(lines)

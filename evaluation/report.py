@@ -52,7 +52,7 @@ def _cell_strings(cell: Mapping[str, Any]) -> dict[str, str]:
     joints = ", ".join(_fmt(j[f"joint_err_{j['unit']}"]["mean"], ".1f" if j["unit"] == "deg" else ".3f",
                             "°" if j["unit"] == "deg" else " m") for j in cell["joints"]) or "—"
     rate = cell["success_rate"].get(HEADLINE_SUCCESS)
-    relative = cell["success_rate"].get(RELATIVE_SUCCESS)  # None in records of runs before Dec 14
+    relative = cell["success_rate"].get(RELATIVE_SUCCESS)  # None in records made before this threshold existed
     return {
         "rot": rot, "trans": trans, "joints": joints,
         "success": _fmt(None if rate is None else 100 * rate, ".0f", "%"),

@@ -50,8 +50,9 @@ class EnergySolver:
         Off by default.
     free_space: a part that no point sees (nor any of its subtree) takes, among the states where its
         model would hide the fewest observed points or show against the background, the middle one, as
-        the GTSAM solver does (a washing machine's door seen by no point was left at the middle of its
-        range, 35 deg off); False keeps its prior state, the paper's energy saying nothing of it.
+        the GTSAM solver does (the prior, the middle of the range, can leave an unseen door far from
+        where the observation allows it to be); False keeps its prior state, the paper's energy
+        saying nothing of it.
         Only when the solve gets no joint states to start from.
     """
 
