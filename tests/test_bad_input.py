@@ -1,4 +1,4 @@
-"""The bad-input catalogue (issue 8): every malformed observation, model, checkpoint, output
+"""The bad-input catalogue: every malformed observation, model, checkpoint, output
 location and method name is answered by an ArtposeError subclass whose message says what was
 expected; through the CLI that is exactly one line on stderr starting with ``artpose: error:``,
 exit code 2, and no output file.

@@ -65,7 +65,7 @@ LOCAL = {
     "icp-p2p": lambda: Open3DICP("point-to-point"),
     "kiss-icp": lambda: KissICPRegistrar(),
 }
-# measured on this pair (seeds 0-2): icp ~0.2-0.4 deg, icp-p2p and kiss-icp ~0.3-3.5 deg
+# point-to-point ICP and KISS-ICP end farther from the truth on this pair than point-to-plane ICP
 TOLERANCE_DEG = {"icp": 1.5, "icp-huber": 1.5, "icp-plain": 1.5, "icp-p2p": 6.0, "kiss-icp": 6.0}
 
 
@@ -386,10 +386,9 @@ def test_fpfh_hypotheses_pass_source_normals_to_a_refiner_that_takes_them(asymme
 
 def test_icp_root_accuracy_on_a_small_generated_split(tmp_path, monkeypatch):
     """Regression guard of point-to-plane ICP on real rendered views (4 categories, 8 views, 3 inits
-    of up to 30 deg / 5 % each). Measured 2026-12-14: rotation mean 0.712 deg, median 0.136, p90 2.90,
-    worst 4.30; translation mean 0.68 %, worst 2.61 % of the diagonal; all 24 runs converged and
-    within 5 deg / 5 %. Bounds are ~25-30 % above those. Without the finest stage (0.05 / 0.01 kernel)
-    the mean is 1.01 deg, the median 0.72 and only 11 of 24 runs converge."""
+    of up to 30 deg / 5 % each). The bounds sit about a quarter above what the default stages
+    give; without their finest stage (0.05 / 0.01 kernel) the mean, the median and the converged
+    count fail them."""
     import importlib.util
     import sys
     from pathlib import Path

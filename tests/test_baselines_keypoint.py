@@ -130,7 +130,7 @@ def test_bad_input_raises(quirks_model):
 
 
 def test_building_the_method_pays_torchs_optimiser_imports_not_the_first_estimate():
-    """A process's first torch optimiser imports torch._dynamo (~1 s): the constructor does it, so
+    """A process's first torch optimiser imports torch._dynamo, which takes a while: the constructor does it, so
     the estimate contract's time_s (imports excluded) holds for the first estimate too."""
     import subprocess
     import sys

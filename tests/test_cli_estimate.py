@@ -1,5 +1,5 @@
 """`artpose estimate MODEL OBS.npz ... --method NAME [--output OUT.json | --output-dir DIR]` and
-`artpose methods`, as the estimate contract in DESIGN.md says."""
+`artpose methods`, as the estimate contract says (artpose.pipeline, artpose.observation)."""
 from __future__ import annotations
 
 import json

@@ -36,7 +36,7 @@ def test_records_score_the_method_and_failures_are_recorded(cases, tmp_path):
 
 
 def test_a_method_named_twice_runs_once(cases, tmp_path):
-    """`--methods icp+gtsam,icp+gtsam` ran every case twice and said "4 results (8 new)"."""
+    """`--methods icp+gtsam,icp+gtsam` runs every case once and counts it once."""
     run = evaluate(cases, ["test-init", "test-init"], tmp_path / "run", workers=1)
     assert run.n_new == len(run.records) == len(cases)
 
@@ -86,8 +86,8 @@ def test_dask_backend_on_a_loopback_cluster(cases, tmp_path):
 
 
 def test_dask_worker_processes_get_the_methods_registered_at_run_time(cases, tmp_path):
-    """Worker processes of a LocalCluster are not forks: a method registered at run time passed the
-    up-front check, then failed in every case with MethodNotFoundError."""
+    """Worker processes of a LocalCluster are not forks: a method registered at run time, which
+    passes the up-front check, must reach them too, else every case fails with MethodNotFoundError."""
     distributed = pytest.importorskip("distributed")
     from _eval_helpers import InitMethod
     from artpose.registry import register_method
@@ -127,10 +127,10 @@ def test_resume_refuses_other_settings(cases, tmp_path):
 
 
 def test_a_run_reports_its_own_cases_and_splits_do_not_mix(cases, tmp_path):
-    """Another split or other categories into the same folder used to join the run's records, so its
-    tables compared methods on different cases; and a case of another split with the same id was
-    taken for done. Records are keyed by split too, and a run's records are its own tasks' (the file
-    keeps all)."""
+    """Another split or other categories run into the same folder must not join the run's records
+    (its tables would compare methods on different cases), and a case of another split with the
+    same id is not done. Records are keyed by split too, and a run's records are its own tasks' (the
+    file keeps all)."""
     import dataclasses
 
     out = tmp_path / "r"
@@ -200,7 +200,7 @@ def test_subsample_spreads_over_instances_and_aliases_are_found():
 
 
 def test_every_registered_root_name_is_an_alias_of_its_gtsam_row():
-    """`icp`, `greedy`, `reaper`, ... are their `+gtsam` rows under a short name (README, methods):
+    """`icp`, `greedy`, `reaper`, ... are their `+gtsam` rows under a short name (aliases):
     the benchmark and robustness runs must not run them twice."""
     from artpose.registry import list_methods
     from evaluation.benchmark import distinct_methods
@@ -245,8 +245,8 @@ def _children(pid: int) -> set[int]:
 
 @pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="reads /proc to find the workers")
 def test_workers_end_themselves_when_the_run_is_killed(quirks_dir, tmp_path):
-    """After `kill -9` of `artpose evaluate --workers 2`, its two workers lived on (parent pid 1) until
-    their tasks ended; they now exit within a second of being orphaned."""
+    """After `kill -9` of `artpose evaluate --workers 2`, its two workers do not live on (parent pid 1)
+    until their tasks end: they exit soon after being orphaned."""
     import signal
     import subprocess
     import sys

@@ -1,4 +1,4 @@
-"""Faults (issue 8): an evaluation killed with SIGKILL mid-run and resumed ends with the records
+"""Faults: an evaluation killed with SIGKILL mid-run and resumed ends with the records
 of an uninterrupted run; 1 and 2 worker processes give the same records; a second run on a folder
 in use is refused with a clear message (through the CLI); outputs are written whole or not at all.
 """

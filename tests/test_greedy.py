@@ -64,7 +64,7 @@ def test_same_inputs_same_pose_and_budget_flag(pair):
 
 
 def test_fitness_and_rmse_count_inliers_within_inlier_frac_of_the_scale(pair):
-    """The reported scores use inlier_frac (2 %) x scale as documented, not 0.05 x that again;
+    """The reported scores count inliers within inlier_frac (2 %) x scale, applied once as documented;
     the threshold changes the scores only, never the pose."""
     from artpose.geometry import NearestNeighbours, bounding_box_diagonal
     from artpose.registration import alignment_scores
@@ -76,7 +76,7 @@ def test_fitness_and_rmse_count_inliers_within_inlier_frac_of_the_scale(pair):
                                               threshold)
     assert result.fitness == pytest.approx(fitness) and result.inlier_rmse_m == pytest.approx(rmse)
     assert result.chamfer_m == pytest.approx(chamfer)
-    assert result.fitness > 0.3  # a converged fit counts as one (the 0.1 % threshold gave ~0)
+    assert result.fitness > 0.3  # a converged fit counts as one (inlier_frac applied twice would leave almost none)
     wider = GreedyAgent(inlier_frac=0.05).register(pair.source, pair.target, init)
     np.testing.assert_array_equal(wider.target_T_source, result.target_T_source)
     assert wider.fitness >= result.fitness
@@ -84,8 +84,7 @@ def test_fitness_and_rmse_count_inliers_within_inlier_frac_of_the_scale(pair):
 
 def test_two_sided_mode_and_custom_schedule_run(pair):
     """Two-sided mode really scores two-sided (exact KD-tree chamfer, which on this partial view adds
-    the large mean distance of the unseen source side: measured 0.107 m at the init against 0.024 m
-    target-to-source) and the agent walks the given 3-level schedule, every move one of its steps."""
+    the large mean distance of the unseen source side, more than the target-to-source mean) and the agent walks the given 3-level schedule, every move one of its steps."""
     schedule = MagnitudeSchedule(rotation_deg=(8.0, 2.0, 0.5), translation_frac=(0.02, 0.005, 0.001))
     init = perturbed(pair, 5)
     agent = GreedyAgent(schedule=schedule, chamfer_mode="two-sided", num_points=64)
@@ -185,11 +184,9 @@ def test_field_and_exact_scorers_agree_and_exact_mode_recovers(pair):
 
 def test_accuracy_regression_on_a_small_procedural_split(tmp_path_factory):
     """Root parts of one instance per category, two views each, refine-protocol inits (<= 30 deg,
-    <= 5 % of the diagonal). Measured when written: 14 cases, mean 0.81 deg, median 0.84 deg, worst
-    2.0 deg (again on 2026-12-14: 0.808 / 0.846 / 2.02); the built-in test split gives mean 0.96 deg
-    (docs/benchmarks.md). Margins ~30 % (mean, median) and 1 deg (worst): a schedule without its three
-    finest levels gives mean 1.58, worst 4.3 deg and fails; the first version (mean < 2, median < 1.5)
-    let it pass."""
+    <= 5 % of the diagonal). The bounds sit about a third (mean, median) and 1 deg (worst) above
+    what the default schedule gives, tight enough that a schedule without its three finest levels
+    fails them."""
     from artpose.data import make_split
     from evaluation.protocols import root_problems
 

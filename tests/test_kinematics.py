@@ -202,11 +202,10 @@ def test_unobserved_parts_are_listed_and_kept_at_the_prior_or_out_of_sight(quirk
     states = np.concatenate([joint_candidates(model.movable_joints[0], 181), [door, priors[0]]])
     violations = free_space_scan(model, 1, solution.camera_T_root, priors, states, models, normals, [1, 3], space)
     least, at_door, at_prior = violations[:-2].min(), violations[-2], violations[-1]
-    # measured (outward normals, Mon Dec 14): least 0.190, at the door (0.371 rad) 0.235, at the prior 0.344
     assert at_door <= least + 0.05  # among the least conflicting states (the rule's tolerance: 0.02)
     assert at_prior > at_door + 0.05 and abs(door - priors[0]) > 0.2  # the prior conflicts more: moved off it
     # independently, a ray cast through the body's mesh: there the door (and knob) is nearly hidden
-    # behind the body (6.5 % of its camera-facing surface visible), while closed (its lower limit) it
+    # behind the body (under a tenth of its camera-facing surface visible), while closed (its lower limit) it
     # would face the camera in full
     assert visible_fraction(model, solution.camera_T_root, solution.q, [1, 3], [0]) < 0.1
     closed = np.array([0.0, solution.q[1], solution.q[2]])
@@ -236,9 +235,9 @@ def asymmetric_knob_model(quirks_dir, tmp_path_factory):
 @pytest.mark.parametrize("knob, seed", [(3.05, 2), (3.13, 2), (3.13, 4)])
 def test_a_barely_seen_continuous_joint_near_pi_keeps_its_prior_across_the_wrap(asymmetric_knob_model, knob, seed):
     """A part seen by fewer than few_points gets a firm prior at its scanned state; for a continuous
-    joint near +-pi that prior must be the representative nearest the (wrapped) state. Unwrapped,
-    it sat 2 pi away once the state crossed +-pi and pulled the knob round: 17.6, 29.1 and 12.9 deg
-    off in these three cases (10 knob points, the true root given), 0.0, 0.2 and 0.5 deg now."""
+    joint near +-pi that prior must be the representative nearest the (wrapped) state: unwrapped,
+    it would sit 2 pi away once the state crossed +-pi and pull the knob round (here 10 knob points,
+    the true root given)."""
     model = asymmetric_knob_model
     q = np.array([0.6, 0.005, knob])
     obs, truth = synthetic_observation(model, q, seed=seed, keep_per_part={3: 10})
@@ -249,8 +248,8 @@ def test_a_barely_seen_continuous_joint_near_pi_keeps_its_prior_across_the_wrap(
 @pytest.mark.parametrize("seed", [1])
 def test_rescan_at_the_refined_root_puts_a_child_back_in_its_basin(asymmetric_knob_model, seed):
     """The first scan runs at the initial root: 10 deg / 2 % off, it can turn the knob half round
-    (-175 deg in this case by default; 1 of seeds 0-11), and the rounds stay in that basin though the
-    root ends within 1 deg (0.86). ``rescan=True`` scans again at the refined root and solves on from
+    (as it does in this case without a rescan), and the rounds stay in that basin though the root
+    ends within a degree. ``rescan=True`` scans again at the refined root and solves on from
     there when that fits better."""
     model = asymmetric_knob_model
     q = np.array([0.6, 0.005, 0.0])
@@ -295,8 +294,8 @@ def test_a_half_turned_root_is_recovered_through_the_children(quirks_model):
 
 
 def test_energy_solver_recovers_the_door_with_the_root_fixed(quirks_model):
-    """Six views (measured: door errors 0.4-2.1 deg, mean 1.04; a two-sided chamfer on 1500 samples
-    of a 2 cm plate seen from one side)."""
+    """Six views: the door's state from a two-sided chamfer on 1500 samples of a 2 cm plate seen
+    from one side."""
     errors = []
     for seed in range(6):
         obs, truth = synthetic_observation(quirks_model, Q_QUIRKS, seed=seed)
@@ -339,8 +338,8 @@ def _procedural_render(tmp_path, category: str, draws_seed: int, view: int):
 
 def test_the_energy_solver_reaches_a_lower_basin_beside_its_first_search(tmp_path):
     """A dishwasher door (rendered with the benchmark's noise, root 4 deg off): the bounded search
-    around the best grid state alone ended at 8.8 deg from the truth in a basin of higher energy;
-    the second, finer look finds the lower one at 3.1 deg. It never ends at a higher energy."""
+    around the best grid state alone ends far from the truth in a basin of higher energy; the
+    second, finer look finds the lower one, nearer the truth. It never ends at a higher energy."""
     from artpose.geometry import perturb_pose
 
     model, q, rendered = _procedural_render(tmp_path, "dishwasher", 1, 14)
@@ -356,8 +355,7 @@ def test_the_energy_solver_reaches_a_lower_basin_beside_its_first_search(tmp_pat
 def test_the_energy_solvers_second_look_also_searches_beside_its_lowest_states(tmp_path, monkeypatch):
     """The built-in test case oven_000_v01 with kiss-icp's root: the door's lower basin lies between two
     grid states on a slope, next to none of the scan's local minima; refining beside the lowest states
-    finds it (door 4.9 -> 1.0 deg; over the 42 test cases and five energy methods this part of the
-    search changes three answers: two better, icp+energy's oven_001_v01 2.7 -> 5.6 deg)."""
+    finds it."""
     import artpose.kinematics.energy as energy_module
     from artpose.data import make_split
     from artpose.observation import GroundTruth, load_observation
@@ -391,9 +389,8 @@ def test_free_space_visible_wants_a_facing_normal_and_nothing_observed_in_front(
 
 def test_the_visible_only_energy_does_not_pull_a_drawer_out_by_its_hidden_box(tmp_path):
     """The paper's model-to-observed term counts the whole drawer box, most of it hidden behind the
-    front panel and the body, so it prefers a drawer pulled out (here 103 mm too far with the true
-    root); counting the model points the camera could see gives 17 mm. Over the benchmark's 42 test
-    cases the prismatic error goes 48-55 -> 13-18 mm (docs/benchmarks.md), though not in every case."""
+    front panel and the body, so it prefers a drawer pulled out (here by centimetres, with the true
+    root); counting only the model points the camera could see keeps it near the truth."""
     model, q, rendered = _procedural_render(tmp_path, "drawer", 3, 3)
     root = rendered.ground_truth.camera_T_link[model.root_link]
     paper = EnergySolver().solve(model, rendered.observation, root)
@@ -402,10 +399,10 @@ def test_the_visible_only_energy_does_not_pull_a_drawer_out_by_its_hidden_box(tm
 
 
 def test_the_energy_solver_keeps_an_unseen_door_out_of_free_space(tmp_path):
-    """The built-in test case washing_machine_000_v01 sees no point of the door (true state 17.9 deg):
-    the energy solver left it at its prior, the middle of the range (53.0 deg); free-space reasoning
-    (states where the door would not hide observed points nor show against the background) gives
-    28.3 deg, as the GTSAM solver reasons."""
+    """The built-in test case washing_machine_000_v01 sees no point of the door: without
+    free space the energy solver leaves it at its prior, the middle of the range, far off;
+    free-space reasoning (states where the door would not hide observed points nor show against
+    the background) brings it nearer the truth, as the GTSAM solver reasons."""
     from artpose.data import make_split
     from artpose.observation import GroundTruth, load_observation
 

@@ -190,8 +190,8 @@ def test_the_relative_success_threshold_follows_the_object_size(setup):
 
 
 def test_records_made_before_a_threshold_existed_give_it_no_rate():
-    """Records of runs before Mon Dec 14 have no success_5deg_5pct; counted as failures they showed 0 %."""
-    old = [_rec("a", "c1"), _rec("a", "c2")]  # only success_5deg_5cm, as then
+    """Records made before success_5deg_5pct existed lack it; counted as failures they would show 0 %."""
+    old = [_rec("a", "c1"), _rec("a", "c2")]  # only success_5deg_5cm, as such records hold
     new = [dict(r, success={**r["success"], "success_5deg_5pct": True}) for r in old]
     assert "success_5deg_5pct" not in summarize_records(old)["refine"]["oven"]["a"]["success_rate"]
     assert summarize_records(new)["refine"]["oven"]["a"]["success_rate"]["success_5deg_5pct"] == 1.0

@@ -233,7 +233,7 @@ def test_diagonal_and_meshes_in_base(toy):
 
 def test_a_joint_axis_is_made_unit_and_a_zero_axis_refused():
     """URDF axes are normalised by the reader; a Joint built in code must be too, else a revolute
-    joint's (0, 0, 2) made forward kinematics non-rigid (R^T R = diag(1.18, 1.18, 1) at 0.5 rad)."""
+    joint's (0, 0, 2) would make forward kinematics non-rigid."""
     joint = Joint("j", JointType.REVOLUTE, "a", "b", np.eye(4), np.array([0.0, 0.0, 2.0]), -1.0, 1.0)
     assert np.array_equal(joint.axis, [0.0, 0.0, 1.0])
     model = ArticulatedObject("toy", [Link("a"), Link("b", Mesh(np.eye(3), np.array([[0, 1, 2]])))], [joint])
@@ -246,7 +246,7 @@ def test_a_joint_axis_is_made_unit_and_a_zero_axis_refused():
 
 def test_joint_limits_are_checked_when_built_in_code():
     """The URDF reader requires limits on revolute and prismatic joints; a Joint built in code gets the
-    same check. An unlimited slide used to be searched over an invented +-1 m, whatever the object's size."""
+    same check: an unlimited slide would be searched over an invented range, whatever the object's size."""
     z = np.array([0.0, 0.0, 1.0])
     with pytest.raises(ModelError, match="expected lower and upper limits .metres. for a prismatic joint"):
         Joint("slide", JointType.PRISMATIC, "a", "b", np.eye(4), z)

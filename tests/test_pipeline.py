@@ -90,7 +90,7 @@ def test_unseen_root_keeps_the_init_and_the_children_fix_it(quirks_model):
     assert result.extras["root"].startswith("kept the init")
     # the door is seen (a plate: spun in its plane only its outline holds it); the root only up to
     # a turn about the hinge, which the door state absorbs: the root's error about any other axis is
-    # small (measured over seeds 0-5: 0.1-0.8 deg, while about the hinge it reaches 51 deg)
+    # small, while about the hinge it may be large
     assert rotation_error_deg(result.camera_T_link["link_0"], truth.camera_T_link["link_0"]) < 3.0
     hinge = quirks_model.movable_joints[0]
     hinge_axis = (truth.camera_T_link[hinge.parent] @ hinge.parent_T_joint)[:3, :3] @ hinge.axis
@@ -203,7 +203,7 @@ class Broken:
 ])
 def test_a_result_that_breaks_the_estimate_contract_is_refused_before_it_is_written(quirks_model, quirks_dir, tmp_path,
                                                                                     monkeypatch, fault, message):
-    """estimate() and `artpose estimate` handed such results on (OUT.json with NaN, made-up links, no joints)."""
+    """estimate() and `artpose estimate` refuse such results (no OUT.json with NaN, made-up links, no joints)."""
     from artpose.errors import EstimateError
 
     obs, _ = synthetic_observation(quirks_model, Q, seed=1)
@@ -224,7 +224,7 @@ def test_a_result_that_breaks_the_estimate_contract_is_refused_before_it_is_writ
 
 @pytest.mark.parametrize("pose", [np.full((4, 4), np.nan), np.diag([1.5, 1.5, 1.5, 1.0])], ids=["nan", "scaled"])
 def test_a_registrar_that_returns_no_rigid_pose_is_named(quirks_model, pose):
-    """A NaN root pose went on into the child solver (a scipy traceback); a scaled one was accepted."""
+    """A NaN or scaled root pose is refused, naming the registrar, before it reaches the child solver."""
 
     class Bad(KeepInit):
         name = "bad-root"

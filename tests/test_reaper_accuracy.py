@@ -5,12 +5,11 @@ built-in benchmark and training use seed 0) x 2 views x protocol seeds 0-2 = 42 
 8192 source points with their mesh normals (what the ``reaper*`` methods give the registrar), and
 the same points alone (a bare point cloud: the registrar hands it to the shipped point-cloud
 checkpoint, trained with PCA normals).
-The figures the checks compare with were measured with the shipped checkpoint when this test was
-written (``MEASURED``); each may rise by 25 % (at least 0.05 deg / 0.02 % of the object diagonal,
+The figures the checks compare with are the shipped checkpoint's on these registrations
+(``MEASURED``); each may rise by 25 % (at least 0.05 deg / 0.02 % of the object diagonal,
 for float noise across CPUs: the policy's argmax can flip on a last bit). That is tighter than
 ``evaluation.regression``'s floors (0.5 deg, 0.5 %), which these sub-degree errors would sit far below:
-with them, a policy without its two finest levels (0.64 deg) or an ensemble that ran one episode
-(0.42 deg against 0.31) passed. The same registrations gave the same figures on 2026-12-14.
+with them, a policy without its two finest levels or an ensemble that ran one episode would pass.
 """
 from __future__ import annotations
 
@@ -20,12 +19,12 @@ import pytest
 from artpose.geometry import rotation_error_deg, transform_points
 
 MEASURED = {  # (ensemble, mesh normals given, other registrar options): (mean root rotation error deg, mean centroid translation error % diagonal)
-    (1, True, ()): (0.424, 0.287),  # measured 2026-12-13 21:56 UTC, shipped checkpoint (mesh-normals recipe), default registrar
+    (1, True, ()): (0.424, 0.287),  # shipped checkpoint (mesh-normals recipe), default registrar
     (3, True, ()): (0.307, 0.224),  # ensemble=3
-    (1, False, ()): (0.843, 0.594),  # no normals given: the point-cloud checkpoint reaper-pca.pt (measured 20:13 UTC, when it was the default)
-    (1, True, (("levels", 7), ("level_budget", 2))): (0.583, 0.355),  # the faster variant of docs/reaper.md (measured 2026-12-14 01:04 UTC)
-    (1, True, (("levels", 7), ("level_budget", 2), ("source_embedding", "initial"))): (0.595, 0.353),  # the source embedded once (measured 2026-12-25 02:26 UTC)
-    (1, True, (("levels", 4), ("level_budget", 2), ("source_embedding", "initial"), ("polish", 3))): (0.395, 0.316),  # four levels and a Gauss-Newton polish (2026-12-25 04:36 UTC; the same four levels unpolished: 1.801 / 0.525)
+    (1, False, ()): (0.843, 0.594),  # no normals given: the point-cloud checkpoint reaper-pca.pt
+    (1, True, (("levels", 7), ("level_budget", 2))): (0.583, 0.355),  # seven levels, at most two moves per level
+    (1, True, (("levels", 7), ("level_budget", 2), ("source_embedding", "initial"))): (0.595, 0.353),  # the same, the source embedded once
+    (1, True, (("levels", 4), ("level_budget", 2), ("source_embedding", "initial"), ("polish", 3))): (0.395, 0.316),  # four levels and a Gauss-Newton polish: reaper-fast's registrar
 }
 
 

@@ -49,7 +49,8 @@ def test_a_bogus_option_of_a_builtin_method_is_a_config_error():
 
 
 def test_a_broken_plugin_is_skipped_with_a_warning_and_the_others_still_load(monkeypatch, caplog):
-    """One plugin whose register() raised a TypeError took every method down (ImportError alone was caught)."""
+    """One plugin whose register() raises any error (a TypeError, not only an ImportError) must not take
+    every method down."""
     import artpose.registry as registry
 
     class EntryPoint:
@@ -94,7 +95,7 @@ def test_a_name_that_could_never_be_selected_is_refused(name):
     ("icp+energy[xatol=0]", "xatol: expected values > 0, got 0"),
 ])
 def test_a_variant_option_of_the_wrong_kind_or_range_is_a_config_error_naming_it(variant, message):
-    """They were tracebacks deep in a solve (max_iterations=abc, model_points=1, scan_states=0), or ran and
-    gave nonsense without a word (model_points=0: a 40 deg child error)."""
+    """Unchecked, they would be tracebacks deep in a solve (max_iterations=abc, model_points=1,
+    scan_states=0), or run and give nonsense without a word (model_points=0)."""
     with pytest.raises(ConfigError, match=re.escape(message)):
         get_method(variant)

@@ -130,7 +130,7 @@ def test_a_run_records_its_environment_and_regress_names_what_differs_from_the_b
     assert f"numpy: 1.26.0 -> {np.__version__}" in result.environment_changes
     assert any(c.startswith("cpu simd: avx2 avx512f -> ") for c in result.environment_changes)
     assert "environment differs from the baseline's" in result.format()
-    # a baseline of before the record (no 'environment') compares without a word on it
+    # a baseline without an environment record compares without a word on it
     (tmp_path / "old.json").write_text(json.dumps(make_baseline(summary)))
     assert check_run(run, tmp_path / "old.json").environment_changes == []
     # a resume elsewhere keeps the first record and says so

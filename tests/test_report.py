@@ -119,7 +119,7 @@ def test_comparison_table_puts_the_papers_numbers_beside_ours():
 
 
 def test_a_worst_picture_of_a_variant_with_a_slash_stays_in_worst(run, tmp_path):
-    """A variant value with '/' (a checkpoint path) made folders under worst/ instead of a file name."""
+    """A variant value with '/' (a checkpoint path) gives a file name under worst/, not folders."""
     out, result, _ = run
     init = [r for r in result.records if r["method"] == "test-init"]
     renamed = [dict(r, method=m) for r in init for m in ("test-init[checkpoint=runs/a b/c.pt]", "test-init[checkpoint=runs/a_b/c.pt]")]

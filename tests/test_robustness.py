@@ -141,7 +141,7 @@ def test_a_robustness_run_resumes_only_under_the_same_settings(tmp_path_factory,
 
 
 def test_robust_weighting_keeps_icp_gtsam_on_20pct_outliers_and_10pct_flips(tmp_path_factory, tmp_path):
-    """The issue's target in small: on the tiny split (one oven and one dishwasher view) icp+gtsam
+    """The robustness target (``target_check``) in small: on the tiny split (one oven and one dishwasher view) icp+gtsam
     keeps at least 90 % of its clean part success at 20 % outliers + 10 % random label flips,
     and the same method with its robust parts switched off (no Geman-McClure scale, no
     relabelling, no ICP kernel) does not: the robust weighting does it, not luck."""

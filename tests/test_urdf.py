@@ -202,8 +202,8 @@ def test_mesh_windings_are_made_consistent_and_outward(quirks_dir, tmp_path):
     """The fixture's boxes are wound inwards (negative volume), as mesh files of real objects often
     are, and a file may mix windings; the child solvers read a face's normal as the side a camera
     can see. The reader rewinds them: every closed piece outwards, and a copy with every other face
-    reversed loads the very same faces (measured on the joint solve: half the faces reversed took
-    the root from 0.25 to 1.29 deg and the helper joint from 0.9 to 3.9 mm before)."""
+    reversed loads the very same faces (mixed windings would mislead the joint solve's
+    camera-facing association)."""
     import shutil
 
     import trimesh

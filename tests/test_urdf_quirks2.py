@@ -65,8 +65,8 @@ def _third_vertex(edit):
     "".join("\t " + line + "\n" for line in BOX_OBJ.splitlines()),  # every line indented
 ], ids=["bom", "tab_after_v", "leading_space", "tabs", "all_indented"])
 def test_obj_whitespace_and_bom_keep_every_vertex(tmp_path, obj):
-    # a loose vertex at the end (exporters keep them) keeps shifted indices in range: before the
-    # fix these loaded silently as another shape, or as an empty mesh
+    # a loose vertex at the end (exporters keep them) keeps shifted indices in range: read as
+    # trimesh reads them, these would load silently as another shape, or as an empty mesh
     obj = obj + (b"v 5 5 5\n" if isinstance(obj, bytes) else "v 5 5 5\n")
     mesh = load_model(write(tmp_path, ONE, {"box.obj": obj})).links["a"].mesh
     assert len(mesh.faces) == 12  # trimesh drops the loose vertex
@@ -81,7 +81,7 @@ def test_mirroring_scale_keeps_the_faces_outward(tmp_path):
     mesh = model.links["a"].mesh
     np.testing.assert_allclose(mesh.vertices.min(0), [-1, 0, 0])
     np.testing.assert_allclose(mesh.vertices.max(0), [0, 2, 1])
-    assert volume(mesh) == pytest.approx(2.0)            # was -2: inside out
+    assert volume(mesh) == pytest.approx(2.0)            # not -2: inside out
     assert volume(model.parts[0].mesh) == pytest.approx(2.0)
 
 
@@ -156,7 +156,7 @@ def test_collision_geometry_only_for_links_without_visual_geometry(tmp_path, cap
     assert len(model.links["a"].mesh.faces) == 1      # collision-only: its collision mesh
     assert len(model.links["b"].mesh.faces) == 12     # a visual: the collision is not added
     assert "link a" in caplog.text and "collision" in caplog.text
-    # a missing collision mesh leaves such a link without geometry, as before, with a warning
+    # a missing collision mesh leaves such a link without geometry, with a warning
     body = '<link name="a"><collision><geometry><mesh filename="gone.obj"/></geometry></collision></link>' + link("b")
     caplog.clear()
     with caplog.at_level(logging.WARNING, logger="artpose.urdf"):
@@ -260,7 +260,7 @@ def test_non_physical_limits_are_refused(tmp_path, kind, limit):
                                      "textured_objs/box one.obj"])
 def test_mesh_names_with_backslashes_padding_or_escapes_resolve(tmp_path, written):
     """URDFs written on Windows use backslashes, URI-style names escape spaces as %20, and some pad
-    the attribute with spaces: each was 'expected a file'."""
+    the attribute with spaces: each resolves to the mesh file."""
     write(tmp_path, link("a", mesh=written) + link("b", mesh=None) + joint("j", "a", "b"),
           {"textured_objs/box one.obj": BOX_OBJ})
     assert len(load_model(tmp_path).links["a"].mesh.faces) == 12
