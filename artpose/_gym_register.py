@@ -21,7 +21,7 @@ def register_env() -> None:
         gymnasium.register(id=ENV_ID, entry_point=ENTRY_POINT)
 
 
-# plain classes with the protocol's methods (importlib.abc would add ~80 ms to ``import artpose``)
+# plain classes with the protocol's methods (importlib.abc would slow ``import artpose`` down)
 class _RegisteringLoader:
     """gymnasium's own loader, followed by :func:`register_env` once the package has run."""
 

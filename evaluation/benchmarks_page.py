@@ -1,4 +1,4 @@
-"""The benchmarks page (docs/benchmarks.md), rebuilt whole from run folders.
+"""The benchmarks page (``artpose docs benchmarks --out PAGE.md``), rebuilt whole from run folders.
 
 Its parts, each read from a folder or file that a command wrote:
 

@@ -189,8 +189,8 @@ def test_bad_inputs_raise(pair):
 
 
 def test_gymnasiums_episode_statistics_wrappers_run_to_the_end(pair):
-    """info must leave the key "episode" to RecordEpisodeStatistics (it asserted, or refused, when
-    the environment put its episode id there)."""
+    """info must leave the key "episode" to RecordEpisodeStatistics, which asserts or refuses when
+    the environment puts its episode id there."""
     from gymnasium.vector import SyncVectorEnv
     from gymnasium.wrappers import RecordEpisodeStatistics
     from gymnasium.wrappers.vector import RecordEpisodeStatistics as VectorRecordEpisodeStatistics
