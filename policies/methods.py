@@ -6,6 +6,7 @@ Nothing here imports torch: the registrar is made by ``build``.
 """
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, fields
 from typing import Any, ClassVar
 
@@ -75,8 +76,11 @@ class ReaperRegistrarConfig:
             raise ConfigError(f"source_embedding: expected one of {', '.join(SOURCE_EMBEDDINGS)} or none, "
                               f"got {self.source_embedding!r}")
         for name in ("checkpoint", "point_cloud_checkpoint"):
-            if getattr(self, name) is not None and not isinstance(getattr(self, name), str):
-                raise ConfigError(f"{name}: expected a path string or none, got {getattr(self, name)!r}")
+            value = getattr(self, name)
+            if isinstance(value, os.PathLike):
+                object.__setattr__(self, name, os.fspath(value))
+            elif value is not None and not isinstance(value, str):
+                raise ConfigError(f"{name}: expected a path or none, got {value!r}")
 
     def build(self, seed: int) -> Any:
         from policies.registrar import ReaperRegistrar
