@@ -19,8 +19,15 @@ def _registrar_options(config: Any) -> dict[str, Any]:
     return {f.name: getattr(config, f.name) for f in dataclasses.fields(config)}
 
 
+class _CheckedByBuilding:
+    """A registrar configuration whose checks are its registrar's: made once when it is made."""
+
+    def __post_init__(self) -> None:
+        self.build(0)
+
+
 @dataclass(frozen=True)
-class IcpConfig:
+class IcpConfig(_CheckedByBuilding):
     """Open3D ICP from the init (:class:`baselines.icp.Open3DICP`)."""
 
     variant: str = "point-to-plane"
@@ -48,9 +55,6 @@ class IcpConfig:
 
     needs_init: ClassVar[bool] = True
 
-    def __post_init__(self) -> None:
-        self.build(0)
-
     def build(self, seed: int) -> Any:
         from baselines.icp import Open3DICP
 
@@ -58,7 +62,7 @@ class IcpConfig:
 
 
 @dataclass(frozen=True)
-class KissConfig:
+class KissConfig(_CheckedByBuilding):
     """KISS-ICP's registration from the init (:class:`baselines.kiss.KissICPRegistrar`)."""
 
     scale: float | None = None
@@ -82,9 +86,6 @@ class KissConfig:
 
     needs_init: ClassVar[bool] = True
 
-    def __post_init__(self) -> None:
-        self.build(0)
-
     def build(self, seed: int) -> Any:
         from baselines.kiss import KissICPRegistrar
 
@@ -92,7 +93,7 @@ class KissConfig:
 
 
 @dataclass(frozen=True)
-class GreedyConfig:
+class GreedyConfig(_CheckedByBuilding):
     """Greedy chamfer descent over the MDP's 12 moves (:class:`baselines.greedy.GreedyAgent`)."""
 
     max_steps: int = 400
@@ -116,9 +117,6 @@ class GreedyConfig:
 
     needs_init: ClassVar[bool] = True
 
-    def __post_init__(self) -> None:
-        self.build(0)
-
     def build(self, seed: int) -> Any:
         from baselines.greedy import GreedyAgent
 
@@ -126,7 +124,7 @@ class GreedyConfig:
 
 
 @dataclass(frozen=True)
-class FpfhConfig:
+class FpfhConfig(_CheckedByBuilding):
     """FPFH features + RANSAC global registration (:class:`baselines.fpfh.FPFHRansac`)."""
 
     scale: float | None = None
@@ -145,9 +143,6 @@ class FpfhConfig:
     """Open3D threads of RANSAC (1: the same seed gives the same pose; 0: Open3D's default)."""
 
     needs_init: ClassVar[bool] = False
-
-    def __post_init__(self) -> None:
-        self.build(0)
 
     def build(self, seed: int) -> Any:
         from baselines.fpfh import FPFHRansac
