@@ -56,8 +56,6 @@ class ReaperRegistrar:
     residual_points: target points of the residual branch (point-to-plane residuals and the
         Gauss-Newton row) when more than num_points; default (None) the checkpoint's training value
         (the shipped one: 512); 0 = num_points, faster but less accurate.
-    trace: no effect (kept so that existing calls still work): every policy step runs the eager
-        network (:mod:`policies.inference`).
     ensemble: episodes run side by side (one batched network call per step), each on its own
         subsample of the source and target (seeds ``seed``, ``seed + 1``, ...). The result is the
         hypothesis of lowest target-to-source chamfer (all given points) among the K final poses
@@ -95,7 +93,7 @@ class ReaperRegistrar:
     def __init__(self, checkpoint: str | Path | None = None, max_steps: int | None = None,
                  num_points: int | None = None, scale: float | None = None, seed: int = 0, threads: int = 1,
                  inlier_frac: float = 0.02, level_budget: int | None = None, name: str = "reaper",
-                 residual_points: int | None = None, trace: bool = True, ensemble: int = 1,
+                 residual_points: int | None = None, ensemble: int = 1,
                  dense_points: int = 8192, point_cloud_checkpoint: str | Path | None = "auto",
                  levels: int | None = None, source_embedding: str | None = None, polish: int = 0,
                  polish_sigma: float = 0.005):
@@ -150,7 +148,7 @@ class ReaperRegistrar:
             self._point_cloud_args = (point_cloud_checkpoint, dict(
                 max_steps=max_steps, num_points=num_points, scale=scale, seed=seed, threads=threads,
                 inlier_frac=inlier_frac, level_budget=level_budget, name=name, residual_points=residual_points,
-                trace=trace, ensemble=ensemble, dense_points=dense_points, point_cloud_checkpoint=None, levels=levels,
+                ensemble=ensemble, dense_points=dense_points, point_cloud_checkpoint=None, levels=levels,
                 source_embedding=source_embedding, polish=polish, polish_sigma=polish_sigma))
         self._point_cloud: ReaperRegistrar | None = None
 
