@@ -18,7 +18,7 @@ from artpose.observation import atomic_write_bytes, atomic_write_text
 
 from evaluation.perturbations import AXES, AXIS_UNITS
 
-__all__ = ["format_tables", "summarise", "target_check", "write_curves"]
+__all__ = ["format_extremes", "format_tables", "summarise", "target_check", "write_curves"]
 
 
 _METRICS = ("part_success_5deg_5cm", "part_success_5deg_5pct", "rot_err_deg", "trans_err_m")
@@ -65,10 +65,33 @@ def target_check(rows: Sequence[Mapping[str, Any]], method: str = "icp+gtsam", m
             "target": keep, "met": bool(ratio >= keep), "cases": hard["cases"], "measured": True}
 
 
+def _cell(row: Mapping[str, Any] | None, metric: str) -> str:
+    return "-" if row is None else ("failed" if row["failed"] == row["cases"] else f"{row[metric]:.2f}")
+
+
+def format_extremes(rows: Sequence[Mapping[str, Any]], metric: str = "part_success_5deg_5cm") -> str:
+    """One markdown table: a row per method, ``metric`` on the clean observation (level 0 of the
+    first noise axis run) and at the hardest level of every axis (the fewest points, the largest
+    level of the others)."""
+    find = {(r["method"], r["axis"], r["level"]): r for r in rows}
+    axes = [a for a in AXES if any(r["axis"] == a for r in rows)]
+    clean_axis = next((a for a in axes if a not in ("points", "init_error")), None)
+    hardest = {a: (min if a == "points" else max)(r["level"] for r in rows if r["axis"] == a) for a in axes}
+    head = (["clean"] if clean_axis else []) + [f"{a} {lv:g}" for a, lv in hardest.items()]
+    out = [f"| method | {' | '.join(head)} |", "|---|" + "---:|" * len(head)]
+    for method in sorted({r["method"] for r in rows}):
+        cells = ([find.get((method, clean_axis, 0.0))] if clean_axis else []) + \
+                [find.get((method, a, lv)) for a, lv in hardest.items()]
+        out.append(f"| {method} | " + " | ".join(_cell(c, metric) for c in cells) + " |")
+    return "\n".join(out) + "\n"
+
+
 def format_tables(rows: Sequence[Mapping[str, Any]], metric: str = "part_success_5deg_5cm") -> str:
-    """One markdown table per axis: a row per method, a column per level, ``metric`` in each cell
-    (failed estimates count as failures; '-' where a method has no figure)."""
-    out = []
+    """Markdown tables: the clean and hardest levels of every axis (:func:`format_extremes`), then
+    one table per axis: a row per method, a column per level, ``metric`` in each cell (failed
+    estimates count as failures; '-' where a method has no figure)."""
+    cases = max((r["cases"] for r in rows), default=0)
+    out = [f"### clean and hardest levels: {metric} ({cases} cases per cell)\n", format_extremes(rows, metric)]
     methods = sorted({r["method"] for r in rows})
     find = {(r["method"], r["axis"], r["level"]): r for r in rows}
     for axis in [a for a in AXES if any(r["axis"] == a for r in rows)]:
@@ -81,8 +104,7 @@ def format_tables(rows: Sequence[Mapping[str, Any]], metric: str = "part_success
             cells = [find.get((method, axis, lv)) for lv in levels]
             if all(c is None for c in cells):
                 continue
-            text = ["-" if c is None else ("failed" if c["failed"] == c["cases"] else f"{c[metric]:.2f}") for c in cells]
-            out.append(f"| {method} | " + " | ".join(text) + " |")
+            out.append(f"| {method} | " + " | ".join(_cell(c, metric) for c in cells) + " |")
         out.append("")
     return "\n".join(out)
 

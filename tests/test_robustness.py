@@ -156,3 +156,16 @@ def test_robust_weighting_keeps_icp_gtsam_on_20pct_outliers_and_10pct_flips(tmp_
     assert robust["cases"] == 2 and robust["clean"] >= 0.75
     assert robust["met"], robust
     assert ablated["perturbed"] < robust["perturbed"] - 0.25, ablated
+
+
+def test_the_extremes_table_has_the_clean_level_and_the_hardest_level_of_every_axis():
+    from evaluation.robustness_curves import format_extremes, format_tables
+
+    def row(axis, level, success):
+        return {"method": "m", "axis": axis, "level": level, "cases": 2, "failed": 0, "part_success_5deg_5cm": success}
+
+    rows = [row("outliers", 0.0, 1.0), row("outliers", 0.5, 0.25), row("points", 64, 0.5), row("points", 2048, 1.0)]
+    table = format_extremes(rows)
+    assert table.splitlines()[0] == "| method | clean | outliers 0.5 | points 64 |"
+    assert table.splitlines()[2] == "| m | 1.00 | 0.25 | 0.50 |"
+    assert format_tables(rows).index(table) < format_tables(rows).index("### outliers")
