@@ -1,11 +1,12 @@
-"""Batched episodes of the policy in the MDP core (:mod:`artpose.actions`).
+"""Batched episodes of the policy, stepped in the MDP's vector environment
+(:class:`artpose.mdp.RegistrationVectorEnv`).
 
 An episode starts from an initial pose and, at every step, applies the rotation primitive and the
 translation primitive the policy chose (both "none" = the MDP's stop, which refines the magnitude
-level and, at the finest level, ends the episode). Episodes run in batches: one network call per
-step for all of them, with the source's sampling/grouping indices and the target's embedding
-computed once per episode. Transitions and their Eq. 2 rewards are the environment's
-(:func:`artpose.actions.apply_actions`, :class:`artpose.actions.ChamferReward`).
+level and, at the finest level, ends the episode). The environment holds the episodes' states and
+gives their Eq. 2 rewards, terminations, level-budget stops and expert labels; this module holds
+the network's side: one network call per step for all running episodes, with the source's
+sampling/grouping indices and the target's embedding computed once per episode.
 """
 from __future__ import annotations
 
@@ -15,15 +16,16 @@ from typing import Any
 import numpy as np
 import torch
 
-from artpose.actions import ChamferReward, RegistrationState, apply_actions
+from artpose.actions import RegistrationState
+from artpose.mdp import BatchSettings, EpisodeSpec, RegistrationVectorEnv
 from policies.config import SOURCE_EMBEDDINGS
 from policies.context import EpisodeContext, attach_encoder_indices, moved_sources
-from policies.experts import expert_labels, expert_soft_labels
-from policies.heads import NONE, to_mdp_actions
+from policies.experts import context_expert
+from policies.heads import NONE
 from policies.model import PolicyOutput, ReaperPolicy
 from policies.residual import residual_inputs
 
-__all__ = ["RolloutSettings", "StepRecord", "EpisodeResult", "run_episodes", "step_state"]
+__all__ = ["RolloutSettings", "StepRecord", "EpisodeResult", "run_episodes", "episode_env"]
 
 
 @dataclass(frozen=True)
@@ -60,11 +62,6 @@ class RolloutSettings:
                              f"got {self.source_embedding!r}")
         if self.mode not in ("greedy", "sample"):
             raise ValueError(f"run_episodes: mode: expected 'greedy' or 'sample', got {self.mode!r}")
-
-
-def step_state(ctx: EpisodeContext, state: RegistrationState, rotation: int, translation: int) -> RegistrationState:
-    """Apply one policy step (rotation primitive, then translation primitive; both none = stop)."""
-    return apply_actions(state, to_mdp_actions(rotation, translation), ctx.steps, ctx.pivot_source)
 
 
 @dataclass
@@ -112,15 +109,14 @@ class _Network:
     """(episodes, their poses, source features) of step_fn's last encoding."""
 
     @classmethod
-    def start(cls, policy: ReaperPolicy, contexts: list[EpisodeContext], states: list[RegistrationState],
+    def start(cls, policy: ReaperPolicy, contexts: list[EpisodeContext], poses: list[np.ndarray],
               source_embedding: str, step_fn, mode: str) -> "_Network":
         """Encoder indices (FPS / ball query) of every source at its initial pose and target, the
         targets' features, and with ``source_embedding="initial"`` the sources' (one batch for both)."""
         n = len(contexts)
         target = torch.from_numpy(np.stack([c.net_target for c in contexts]))
-        initial = moved_sources(contexts, [s.target_T_source for s in states])
-        source_idx, target_idx = attach_encoder_indices(policy, contexts, [s.target_T_source for s in states],
-                                                        initial, target)
+        initial = moved_sources(contexts, poses)
+        source_idx, target_idx = attach_encoder_indices(policy, contexts, poses, initial, target)
 
         def encode(clouds, idx):  # the same features through the greedy step's encoder
             return step_fn.encode(clouds, idx or None) if step_fn is not None else policy.encode(clouds, idx or None)[0]
@@ -148,20 +144,21 @@ class _Network:
             encoded = self.encoded = (net, [pose.copy() for pose in poses], self.step_fn.encode(source, idx if idx else None))
         return encoded[2]
 
-    def act(self, states: list[RegistrationState], net: list[int]):
-        """One batched network call for the episodes ``net``: (rotation, translation, value, log-prob)
-        per episode."""
+    def act(self, observation: dict[str, np.ndarray], net: list[int]):
+        """One batched network call for the episodes ``net`` at the environment's ``observation``
+        (their poses and levels): (rotation, translation, value, log-prob) per episode."""
         everyone = len(net) == len(self.contexts)
         sel = slice(None) if everyone else torch.as_tensor(net)
-        poses = [states[i].target_T_source for i in net]
+        poses = [observation["target_T_source"][i] for i in net]
         idx = self.source_idx if everyone else [(a[sel], b[sel]) for a, b in self.source_idx]
         feats = self._source_features(net, poses, sel, idx)
         policy = self.policy
-        levels = torch.as_tensor([states[i].level for i in net])
+        levels = torch.as_tensor(observation["level"][net])
         residual = None
         if policy.config.residual:
             residual = torch.from_numpy(np.stack([
-                residual_inputs(self.contexts[i], pose, states[i].level, policy.config.level_scale, policy.coarse_radius)
+                residual_inputs(self.contexts[i], pose, int(observation["level"][i]), policy.config.level_scale,
+                                policy.coarse_radius)
                 for i, pose in zip(net, poses)]))
         if self.step_fn is not None:
             rotation_logits, translation_logits = self.step_fn.heads(feats, self.target_features[sel], levels, residual)
@@ -179,64 +176,57 @@ class _Network:
         return act_r.numpy(), act_t.numpy(), out.value.numpy(), logp
 
 
-@dataclass
-class _Episodes:
-    """The MDP's side of a batch of episodes: their states, Eq. 2 rewards, step counts, level
-    budgets, records and trajectories."""
+def episode_env(contexts: list[EpisodeContext], inits: list[np.ndarray], settings: RolloutSettings):
+    """The vector environment of a batch of episodes, reset on ``contexts`` (their step sizes,
+    pivots, chamfer scorers and experts) from ``inits``: (env, observation, info)."""
+    labels = settings.label or settings.beta > 0
+    batch = BatchSettings(settings.max_steps, settings.eta, settings.level_budget, labels,
+                          settings.soft_temperature if (settings.label and settings.record) else 0.0,
+                          max(c.steps.num_levels for c in contexts))
+    specs = [EpisodeSpec(init, c.steps, c.pivot_source, c.scorer, context_expert(c) if labels else None)
+             for c, init in zip(contexts, inits)]
+    env = RegistrationVectorEnv(len(contexts), batch)
+    observation, info = env.reset(options={"episodes": specs})
+    return env, observation, info
 
-    contexts: list[EpisodeContext]
-    states: list[RegistrationState]
+
+@dataclass
+class _Recorder:
+    """What a batch of episodes keeps besides their final states: a :class:`StepRecord` of every
+    visited state (``settings.record``) and the poses of every episode (``settings.keep_trajectories``)."""
+
     settings: RolloutSettings
-    rng: np.random.Generator
-    rewards: list[ChamferReward | None] = field(default_factory=list)
-    taken: list[int] = field(default_factory=list)
-    at_level: list[int] = field(default_factory=list)
     records: list[StepRecord] = field(default_factory=list)
     trajectories: list[list[np.ndarray]] | None = None
 
-    def __post_init__(self) -> None:
-        eta, n = self.settings.eta, len(self.states)
-        self.rewards = [ChamferReward(c.scorer, s.target_T_source, eta) if c.scorer is not None else None
-                        for c, s in zip(self.contexts, self.states)]
-        self.taken, self.at_level = [0] * n, [0] * n
+    def start(self, env: RegistrationVectorEnv) -> None:
         if self.settings.keep_trajectories:
-            self.trajectories = [[s.target_T_source] for s in self.states]
+            self.trajectories = [[s.target_T_source] for s in env.states]
 
-    def forced(self, i: int) -> bool:
-        """Whether the level budget makes episode ``i`` stop (refine) now."""
-        budget = self.settings.level_budget
-        return bool(budget and self.at_level[i] >= budget)
-
-    def step(self, i: int, chosen: tuple[int, int], log_prob: float, value: float) -> None:
-        """One policy step of episode ``i``: the network's ``chosen`` (rotation, translation) pair,
-        or the expert's (DAgger mixing), or the level budget's stop; its reward and record."""
-        ctx, state, settings = self.contexts[i], self.states[i], self.settings
-        labels = expert_labels(ctx, state) if (settings.label or settings.beta > 0) else None
-        action = chosen
-        if settings.beta > 0 and self.rng.random() < settings.beta:
-            action = labels
-        forced = self.forced(i)
-        if forced:
-            action = (NONE, NONE)
-        new_state = step_state(ctx, state, *action)
-        self.at_level[i] = 0 if new_state.level != state.level else self.at_level[i] + 1
-        stopped = action == (NONE, NONE)
-        reward = self.rewards[i].step(stopped, new_state.target_T_source) if self.rewards[i] is not None else 0.0
-        self.taken[i] += 1
-        if settings.record:
-            soft = (expert_soft_labels(ctx, state, settings.soft_temperature)
-                    if (settings.label and settings.soft_temperature > 0) else None)
-            self.records.append(StepRecord(i, state.target_T_source, state.level, action, labels, log_prob, value,
-                                           reward, new_state.done, soft, forced))
-        self.states[i] = new_state
-        if self.trajectories is not None and not stopped:
-            self.trajectories[i].append(new_state.target_T_source)
+    def step(self, active, before: tuple[dict, dict], actions: np.ndarray, network_out, env, step_out) -> None:
+        """Keep the step of episodes ``active`` from ``before`` (observation, info) with ``actions``:
+        ``network_out`` (log-probs, values) per episode, ``step_out`` the environment's step."""
+        observation, info = before
+        log_probs, values = network_out
+        _, rewards, terminated, _, _ = step_out
+        for i in active:
+            forced = bool(info["forced"][i])
+            action = (NONE, NONE) if forced else (int(actions[i, 0]), int(actions[i, 1]))
+            if self.settings.record:
+                label = tuple(int(v) for v in info["expert_label"][i]) if "expert_label" in info else None
+                soft = (info["expert_soft"][i, 0], info["expert_soft"][i, 1]) if "expert_soft" in info else None
+                self.records.append(StepRecord(int(i), observation["target_T_source"][i], int(observation["level"][i]),
+                                               action, label, float(log_probs[i]), float(values[i]),
+                                               float(rewards[i]), bool(terminated[i]), soft, forced))
+            if self.trajectories is not None and action != (NONE, NONE):
+                self.trajectories[i].append(env.states[i].target_T_source)
 
 
 @torch.inference_mode()
 def run_episodes(policy: ReaperPolicy, contexts: list[EpisodeContext], inits: list[np.ndarray],
                  settings: RolloutSettings, rng: np.random.Generator | None = None, step_fn=None) -> EpisodeResult:
-    """Run one episode per context, from its initial pose in ``inits``, in lock-step batches.
+    """Run one episode per context, from its initial pose in ``inits``, in lock-step batches in the
+    vector environment (:func:`episode_env`).
 
     ``rng`` draws the DAgger mixing (sampled actions use torch's generator). ``step_fn`` (greedy
     mode without records only): a :class:`policies.inference.GreedyStep` of ``policy`` that computes
@@ -245,24 +235,31 @@ def run_episodes(policy: ReaperPolicy, contexts: list[EpisodeContext], inits: li
     """
     if step_fn is not None and (settings.mode != "greedy" or settings.record):
         raise ValueError("run_episodes: step_fn is for greedy episodes without records (it has no value head)")
-    states = [RegistrationState(np.asarray(p, dtype=float).copy()) for p in inits]
-    network = _Network.start(policy, contexts, states, settings.source_embedding, step_fn, settings.mode)
-    episodes = _Episodes(contexts, states, settings, rng or np.random.default_rng(0))
+    env, observation, info = episode_env(contexts, inits, settings)
+    network = _Network.start(policy, contexts, [s.target_T_source for s in env.states], settings.source_embedding,
+                             step_fn, settings.mode)
+    rng = rng or np.random.default_rng(0)
+    recorder = _Recorder(settings)
+    recorder.start(env)
     # greedy inference skips the network where the level budget forces the stop anyway
     skip_forced = step_fn is not None and bool(settings.level_budget) and settings.beta == 0 and not settings.label
-    for _ in range(settings.max_steps):
-        active = [i for i in range(len(contexts)) if not states[i].done]
-        if not active:
-            break
-        net = [i for i in active if not (skip_forced and episodes.forced(i))]
-        position = {i: j for j, i in enumerate(net)}
-        act_r = act_t = values = logp = np.zeros(0)
+    n = len(contexts)
+    ended = np.zeros(n, dtype=bool)
+    while not ended.all():
+        active = [int(i) for i in np.flatnonzero(~ended)]
+        net = [i for i in active if not (skip_forced and info["forced"][i])]
+        actions = np.full((n, 2), NONE, dtype=np.int64)
+        log_probs, values = np.zeros(n), np.zeros(n)
         if net:
-            act_r, act_t, values, logp = network.act(states, net)
-        for i in active:
-            j = position.get(i)
-            if j is None:  # the level budget's stop, no network call
-                episodes.step(i, (NONE, NONE), 0.0, 0.0)
-            else:
-                episodes.step(i, (int(act_r[j]), int(act_t[j])), float(logp[j]), float(values[j]))
-    return EpisodeResult(states, episodes.taken, episodes.records, episodes.trajectories)
+            act_r, act_t, values[net], log_probs[net] = network.act(observation, net)
+            actions[net, 0], actions[net, 1] = act_r, act_t
+        if settings.beta > 0:  # DAgger: the expert acts instead, with probability beta
+            for i in active:
+                if rng.random() < settings.beta:
+                    actions[i] = info["expert_label"][i]
+        before = (observation, info)
+        step_out = env.step(actions)
+        recorder.step(active, before, actions, (log_probs, values), env, step_out)
+        observation, _, terminated, truncated, info = step_out
+        ended = terminated | truncated
+    return EpisodeResult(env.states, [int(k) for k in env.steps_taken], recorder.records, recorder.trajectories)
