@@ -277,3 +277,82 @@ def test_the_expert_and_the_reward_are_the_cores(pair):
             break
     rot, trans = head_labels(np.array([3.0] * 6 + [1.0] + [3.0] * 5 + [2.0]))
     assert (rot, trans) == (6, 0)  # no rotation gets closer than staying; translation 0 does
+
+
+def _vector_specs(pair, seeds, with_expert=True):
+    """EpisodeSpecs of the one-action environment's episodes (its scorer, step sizes, pivot and
+    expert) after reset(seed) for each seed."""
+    from artpose.mdp import EpisodeSpec
+
+    specs = []
+    for seed in seeds:
+        env = small_env(pair)
+        env.reset(seed=seed)
+        specs.append(EpisodeSpec(env.state.target_T_source, env.steps, env.pivot_source, env.scorer,
+                                 env.expert if with_expert else None))
+    return specs
+
+
+def test_vector_env_steps_the_same_mdp_as_the_one_action_environment(pair):
+    """A step of the vector environment is its episodes' paired actions taken in turn in the MDP
+    (artpose.actions.transition), rewarded by Eq. 2 on the pose after both; its labels are the expert's."""
+    from artpose.actions import ChamferReward, apply_actions, paired_actions
+    from artpose.mdp import BatchSettings, RegistrationVectorEnv
+
+    specs = _vector_specs(pair, (3, 4, 5))
+    env = RegistrationVectorEnv(3, BatchSettings(max_steps=12, labels=True, soft_temperature=0.25))
+    obs, info = env.reset(options={"episodes": specs})
+    assert env.observation_space.contains(obs) and obs["target_T_source"].shape == (3, 4, 4)
+    states = [RegistrationState(s.init_target_T_source.copy()) for s in specs]
+    rewards = [ChamferReward(s.scorer, s.init_target_T_source, 0.5) for s in specs]
+    rng = np.random.default_rng(0)
+    for _ in range(12):
+        for i, (spec, state) in enumerate(zip(specs, states)):
+            assert tuple(info["expert_label"][i]) == spec.expert.labels(state)
+            soft = spec.expert.soft_labels(state, 0.25)
+            assert np.array_equal(info["expert_soft"][i, 0], soft[0]) and np.array_equal(info["expert_soft"][i, 1], soft[1])
+        actions = env.action_space.sample()
+        actions[0] = (6, 6)  # stop
+        actions[1] = tuple(info["expert_label"][1])
+        obs, reward, terminated, truncated, info = env.step(actions)
+        for i, spec in enumerate(specs):
+            taken = paired_actions(*actions[i])
+            states[i] = apply_actions(states[i], taken, spec.steps, spec.pivot_source)
+            assert np.array_equal(obs["target_T_source"][i], states[i].target_T_source)
+            assert obs["level"][i] == states[i].level and obs["step"][i] == _ + 1
+            assert reward[i] == rewards[i].step(taken == [STOP], states[i].target_T_source)
+        if terminated.any():
+            break
+    assert terminated[0] and not terminated[1:].any() and obs["level"][0] == 7  # eight stops: the finest level's ends it
+    assert paired_actions(2, 4) == [2, 10] and paired_actions(6, 0) == [6] and paired_actions(6, 6) == [STOP]
+
+
+def test_vector_env_level_budget_truncation_and_ended_episodes(pair):
+    from artpose.mdp import BatchSettings, RegistrationVectorEnv
+
+    env = RegistrationVectorEnv(2, BatchSettings(max_steps=5, level_budget=2))
+    obs, info = env.reset(options={"episodes": _vector_specs(pair, (1, 2), with_expert=False)})
+    assert "expert_label" not in info and not info["forced"].any()
+    move = np.array([[0, 0], [1, 1]])
+    levels, forced_seen = [], []
+    for _ in range(5):
+        obs, reward, terminated, truncated, info = env.step(move)
+        levels.append(obs["level"].tolist())
+        forced_seen.append(info["forced"].tolist())
+    # two moves at a level, then the budget's stop refines (the action is overridden)
+    assert levels == [[0, 0], [0, 0], [1, 1], [1, 1], [1, 1]]
+    assert forced_seen[:3] == [[False, False], [True, True], [False, False]]
+    assert truncated.all() and not terminated.any() and obs["step"].tolist() == [5, 5]
+    pose = obs["target_T_source"].copy()
+    obs, reward, terminated, truncated, info = env.step(move)  # ended episodes stay as they ended
+    assert np.array_equal(obs["target_T_source"], pose) and not reward.any() and truncated.all()
+    for bad in (np.array([[0, 7], [0, 0]]), np.zeros((3, 2), dtype=int), np.zeros((2, 2))):
+        with pytest.raises(ConfigError, match="actions"):
+            env.step(bad)
+    with pytest.raises(ConfigError, match="episodes"):
+        env.reset(options={"episodes": _vector_specs(pair, (1,))})
+    with pytest.raises(ConfigError, match="expert"):
+        RegistrationVectorEnv(2, BatchSettings(labels=True)).reset(
+            options={"episodes": _vector_specs(pair, (1, 2), with_expert=False)})
+    with pytest.raises(ConfigError, match="reset"):
+        RegistrationVectorEnv(1).step(np.zeros((1, 2), dtype=int))

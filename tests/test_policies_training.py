@@ -619,3 +619,48 @@ def test_rollouts_label_and_reward_as_the_environment_does(problems):
             checked += 1
     assert checked == len(result.records) > 10
     assert {r.reward for r in result.records} == {-cfg.eta, cfg.eta}
+
+
+def test_dagger_and_ppo_collect_their_experience_from_the_vector_environment(problems, monkeypatch):
+    """Every training record is a step of artpose.mdp.RegistrationVectorEnv, in the order it was
+    taken: its episode, expert label (of the state before the step), reward and termination are the
+    environment's."""
+    import policies.rl
+    from artpose.mdp import RegistrationVectorEnv
+    from policies.rl import ppo_iteration
+
+    seen, last = [], {}
+    original_reset, original_step = RegistrationVectorEnv.reset, RegistrationVectorEnv.step
+
+    def reset(env, **kwargs):
+        out = original_reset(env, **kwargs)
+        last["info"] = out[1]
+        return out
+
+    def step(env, actions):
+        running, info = np.flatnonzero(~(env.terminated | env.truncated)), last["info"]
+        out = original_step(env, actions)
+        last["info"] = out[4]
+        seen.extend((int(i), tuple(int(v) for v in info["expert_label"][i]) if "expert_label" in info else None,
+                     float(out[1][i]), bool(out[2][i])) for i in running)
+        return out
+
+    monkeypatch.setattr(RegistrationVectorEnv, "reset", reset)
+    monkeypatch.setattr(RegistrationVectorEnv, "step", step)
+    torch.manual_seed(0)
+    cfg = get_config("tiny", rl_episodes=3, max_steps=6)
+    policy = ReaperPolicy(cfg)
+    _, records, _ = collect_round(policy, problems, cfg, 0.5, np.random.default_rng(0), 3)
+    assert len(records) > 3 and [(r.episode, r.label, r.reward, r.done) for r in records] == seen
+    seen.clear()
+    results = []
+
+    def keep(*args, **kwargs):
+        results.append(run_episodes(*args, **kwargs))
+        return results[-1]
+
+    monkeypatch.setattr(policies.rl, "run_episodes", keep)
+    ppo_iteration(policy, torch.optim.Adam(policy.parameters(), lr=cfg.rl_lr), problems, cfg, np.random.default_rng(1))
+    records = results[0].records
+    assert [(r.episode, r.label, r.reward, r.done) for r in records] == seen
+    assert {r.reward for r in records} <= {-cfg.eta, cfg.eta} and len(records) > cfg.rl_episodes
