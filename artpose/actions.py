@@ -1,11 +1,11 @@
-"""The registration MDP's non-gym core: actions, step magnitudes, state, batched chamfer scoring,
-the reward of Eq. 2 and the expert's costs and labels.
+"""The registration MDP's non-gym core: actions, step magnitudes, state, transitions, batched
+chamfer scoring, the reward of Eq. 2 and the expert.
 
-This is the fast part that the greedy agent (:mod:`baselines.greedy`), the learned policy's
-episodes (:mod:`policies`, training and inference) and the gymnasium environment
-(:mod:`artpose.mdp`) all share: each of them moves its state with :func:`apply_action` /
-:func:`apply_actions`, scores transitions with :class:`ChamferReward` and asks the expert through
-:func:`expert_costs` and :func:`head_labels`.
+This is the fast part that the greedy agent (:mod:`baselines.greedy`) and the gymnasium
+environments (:mod:`artpose.mdp`: the one-action environment, and the vector environment in which
+the learned policy trains and runs) share: a step is :func:`transition` (:func:`apply_actions`,
+then :class:`ChamferReward`), and :class:`Expert` labels states (:func:`expert_costs`,
+:func:`head_labels`, :func:`best_action`).
 
 Actions (13): 0-5 rotate about camera +x, -x, +y, -y, +z, -z; 6-11 translate along camera +x, -x,
 +y, -y, +z, -z; 12 ``stop``. A move changes the estimate ``target_T_source`` by a delta applied

@@ -1,9 +1,12 @@
 """Registration as a Markov decision process (paper section 3.2): a gymnasium environment, the
-reward of Eq. 2 and an expert that labels the best action (Eq. 1's imitation targets).
+reward of Eq. 2 and an expert that labels the best action (Eq. 1's imitation targets); and the
+same MDP as a vector environment (:class:`RegistrationVectorEnv`), a batch of episodes whose step
+is the learned policy's, a rotation and / or a translation: the policy's training and inference
+run in it.
 
-The fast non-gym core (actions, magnitudes, state, batched chamfer, the reward's bookkeeping
-:class:`ChamferReward` and the expert's costs and labels) lives in :mod:`artpose.actions`, where
-the learned policy's batched episodes use the same functions; it is re-exported here, so
+The fast non-gym core (actions, magnitudes, state, transitions, batched chamfer, the reward's
+bookkeeping :class:`ChamferReward` and the :class:`Expert`) lives in :mod:`artpose.actions`, where
+both environments and the greedy agent take it from; it is re-exported here, so
 ``from artpose.mdp import candidate_poses, ChamferScorer, step_reward`` works.
 
 - State: the source cloud moved by the current estimate ``target_T_source``, the target cloud,
@@ -13,6 +16,7 @@ the learned policy's batched episodes use the same functions; it is re-exported 
 - Reward (Eq. 2): ``+eta`` when a move lowers the chamfer distance, ``-eta`` when it does not
   (equal counts as not lowering) and on stop; ``eta = 0.5``.
 - Termination: stop at the finest level. Truncation: ``max_steps`` actions.
+- Expert: :class:`Expert` (its rules, labels and soft labels live in :mod:`artpose.actions`).
 
 ``gymnasium.make("artpose/Registration-v0", ...)`` works after ``import artpose.mdp``.
 """

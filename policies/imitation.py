@@ -1,7 +1,9 @@
 """Imitation learning (paper 3.1), DAgger-style.
 
-Each round rolls out episodes in the MDP core where the expert acts with probability ``beta`` and
-the student (argmax of its heads) otherwise; every visited state is labelled by the expert, so
+Each round rolls out episodes in the MDP's vector environment (:class:`artpose.mdp.RegistrationVectorEnv`,
+through :func:`policies.rollout.run_episodes`) where the expert acts with probability ``beta`` and
+the student (argmax of its heads) otherwise; every visited state is labelled by the environment's
+expert (``info["expert_label"]``, ``info["expert_soft"]``), so
 later rounds teach the student to recover from its own mistakes. ``beta`` starts at 1 (pure expert
 trajectories) and decays by ``dagger_beta_decay`` per round. Between rounds the policy is trained
 on minibatches of the labelled states with Eq. 1 (Adam, batch 32, lambda_r 0.3, lambda_t 0.7).

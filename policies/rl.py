@@ -1,9 +1,10 @@
 """Reinforcement learning (paper 3.2): PPO fine-tuning of the imitation policy.
 
-Rollouts sample both heads (the joint log-probability is the sum of the two heads'); the reward is
-Eq. 2 on the chamfer distance (target-to-source, :class:`artpose.actions.ChamferScorer`), scored
-as the environment scores it (:class:`artpose.actions.ChamferReward`): +eta when a step lowers it,
--eta when it does not (a tie included) and on stop (eta 0.5). Advantages by GAE;
+Rollouts sample both heads (the joint log-probability is the sum of the two heads') and step the
+MDP's vector environment (:class:`artpose.mdp.RegistrationVectorEnv`, through
+:func:`policies.rollout.run_episodes`); its reward is Eq. 2 on the chamfer distance
+(target-to-source, :class:`artpose.actions.ChamferScorer`): +eta when a step lowers it, -eta when
+it does not (a tie included) and on stop (eta 0.5). Advantages by GAE;
 the loss is the clipped surrogate + value loss - entropy bonus, plus ``bc_coef`` x Eq. 1 on the
 expert's labels of the visited states, so fine-tuning does not drift from the expert.
 """
