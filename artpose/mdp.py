@@ -325,6 +325,13 @@ class RegistrationEnv(gym.Env):
         """The expert's label for the current state."""
         return self.expert.action(self.state)
 
+    def episode_spec(self) -> "EpisodeSpec":
+        """This episode from its current pose, as an episode of :class:`RegistrationVectorEnv`: its
+        step sizes, pivot, scorer and expert."""
+        if self.state is None:
+            raise ConfigError("episode_spec: expected reset() first")
+        return EpisodeSpec(self.state.target_T_source.copy(), self.steps, self.pivot_source, self.scorer, self.expert)
+
     def candidate_chamfers(self) -> np.ndarray:
         """Chamfer distances (12,) of the 12 moves from the current state, one batched query."""
         return self.scorer(candidate_poses(self.state.target_T_source, self.state.level, self.steps, self.pivot_source))
@@ -419,7 +426,8 @@ class RegistrationVectorEnv(gym.vector.VectorEnv):
         if self.settings.labels and any(e.expert is None for e in episodes):
             raise ConfigError("reset: BatchSettings.labels needs an expert in every EpisodeSpec")
         if any(e.steps.num_levels > self.settings.num_levels for e in episodes):
-            raise ConfigError(f"reset: expected step sizes of at most {self.settings.num_levels} levels (BatchSettings.num_levels)")
+            raise ConfigError(f"reset: expected step sizes of at most {self.settings.num_levels} levels "
+                              "(BatchSettings.num_levels)")
         self.episodes = episodes
         self.states = [RegistrationState(np.asarray(e.init_target_T_source, dtype=float).copy()) for e in episodes]
         self._rewards = [ChamferReward(e.scorer, s.target_T_source, self.settings.eta) if e.scorer is not None else None

@@ -42,6 +42,7 @@ def expert_labels(ctx: EpisodeContext, state: RegistrationState) -> tuple[int, i
     return context_expert(ctx).labels(state)
 
 
-def expert_soft_labels(ctx: EpisodeContext, state: RegistrationState, temperature: float) -> tuple[np.ndarray, np.ndarray]:
+def expert_soft_labels(ctx: EpisodeContext, state: RegistrationState,
+                       temperature: float) -> tuple[np.ndarray, np.ndarray]:
     """Soft labels (7,) per head of the episode's expert at ``state`` (:meth:`artpose.actions.Expert.soft_labels`)."""
     return context_expert(ctx).soft_labels(state, temperature)

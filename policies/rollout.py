@@ -47,10 +47,11 @@ class RolloutSettings:
     keep_trajectories: bool = False
     """keep every episode's poses, the initial one and one after each move."""
     level_budget: int = 0
-    """> 0: after that many moves at one level the agent takes stop (refine) itself, so an episode
-    ends within levels x level_budget steps even where the network keeps moving."""
+    """> 0: after that many moves at one level the environment takes stop (refine) instead, so an
+    episode ends within levels x level_budget steps even where the network keeps moving."""
     soft_temperature: float = 0.0
-    """> 0 (with ``label``): soft labels too (:func:`policies.experts.expert_soft_labels`)."""
+    """> 0 (with ``label`` and ``record``): the expert's soft labels too
+    (:meth:`artpose.actions.Expert.soft_labels`)."""
     source_embedding: str = "current"
     """what the encoder embeds the source at: "current" (the paper's state, and what the policies are
     trained on), its current pose every step; "initial", its initial pose, once per episode like the
@@ -85,6 +86,9 @@ class StepRecord:
 
 @dataclass
 class EpisodeResult:
+    """A batch of episodes as they ended: the final states, the policy steps each took, the records
+    (:attr:`RolloutSettings.record`) and the trajectories (:attr:`RolloutSettings.keep_trajectories`)."""
+
     final: list[RegistrationState]
     steps_taken: list[int]
     records: list[StepRecord] = field(default_factory=list)

@@ -1,4 +1,5 @@
-"""The registration MDP: gymnasium compliance, seeding, reward of Eq. 2, expert, batched chamfer."""
+"""The registration MDP: gymnasium compliance, seeding, reward of Eq. 2, expert, batched chamfer,
+the vector environment."""
 from __future__ import annotations
 
 import gymnasium as gym
@@ -282,14 +283,16 @@ def test_the_expert_and_the_reward_are_the_cores(pair):
 def _vector_specs(pair, seeds, with_expert=True):
     """EpisodeSpecs of the one-action environment's episodes (its scorer, step sizes, pivot and
     expert) after reset(seed) for each seed."""
-    from artpose.mdp import EpisodeSpec
+    from dataclasses import replace
 
     specs = []
     for seed in seeds:
         env = small_env(pair)
         env.reset(seed=seed)
-        specs.append(EpisodeSpec(env.state.target_T_source, env.steps, env.pivot_source, env.scorer,
-                                 env.expert if with_expert else None))
+        spec = env.episode_spec()
+        assert spec.expert is env.expert and spec.scorer is env.scorer and spec.steps is env.steps
+        assert np.array_equal(spec.init_target_T_source, env.state.target_T_source)
+        specs.append(spec if with_expert else replace(spec, expert=None))
     return specs
 
 
@@ -310,7 +313,7 @@ def test_vector_env_steps_the_same_mdp_as_the_one_action_environment(pair):
         for i, (spec, state) in enumerate(zip(specs, states)):
             assert tuple(info["expert_label"][i]) == spec.expert.labels(state)
             soft = spec.expert.soft_labels(state, 0.25)
-            assert np.array_equal(info["expert_soft"][i, 0], soft[0]) and np.array_equal(info["expert_soft"][i, 1], soft[1])
+            assert all(np.array_equal(info["expert_soft"][i, k], soft[k]) for k in (0, 1))
         actions = env.action_space.sample()
         actions[0] = (6, 6)  # stop
         actions[1] = tuple(info["expert_label"][1])
@@ -323,7 +326,8 @@ def test_vector_env_steps_the_same_mdp_as_the_one_action_environment(pair):
             assert reward[i] == rewards[i].step(taken == [STOP], states[i].target_T_source)
         if terminated.any():
             break
-    assert terminated[0] and not terminated[1:].any() and obs["level"][0] == 7  # eight stops: the finest level's ends it
+    # eight stops: the last, at the finest level, ends the first episode
+    assert terminated[0] and not terminated[1:].any() and obs["level"][0] == 7
     assert paired_actions(2, 4) == [2, 10] and paired_actions(6, 0) == [6] and paired_actions(6, 6) == [STOP]
 
 
