@@ -337,7 +337,6 @@ class RegistrationEnv(gym.Env):
         return self.scorer(candidate_poses(self.state.target_T_source, self.state.level, self.steps, self.pivot_source))
 
 
-
 # ---------------------------------------------------------------- a batch of episodes, the policy's steps
 @dataclass
 class EpisodeSpec:
