@@ -439,14 +439,15 @@ class RegistrationVectorEnv(gym.vector.VectorEnv):
         if not self.episodes:
             raise ConfigError("step: expected reset() before step()")
         actions = np.asarray(actions)
-        if actions.shape != (self.num_envs, 2) or actions.dtype.kind not in "iu" or actions.min() < 0 \
-                or actions.max() > NO_MOVE:
+        pairs = actions.tolist()  # plain ints: faster to read one by one than numpy scalars
+        if actions.shape != (self.num_envs, 2) or actions.dtype.kind not in "iu" \
+                or not all(0 <= a <= NO_MOVE for pair in pairs for a in pair):
             raise ConfigError(f"actions: expected ({self.num_envs}, 2) integers in [0, {NO_MOVE}], got "
                               f"{actions.dtype} {actions.shape}")
         rewards, forced = np.zeros(self.num_envs), self._forced()
         for i in np.flatnonzero(~(self.terminated | self.truncated)):
             episode, state = self.episodes[i], self.states[i]
-            taken = [STOP] if forced[i] else paired_actions(int(actions[i, 0]), int(actions[i, 1]))
+            taken = [STOP] if forced[i] else paired_actions(*pairs[i])
             new, rewards[i] = transition(state, taken, episode.steps, episode.pivot_source, self._rewards[i])
             self.moves_at_level[i] = 0 if new.level != state.level else self.moves_at_level[i] + 1
             self.states[i] = new
