@@ -12,7 +12,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from artpose.actions import NO_MOVE
+from artpose.actions import NO_MOVE, paired_actions
 from policies.encoder import shared_mlp
 
 __all__ = ["NONE", "NUM_HEAD_ACTIONS", "STOP_ACTION", "to_mdp_actions", "from_mdp_action",
@@ -25,14 +25,8 @@ NONE = NO_MOVE
 STOP_ACTION = 12
 
 
-def to_mdp_actions(rotation: int, translation: int) -> list[int]:
-    """MDP actions (0-12) of one policy step: [rotation?, translation?], or [12] (stop) when both are none."""
-    actions = []
-    if rotation != NONE:
-        actions.append(int(rotation))
-    if translation != NONE:
-        actions.append(6 + int(translation))
-    return actions or [STOP_ACTION]
+to_mdp_actions = paired_actions
+"""MDP actions (0-12) of one policy step: [rotation?, translation?], or [12] (stop) when both are none."""
 
 
 def from_mdp_action(action: int) -> tuple[int, int]:
