@@ -82,17 +82,21 @@ class AutoConfig:
     """the method of observations that carry ``init_root_pose`` (a refine method)"""
     without_init: Any = _node("method")
     """the method of observations without one (a global method)"""
+    seed: int = 0
+    """seeds both methods"""
 
     def __post_init__(self) -> None:
         if self.with_init is None or self.without_init is None:
             raise ConfigError("AutoConfig: expected two method configurations, with_init and without_init")
         if getattr(self.without_init, "needs_init", False):
             raise ConfigError("AutoConfig: expected a global method (one that needs no init) as without_init")
+        check_number("seed", self.seed, integer=True, low=0)
 
     needs_init = False
 
     def build(self, name: str) -> "AutoMethod":
-        return AutoMethod(self.with_init.build(name), self.without_init.build(name), name)
+        refine, search = (dataclasses.replace(c, seed=self.seed) for c in (self.with_init, self.without_init))
+        return AutoMethod(refine.build(name), search.build(name), name)
 
 
 class AutoMethod:

@@ -50,6 +50,8 @@ def test_the_method_seed_seeds_every_part():
     estimator = get_method("fpfh-ransac+icp", seed=7)
     assert estimator.seed == 7 and estimator.child_solver.seed == 7
     assert estimator.root_registrar.global_registrar.seed == 7
+    auto = get_method("auto", seed=3)
+    assert auto.refine.seed == auto.refine.child_solver.seed == 3 and auto.search.config.seed == 3
 
 
 def test_command_line_values_parse_as_json_or_text():
