@@ -11,7 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from artpose.actions import Expert, RegistrationState
+from artpose.actions import RegistrationState
+from artpose.expert import Expert
 from policies.context import EpisodeContext
 
 __all__ = ["context_expert", "expert_labels", "expert_soft_labels"]

@@ -260,7 +260,8 @@ def test_subsample_keeps_the_rows_subsample_rows_draws(count, n, short):
 def test_the_expert_and_the_reward_are_the_cores(pair):
     """The environment's expert labels and rewards come from artpose.actions (which the learned
     policy's training episodes call too): head_labels / best_action of expert_costs, ChamferReward."""
-    from artpose.actions import ChamferReward, best_action, expert_costs, head_labels
+    from artpose.actions import ChamferReward
+    from artpose.expert import best_action, expert_costs, head_labels
 
     env = small_env(pair)
     env.reset(seed=4)
