@@ -51,7 +51,7 @@ class BatchSettings:
     labels: bool = False
     """``info`` carries the expert's labels of every running episode's state (every episode needs an expert)."""
     soft_temperature: float = 0.0
-    """> 0 (with ``labels``): the expert's soft labels too (:meth:`artpose.actions.Expert.soft_labels`)."""
+    """> 0 (with ``labels``): the expert's soft labels too (:meth:`artpose.expert.Expert.soft_labels`)."""
     num_levels: int = MagnitudeSchedule().num_levels
     """magnitude levels of the episodes' step sizes at most (the observation's ``level`` range)."""
 

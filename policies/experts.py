@@ -1,6 +1,6 @@
 """The expert of imitation learning, as a training episode's context makes it.
 
-The expert itself is the environment's (:class:`artpose.actions.Expert`): it knows the true pose and
+The expert itself is the environment's (:class:`artpose.expert.Expert`): it knows the true pose and
 labels, per head, the primitive whose candidate pose is nearest the truth (mean displacement of the
 encoder's source points), or none when no primitive of that kind gets closer. A training config
 may choose its other rules: 'plane' measures only the displacement of the visible source points
@@ -45,5 +45,5 @@ def expert_labels(ctx: EpisodeContext, state: RegistrationState) -> tuple[int, i
 
 def expert_soft_labels(ctx: EpisodeContext, state: RegistrationState,
                        temperature: float) -> tuple[np.ndarray, np.ndarray]:
-    """Soft labels (7,) per head of the episode's expert at ``state`` (:meth:`artpose.actions.Expert.soft_labels`)."""
+    """Soft labels (7,) per head of the episode's expert at ``state`` (:meth:`artpose.expert.Expert.soft_labels`)."""
     return context_expert(ctx).soft_labels(state, temperature)

@@ -51,7 +51,7 @@ class RolloutSettings:
     episode ends within levels x level_budget steps even where the network keeps moving."""
     soft_temperature: float = 0.0
     """> 0 (with ``label`` and ``record``): the expert's soft labels too
-    (:meth:`artpose.actions.Expert.soft_labels`)."""
+    (:meth:`artpose.expert.Expert.soft_labels`)."""
     source_embedding: str = "current"
     """what the encoder embeds the source at: "current" (the paper's state, and what the policies are
     trained on), its current pose every step; "initial", its initial pose, once per episode like the
