@@ -24,6 +24,8 @@ __all__ = ["leaves", "as_field_value", "apply_overrides", "parse_value", "parse_
 
 MANAGED = ("name", "seed")
 """fields of nested nodes set by the method itself, not by overrides"""
+# a field with ``metadata={"config": False}`` is left out of the configuration: a knob of the class
+# for code that builds it itself, not a method setting
 
 
 def _is_node(value: Any) -> bool:
@@ -31,7 +33,8 @@ def _is_node(value: Any) -> bool:
 
 
 def _fields(node: Any, top: bool) -> list[dataclasses.Field]:
-    return [f for f in dataclasses.fields(node) if f.init and (top or f.name not in MANAGED)]
+    return [f for f in dataclasses.fields(node)
+            if f.init and f.metadata.get("config", True) and (top or f.name not in MANAGED)]
 
 
 def leaves(config: Any, prefix: str = "", top: bool = True) -> Iterator[tuple[str, Any, Any]]:

@@ -28,7 +28,9 @@ class _CheckedByBuilding:
 
 @dataclass(frozen=True)
 class IcpConfig(_CheckedByBuilding):
-    """Open3D ICP from the init (:class:`baselines.icp.Open3DICP`)."""
+    """Open3D ICP from the init (:class:`baselines.icp.Open3DICP`; its ``direction`` and
+    ``restart_deg`` options, experiments that never became defaults, are left to code that builds
+    the registrar itself)."""
 
     variant: str = "point-to-plane"
     """"point-to-plane" (model normals from ``normal_neighbours`` nearest points) or "point-to-point"."""
@@ -44,14 +46,10 @@ class IcpConfig(_CheckedByBuilding):
     """... and moved it less than this fraction of the scale."""
     normal_neighbours: int = 20
     """nearest points of each model normal estimate (point-to-plane)."""
-    direction: str = "target-to-source"
-    """correspondences from each observed point to the model ("target-to-source") or back."""
     max_points: int | None = 1024
     """observed points used at most (even stride); none keeps all."""
     divergence_ratio: float | None = 1.1
     """a final pose whose chamfer exceeds this times the best visited one is replaced by it; none: off."""
-    restart_deg: float | None = None
-    """a run that did not converge restarts from six starts turned by +-this angle (degrees); none: off."""
 
     needs_init: ClassVar[bool] = True
 
@@ -63,7 +61,8 @@ class IcpConfig(_CheckedByBuilding):
 
 @dataclass(frozen=True)
 class KissConfig(_CheckedByBuilding):
-    """KISS-ICP's registration from the init (:class:`baselines.kiss.KissICPRegistrar`)."""
+    """KISS-ICP's registration from the init (:class:`baselines.kiss.KissICPRegistrar`; its
+    ``direction`` option is left to code that builds the registrar itself)."""
 
     scale: float | None = None
     """object size in metres that voxels are relative to; none: the source cloud's diagonal."""
@@ -81,8 +80,6 @@ class KissConfig(_CheckedByBuilding):
     """KISS-ICP's threads."""
     frame_voxel: float = 1.0
     """voxel of the observed frame's downsampling, relative to the stage's voxel."""
-    direction: str = "target-to-source"
-    """the map is made of the model ("target-to-source") or of the observed points."""
 
     needs_init: ClassVar[bool] = True
 
@@ -94,19 +91,17 @@ class KissConfig(_CheckedByBuilding):
 
 @dataclass(frozen=True)
 class GreedyConfig(_CheckedByBuilding):
-    """Greedy chamfer descent over the MDP's 12 moves (:class:`baselines.greedy.GreedyAgent`)."""
+    """Greedy chamfer descent over the MDP's 12 moves (:class:`baselines.greedy.GreedyAgent`; its
+    two-sided and exact-distance scorers, experiments that never became defaults, are left to code
+    that builds the agent itself, as benchmarks/bench_greedy.py does)."""
 
     max_steps: int = 400
     """moves at most; running out gives converged false."""
-    chamfer_mode: str = "target-to-source"
-    """the descended cost: "target-to-source" (minimal at the true pose of a partial view) or "two-sided"."""
     num_points: int | tuple[int, ...] | None = None
     """observed points scored per candidate move, one count or one per magnitude level; none: 256 on
     the coarse half of the levels, 1024 on the fine half."""
     max_source_points: int = 4096
     """model points in the nearest-neighbour structure."""
-    distance: str = "field"
-    """"field" (a distance field, target-to-source only) or "exact" (KD-tree)."""
     field_resolution: tuple[float, ...] | None = None
     """voxels per scale of the distance field, one per level (0: exact at that level); none: 16 on
     the first two levels, 32 after."""

@@ -104,3 +104,13 @@ def test_auto_uses_the_refine_method_with_an_init_and_the_global_one_without(qui
     auto.estimate(quirks_model, Observation(points, np.zeros(4, int), ["base"], np.eye(4)))
     auto.estimate(quirks_model, Observation(points, np.zeros(4, int), ["base"], None))
     assert calls == ["refine", "search"]
+
+
+def test_experiments_that_never_became_defaults_are_not_method_settings():
+    """ICP's and KISS-ICP's direction, ICP's restarts, the greedy agent's two-sided and exact scorers and
+    the energy's visible-only term stay options of their classes, not keys of a method."""
+    for method, key in (("icp+gtsam", "direction"), ("icp+gtsam", "restart_deg"), ("kiss-icp+gtsam", "direction"),
+                        ("greedy+gtsam", "chamfer_mode"), ("greedy+gtsam", "distance"), ("icp+energy", "visible_only")):
+        assert key not in {k.rsplit(".", 1)[-1] for k, _, _ in leaves(method_config(method))}
+        with pytest.raises(ConfigError, match=f"unknown '{key}'"):
+            get_method(method, **{key: None})

@@ -11,7 +11,7 @@ GTSAM solver does), or at its prior state; a geometry-less helper part is scored
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.optimize import minimize_scalar
@@ -61,7 +61,7 @@ class EnergySolver:
     scan_states: int = 36
     xatol: float = 1e-2
     refine_minima: int = 2
-    visible_only: bool = False
+    visible_only: bool = field(default=False, metadata={"config": False})  # not the paper's energy; off in every method
     free_space: bool = True
     seed: int = 0
     name: str = "energy"
