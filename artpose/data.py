@@ -18,7 +18,7 @@ import tempfile
 import zlib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import lru_cache, partial
 from pathlib import Path
 from typing import Any
 
@@ -30,6 +30,7 @@ from artpose.observation import GroundTruth, Observation, atomic_write_text, loa
 from artpose.render import Camera, RaycastScene, RenderNoise, render, sample_viewpoint
 
 __all__ = ["SPLITS", "MANIFEST", "MANIFEST_VERSION", "Case", "split_counts", "make_split", "load_manifest", "load_split",
+           "PlannedInstance", "RenderSettings", "write_benchmark", "check_settings",
            "summarise_split", "format_summary", "write_preview"]
 
 log = logging.getLogger(__name__)
@@ -166,6 +167,13 @@ def _check_settings(instances, views, seed, max_points, view_ranges: dict[str, A
     """ConfigError for a generation setting out of range, raised before anything is written;
     returns the split counts."""
     counts = split_counts(instances)
+    check_settings(views, seed, max_points, view_ranges)
+    return counts
+
+
+def check_settings(views, seed, max_points, view_ranges: dict[str, Any]) -> None:
+    """ConfigError for a rendering setting out of range (views per instance, seed, points per view,
+    the viewpoint ranges of :class:`RenderSettings`), raised before anything is written."""
     if views < 1:
         raise ConfigError(f"views: expected at least 1 per instance, got {views}")
     if not isinstance(seed, numbers.Integral) or seed < 0:
@@ -181,21 +189,17 @@ def _check_settings(instances, views, seed, max_points, view_ranges: dict[str, A
             raise ConfigError(f"{name}: expected finite (low, high) with low <= high, got {tuple(values)}")
     if float(view_ranges["distance_range"][0]) <= 0:
         raise ConfigError(f"distance_range: expected positive distances, got {tuple(view_ranges['distance_range'])}")
-    return counts
 
 
-def _remove_temporaries(out: Path, categories: Sequence[str], instances: int, views: int,
-                        counts: tuple[int, int, int]) -> None:
+def _remove_temporaries(out: Path, instances: Sequence["PlannedInstance"], views: int) -> None:
     """Remove what an interrupted run of this writer left half-written, so a resumed folder ends up
     as an uninterrupted run's: temporary instance folders (``models/.<instance>.XXXX``) and
     temporary files (``.<file>.XXXX.tmp``) of the manifest, the settings and the cases' files."""
     expected = {out: {MANIFEST, PARTIAL}}
-    for category in categories:
-        for index in range(instances):
-            name = f"{category}_{index:03d}"
-            expected.setdefault(out / "models", set()).add(name)
-            expected.setdefault(out / _instance_split(index, counts), set()).update(
-                f"{name}_v{view:02d}{ext}" for view in range(views) for ext in (".npz", ".gt.json"))
+    for instance in instances:
+        expected.setdefault(out / "models", set()).add(instance.name)
+        expected.setdefault(out / instance.split, set()).update(
+            f"{instance.name}_v{view:02d}{ext}" for view in range(views) for ext in (".npz", ".gt.json"))
     for folder, names in expected.items():
         if not folder.is_dir():
             continue
@@ -226,18 +230,19 @@ def _dumps(data: Any) -> str:
     return json.dumps(data, indent=1, sort_keys=True) + "\n"
 
 
-def _make_model(factory: InstanceFactory, category: str, seed: int, models_dir: Path, name: str) -> Path:
-    """The instance folder ``models_dir/name``, generated into a temporary folder and renamed into
-    place so an interrupted run never leaves half a model behind; kept when already there."""
+def _make_model(write: Callable[[Path], Path], models_dir: Path, name: str) -> Path:
+    """The instance folder ``models_dir/name``, written by ``write(temporary folder)`` (which returns
+    the folder it wrote) into a temporary folder and renamed into place so an interrupted run never
+    leaves half a model behind; kept when already there."""
     final = models_dir / name
     if (final / "mobility.urdf").is_file():
         return final
     models_dir.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{name}.", dir=models_dir))
     try:
-        made = Path(factory(category, seed, tmp))
+        made = Path(write(tmp))
         if not (made / "mobility.urdf").is_file():
-            raise DataError(f"instance factory for {category!r}: expected a folder with mobility.urdf, got {made}")
+            raise DataError(f"instance {name!r}: expected its writer to make a folder with mobility.urdf, got {made}")
         if final.exists():
             shutil.rmtree(final)
         os.replace(made, final)
@@ -296,8 +301,7 @@ def _finished_manifest(out: Path, config: dict[str, Any]) -> dict[str, Any]:
     return existing
 
 
-def _start_or_resume(out: Path, config: dict[str, Any], categories: Sequence[str], instances: int, views: int,
-                     counts: tuple[int, int, int]) -> None:
+def _start_or_resume(out: Path, config: dict[str, Any], instances: Sequence["PlannedInstance"], views: int) -> None:
     """Mark ``out`` as an unfinished benchmark made with ``config``: a new one in an empty or
     missing folder, or the resume of one made with the same settings (its temporaries removed)."""
     partial_path = out / PARTIAL
@@ -305,7 +309,7 @@ def _start_or_resume(out: Path, config: dict[str, Any], categories: Sequence[str
         if json.loads(partial_path.read_text()) != config:
             raise OutputError(f"{out}: holds an unfinished benchmark made with other settings; expected the same "
                               "settings to resume it (choose another --out)")
-        _remove_temporaries(out, categories, instances, views, counts)
+        _remove_temporaries(out, instances, views)
     elif out.is_dir() and any(out.iterdir()):
         raise OutputError(f"{out}: expected an empty or missing folder for a new benchmark, it holds other files")
     atomic_write_text(partial_path, _dumps(config))
@@ -337,47 +341,87 @@ def make_split(
     categories, instance_factory = _checked_categories(categories, instance_factory)
     view_ranges = {"distance_range": distance_range, "elevation_range": elevation_range, "azimuth_range": azimuth_range}
     counts = _check_settings(instances, views, seed, max_points, view_ranges)
-    out = Path(out)
     config = _make_config(categories, instances, views, seed, max_points, camera, noise, distance_range,
                           elevation_range, azimuth_range)
+    planned = []
+    for category in categories:
+        for index in range(instances):
+            instance_seed = int(_seed_sequence(seed, category, index).generate_state(1)[0])
+            write = partial(instance_factory, category, instance_seed)
+            planned.append(PlannedInstance(f"{category}_{index:03d}", category, _instance_split(index, counts), index,
+                                           write, {"instance_seed": instance_seed}))
+    settings = RenderSettings(camera, noise, max_points, view_ranges)
+    return write_benchmark(out, config, planned, views, seed, settings, progress)
+
+
+@dataclass(frozen=True)
+class PlannedInstance:
+    """One instance of a benchmark to write: its folder name under ``models/`` (also the prefix of
+    its case ids), category, split, the index that keys its views' random generators (with the seed
+    and the category), the function that writes its PartNet-Mobility folder into a temporary folder
+    given (returning the folder written) and extra ground-truth meta of its cases."""
+
+    name: str
+    category: str
+    split: str
+    key: int
+    write: Callable[[Path], Path]
+    meta: dict[str, Any]
+
+
+@dataclass(frozen=True)
+class RenderSettings:
+    """How every view is rendered: the camera, the sensor noise, the most points kept, and the
+    viewpoint ranges (``distance_range`` in diagonals, ``elevation_range`` / ``azimuth_range`` in
+    degrees) of :func:`artpose.render.sample_viewpoint`."""
+
+    camera: Camera
+    noise: RenderNoise
+    max_points: int
+    view_ranges: dict[str, tuple[float, float]]
+
+
+def write_benchmark(out: str | Path, config: dict[str, Any], instances: Sequence[PlannedInstance], views: int,
+                    seed: int, settings: RenderSettings, progress: Progress = _no_progress) -> dict[str, Any]:
+    """Write the benchmark folder ``out`` of ``instances`` (each seen from ``views`` viewpoints, each
+    view at its own joint state drawn uniformly over every joint's range) and return its manifest,
+    which records ``config``. Resumable: finished models and cases are kept, the manifest is written
+    last; a folder made with another ``config`` is refused."""
+    out = Path(out)
     manifest_path, partial_path = out / MANIFEST, out / PARTIAL
     if manifest_path.is_file():
         return _finished_manifest(out, config)
-    _start_or_resume(out, config, categories, instances, views, counts)
-
-    total, done, entries = len(categories) * instances * views, 0, []
-    for category in categories:
-        for index in range(instances):
-            name = f"{category}_{index:03d}"
-            split = _instance_split(index, counts)
-            instance_seed = int(_seed_sequence(seed, category, index).generate_state(1)[0])
-            model_dir = _make_model(instance_factory, category, instance_seed, out / "models", name)
-            model = None
-            for view in range(views):
-                case_id = f"{name}_v{view:02d}"
-                observation_path = out / split / f"{case_id}.npz"
-                gt_path = out / split / f"{case_id}.gt.json"
-                entries.append({
-                    "id": case_id, "split": split, "category": category, "instance": name,
-                    "model": model_dir.relative_to(out).as_posix(),
-                    "observation": observation_path.relative_to(out).as_posix(),
-                    "ground_truth": gt_path.relative_to(out).as_posix(),
-                })
-                if not (observation_path.is_file() and gt_path.is_file()):  # ground truth is written last
-                    model = model or _load_model_cached(str(model_dir))
-                    rng = np.random.default_rng(_seed_sequence(seed, category, index, view))
-                    meta = {"case": case_id, "category": category, "instance": name, "split": split, "view": view,
-                            "instance_seed": instance_seed}
-                    rendered = _render_case(model, rng, camera, noise, max_points, view_ranges, meta)
-                    rendered.ground_truth.meta.update(_part_meta(model, rendered.ground_truth.meta["visible_points"]))
-                    rendered.observation.save(observation_path)
-                    rendered.ground_truth.save(gt_path)
-                done += 1
-                progress(done, total, case_id)
+    _start_or_resume(out, config, instances, views)
+    total, done, entries = len(instances) * views, 0, []
+    for instance in instances:
+        model_dir = _make_model(instance.write, out / "models", instance.name)
+        model = None
+        for view in range(views):
+            case_id = f"{instance.name}_v{view:02d}"
+            observation_path = out / instance.split / f"{case_id}.npz"
+            gt_path = out / instance.split / f"{case_id}.gt.json"
+            entries.append({
+                "id": case_id, "split": instance.split, "category": instance.category, "instance": instance.name,
+                "model": model_dir.relative_to(out).as_posix(),
+                "observation": observation_path.relative_to(out).as_posix(),
+                "ground_truth": gt_path.relative_to(out).as_posix(),
+            })
+            if not (observation_path.is_file() and gt_path.is_file()):  # ground truth is written last
+                model = model or _load_model_cached(str(model_dir))
+                rng = np.random.default_rng(_seed_sequence(seed, instance.category, instance.key, view))
+                meta = {"case": case_id, "category": instance.category, "instance": instance.name,
+                        "split": instance.split, "view": view, **instance.meta}
+                rendered = _render_case(model, rng, settings.camera, settings.noise, settings.max_points,
+                                        settings.view_ranges, meta)
+                rendered.ground_truth.meta.update(_part_meta(model, rendered.ground_truth.meta["visible_points"]))
+                rendered.observation.save(observation_path)
+                rendered.ground_truth.save(gt_path)
+            done += 1
+            progress(done, total, case_id)
     manifest = {"version": MANIFEST_VERSION, "seed": int(seed), "config": config, "cases": entries}
     atomic_write_text(manifest_path, _dumps(manifest))
     partial_path.unlink(missing_ok=True)
-    log.info("%s: %d cases of %d categories", out, len(entries), len(categories))
+    log.info("%s: %d cases of %d categories", out, len(entries), len({i.category for i in instances}))
     return manifest
 
 
