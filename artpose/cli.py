@@ -160,9 +160,12 @@ def estimate_cmd(
 
 
 # ---- data (artpose.data, artpose.render)
-@data_app.command("make")
+@data_app.command("make", context_settings={"allow_extra_args": True})
 def data_make_cmd(
+    ctx: typer.Context,
     out: Path = typer.Option(..., "--out", help="Folder to write the benchmark into (resumed when unfinished)."),
+    models: Optional[list[Path]] = typer.Option(None, "--models", help="Your own objects instead of procedural ones: PartNet-Mobility folders, .urdf files or folders of them (--models A B C)."),
+    split_file: Optional[Path] = typer.Option(None, "--split-file", help="With --models: JSON split -> list of folder names (default: split by the seed)."),
     categories: Optional[list[str]] = typer.Option(None, "--categories", help="Categories (repeat or comma-separate); default all."),
     instances: int = typer.Option(8, "--instances", help="Instances per category (split train/val/test by instance)."),
     views: int = typer.Option(3, "--views", help="Views per instance, each at its own joint state."),
@@ -176,14 +179,28 @@ def data_make_cmd(
     from dataclasses import replace
 
     from artpose.data import make_split
+    from artpose.errors import ConfigError
+    from artpose.model_split import make_model_split
     from artpose.render import RenderNoise
 
+    extra = [Path(arg) for arg in ctx.args]
+    if extra and not models:
+        raise ConfigError(f"unexpected arguments {ctx.args}: expected options only (model paths follow --models)")
+    if models and categories:
+        raise ConfigError("--categories: expected either --models (your objects) or --categories (procedural ones)")
+    if split_file is not None and not models:
+        raise ConfigError("--split-file: expected --models too (it splits your objects)")
     names = [c.strip() for text in categories for c in text.split(",") if c.strip()] if categories else None
     with _progress("data make", "case") as bar:
         noise = replace(RenderNoise.default(), depth_sigma_diag=depth_noise_diag, depth_sigma_m=depth_noise_m,
                         depth_sigma_z2=depth_noise_z2)
-        manifest = make_split(out, names, instances, views, seed, max_points=max_points, noise=noise,
-                              progress=lambda done, total, case_id: bar(done, total))
+        on_case = lambda done, total, case_id: bar(done, total)  # noqa: E731
+        if models:
+            manifest = make_model_split(out, [*models, *extra], views, seed, split_file, max_points=max_points,
+                                        noise=noise, progress=on_case)
+        else:
+            manifest = make_split(out, names, instances, views, seed, max_points=max_points, noise=noise,
+                                  progress=on_case)
     splits = {s: sum(c["split"] == s for c in manifest["cases"]) for s in ("train", "val", "test")}
     typer.echo(f"{out}: {len(manifest['cases'])} cases ({', '.join(f'{k} {v}' for k, v in splits.items())}) "
                f"of {len(manifest['config']['categories'])} categories")

@@ -30,7 +30,8 @@ from artpose.observation import GroundTruth, Observation, atomic_write_text, loa
 from artpose.render import Camera, RaycastScene, RenderNoise, render, sample_viewpoint
 
 __all__ = ["SPLITS", "MANIFEST", "MANIFEST_VERSION", "Case", "split_counts", "make_split", "load_manifest", "load_split",
-           "PlannedInstance", "RenderSettings", "write_benchmark", "check_settings",
+           "PlannedInstance", "RenderSettings", "write_benchmark", "check_settings", "instance_split", "seed_sequence",
+           "no_progress",
            "summarise_split", "format_summary", "write_preview"]
 
 log = logging.getLogger(__name__)
@@ -45,7 +46,7 @@ InstanceFactory = Callable[[str, int, Path], Path]
 Progress = Callable[[int, int, str], None]
 
 
-def _no_progress(done: int, total: int, case_id: str) -> None:
+def no_progress(done: int, total: int, case_id: str) -> None:
     """The null progress callback."""
 
 
@@ -151,14 +152,16 @@ def split_counts(instances: int) -> tuple[int, int, int]:
     return instances - n_test - n_val, n_val, n_test
 
 
-def _instance_split(index: int, counts: tuple[int, int, int]) -> str:
+def instance_split(index: int, counts: tuple[int, int, int]) -> str:
     """Instances 0.. go to test first, then val, then train, so test instances stay the same when
     more instances are asked for."""
     _, n_val, n_test = counts
     return "test" if index < n_test else "val" if index < n_test + n_val else "train"
 
 
-def _seed_sequence(seed: int, category: str, *indices: int) -> np.random.SeedSequence:
+def seed_sequence(seed: int, category: str, *indices: int) -> np.random.SeedSequence:
+    """The seed sequence of one generator of a benchmark: keyed by the seed, the category's name and
+    the indices (an instance's, a view's)."""
     # crc32 of the name: stable across processes (Python's hash is salted) and category subsets
     return np.random.SeedSequence([int(seed), zlib.crc32(category.encode()), *indices])
 
@@ -328,7 +331,7 @@ def make_split(
     distance_range: tuple[float, float] = (1.5, 2.5),
     elevation_range: tuple[float, float] = (10.0, 60.0),
     azimuth_range: tuple[float, float] = (0.0, 360.0),
-    progress: Progress = _no_progress,
+    progress: Progress = no_progress,
     instance_factory: InstanceFactory | None = None,
 ) -> dict[str, Any]:
     """Generate a benchmark folder at ``out`` and return its manifest.
@@ -346,9 +349,9 @@ def make_split(
     planned = []
     for category in categories:
         for index in range(instances):
-            instance_seed = int(_seed_sequence(seed, category, index).generate_state(1)[0])
+            instance_seed = int(seed_sequence(seed, category, index).generate_state(1)[0])
             write = partial(instance_factory, category, instance_seed)
-            planned.append(PlannedInstance(f"{category}_{index:03d}", category, _instance_split(index, counts), index,
+            planned.append(PlannedInstance(f"{category}_{index:03d}", category, instance_split(index, counts), index,
                                            write, {"instance_seed": instance_seed}))
     settings = RenderSettings(camera, noise, max_points, view_ranges)
     return write_benchmark(out, config, planned, views, seed, settings, progress)
@@ -382,7 +385,7 @@ class RenderSettings:
 
 
 def write_benchmark(out: str | Path, config: dict[str, Any], instances: Sequence[PlannedInstance], views: int,
-                    seed: int, settings: RenderSettings, progress: Progress = _no_progress) -> dict[str, Any]:
+                    seed: int, settings: RenderSettings, progress: Progress = no_progress) -> dict[str, Any]:
     """Write the benchmark folder ``out`` of ``instances`` (each seen from ``views`` viewpoints, each
     view at its own joint state drawn uniformly over every joint's range) and return its manifest,
     which records ``config``. Resumable: finished models and cases are kept, the manifest is written
@@ -408,7 +411,7 @@ def write_benchmark(out: str | Path, config: dict[str, Any], instances: Sequence
             })
             if not (observation_path.is_file() and gt_path.is_file()):  # ground truth is written last
                 model = model or _load_model_cached(str(model_dir))
-                rng = np.random.default_rng(_seed_sequence(seed, instance.category, instance.key, view))
+                rng = np.random.default_rng(seed_sequence(seed, instance.category, instance.key, view))
                 meta = {"case": case_id, "category": instance.category, "instance": instance.name,
                         "split": instance.split, "view": view, **instance.meta}
                 rendered = _render_case(model, rng, settings.camera, settings.noise, settings.max_points,

@@ -22,7 +22,7 @@ from artpose.errors import ModelError
 from artpose.geometry import make_pose, rpy_to_matrix
 from artpose.model import ArticulatedObject, Joint, JointType, Link, Mesh
 
-__all__ = ["load_model", "load_urdf", "read_mesh", "resolve_urdf_path"]
+__all__ = ["load_model", "load_urdf", "read_mesh", "resolve_mesh_path", "resolve_urdf_path"]
 
 log = logging.getLogger(__name__)
 
@@ -82,7 +82,7 @@ def _origin(element: ET.Element | None, what: str) -> np.ndarray:
     return make_pose(rpy_to_matrix(rpy), xyz)
 
 
-def _resolve_mesh_path(filename: str, urdf_dir: Path) -> Path:
+def resolve_mesh_path(filename: str, urdf_dir: Path) -> Path:
     """The mesh file a URDF names: relative to the URDF's folder, ``package://`` (also in the ROS layout)
     or ``file://``; names padded with spaces, written with Windows backslashes or percent-escaped (as
     URIs are) are tried in their plain form too, after the name as written."""
@@ -376,7 +376,7 @@ def _element_mesh(element: ET.Element, name: str, what: str, urdf_dir: Path) -> 
     scale = _floats(scale_text, 3, f"link {name!r} mesh scale", (1.0, 1.0, 1.0))
     if np.any(scale == 0):
         raise ModelError(f"link {name!r} mesh scale: expected 3 finite non-zero numbers, got {scale_text!r}")
-    mesh = read_mesh(_resolve_mesh_path(filename, urdf_dir))
+    mesh = read_mesh(resolve_mesh_path(filename, urdf_dir))
     faces = mesh.faces
     if np.linalg.det(link_T_element[:3, :3] * scale) < 0:
         faces = faces[:, ::-1]  # a mirroring scale turns the surface inside out: wind it back outwards
