@@ -33,7 +33,7 @@ from artpose.data import (SPLITS, PlannedInstance, Progress, RenderSettings, che
 from artpose.errors import ArtposeError, DataError
 from artpose.render import Camera, RenderNoise
 
-__all__ = ["SourceModel", "find_models", "assign_splits", "copy_model", "camera_for", "make_model_split"]
+__all__ = ["SourceModel", "find_models", "assign_splits", "model_files", "copy_model", "camera_for", "make_model_split"]
 
 log = logging.getLogger(__name__)
 
@@ -165,27 +165,34 @@ def _link_or_copy(source: Path, target: Path) -> None:
         shutil.copy2(source, target)
 
 
-def copy_model(urdf: Path, out: Path) -> Path:
-    """Copy the model of ``urdf`` into the new folder ``out`` (hard links where possible): the URDF
-    as ``mobility.urdf``, the side files present, and every mesh it names at its path relative to
-    the URDF's folder. Returns ``out``. DataError for a mesh outside the URDF's folder."""
+def model_files(urdf: Path) -> dict[Path, Path]:
+    """{source file: its path in a copy of the model's folder} of what the model is read from: the
+    URDF (as ``mobility.urdf``), the side files present and every mesh it names, at its path relative
+    to the URDF's folder. DataError for a mesh outside that folder."""
     root = urdf.parent.resolve()
-    files = {urdf: out / "mobility.urdf"}
-    files.update({root / name: out / name for name in SIDE_FILES if (root / name).is_file()})
+    files = {urdf: Path("mobility.urdf")}
+    files.update({root / name: Path(name) for name in SIDE_FILES if (root / name).is_file()})
     for mesh in _mesh_files(urdf):
         try:
-            files[mesh] = out / mesh.resolve().relative_to(root)
+            files[mesh] = mesh.resolve().relative_to(root)
         except ValueError:
             raise DataError(f"{urdf}: expected every mesh inside the URDF's folder {root}, {mesh} is outside "
                             "(give a folder that holds the model and its meshes)") from None
-    for source, target in files.items():
-        _link_or_copy(source, target)
+    return files
+
+
+def copy_model(urdf: Path, out: Path) -> Path:
+    """Copy the model of ``urdf`` (:func:`model_files`) into the new folder ``out``, as hard links
+    where the file system allows. Returns ``out``."""
+    for source, relative in model_files(urdf).items():
+        _link_or_copy(source, out / relative)
     return out
 
 
 def _checked_model(model: SourceModel) -> dict[str, Any]:
     """The source record of a model (absolute path, SHA-256 of its URDF, category), after loading
-    it once: a model the reader refuses is refused here, naming its file."""
+    it once and listing its files: a model the reader refuses, or with a mesh outside its folder,
+    is refused here (before anything is written), naming its file."""
     from artpose.urdf import load_model
 
     try:
@@ -193,6 +200,7 @@ def _checked_model(model: SourceModel) -> dict[str, Any]:
     except ArtposeError as exc:
         message = str(exc) if str(model.urdf) in str(exc) else f"{model.urdf}: {exc}"
         raise DataError(message) from None
+    model_files(model.urdf)
     digest = hashlib.sha256(model.urdf.read_bytes()).hexdigest()
     return {"source": str(model.urdf), "urdf_sha256": digest, "category": model.category}
 
