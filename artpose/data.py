@@ -217,15 +217,10 @@ def _remove_temporaries(out: Path, instances: Sequence["PlannedInstance"], views
                 path.unlink(missing_ok=True)
 
 
-def _make_config(categories, instances, views, seed, max_points, camera, noise, distance_range,
-                 elevation_range, azimuth_range) -> dict[str, Any]:
+def _make_config(categories, instances, views, seed, settings: "RenderSettings") -> dict[str, Any]:
     return {
         "categories": list(categories), "instances_per_category": int(instances), "views_per_instance": int(views),
-        "seed": int(seed), "max_points": int(max_points), "camera": camera.to_json(), "noise": noise.to_json(),
-        "distance_range_diag": [float(v) for v in distance_range],
-        "elevation_range_deg": [float(v) for v in elevation_range],
-        "azimuth_range_deg": [float(v) for v in azimuth_range],
-        "split_counts": dict(zip(SPLITS, split_counts(instances))),
+        "seed": int(seed), **settings.to_json(), "split_counts": dict(zip(SPLITS, split_counts(instances))),
     }
 
 
@@ -344,8 +339,8 @@ def make_split(
     categories, instance_factory = _checked_categories(categories, instance_factory)
     view_ranges = {"distance_range": distance_range, "elevation_range": elevation_range, "azimuth_range": azimuth_range}
     counts = _check_settings(instances, views, seed, max_points, view_ranges)
-    config = _make_config(categories, instances, views, seed, max_points, camera, noise, distance_range,
-                          elevation_range, azimuth_range)
+    settings = RenderSettings(camera, noise, max_points, view_ranges)
+    config = _make_config(categories, instances, views, seed, settings)
     planned = []
     for category in categories:
         for index in range(instances):
@@ -353,7 +348,6 @@ def make_split(
             write = partial(instance_factory, category, instance_seed)
             planned.append(PlannedInstance(f"{category}_{index:03d}", category, instance_split(index, counts), index,
                                            write, {"instance_seed": instance_seed}))
-    settings = RenderSettings(camera, noise, max_points, view_ranges)
     return write_benchmark(out, config, planned, views, seed, settings, progress)
 
 
@@ -382,6 +376,14 @@ class RenderSettings:
     noise: RenderNoise
     max_points: int
     view_ranges: dict[str, tuple[float, float]]
+
+    def to_json(self) -> dict[str, Any]:
+        """The settings as a manifest records them."""
+        ranges = self.view_ranges
+        return {"max_points": int(self.max_points), "camera": self.camera.to_json(), "noise": self.noise.to_json(),
+                "distance_range_diag": [float(v) for v in ranges["distance_range"]],
+                "elevation_range_deg": [float(v) for v in ranges["elevation_range"]],
+                "azimuth_range_deg": [float(v) for v in ranges["azimuth_range"]]}
 
 
 def write_benchmark(out: str | Path, config: dict[str, Any], instances: Sequence[PlannedInstance], views: int,

@@ -232,18 +232,12 @@ def make_model_split(
     split_of = assign_splits(found, seed, split_file)
     chosen = [m for m in found if m.name in split_of]
     sources = {m.name: {**_checked_model(m), "split": split_of[m.name]} for m in chosen}
-    config = {
-        "categories": sorted({m.category for m in chosen}), "views_per_instance": int(views), "seed": int(seed),
-        "max_points": int(max_points), "camera": camera.to_json(), "noise": noise.to_json(),
-        "distance_range_diag": [float(v) for v in distance_range],
-        "elevation_range_deg": [float(v) for v in elevation_range],
-        "azimuth_range_deg": [float(v) for v in azimuth_range],
-        "split_file": str(Path(split_file).absolute()) if split_file is not None else None,
-        "sources": sources,
-    }
+    settings = RenderSettings(camera, noise, max_points, view_ranges)
+    config = {"categories": sorted({m.category for m in chosen}), "views_per_instance": int(views), "seed": int(seed),
+              **settings.to_json(), "sources": sources,
+              "split_file": str(Path(split_file).absolute()) if split_file is not None else None}
     planned = [PlannedInstance(m.name, m.category, split_of[m.name], zlib.crc32(m.name.encode()),
                                partial(_copy_into, m.urdf), {}) for m in chosen]
-    settings = RenderSettings(camera, noise, max_points, view_ranges)
     return write_benchmark(out, config, planned, views, seed, settings, progress)
 
 
