@@ -76,10 +76,14 @@ def _models_at(path: Path) -> list[SourceModel]:
         raise DataError(f"{path}: expected a .urdf file, a PartNet-Mobility folder or a folder of them, found nothing")
     if (path / "mobility.urdf").is_file():
         return [SourceModel(path.name, _category(path / "mobility.urdf", False), path / "mobility.urdf")]
+    folders = [d for d in sorted(path.iterdir()) if d.is_dir() and not d.name.startswith(".")]
     found = [SourceModel(d.name, _category(d / "mobility.urdf", False), d / "mobility.urdf")
-             for d in sorted(path.iterdir()) if (d / "mobility.urdf").is_file()]
+             for d in folders if (d / "mobility.urdf").is_file()]
     if not found:
         raise DataError(f"{path}: expected mobility.urdf in it or in its folders (<id>/mobility.urdf), found none")
+    skipped = [d.name for d in folders if not (d / "mobility.urdf").is_file()]
+    if skipped:
+        log.warning("%s: %d folders without mobility.urdf left out: %s", path, len(skipped), skipped[:10])
     return found
 
 

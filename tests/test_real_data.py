@@ -16,7 +16,7 @@ from typer.testing import CliRunner
 
 from artpose.cli import app, main
 from artpose.data import load_split
-from artpose.errors import DataError
+from artpose.errors import DataError, OutputError
 from artpose.model_split import assign_splits, camera_for, find_models, make_model_split
 from artpose.render import RenderNoise
 
@@ -125,6 +125,20 @@ def test_a_split_file_leaves_out_unlisted_models(download, tmp_path):
     manifest = make_model_split(tmp_path / "b", [download], split_file=split_file, **TINY)
     assert [(c["instance"], c["split"]) for c in manifest["cases"]] == [("45135", "test")]
     assert manifest["config"]["split_file"] == str(split_file)
+
+
+def test_a_finished_split_is_kept_and_a_changed_model_refused(download, tmp_path, caplog):
+    source = tmp_path / "dl"
+    shutil.copytree(download, source)
+    (source / ".cache").mkdir()  # hidden folders and folders of no object are left out
+    (source / "readme").mkdir()
+    first = make_model_split(tmp_path / "b", [source], **TINY)
+    assert make_model_split(tmp_path / "b", [source], **TINY) == first
+    assert "readme" in caplog.text and ".cache" not in caplog.text
+    urdf = source / "10211" / "mobility.urdf"
+    urdf.write_text(urdf.read_text().replace("<robot", "<!-- edited -->\n<robot", 1))
+    with pytest.raises(OutputError, match="other settings"):
+        make_model_split(tmp_path / "b", [source], **TINY)
 
 
 def test_downstream_commands_work_on_the_split(made, tmp_path):
