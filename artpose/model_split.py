@@ -173,12 +173,12 @@ def model_files(urdf: Path) -> dict[Path, Path]:
     """{source file: its path in a copy of the model's folder} of what the model is read from: the
     URDF (as ``mobility.urdf``), the side files present and every mesh it names, at its path relative
     to the URDF's folder. DataError for a mesh outside that folder."""
-    root = urdf.parent.resolve()
+    root = Path(os.path.normpath(urdf.parent.absolute()))  # lexically: a symlinked mesh stays where it is named
     files = {urdf: Path("mobility.urdf")}
     files.update({root / name: Path(name) for name in SIDE_FILES if (root / name).is_file()})
     for mesh in _mesh_files(urdf):
         try:
-            files[mesh] = mesh.resolve().relative_to(root)
+            files[mesh] = Path(os.path.normpath(mesh.absolute())).relative_to(root)
         except ValueError:
             raise DataError(f"{urdf}: expected every mesh inside the URDF's folder {root}, {mesh} is outside "
                             "(give a folder that holds the model and its meshes)") from None
