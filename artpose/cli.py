@@ -134,14 +134,20 @@ def methods_cmd(
 @app.command("estimate")
 def estimate_cmd(
     model: Path = typer.Argument(..., help="A .urdf file or a PartNet-Mobility folder (its mobility.urdf)."),
-    observations: list[Path] = typer.Argument(..., help="Observation .npz files (points, labels, link_names, optional init_root_pose)."),
+    observations: list[Path] = typer.Argument(..., metavar="INPUT...", help="Observation .npz files (points, labels, link_names, optional init_root_pose), point cloud files (.ply, .pcd, .xyz, .pts; camera frame, metres) or depth images (16-bit .png in millimetres, .npy in metres)."),
     method: str = typer.Option("auto", "--method", "-m", help="A registered method (`artpose methods`); auto: reaper-fast from an init, keypoint without one."),
     set_fields: Optional[list[str]] = typer.Option(None, "--set", help="KEY=VALUE override of the method's configuration (dotted key, e.g. registrar.polish=5; repeatable; `artpose methods NAME` lists the keys)."),
     output: Optional[Path] = typer.Option(None, "--output", "-o", help="OUT.json for one observation."),
     output_dir: Optional[Path] = typer.Option(None, "--output-dir", help="Write DIR/<obs stem>.json per observation."),
+    intrinsics: Optional[str] = typer.Option(None, "--intrinsics", help="Depth images: the camera's fx,fy,cx,cy (pixels), or a JSON file with fx, fy, cx, cy (or K)."),
+    mask: Optional[Path] = typer.Option(None, "--mask", help="Depth images: an object mask (.png or .npy of the depth image's size; nonzero = object)."),
+    labels: Optional[Path] = typer.Option(None, "--labels", help="Per-point link indices into the model's link names: an .npy (one per point, in the points' order) or, for a depth image, a label image of its size (.png or .npy)."),
+    init: Optional[Path] = typer.Option(None, "--init", help="A guess of camera_T_<root link>: a rigid 4x4 as .npy or JSON (a list of lists, or {\"init_root_pose\": ...})."),
+    depth_scale: Optional[float] = typer.Option(None, "--depth-scale", help="Depth images: metres per depth unit (default 0.001 for .png, 1 for .npy)."),
 ) -> None:
     """Estimate every link's pose and every joint state; JSON to OUT.json, DIR/, or stdout (one
-    indented object for one observation, one compact line per observation for several)."""
+    indented object for one observation, one compact line per observation for several).
+    --intrinsics, --mask, --labels, --init and --depth-scale apply to every INPUT."""
     import json
 
     from artpose.configuration import parse_assignments
@@ -150,7 +156,8 @@ def estimate_cmd(
     overrides = parse_assignments(set_fields or [])
     # only for several observations and only on a terminal, so a captured stderr holds nothing but the final lines
     with _progress("estimate", "obs", min_total=2, disable=None) as bar:
-        results = estimate_files(model, observations, method, output, output_dir, progress=bar, **overrides)
+        results = estimate_files(model, observations, method, output, output_dir, progress=bar, intrinsics=intrinsics,
+                                 mask=mask, labels=labels, init=init, depth_scale=depth_scale, **overrides)
     if output is None and output_dir is None:
         for _, result in results:
             typer.echo(json.dumps(result.to_json(), indent=1 if len(results) == 1 else None))

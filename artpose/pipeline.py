@@ -18,7 +18,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from artpose.model import ArticulatedObject
-from artpose.observation import Observation, atomic_write_text, load_observation
+from artpose.observation import Observation, atomic_write_text
 from artpose.registration import register_with_normals
 
 __all__ = ["Estimate", "Method", "MethodRun", "Estimator", "estimate", "estimate_files", "downsample_large",
@@ -152,10 +152,14 @@ def _as_model(model: ArticulatedObject | str | Path) -> ArticulatedObject:
     return load_model(model)
 
 
-def _as_observation(observation: Observation | str | Path) -> Observation:
-    if isinstance(observation, Observation):
-        return observation
-    return load_observation(observation)
+def _as_observation(points: Any, model: ArticulatedObject, labels: Any = None, init: Any = None,
+                    **inputs: Any) -> Observation:
+    """The Observation of ``points`` in any input form (:func:`artpose.inputs.as_observation`):
+    an Observation, a path, an (N, 3) array or an Open3D point cloud; ``labels`` index the model's
+    link names; ``inputs`` are the depth image's ``intrinsics``, ``mask`` and ``depth_scale``."""
+    from artpose.inputs import as_observation
+
+    return as_observation(points, model.link_names, labels=labels, init=init, **inputs)
 
 
 def _checked_observation(observation: Observation, model: ArticulatedObject,
@@ -192,21 +196,30 @@ class MethodRun:
         return result.check_contract(self.model)
 
 
-def estimate(model: ArticulatedObject | str | Path, observation: Observation | str | Path,
-             method: str | Method = "auto", overrides: Mapping[str, Any] | None = None, **options: Any) -> Estimate:
-    """Estimate every link's camera_T_link and every joint state of ``model`` seen in ``observation``.
+def estimate(model: ArticulatedObject | str | Path, points: Any, labels: Any = None, init: Any = None,
+             method: str | Method = "auto", overrides: Mapping[str, Any] | None = None, *,
+             intrinsics: Any = None, mask: Any = None, depth_scale: float | None = None, **options: Any) -> Estimate:
+    """Estimate every link's camera_T_link and every joint state of ``model`` seen in ``points``.
+
+    ``points`` is an Observation, a path (an observation .npz, a point cloud file, a depth image
+    with ``intrinsics``, an optional ``mask`` and ``depth_scale``), an (N, 3) array (camera frame,
+    metres) or an Open3D point cloud (legacy or tensor); see :mod:`artpose.inputs`. ``labels``
+    (per-point link indices into ``model.link_names``, an array or a file) and ``init`` (a 4x4
+    guess of camera_T_<root link>, an array or a file) replace the observation's own.
 
     ``method`` is a registered name (``artpose methods`` lists them; the default ``auto`` refines
     an ``init_root_pose`` with reaper-fast and searches with keypoint without one) or a method
     object. ``overrides`` change the named method's configuration by dotted key
-    (``{"registrar.polish": 5}``), as keyword ``options`` do by bare key. Without
-    ``observation.init_root_pose`` the method must work in global mode or raise ArtposeError.
+    (``{"registrar.polish": 5}``), as keyword ``options`` do by bare key. Without an
+    initial root pose the method must work in global mode or raise ArtposeError.
     """
     from artpose.registry import get_method
 
     model = _as_model(model)
     max_observed = options.pop("max_observed_points", MAX_OBSERVED_POINTS)
-    observation = _checked_observation(_as_observation(observation), model, max_observed)
+    observation = _as_observation(points, model, labels, init, intrinsics=intrinsics, mask=mask,
+                                  depth_scale=depth_scale)
+    observation = _checked_observation(observation, model, max_observed)
     if isinstance(method, str):
         return MethodRun(model, get_method(method, **options, **dict(overrides or {})), method)(observation)
     return MethodRun(model, method)(observation)
@@ -367,12 +380,16 @@ def _output_targets(paths: list[Path], output: str | Path | None,
 
 def estimate_files(model_path: str | Path, observation_paths: list[str | Path], method: str = "auto",
                    output: str | Path | None = None, output_dir: str | Path | None = None,
-                   progress: Any = None, **options: Any) -> list[tuple[Path, Estimate]]:
+                   progress: Any = None, *, intrinsics: Any = None, mask: Any = None, labels: Any = None,
+                   init: Any = None, depth_scale: float | None = None, **options: Any) -> list[tuple[Path, Estimate]]:
     """Load the model once, estimate every observation with ``method`` and write the contract's
     OUT.json: to ``output`` (one observation only), or ``output_dir/<obs stem>.json`` per
-    observation, or nowhere (the caller prints). Every observation is loaded and checked against
-    the model before the first is estimated. ``time_s`` counts the estimation alone.
+    observation, or nowhere (the caller prints). Each path is an input in any file form
+    (:func:`artpose.inputs.read_input`; ``intrinsics``, ``mask``, ``labels``, ``init`` and
+    ``depth_scale`` apply to every one). Every observation is loaded and checked against the model
+    before the first is estimated. ``time_s`` counts the estimation alone.
     ``progress(done, total)`` is called after each observation."""
+    from artpose.inputs import read_input
     from artpose.registry import get_method
     from artpose.urdf import load_model
 
@@ -383,7 +400,9 @@ def estimate_files(model_path: str | Path, observation_paths: list[str | Path], 
     run = MethodRun(model, get_method(method, **options), method)
     observations = []  # every observation is loaded and checked before any is estimated: a bad one leaves nothing written
     for path in paths:
-        observation = _checked_observation(load_observation(path), model, max_observed)
+        observation = read_input(path, model.link_names, intrinsics=intrinsics, mask=mask, labels=labels, init=init,
+                                 depth_scale=depth_scale)
+        observation = _checked_observation(observation, model, max_observed)
         if observation.init_root_pose is None and run.needs_init:
             raise _no_init_error(method, f"{path}: ")
         observations.append(observation)
