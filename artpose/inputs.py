@@ -24,7 +24,10 @@ from __future__ import annotations
 import json
 import math
 import os
-from collections.abc import Mapping, Sequence
+import sys
+import tempfile
+from collections.abc import Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -153,13 +156,22 @@ def parse_intrinsics(value: "Intrinsics | str | Path | Mapping[str, Any] | Seque
 
 
 # ---------------------------------------------------------------- point clouds
-def _has_magic(path: Path) -> bool:
-    """Whether ``path`` starts the way its format says (a PLY with ``ply``); Open3D's PLY reader
-    prints to the process's stderr on a wrong magic, so that case is caught first."""
-    if path.suffix.lower() != ".ply":
-        return True
-    with open(path, "rb") as f:
-        return f.read(3) == b"ply"
+@contextmanager
+def _captured_native_stderr() -> Iterator[list[str]]:
+    """Capture what native code writes to the process's stderr (file descriptor 2) inside the
+    block (Open3D's PLY reader reports malformed files there); the list gets the text on exit."""
+    captured: list[str] = []
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile() as sink:
+        os.dup2(sink.fileno(), 2)
+        try:
+            yield captured
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            sink.seek(0)
+            captured.append(sink.read().decode("utf-8", "replace"))
 
 
 def read_point_cloud(path: str | Path) -> np.ndarray:
@@ -170,16 +182,19 @@ def read_point_cloud(path: str | Path) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise ObservationError(f"{path}: expected a point cloud file, found nothing")
-    if path.stat().st_size == 0 or not _has_magic(path):
-        raise ObservationError(f"{path}: expected a {path.suffix.lower()[1:].upper()} point cloud file, "
-                               "found an empty or unrecognised file")
-    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-        cloud = o3d.io.read_point_cloud(str(path), format=path.suffix.lower()[1:],
-                                        remove_nan_points=False, remove_infinite_points=False)
+    kind = path.suffix.lower()[1:]
+    if path.stat().st_size == 0:
+        raise ObservationError(f"{path}: expected a {kind.upper()} point cloud file, found an empty file")
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error), _captured_native_stderr() as native:
+        cloud = o3d.io.read_point_cloud(str(path), format=kind, remove_nan_points=False, remove_infinite_points=False)
     points = np.asarray(cloud.points, dtype=np.float64)
+    complaint = " ".join(native[0].split())
+    if complaint:
+        raise ObservationError(f"{path}: expected a well-formed {kind.upper()} point cloud file, the reader "
+                               f"says: {complaint[:200]}")
     if len(points) == 0:
         raise ObservationError(f"{path}: expected at least one point, Open3D read none (an empty or malformed "
-                               f"{path.suffix.lower()[1:].upper()} file)")
+                               f"{kind.upper()} file)")
     return points
 
 

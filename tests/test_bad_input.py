@@ -9,6 +9,7 @@ run as real ``artpose`` subprocesses, the honest check of "one line on stderr, e
 """
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -326,6 +327,120 @@ def test_real_processes_print_one_line_and_exit_2(laptop, good_arrays, tmp_path)
                               cwd=REPO, timeout=120)
         _assert_one_error_line(proc.returncode, proc.stderr, expected, out)
         assert proc.stdout == ""
+
+
+# ---------------------------------------------------------------- other input forms: clouds, depth images, label and init files
+def _png(path: Path, array: np.ndarray) -> Path:
+    from PIL import Image
+
+    Image.fromarray(array).save(path)
+    return path
+
+
+def _ply(path: Path, points: np.ndarray) -> Path:
+    import open3d as o3d
+
+    assert o3d.io.write_point_cloud(str(path), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points)))
+    return path
+
+
+def _input_files(folder: Path, good: dict) -> dict[str, Path]:
+    """A good cloud, its labels and init, a good depth image (8 x 10 pixels at 1 m), and files with
+    one fault each, written into ``folder``."""
+    nan = good["points"].copy()
+    nan[3] = np.nan
+    bent = _bad_rotation()
+    files = {"cloud": _ply(folder / "cloud.ply", good["points"]), "nan": _ply(folder / "nan.ply", nan),
+             "labels": folder / "labels.npy", "short": folder / "short.npy", "init": folder / "init.npy",
+             "bent": folder / "bent.json", "empty": folder / "empty.ply", "depth": folder / "depth.png",
+             "zeros": _png(folder / "zeros.png", np.zeros((8, 10), np.uint16)),
+             "wide mask": _png(folder / "wide_mask.png", np.ones((8, 11), np.uint8)),
+             "label image": _png(folder / "label_image.png", np.full((8, 10), good["labels"][0], np.uint8)),
+             "small label image": _png(folder / "small_labels.png", np.zeros((7, 10), np.uint8)),
+             "mm npy": folder / "mm.npy", "metres png": _png(folder / "metres.png", np.ones((8, 10), np.uint16))}
+    np.save(files["labels"], good["labels"])
+    np.save(files["short"], good["labels"][:10])
+    np.save(files["init"], good["init_root_pose"])
+    files["bent"].write_text(json.dumps(bent.tolist()))
+    files["empty"].write_text("ply\nformat ascii 1.0\nelement vertex 0\nproperty float x\nproperty float y\n"
+                              "property float z\nend_header\n")
+    _png(files["depth"], np.full((8, 10), 1000, np.uint16))
+    np.save(files["mm npy"], np.full((8, 10), 1000.0))
+    return files
+
+
+INTRINSICS = "--intrinsics=100,100,5,4"
+# name -> (arguments after MODEL, with {file} names of _input_files, text the message must hold)
+INPUT_FORMS = {
+    "ply with no points": (["{empty}", "--labels", "{labels}"], "at least one point"),
+    "ply with a NaN point": (["{nan}", "--labels", "{labels}", "--init", "{init}"], "finite coordinates"),
+    "ply without labels": (["{cloud}", "--init", "{init}"], "give --labels FILE"),
+    "labels of another length": (["{cloud}", "--labels", "{short}", "--init", "{init}"], "expected 64 labels"),
+    "init not rigid": (["{cloud}", "--labels", "{labels}", "--init", "{bent}"], "rigid 4x4"),
+    "depth all zeros": (["{zeros}", INTRINSICS, "--labels", "{label image}"], "valid depth"),
+    "mask of another size": (["{depth}", INTRINSICS, "--mask", "{wide mask}"], "mask of the depth image's size"),
+    "label image of another size": (["{depth}", INTRINSICS, "--labels", "{small label image}"],
+                                    "label image of the depth image's size"),
+    "missing intrinsics": (["{depth}", "--labels", "{label image}"], "--intrinsics fx,fy,cx,cy"),
+    "negative intrinsics": (["{depth}", "--intrinsics=-100,100,5,4", "--labels", "{label image}"], "positive fx"),
+    "depth npy in millimetres": (["{mm npy}", INTRINSICS, "--labels", "{label image}"], "--depth-scale"),
+    "depth png in metres": (["{metres png}", INTRINSICS, "--labels", "{label image}"], "--depth-scale"),
+    "depth scale not positive": (["{depth}", INTRINSICS, "--depth-scale", "0"], "positive number"),
+    "intrinsics with a cloud": (["{cloud}", INTRINSICS, "--labels", "{labels}"], "only with a depth image"),
+    "unknown suffix": (["{labels}.txt"], "a point cloud file"),
+}
+
+
+@pytest.fixture(scope="module")
+def input_files(good_arrays, tmp_path_factory) -> dict[str, Path]:
+    return _input_files(tmp_path_factory.mktemp("inputs"), good_arrays)
+
+
+def _input_argv(args: list[str], files: dict[str, Path]) -> list[str]:
+    return [a.format(**{k: str(v) for k, v in files.items()}) if "{" in a else a for a in args]
+
+
+@pytest.mark.parametrize("name", list(INPUT_FORMS))
+def test_bad_input_form_through_the_cli(name, laptop, input_files, tmp_path, capfd):
+    args, expected = INPUT_FORMS[name]
+    out = tmp_path / "out.json"
+    code, err = _run_main(["estimate", str(laptop), *_input_argv(args, input_files), "--method", "icp+gtsam",
+                           "--output", str(out)], capfd)
+    _assert_one_error_line(code, err, expected, out)
+
+
+def test_good_input_forms_pass_the_same_path(laptop, input_files, tmp_path, capfd):
+    """The controls: the good cloud with its labels and init, and the good depth image with its label
+    image, estimate fine, so the failures above are the faults'."""
+    for args in (["{cloud}", "--labels", "{labels}", "--init", "{init}"],
+                 ["{depth}", INTRINSICS, "--labels", "{label image}", "--init", "{init}"]):
+        out = tmp_path / "out.json"
+        code, err = _run_main(["estimate", str(laptop), *_input_argv(args, input_files), "--method", "icp+gtsam",
+                               "--output", str(out)], capfd)
+        assert code == 0, err
+        assert out.is_file()
+        out.unlink()
+
+
+def test_a_bad_input_form_among_several_fails_before_any_is_written(laptop, input_files, tmp_path, capfd):
+    out = tmp_path / "out"
+    code, err = _run_main(["estimate", str(laptop), str(input_files["cloud"]), str(input_files["nan"]),
+                           "--labels", str(input_files["labels"]), "--init", str(input_files["init"]),
+                           "--method", "icp+gtsam", "--output-dir", str(out)], capfd)
+    _assert_one_error_line(code, err, "finite coordinates")
+    assert not out.exists() or list(out.iterdir()) == []
+
+
+def test_a_malformed_ply_is_one_line_in_a_real_process(laptop, input_files, tmp_path):
+    """Open3D's PLY reader writes to the process's stderr itself; that text ends up in the one line."""
+    truncated = tmp_path / "truncated.ply"
+    truncated.write_text("ply\nformat ascii 1.0\nelement vertex 5\nproperty float x\nproperty float y\n"
+                         "property float z\nend_header\n1 2 3\n")
+    out = tmp_path / "out.json"
+    proc = subprocess.run([str(ARTPOSE), "estimate", str(laptop), str(truncated), "--labels", str(input_files["labels"]),
+                           "--output", str(out)], capture_output=True, text=True, cwd=REPO, timeout=120)
+    _assert_one_error_line(proc.returncode, proc.stderr, "well-formed PLY", out)
+    assert proc.stdout == ""
 
 
 # ---------------------------------------------------------------- huge clouds

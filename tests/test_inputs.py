@@ -1,0 +1,349 @@
+"""Observation inputs (artpose.inputs): point cloud files, depth images with intrinsics, masks and
+label images, label and init files, arrays and Open3D clouds give the same Observation, and so the
+same estimate, as the equivalent .npz; each input's faults raise an ObservationError saying what was
+expected. The scene: a procedural laptop ray cast by artpose.render into a small depth image."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import artpose
+from artpose.errors import ConfigError, ObservationError
+from artpose.geometry import make_pose
+from artpose.inputs import Intrinsics, parse_intrinsics, read_input
+from artpose.observation import Observation, load_observation
+
+METHOD = "icp+gtsam"
+
+
+class Scene:
+    """One rendered view: the model, its depth image (metres, float32), label image, the
+    renderer's points and labels, the intrinsics that back-project its pixels, and an init."""
+
+    def __init__(self, folder: Path):
+        from artpose.render import Camera, RaycastScene, sample_viewpoint
+        from artpose.shapes import make_instance
+        from artpose.urdf import load_model
+
+        self.model_dir = make_instance("laptop", 0, folder / "laptop")
+        self.model = load_model(self.model_dir)
+        q = np.array([np.mean(j.range) for j in self.model.movable_joints])
+        raycast = RaycastScene(self.model, q)
+        camera_T_base, _ = sample_viewpoint(np.random.default_rng(3), raycast.centre_base, raycast.diagonal)
+        self.camera = Camera(width=96, height=72, fx=90.0, fy=90.0, cx=48.0, cy=36.0)
+        hits = raycast.cast(camera_T_base, self.camera)
+        self.depth = hits.depth_image(self.camera)
+        label_image = np.zeros(self.depth.size, dtype=np.uint8)
+        label_image[hits.pixel_index] = hits.link_index
+        self.label_image = label_image.reshape(self.depth.shape)
+        self.points, self.labels = hits.points_camera, hits.link_index
+        # the renderer's pixel (u, v) looks through (u + 0.5, v + 0.5): the principal point half a pixel less
+        c = self.camera
+        self.intrinsics = f"{c.fx},{c.fy},{c.cx - 0.5},{c.cy - 0.5}"
+        root = self.model.root_part.frame_link
+        turn = make_pose(np.array([[np.cos(0.15), -np.sin(0.15), 0], [np.sin(0.15), np.cos(0.15), 0], [0, 0, 1]]))
+        self.truth_root = camera_T_base @ raycast.base_T_link[root]
+        self.init = self.truth_root @ turn @ make_pose(None, [0.01, -0.005, 0.0])
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory) -> Scene:
+    return Scene(tmp_path_factory.mktemp("scene"))
+
+
+@pytest.fixture(scope="module")
+def reference(scene, tmp_path_factory):
+    """The renderer's points (float32, as an .npz keeps them) as an .npz with labels and init, and
+    its estimate."""
+    path = tmp_path_factory.mktemp("ref") / "view.npz"
+    Observation(scene.points.astype(np.float32), scene.labels, scene.model.link_names, scene.init).save(path)
+    return path, artpose.estimate(scene.model, path, method=METHOD)
+
+
+def _same_estimate(a, b, atol: float = 0.0) -> None:
+    assert set(a.camera_T_link) == set(b.camera_T_link)
+    for link in a.camera_T_link:
+        np.testing.assert_allclose(a.camera_T_link[link], b.camera_T_link[link], rtol=0, atol=atol, err_msg=link)
+    np.testing.assert_allclose([a.joints[k] for k in sorted(a.joints)], [b.joints[k] for k in sorted(b.joints)],
+                               rtol=0, atol=atol)
+
+
+def _pose_gap(a, b) -> tuple[float, float]:
+    """Largest rotation (degrees) and translation (metres) gap over the links of two estimates."""
+    rotation, translation = 0.0, 0.0
+    for link, pose in a.camera_T_link.items():
+        other = b.camera_T_link[link]
+        cos = (np.trace(pose[:3, :3].T @ other[:3, :3]) - 1) / 2
+        rotation = max(rotation, float(np.degrees(np.arccos(np.clip(cos, -1, 1)))))
+        translation = max(translation, float(np.linalg.norm(pose[:3, 3] - other[:3, 3])))
+    return rotation, translation
+
+
+def _o3d_cloud(points: np.ndarray):
+    import open3d as o3d
+
+    return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64)))
+
+
+# ---------------------------------------------------------------- the same points, the same estimate
+@pytest.mark.parametrize("suffix", [".ply", ".pcd"])
+def test_point_cloud_files_estimate_as_the_npz(suffix, scene, reference, tmp_path):
+    import open3d as o3d
+
+    npz, expected = reference
+    points = load_observation(npz).points
+    cloud, labels, init = tmp_path / f"view{suffix}", tmp_path / "labels.npy", tmp_path / "init.npy"
+    assert o3d.io.write_point_cloud(str(cloud), _o3d_cloud(points))
+    np.save(labels, scene.labels)
+    np.save(init, scene.init)
+    observation = read_input(cloud, scene.model.link_names, labels=labels, init=init)
+    assert np.array_equal(observation.points, points) and np.array_equal(observation.labels, scene.labels)
+    _same_estimate(artpose.estimate(scene.model, cloud, labels=labels, init=init, method=METHOD), expected)
+
+
+@pytest.mark.parametrize("suffix", [".xyz", ".pts"])
+def test_text_point_clouds_estimate_as_the_npz_within_their_digits(suffix, scene, reference, tmp_path):
+    import open3d as o3d
+
+    npz, expected = reference
+    cloud = tmp_path / f"view{suffix}"
+    assert o3d.io.write_point_cloud(str(cloud), _o3d_cloud(load_observation(npz).points))
+    observation = read_input(cloud, scene.model.link_names, labels=scene.labels)
+    np.testing.assert_allclose(observation.points, load_observation(npz).points, rtol=0, atol=1e-9)
+    _same_estimate(artpose.estimate(scene.model, cloud, labels=scene.labels, init=scene.init, method=METHOD),
+                   expected, atol=1e-6)
+
+
+def test_arrays_and_open3d_clouds_estimate_as_the_npz(scene, reference):
+    import open3d as o3d
+
+    npz, expected = reference
+    points = load_observation(npz).points
+    tensor = o3d.t.geometry.PointCloud(o3d.core.Tensor(points.astype(np.float32)))
+    for given in (points, points.tolist(), _o3d_cloud(points), tensor):
+        result = artpose.estimate(scene.model, given, labels=scene.labels, init=scene.init, method=METHOD)
+        _same_estimate(result, expected)
+    # an Observation keeps its own labels and init unless others are given
+    observation = load_observation(npz)
+    _same_estimate(artpose.estimate(scene.model, observation, method=METHOD), expected)
+    moved = Observation(observation.points, observation.labels, observation.link_names, np.eye(4))
+    _same_estimate(artpose.estimate(scene.model, moved, init=scene.init, method=METHOD), expected)
+
+
+def test_depth_npy_back_projects_to_the_renderer_points(scene, reference, tmp_path):
+    depth, label_image = tmp_path / "depth.npy", tmp_path / "labels.png"
+    np.save(depth, scene.depth)
+    from PIL import Image
+
+    Image.fromarray(scene.label_image).save(label_image)
+    observation = read_input(depth, scene.model.link_names, intrinsics=scene.intrinsics, labels=label_image,
+                             init=scene.init)
+    np.testing.assert_allclose(observation.points, scene.points, rtol=0, atol=1e-6)  # float32 depth and rays
+    assert np.array_equal(observation.labels, scene.labels)
+    npz, expected = reference
+    _same_estimate(artpose.estimate(scene.model, depth, labels=label_image, init=scene.init, method=METHOD,
+                                    intrinsics=scene.intrinsics), expected, atol=1e-6)
+    # the same points handed over as an array give the same estimate, bit for bit
+    _same_estimate(artpose.estimate(scene.model, observation, method=METHOD),
+                   artpose.estimate(scene.model, observation.points, labels=observation.labels,
+                                    init=scene.init, method=METHOD))
+
+
+def test_depth_png_in_millimetres_round_trips_within_the_quantisation(scene, reference, tmp_path):
+    from PIL import Image
+
+    depth, mask, init = tmp_path / "depth.png", tmp_path / "mask.png", tmp_path / "init.json"
+    Image.fromarray(np.round(scene.depth * 1000).astype(np.uint16)).save(depth)
+    Image.fromarray((scene.depth > 0).astype(np.uint8) * 255).save(mask)
+    init.write_text(json.dumps({"init_root_pose": scene.init.tolist()}))
+    labels = tmp_path / "labels.npy"
+    np.save(labels, scene.label_image.astype(np.int64))
+    observation = read_input(depth, scene.model.link_names, intrinsics=scene.intrinsics, mask=mask, labels=labels,
+                             init=init)
+    assert np.array_equal(observation.labels, scene.labels)
+    assert np.abs(observation.points[:, 2] - scene.points[:, 2]).max() <= 0.0005 + 1e-6  # half a millimetre
+    result = artpose.estimate(scene.model, depth, labels=labels, init=init, method=METHOD,
+                              intrinsics=scene.intrinsics, mask=mask)
+    rotation, translation = _pose_gap(result, reference[1])
+    assert rotation < 0.2 and translation < 0.001, (rotation, translation)
+
+
+def test_a_mask_keeps_only_its_pixels_in_row_major_order(scene, tmp_path):
+    depth = tmp_path / "depth.npy"
+    np.save(depth, scene.depth)
+    mask = np.zeros(scene.depth.shape, dtype=bool)
+    mask[:, : scene.depth.shape[1] // 2] = True
+    labels = scene.label_image
+    observation = read_input(depth, scene.model.link_names, intrinsics=scene.intrinsics, mask=mask, labels=labels)
+    keep = (scene.depth > 0) & mask
+    assert len(observation.points) == keep.sum() > 0
+    np.testing.assert_allclose(observation.points[:, 2], scene.depth[keep], rtol=0, atol=0)
+    assert np.array_equal(observation.labels, labels[keep])
+
+
+def test_npz_labels_and_init_override(scene, reference, tmp_path):
+    npz, expected = reference
+    observation = read_input(npz, scene.model.link_names)
+    assert observation.init_root_pose is not None
+    init = tmp_path / "init.json"
+    init.write_text(json.dumps(np.eye(4).tolist()))
+    changed = read_input(npz, scene.model.link_names, init=init, labels=np.zeros(len(scene.labels), int))
+    assert np.array_equal(changed.init_root_pose, np.eye(4)) and not changed.labels.any()
+    assert changed.link_names == scene.model.link_names
+
+
+# ---------------------------------------------------------------- intrinsics
+def test_intrinsics_forms(tmp_path):
+    assert parse_intrinsics("500,510,320.5,240") == Intrinsics(500.0, 510.0, 320.5, 240.0)
+    assert parse_intrinsics([500, 510, 320, 240]) == Intrinsics(500.0, 510.0, 320.0, 240.0)
+    path = tmp_path / "camera.json"
+    path.write_text(json.dumps({"fx": 500, "fy": 510, "cx": 320, "cy": 240, "width": 640, "height": 480}))
+    assert parse_intrinsics(path) == Intrinsics(500.0, 510.0, 320.0, 240.0, 640, 480)
+    path.write_text(json.dumps({"K": [[500, 0, 320], [0, 510, 240], [0, 0, 1]]}))
+    assert parse_intrinsics(str(path)) == Intrinsics(500.0, 510.0, 320.0, 240.0)
+    path.write_text(json.dumps({"K": [500, 0, 320, 0, 510, 240, 0, 0, 1]}))  # row-major, as ROS writes it
+    assert parse_intrinsics(path) == Intrinsics(500.0, 510.0, 320.0, 240.0)
+    import open3d as o3d  # Open3D's own JSON: intrinsic_matrix column-major
+
+    o3d.io.write_pinhole_camera_intrinsic(str(path), o3d.camera.PinholeCameraIntrinsic(640, 480, 500, 510, 320, 240))
+    assert parse_intrinsics(path) == Intrinsics(500.0, 510.0, 320.0, 240.0, 640, 480)
+
+
+@pytest.mark.parametrize("value, expected", [
+    ("500,510,320", "fx,fy,cx,cy"),
+    ("-500,510,320,240", "positive fx"),
+    ("500,0,320,240", "positive fx"),
+    ("500,510,-3,240", "non-negative cx"),
+    ("500,nan,320,240", "finite numbers"),
+    ("500,abc,320,240", "expected a number"),
+    ({"fx": 500}, "expected intrinsics keys"),
+    ({"K": [[500, 1, 320], [0, 510, 240], [0, 0, 1]]}, "pinhole camera matrix"),
+    ({"K": [1, 2]}, "3x3 camera matrix"),
+    ({"fx": 5, "fy": 5, "cx": 1, "cy": 1, "width": 6.5}, "integer width"),
+])
+def test_bad_intrinsics(value, expected):
+    with pytest.raises(ObservationError, match="expected") as info:
+        parse_intrinsics(value)
+    assert expected in str(info.value)
+
+
+# ---------------------------------------------------------------- faults of each form
+def _png(path: Path, array: np.ndarray) -> Path:
+    from PIL import Image
+
+    Image.fromarray(array).save(path)
+    return path
+
+
+def _ply(path: Path, points: np.ndarray) -> Path:
+    import open3d as o3d
+
+    assert o3d.io.write_point_cloud(str(path), _o3d_cloud(points))
+    return path
+
+
+DEPTH_MM = np.full((8, 10), 1000, dtype=np.uint16)
+GOOD = "100,100,5,4"
+
+
+def _faults(tmp: Path) -> dict:
+    """name -> (read_input keyword arguments, text the message must hold)"""
+    points = np.random.default_rng(0).normal(size=(64, 3)) * 0.1 + [0, 0, 1]
+    nan_points = points.copy()
+    nan_points[3] = np.nan
+    depth = _png(tmp / "depth.png", DEPTH_MM)
+    zeros_labels = tmp / "zeros.npy"
+    np.save(zeros_labels, np.zeros(64, int))
+    bent = np.eye(4)
+    bent[:3, :3] *= 1.5
+    np.save(tmp / "bent.npy", bent)
+    (tmp / "three.json").write_text(json.dumps(np.eye(3).tolist()))
+    (tmp / "empty.ply").write_bytes(b"")
+    (tmp / "header.ply").write_text("ply\nformat ascii 1.0\nelement vertex 0\nproperty float x\nproperty float y\n"
+                                    "property float z\nend_header\n")
+    np.save(tmp / "short.npy", np.zeros(10, int))
+    np.save(tmp / "mm.npy", DEPTH_MM.astype(np.float64))
+    return {
+        "ply without points": (dict(path=tmp / "header.ply", labels=zeros_labels), "at least one point"),
+        "empty ply file": (dict(path=tmp / "empty.ply", labels=zeros_labels), "empty file"),
+        "missing ply": (dict(path=tmp / "missing.ply"), "expected a point cloud file, found nothing"),
+        "ply with NaN": (dict(path=_ply(tmp / "nan.ply", nan_points), labels=zeros_labels), "finite coordinates"),
+        "ply without labels": (dict(path=_ply(tmp / "cloud.ply", points)), "give --labels"),
+        "labels of another length": (dict(path=_ply(tmp / "cloud.ply", points), labels=tmp / "short.npy"),
+                                     "expected 64 labels"),
+        "label out of range": (dict(path=_ply(tmp / "cloud.ply", points), labels=np.full(64, 7)), "values in [0, "),
+        "init not rigid": (dict(path=_ply(tmp / "cloud.ply", points), labels=zeros_labels, init=tmp / "bent.npy"),
+                           "rigid 4x4"),
+        "init 3x3": (dict(path=_ply(tmp / "cloud.ply", points), labels=zeros_labels, init=tmp / "three.json"),
+                     "rigid 4x4"),
+        "depth all zeros": (dict(path=_png(tmp / "zeros.png", np.zeros((8, 10), np.uint16)), intrinsics=GOOD,
+                                 labels=np.zeros((8, 10), int)), "valid depth"),
+        "mask of another size": (dict(path=depth, intrinsics=GOOD, mask=_png(tmp / "mask.png", np.ones((8, 9), np.uint8))),
+                                 "mask of the depth image's size 8x10"),
+        "label image of another size": (dict(path=depth, intrinsics=GOOD, labels=np.zeros((7, 10), int)),
+                                        "label image of the depth image's size 8x10"),
+        "missing intrinsics": (dict(path=depth, labels=np.zeros((8, 10), int)), "--intrinsics"),
+        "negative intrinsics": (dict(path=depth, intrinsics="-100,100,5,4"), "positive fx"),
+        "intrinsics of another image size": (dict(path=depth, intrinsics={"fx": 9, "fy": 9, "cx": 5, "cy": 4,
+                                                                          "width": 640}), "width of 640"),
+        "depth npy in millimetres": (dict(path=tmp / "mm.npy", intrinsics=GOOD), "--depth-scale"),
+        "depth png in metres": (dict(path=_png(tmp / "m.png", np.ones((8, 10), np.uint16)), intrinsics=GOOD),
+                                "--depth-scale"),
+        "depth png of 8 bits": (dict(path=_png(tmp / "d8.png", np.ones((8, 10), np.uint8)), intrinsics=GOOD),
+                                "16-bit depth PNG"),
+        "depth png in colour": (dict(path=_png(tmp / "rgb.png", np.ones((8, 10, 3), np.uint8)), intrinsics=GOOD),
+                                "single-channel depth image"),
+        "intrinsics with a cloud": (dict(path=_ply(tmp / "cloud.ply", points), labels=zeros_labels, intrinsics=GOOD),
+                                    "only with a depth image"),
+        "unknown suffix": (dict(path=tmp / "scan.txt"), "a point cloud file (.ply"),
+    }
+
+
+FAULT_NAMES = [
+    "ply without points", "empty ply file", "missing ply", "ply with NaN", "ply without labels",
+    "labels of another length", "label out of range", "init not rigid", "init 3x3", "depth all zeros",
+    "mask of another size", "label image of another size", "missing intrinsics", "negative intrinsics",
+    "intrinsics of another image size", "depth npy in millimetres", "depth png in metres", "depth png of 8 bits",
+    "depth png in colour", "intrinsics with a cloud", "unknown suffix"]
+
+
+@pytest.fixture(scope="module")
+def faults(tmp_path_factory):
+    made = _faults(tmp_path_factory.mktemp("faults"))
+    assert sorted(made) == sorted(FAULT_NAMES)
+    return made
+
+
+@pytest.mark.parametrize("name", FAULT_NAMES)
+def test_each_fault_is_an_observation_error_saying_what_was_expected(name, faults):
+    kwargs, expected = faults[name]
+    kwargs = dict(kwargs)
+    path = kwargs.pop("path")
+    with pytest.raises(ObservationError, match="expected") as info:
+        read_input(path, ["base", "link_0"], **kwargs)
+    assert expected in str(info.value)
+
+
+def test_depth_scale_fixes_a_wrong_unit_and_must_be_positive(tmp_path):
+    depth = tmp_path / "mm.npy"
+    np.save(depth, DEPTH_MM.astype(np.float64))
+    observation = read_input(depth, ["base"], intrinsics=GOOD, depth_scale=0.001, labels=np.zeros((8, 10), int))
+    assert np.allclose(observation.points[:, 2], 1.0) and len(observation.points) == 80
+    with pytest.raises(ConfigError, match="positive number of metres"):
+        read_input(depth, ["base"], intrinsics=GOOD, depth_scale=-1.0)
+
+
+def test_python_forms_without_labels_or_with_bad_points_are_refused(scene):
+    with pytest.raises(ObservationError, match="give --labels FILE"):
+        artpose.estimate(scene.model, scene.points, init=scene.init, method=METHOD)
+    with pytest.raises(ObservationError, match="shape"):
+        artpose.estimate(scene.model, scene.points[:, :2], labels=scene.labels, method=METHOD)
+    with pytest.raises(ObservationError, match="at least one point"):
+        artpose.estimate(scene.model, _o3d_cloud(np.zeros((0, 3))), labels=np.zeros(0, int), method=METHOD)
+    import open3d as o3d
+
+    with pytest.raises(ObservationError, match="no positions"):
+        artpose.estimate(scene.model, o3d.t.geometry.PointCloud(), labels=np.zeros(0, int), method=METHOD)
