@@ -247,8 +247,7 @@ def read_depth(path: str | Path, depth_scale: float | None = None) -> np.ndarray
     if raw.ndim == 3 and raw.shape[2] == 1:
         raw = raw[:, :, 0]
     if raw.ndim != 2 or raw.size == 0:
-        hint = " (an (N, 3) array of points: save it as .ply or .xyz)" if raw.ndim == 2 or raw.shape[-1:] == (3,) else ""
-        raise ObservationError(f"{path}: expected a single-channel depth image (H, W), got shape {raw.shape}{hint}")
+        raise ObservationError(f"{path}: expected a single-channel depth image (H, W), got shape {raw.shape}")
     if path.suffix.lower() == ".png" and raw.dtype not in (np.uint16, np.int32):
         raise ObservationError(f"{path}: expected a 16-bit depth PNG (millimetres), got {raw.dtype} pixels")
     if not np.issubdtype(raw.dtype, np.number) or np.issubdtype(raw.dtype, np.complexfloating):
@@ -397,10 +396,11 @@ def _overridden(observation: Observation, model_link_names: list[str], labels: A
 def _depth_observation(path: Path, model_link_names: list[str], intrinsics: Any, mask: Any, labels: Any,
                        init: Any, depth_scale: float | None) -> Observation:
     """The observation of a depth image: its valid pixels inside the mask, back-projected."""
-    if intrinsics is None:
-        raise ObservationError(f"{path}: expected camera intrinsics with a depth image: give --intrinsics "
-                               "fx,fy,cx,cy (pixels) or a JSON file (intrinsics= in Python)")
     depth = read_depth(path, depth_scale)
+    if intrinsics is None:
+        hint = "; an (N, 3) array of points goes in a .ply or .xyz file instead" if depth.shape[1] == 3 else ""
+        raise ObservationError(f"{path}: expected camera intrinsics with a depth image: give --intrinsics "
+                               f"fx,fy,cx,cy (pixels) or a JSON file (intrinsics= in Python){hint}")
     camera = parse_intrinsics(intrinsics)
     camera.check_image(depth.shape, path)
     with np.errstate(invalid="ignore"):

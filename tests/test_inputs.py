@@ -13,7 +13,7 @@ import pytest
 import artpose
 from artpose.errors import ConfigError, ObservationError
 from artpose.geometry import make_pose
-from artpose.inputs import Intrinsics, parse_intrinsics, read_input
+from artpose.inputs import Intrinsics, as_observation, parse_intrinsics, read_input
 from artpose.observation import Observation, load_observation
 
 METHOD = "icp+gtsam"
@@ -63,7 +63,8 @@ def reference(scene, tmp_path_factory):
     return path, artpose.estimate(scene.model, path, method=METHOD)
 
 
-def _same_estimate(a, b, atol: float = 0.0) -> None:
+def _same_estimate(a, b, atol: float = 1e-12) -> None:
+    """Equal poses and joint states (by default within 1e-12: several threads may reorder sums)."""
     assert set(a.camera_T_link) == set(b.camera_T_link)
     for link in a.camera_T_link:
         np.testing.assert_allclose(a.camera_T_link[link], b.camera_T_link[link], rtol=0, atol=atol, err_msg=link)
@@ -124,6 +125,8 @@ def test_arrays_and_open3d_clouds_estimate_as_the_npz(scene, reference):
     points = load_observation(npz).points
     tensor = o3d.t.geometry.PointCloud(o3d.core.Tensor(points.astype(np.float32)))
     for given in (points, points.tolist(), _o3d_cloud(points), tensor):
+        observation = as_observation(given, scene.model.link_names, labels=scene.labels, init=scene.init)
+        assert np.array_equal(observation.points, points) and observation.points.dtype == np.float64
         result = artpose.estimate(scene.model, given, labels=scene.labels, init=scene.init, method=METHOD)
         _same_estimate(result, expected)
     # an Observation keeps its own labels and init unless others are given
