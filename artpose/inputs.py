@@ -185,8 +185,12 @@ def read_point_cloud(path: str | Path) -> np.ndarray:
     kind = path.suffix.lower()[1:]
     if path.stat().st_size == 0:
         raise ObservationError(f"{path}: expected a {kind.upper()} point cloud file, found an empty file")
-    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error), _captured_native_stderr() as native:
-        cloud = o3d.io.read_point_cloud(str(path), format=kind, remove_nan_points=False, remove_infinite_points=False)
+    try:
+        with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error), _captured_native_stderr() as native:
+            cloud = o3d.io.read_point_cloud(str(path), format=kind, remove_nan_points=False,
+                                            remove_infinite_points=False)
+    except RuntimeError as exc:  # Open3D's errors
+        raise ObservationError(f"{path}: expected a readable {kind.upper()} point cloud file ({exc})") from None
     points = np.asarray(cloud.points, dtype=np.float64)
     complaint = " ".join(native[0].split())
     if complaint:

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from _input_helpers import write_cloud, write_png
 from artpose.errors import CheckpointError, MethodNotFoundError, ModelError, ObservationError
 from artpose.observation import Observation, npz_bytes
 
@@ -330,41 +331,27 @@ def test_real_processes_print_one_line_and_exit_2(laptop, good_arrays, tmp_path)
 
 
 # ---------------------------------------------------------------- other input forms: clouds, depth images, label and init files
-def _png(path: Path, array: np.ndarray) -> Path:
-    from PIL import Image
-
-    Image.fromarray(array).save(path)
-    return path
-
-
-def _ply(path: Path, points: np.ndarray) -> Path:
-    import open3d as o3d
-
-    assert o3d.io.write_point_cloud(str(path), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points)))
-    return path
-
-
 def _input_files(folder: Path, good: dict) -> dict[str, Path]:
     """A good cloud, its labels and init, a good depth image (8 x 10 pixels at 1 m), and files with
     one fault each, written into ``folder``."""
     nan = good["points"].copy()
     nan[3] = np.nan
     bent = _bad_rotation()
-    files = {"cloud": _ply(folder / "cloud.ply", good["points"]), "nan": _ply(folder / "nan.ply", nan),
+    files = {"cloud": write_cloud(folder / "cloud.ply", good["points"]), "nan": write_cloud(folder / "nan.ply", nan),
              "labels": folder / "labels.npy", "short": folder / "short.npy", "init": folder / "init.npy",
              "bent": folder / "bent.json", "empty": folder / "empty.ply", "depth": folder / "depth.png",
-             "zeros": _png(folder / "zeros.png", np.zeros((8, 10), np.uint16)),
-             "wide mask": _png(folder / "wide_mask.png", np.ones((8, 11), np.uint8)),
-             "label image": _png(folder / "label_image.png", np.full((8, 10), good["labels"][0], np.uint8)),
-             "small label image": _png(folder / "small_labels.png", np.zeros((7, 10), np.uint8)),
-             "mm npy": folder / "mm.npy", "metres png": _png(folder / "metres.png", np.ones((8, 10), np.uint16))}
+             "zeros": write_png(folder / "zeros.png", np.zeros((8, 10), np.uint16)),
+             "wide mask": write_png(folder / "wide_mask.png", np.ones((8, 11), np.uint8)),
+             "label image": write_png(folder / "label_image.png", np.full((8, 10), good["labels"][0], np.uint8)),
+             "small label image": write_png(folder / "small_labels.png", np.zeros((7, 10), np.uint8)),
+             "mm npy": folder / "mm.npy", "metres png": write_png(folder / "metres.png", np.ones((8, 10), np.uint16))}
     np.save(files["labels"], good["labels"])
     np.save(files["short"], good["labels"][:10])
     np.save(files["init"], good["init_root_pose"])
     files["bent"].write_text(json.dumps(bent.tolist()))
     files["empty"].write_text("ply\nformat ascii 1.0\nelement vertex 0\nproperty float x\nproperty float y\n"
                               "property float z\nend_header\n")
-    _png(files["depth"], np.full((8, 10), 1000, np.uint16))
+    write_png(files["depth"], np.full((8, 10), 1000, np.uint16))
     np.save(files["mm npy"], np.full((8, 10), 1000.0))
     return files
 

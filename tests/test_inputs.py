@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 import artpose
+from _input_helpers import o3d_cloud, write_cloud, write_png
 from artpose.errors import ConfigError, ObservationError
 from artpose.geometry import make_pose
 from artpose.inputs import Intrinsics, as_observation, parse_intrinsics, read_input
@@ -83,21 +84,12 @@ def _pose_gap(a, b) -> tuple[float, float]:
     return rotation, translation
 
 
-def _o3d_cloud(points: np.ndarray):
-    import open3d as o3d
-
-    return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64)))
-
-
 # ---------------------------------------------------------------- the same points, the same estimate
 @pytest.mark.parametrize("suffix", [".ply", ".pcd"])
 def test_point_cloud_files_estimate_as_the_npz(suffix, scene, reference, tmp_path):
-    import open3d as o3d
-
     npz, expected = reference
     points = load_observation(npz).points
-    cloud, labels, init = tmp_path / f"view{suffix}", tmp_path / "labels.npy", tmp_path / "init.npy"
-    assert o3d.io.write_point_cloud(str(cloud), _o3d_cloud(points))
+    cloud, labels, init = write_cloud(tmp_path / f"view{suffix}", points), tmp_path / "labels.npy", tmp_path / "init.npy"
     np.save(labels, scene.labels)
     np.save(init, scene.init)
     observation = read_input(cloud, scene.model.link_names, labels=labels, init=init)
@@ -107,11 +99,8 @@ def test_point_cloud_files_estimate_as_the_npz(suffix, scene, reference, tmp_pat
 
 @pytest.mark.parametrize("suffix", [".xyz", ".pts"])
 def test_text_point_clouds_estimate_as_the_npz_within_their_digits(suffix, scene, reference, tmp_path):
-    import open3d as o3d
-
     npz, expected = reference
-    cloud = tmp_path / f"view{suffix}"
-    assert o3d.io.write_point_cloud(str(cloud), _o3d_cloud(load_observation(npz).points))
+    cloud = write_cloud(tmp_path / f"view{suffix}", load_observation(npz).points)
     observation = read_input(cloud, scene.model.link_names, labels=scene.labels)
     np.testing.assert_allclose(observation.points, load_observation(npz).points, rtol=0, atol=1e-9)
     _same_estimate(artpose.estimate(scene.model, cloud, labels=scene.labels, init=scene.init, method=METHOD),
@@ -124,7 +113,7 @@ def test_arrays_and_open3d_clouds_estimate_as_the_npz(scene, reference):
     npz, expected = reference
     points = load_observation(npz).points
     tensor = o3d.t.geometry.PointCloud(o3d.core.Tensor(points.astype(np.float32)))
-    for given in (points, points.tolist(), _o3d_cloud(points), tensor):
+    for given in (points, points.tolist(), o3d_cloud(points), tensor):
         observation = as_observation(given, scene.model.link_names, labels=scene.labels, init=scene.init)
         assert np.array_equal(observation.points, points) and observation.points.dtype == np.float64
         result = artpose.estimate(scene.model, given, labels=scene.labels, init=scene.init, method=METHOD)
@@ -137,11 +126,8 @@ def test_arrays_and_open3d_clouds_estimate_as_the_npz(scene, reference):
 
 
 def test_depth_npy_back_projects_to_the_renderer_points(scene, reference, tmp_path):
-    depth, label_image = tmp_path / "depth.npy", tmp_path / "labels.png"
+    depth, label_image = tmp_path / "depth.npy", write_png(tmp_path / "labels.png", scene.label_image)
     np.save(depth, scene.depth)
-    from PIL import Image
-
-    Image.fromarray(scene.label_image).save(label_image)
     observation = read_input(depth, scene.model.link_names, intrinsics=scene.intrinsics, labels=label_image,
                              init=scene.init)
     np.testing.assert_allclose(observation.points, scene.points, rtol=0, atol=1e-6)  # float32 depth and rays
@@ -149,18 +135,16 @@ def test_depth_npy_back_projects_to_the_renderer_points(scene, reference, tmp_pa
     npz, expected = reference
     _same_estimate(artpose.estimate(scene.model, depth, labels=label_image, init=scene.init, method=METHOD,
                                     intrinsics=scene.intrinsics), expected, atol=1e-6)
-    # the same points handed over as an array give the same estimate, bit for bit
+    # the same points handed over as an array give the same estimate
     _same_estimate(artpose.estimate(scene.model, observation, method=METHOD),
                    artpose.estimate(scene.model, observation.points, labels=observation.labels,
                                     init=scene.init, method=METHOD))
 
 
 def test_depth_png_in_millimetres_round_trips_within_the_quantisation(scene, reference, tmp_path):
-    from PIL import Image
-
-    depth, mask, init = tmp_path / "depth.png", tmp_path / "mask.png", tmp_path / "init.json"
-    Image.fromarray(np.round(scene.depth * 1000).astype(np.uint16)).save(depth)
-    Image.fromarray((scene.depth > 0).astype(np.uint8) * 255).save(mask)
+    depth = write_png(tmp_path / "depth.png", np.round(scene.depth * 1000).astype(np.uint16))
+    mask = write_png(tmp_path / "mask.png", (scene.depth > 0).astype(np.uint8) * 255)
+    init = tmp_path / "init.json"
     init.write_text(json.dumps({"init_root_pose": scene.init.tolist()}))
     labels = tmp_path / "labels.npy"
     np.save(labels, scene.label_image.astype(np.int64))
@@ -234,20 +218,6 @@ def test_bad_intrinsics(value, expected):
 
 
 # ---------------------------------------------------------------- faults of each form
-def _png(path: Path, array: np.ndarray) -> Path:
-    from PIL import Image
-
-    Image.fromarray(array).save(path)
-    return path
-
-
-def _ply(path: Path, points: np.ndarray) -> Path:
-    import open3d as o3d
-
-    assert o3d.io.write_point_cloud(str(path), _o3d_cloud(points))
-    return path
-
-
 DEPTH_MM = np.full((8, 10), 1000, dtype=np.uint16)
 GOOD = "100,100,5,4"
 
@@ -257,7 +227,7 @@ def _faults(tmp: Path) -> dict:
     points = np.random.default_rng(0).normal(size=(64, 3)) * 0.1 + [0, 0, 1]
     nan_points = points.copy()
     nan_points[3] = np.nan
-    depth = _png(tmp / "depth.png", DEPTH_MM)
+    depth = write_png(tmp / "depth.png", DEPTH_MM)
     zeros_labels = tmp / "zeros.npy"
     np.save(zeros_labels, np.zeros(64, int))
     bent = np.eye(4)
@@ -273,18 +243,18 @@ def _faults(tmp: Path) -> dict:
         "ply without points": (dict(path=tmp / "header.ply", labels=zeros_labels), "at least one point"),
         "empty ply file": (dict(path=tmp / "empty.ply", labels=zeros_labels), "empty file"),
         "missing ply": (dict(path=tmp / "missing.ply"), "expected a point cloud file, found nothing"),
-        "ply with NaN": (dict(path=_ply(tmp / "nan.ply", nan_points), labels=zeros_labels), "finite coordinates"),
-        "ply without labels": (dict(path=_ply(tmp / "cloud.ply", points)), "give --labels"),
-        "labels of another length": (dict(path=_ply(tmp / "cloud.ply", points), labels=tmp / "short.npy"),
+        "ply with NaN": (dict(path=write_cloud(tmp / "nan.ply", nan_points), labels=zeros_labels), "finite coordinates"),
+        "ply without labels": (dict(path=write_cloud(tmp / "cloud.ply", points)), "give --labels"),
+        "labels of another length": (dict(path=write_cloud(tmp / "cloud.ply", points), labels=tmp / "short.npy"),
                                      "expected 64 labels"),
-        "label out of range": (dict(path=_ply(tmp / "cloud.ply", points), labels=np.full(64, 7)), "values in [0, "),
-        "init not rigid": (dict(path=_ply(tmp / "cloud.ply", points), labels=zeros_labels, init=tmp / "bent.npy"),
+        "label out of range": (dict(path=write_cloud(tmp / "cloud.ply", points), labels=np.full(64, 7)), "values in [0, "),
+        "init not rigid": (dict(path=write_cloud(tmp / "cloud.ply", points), labels=zeros_labels, init=tmp / "bent.npy"),
                            "rigid 4x4"),
-        "init 3x3": (dict(path=_ply(tmp / "cloud.ply", points), labels=zeros_labels, init=tmp / "three.json"),
+        "init 3x3": (dict(path=write_cloud(tmp / "cloud.ply", points), labels=zeros_labels, init=tmp / "three.json"),
                      "rigid 4x4"),
-        "depth all zeros": (dict(path=_png(tmp / "zeros.png", np.zeros((8, 10), np.uint16)), intrinsics=GOOD,
+        "depth all zeros": (dict(path=write_png(tmp / "zeros.png", np.zeros((8, 10), np.uint16)), intrinsics=GOOD,
                                  labels=np.zeros((8, 10), int)), "valid depth"),
-        "mask of another size": (dict(path=depth, intrinsics=GOOD, mask=_png(tmp / "mask.png", np.ones((8, 9), np.uint8))),
+        "mask of another size": (dict(path=depth, intrinsics=GOOD, mask=write_png(tmp / "mask.png", np.ones((8, 9), np.uint8))),
                                  "mask of the depth image's size 8x10"),
         "label image of another size": (dict(path=depth, intrinsics=GOOD, labels=np.zeros((7, 10), int)),
                                         "label image of the depth image's size 8x10"),
@@ -293,13 +263,13 @@ def _faults(tmp: Path) -> dict:
         "intrinsics of another image size": (dict(path=depth, intrinsics={"fx": 9, "fy": 9, "cx": 5, "cy": 4,
                                                                           "width": 640}), "width of 640"),
         "depth npy in millimetres": (dict(path=tmp / "mm.npy", intrinsics=GOOD), "--depth-scale"),
-        "depth png in metres": (dict(path=_png(tmp / "m.png", np.ones((8, 10), np.uint16)), intrinsics=GOOD),
+        "depth png in metres": (dict(path=write_png(tmp / "m.png", np.ones((8, 10), np.uint16)), intrinsics=GOOD),
                                 "--depth-scale"),
-        "depth png of 8 bits": (dict(path=_png(tmp / "d8.png", np.ones((8, 10), np.uint8)), intrinsics=GOOD),
+        "depth png of 8 bits": (dict(path=write_png(tmp / "d8.png", np.ones((8, 10), np.uint8)), intrinsics=GOOD),
                                 "16-bit depth PNG"),
-        "depth png in colour": (dict(path=_png(tmp / "rgb.png", np.ones((8, 10, 3), np.uint8)), intrinsics=GOOD),
+        "depth png in colour": (dict(path=write_png(tmp / "rgb.png", np.ones((8, 10, 3), np.uint8)), intrinsics=GOOD),
                                 "single-channel depth image"),
-        "intrinsics with a cloud": (dict(path=_ply(tmp / "cloud.ply", points), labels=zeros_labels, intrinsics=GOOD),
+        "intrinsics with a cloud": (dict(path=write_cloud(tmp / "cloud.ply", points), labels=zeros_labels, intrinsics=GOOD),
                                     "only with a depth image"),
         "unknown suffix": (dict(path=tmp / "scan.txt"), "a point cloud file (.ply"),
     }
@@ -345,7 +315,7 @@ def test_python_forms_without_labels_or_with_bad_points_are_refused(scene):
     with pytest.raises(ObservationError, match="shape"):
         artpose.estimate(scene.model, scene.points[:, :2], labels=scene.labels, method=METHOD)
     with pytest.raises(ObservationError, match="at least one point"):
-        artpose.estimate(scene.model, _o3d_cloud(np.zeros((0, 3))), labels=np.zeros(0, int), method=METHOD)
+        artpose.estimate(scene.model, o3d_cloud(np.zeros((0, 3))), labels=np.zeros(0, int), method=METHOD)
     import open3d as o3d
 
     with pytest.raises(ObservationError, match="no positions"):
