@@ -252,7 +252,7 @@ def read_depth(path: str | Path, depth_scale: float | None = None) -> np.ndarray
         raw = raw[:, :, 0]
     if raw.ndim != 2 or raw.size == 0:
         raise ObservationError(f"{path}: expected a single-channel depth image (H, W), got shape {raw.shape}")
-    if path.suffix.lower() == ".png" and raw.dtype not in (np.uint16, np.int32):
+    if path.suffix.lower() == ".png" and not (raw.dtype.kind in "ui" and raw.dtype.itemsize >= 2):
         raise ObservationError(f"{path}: expected a 16-bit depth PNG (millimetres), got {raw.dtype} pixels")
     if not np.issubdtype(raw.dtype, np.number) or np.issubdtype(raw.dtype, np.complexfloating):
         raise ObservationError(f"{path}: expected a real numeric depth image, got dtype {raw.dtype}")
@@ -362,13 +362,16 @@ def require_labels(labels: np.ndarray | None, source: object) -> np.ndarray:
 # ---------------------------------------------------------------- observations
 def _observation(points: np.ndarray, labels: np.ndarray, link_names: list[str], init: np.ndarray | None,
                  sources: Mapping[str, object]) -> Observation:
-    """An Observation whose errors name their source: ``sources["labels"]`` or ``sources["init"]``
-    for faults of those, ``sources["points"]`` for the rest."""
+    """An Observation whose errors name their file: ``sources["labels"]`` or ``sources["init"]``
+    for faults of those, ``sources["points"]`` for the rest (None: an in-memory value, the message
+    names the field alone)."""
     try:
         return Observation(points, labels, list(link_names), init)
     except ObservationError as exc:
         field = str(exc).split(":", 1)[0]
         source = sources.get({"init_root_pose": "init"}.get(field, field)) or sources["points"]
+        if source is None:
+            raise
         raise ObservationError(f"{source}: {exc}") from None
 
 
@@ -385,7 +388,7 @@ def _source(value: Any) -> object | None:
 
 
 def _overridden(observation: Observation, model_link_names: list[str], labels: Any, init: Any,
-                source: object) -> Observation:
+                source: object | None) -> Observation:
     """``observation`` with ``labels`` (indexing the model's link names) and/or ``init`` replaced."""
     if labels is None and init is None:
         return observation
@@ -455,9 +458,9 @@ def as_observation(data: Any, model_link_names: list[str], *, labels: Any = None
                           depth_scale=depth_scale)
     _refuse_depth_options("points", intrinsics, mask, depth_scale)
     if isinstance(data, Observation):
-        return _overridden(data, list(model_link_names), labels, init, "observation")
+        return _overridden(data, list(model_link_names), labels, init, None)
     points = points_array(data)
     given = None if labels is None else read_labels(labels, len(points) if points.ndim == 2 else None)
     return _observation(points, require_labels(given, "points"), list(model_link_names),
                         None if init is None else read_init(init),
-                        {"points": "points", "labels": _source(labels), "init": _source(init)})
+                        {"points": None, "labels": _source(labels), "init": _source(init)})
