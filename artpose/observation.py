@@ -1,8 +1,8 @@
 """Observations and ground truth in the estimate contract's file forms.
 
-An observation .npz holds ``points`` (M, 3) float, camera frame, metres; ``labels`` (M,) int, index
-into ``link_names``; ``link_names`` (L,) str, URDF link names; optional ``init_root_pose`` (4, 4), a
-guess of camera_T_<URDF root link>. Ground truth sits beside it as ``<stem>.gt.json``.
+An observation .npz holds ``points`` (M, 3) float, camera frame, metres; optional ``labels`` (M,) int,
+index into ``link_names``, with ``link_names`` (L,) str, URDF link names (both or neither); optional
+``init_root_pose`` (4, 4), a guess of camera_T_<URDF root link>. Ground truth sits beside it as ``<stem>.gt.json``.
 """
 from __future__ import annotations
 
@@ -26,11 +26,13 @@ __all__ = ["Observation", "GroundTruth", "load_observation", "atomic_write_bytes
 
 @dataclass
 class Observation:
-    """A partial point cloud with per-point link labels (camera frame, metres)."""
+    """A partial point cloud (camera frame, metres) with, optionally, per-point link labels:
+    ``labels`` (M,) int index into ``link_names`` (URDF link names), or None (and ``link_names``
+    None or empty) for an unlabelled cloud."""
 
     points: np.ndarray
-    labels: np.ndarray
-    link_names: list[str]
+    labels: np.ndarray | None = None
+    link_names: list[str] | None = None
     init_root_pose: np.ndarray | None = None
 
     def __post_init__(self) -> None:
@@ -38,7 +40,6 @@ class Observation:
 
     def validate(self) -> None:
         points = np.asarray(self.points)
-        labels = np.asarray(self.labels)
         if points.ndim != 2 or points.shape[1] != 3:
             raise ObservationError(f"points: expected shape (M, 3), got {points.shape}")
         if not np.issubdtype(points.dtype, np.number) or np.issubdtype(points.dtype, np.complexfloating):
@@ -47,17 +48,44 @@ class Observation:
             raise ObservationError("points: expected at least one point, the cloud is empty")
         if not np.all(np.isfinite(points)):
             raise ObservationError(f"points: expected finite coordinates, found {int((~np.isfinite(points)).any(1).sum())} NaN/inf points")
-        if labels.shape != (len(points),):
-            raise ObservationError(f"labels: expected shape ({len(points)},) matching points, got {labels.shape}")
+        if self.labels is not None:
+            self._validate_labels(len(points))
+        elif self.link_names:
+            raise ObservationError("link_names: expected none without labels, got "
+                                   f"{[str(n) for n in self.link_names]}")
+        else:
+            self.link_names = []
+        self._validate_init()
+        self.points = points.astype(np.float64, copy=False)
+
+    @property
+    def has_labels(self) -> bool:
+        """Whether the points carry link labels."""
+        return self.labels is not None
+
+    def require_labels(self, what: str) -> None:
+        """Raise ObservationError unless the points carry labels; ``what`` names what needs them."""
+        if self.labels is None:
+            raise ObservationError(f"{what}: expected an observation with per-point labels (labels, link_names); "
+                                   "this method needs labels, the observation has none")
+
+    def _validate_labels(self, n_points: int) -> None:
+        labels = np.asarray(self.labels)
+        if labels.shape != (n_points,):
+            raise ObservationError(f"labels: expected shape ({n_points},) matching points, got {labels.shape}")
         if labels.size and not np.issubdtype(labels.dtype, np.integer):
             raise ObservationError(f"labels: expected integers, got dtype {labels.dtype}")
-        names = [str(n) for n in self.link_names]
+        names = [str(n) for n in (self.link_names if self.link_names is not None else [])]
         if len(set(names)) != len(names):
             raise ObservationError(f"link_names: expected unique names, got duplicates in {names}")
         if labels.size and (labels.min() < 0 or labels.max() >= len(names)):
             raise ObservationError(
                 f"labels: expected values in [0, {len(names)}) indexing link_names, got range [{labels.min()}, {labels.max()}]"
             )
+        self.labels = labels.astype(np.int64, copy=False)
+        self.link_names = names
+
+    def _validate_init(self) -> None:
         if self.init_root_pose is not None:
             pose = np.asarray(self.init_root_pose)
             if not np.issubdtype(pose.dtype, np.number) or np.issubdtype(pose.dtype, np.complexfloating):
@@ -66,11 +94,10 @@ class Observation:
             if pose.shape != (4, 4) or not is_rigid(pose, tol=1e-4):
                 raise ObservationError("init_root_pose: expected a finite rigid 4x4 transform")
             self.init_root_pose = pose
-        self.points = points.astype(np.float64, copy=False)
-        self.labels = labels.astype(np.int64, copy=False)
-        self.link_names = names
 
     def points_of_link(self, link: str) -> np.ndarray:
+        """The points labelled ``link`` (camera frame); raises ObservationError without labels."""
+        self.require_labels(f"points of link {link!r}")
         if link not in self.link_names:
             return np.zeros((0, 3))
         return self.points[self.labels == self.link_names.index(link)]
@@ -83,17 +110,17 @@ class Observation:
 
     def save(self, path: str | Path) -> None:
         """Write the .npz atomically (temporary file, then rename)."""
-        arrays: dict[str, Any] = {
-            "points": self.points.astype(np.float32),
-            "labels": self.labels.astype(np.int32),
-            "link_names": np.array(self.link_names, dtype=str),
-        }
+        arrays: dict[str, Any] = {"points": self.points.astype(np.float32)}
+        if self.labels is not None:
+            arrays["labels"] = self.labels.astype(np.int32)
+            arrays["link_names"] = np.array(self.link_names, dtype=str)
         if self.init_root_pose is not None:
             arrays["init_root_pose"] = self.init_root_pose
         atomic_write_bytes(path, npz_bytes(arrays))
 
     def __repr__(self) -> str:
-        return f"Observation(points={len(self.points)}, links={self.link_names}, init={'yes' if self.init_root_pose is not None else 'no'})"
+        links = self.link_names if self.labels is not None else "unlabelled"
+        return f"Observation(points={len(self.points)}, links={links}, init={'yes' if self.init_root_pose is not None else 'no'})"
 
 
 def npz_bytes(arrays: Mapping[str, np.ndarray]) -> bytes:
@@ -120,18 +147,25 @@ def load_observation(path: str | Path) -> Observation:
         raise ObservationError(f"{path}: expected an observation .npz file, found nothing")
     try:
         with np.load(path, allow_pickle=False) as data:
-            missing = [k for k in ("points", "labels", "link_names") if k not in data.files]
-            if missing:
-                raise ObservationError(f"{path}: expected keys points, labels, link_names; missing {missing}")
-            points, labels, names = data["points"], data["labels"], data["link_names"]
+            if "points" not in data.files:
+                raise ObservationError(f"{path}: expected keys points and optionally labels with link_names; "
+                                       "missing ['points']")
+            given = [k for k in ("labels", "link_names") if k in data.files]
+            if len(given) == 1:
+                lacking = [k for k in ("labels", "link_names") if k not in given]
+                raise ObservationError(f"{path}: expected keys labels and link_names together or neither; "
+                                       f"missing {lacking}")
+            points = data["points"]
+            labels, names = (data["labels"], data["link_names"]) if given else (None, None)
             init = data["init_root_pose"] if "init_root_pose" in data.files else None
     except ObservationError:
         raise
     except (OSError, ValueError, zipfile.BadZipFile, EOFError, KeyError) as exc:
         raise ObservationError(f"{path}: expected a readable .npz archive ({type(exc).__name__}: {exc})") from None
-    if names.ndim != 1 or not (np.issubdtype(names.dtype, np.str_) or np.issubdtype(names.dtype, np.bytes_)):
-        raise ObservationError(f"{path}: link_names: expected a 1-D array of strings, got {names.dtype} {names.shape}")
-    names = [n.decode() if isinstance(n, bytes) else str(n) for n in names.tolist()]
+    if names is not None:
+        if names.ndim != 1 or not (np.issubdtype(names.dtype, np.str_) or np.issubdtype(names.dtype, np.bytes_)):
+            raise ObservationError(f"{path}: link_names: expected a 1-D array of strings, got {names.dtype} {names.shape}")
+        names = [n.decode() if isinstance(n, bytes) else str(n) for n in names.tolist()]
     try:
         return Observation(points, labels, names, init)
     except ObservationError as exc:

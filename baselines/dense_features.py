@@ -141,6 +141,7 @@ def clear_feature_cache() -> None:
 def observed_parts(model: ArticulatedObject, observation: Observation) -> list[np.ndarray]:
     """The observation's camera-frame points grouped by model part (part order; empty when unseen)."""
     observation.check_against(model.link_names)
+    observation.require_labels("the dense and keypoint methods")
     part_of_label = np.array([model.part_of_link[name] for name in observation.link_names], dtype=np.int64)
     if not len(observation.points):
         raise ObservationError("points: expected at least one observed point")

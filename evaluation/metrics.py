@@ -142,7 +142,7 @@ def _true_camera_T_link(model: ArticulatedObject, truth: GroundTruth) -> dict[st
 
 def _observed_counts(model: ArticulatedObject, observation: Observation | None) -> dict[int, int]:
     counts = {p.index: 0 for p in model.parts}
-    if observation is None:
+    if observation is None or observation.labels is None:
         return counts
     per_label = np.bincount(observation.labels, minlength=len(observation.link_names))
     for name, count in zip(observation.link_names, per_label):

@@ -63,9 +63,12 @@ def test_bad_files(tmp_path):
     (tmp_path / "trunc.npz").write_bytes(b"PK\x03\x04garbage")
     with pytest.raises(ObservationError, match="readable"):
         load_observation(tmp_path / "trunc.npz")
-    np.savez(tmp_path / "nokeys.npz", points=np.zeros((3, 3)))
+    np.savez(tmp_path / "nokeys.npz", labels=np.zeros(3, int))
     with pytest.raises(ObservationError, match="missing"):
         load_observation(tmp_path / "nokeys.npz")
+    np.savez(tmp_path / "nonames.npz", points=np.zeros((3, 3)), labels=np.zeros(3, int))
+    with pytest.raises(ObservationError, match=r"missing \['link_names'\]"):
+        load_observation(tmp_path / "nonames.npz")
     np.savez(tmp_path / "names.npz", points=np.zeros((3, 3)), labels=np.zeros(3, int), link_names=np.zeros(2))
     with pytest.raises(ObservationError, match="strings"):
         load_observation(tmp_path / "names.npz")
@@ -103,3 +106,17 @@ def test_ground_truth_round_trip(tmp_path):
     back = GroundTruth.load(path)
     np.testing.assert_allclose(back.camera_T_link["base"], np.eye(4))
     assert back.joints == {"joint_0": 0.5} and back.meta["category"] == "oven"
+
+
+def test_an_observation_without_labels_loads_saves_and_says_what_needs_labels(tmp_path):
+    np.savez(tmp_path / "points.npz", points=np.ones((3, 3)))
+    obs = load_observation(tmp_path / "points.npz")
+    assert obs.labels is None and obs.link_names == [] and not obs.has_labels
+    obs.check_against(["base"])
+    obs.save(tmp_path / "back.npz")
+    with np.load(tmp_path / "back.npz") as data:
+        assert sorted(data.files) == ["points"]
+    with pytest.raises(ObservationError, match="needs labels"):
+        obs.points_of_link("base")
+    with pytest.raises(ObservationError, match="expected none without labels"):
+        Observation(np.ones((3, 3)), None, ["base"])

@@ -47,7 +47,9 @@ def part_samples(model: ArticulatedObject, n_per_part: int = 1500, seed: int = 0
 
 
 def observed_by_part(model: ArticulatedObject, observation: Observation) -> list[np.ndarray]:
-    """The observed camera-frame points of every part (a part gathers the points of its links)."""
+    """The observed camera-frame points of every part (a part gathers the points of its links);
+    raises ObservationError when the points carry no labels."""
+    observation.require_labels("splitting the observed points by part")
     part_of_label = np.array([model.part_of_link.get(name, -1) for name in observation.link_names], dtype=int)
     point_part = part_of_label[observation.labels] if len(observation.link_names) else np.zeros(0, int)
     return [observation.points[point_part == p] for p in range(len(model.parts))]
