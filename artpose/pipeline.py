@@ -35,7 +35,7 @@ RIGID_TOL = 1e-4
 def downsample_large(observation: Observation, max_points: int | None = MAX_OBSERVED_POINTS) -> Observation:
     """``observation`` itself when it holds at most ``max_points`` points; otherwise a copy
     voxel-downsampled per label (one centroid per occupied (voxel, label) cell, so part labels
-    stay apart) to at most ``max_points`` points, with a logged warning. The voxel edge is found
+    stay apart; an unlabelled cloud one centroid per occupied voxel) to at most ``max_points`` points, with a logged warning. The voxel edge is found
     by a few rescalings from the cloud's extent; deterministic (no randomness)."""
     n = len(observation.points)
     if max_points is None or n <= max_points:
@@ -44,14 +44,17 @@ def downsample_large(observation: Observation, max_points: int | None = MAX_OBSE
 
     if max_points < 1:
         raise ConfigError(f"max_points: expected at least 1, got {max_points}")
-    points, labels = observation.points, observation.labels
+    points = observation.points
+    labelled = observation.labels is not None
+    labels = observation.labels if labelled else np.zeros(n, dtype=np.int64)
+    n_labels = len(observation.link_names) if labelled else 1
     lo = points.min(0)
     extent = float(np.linalg.norm(points.max(0) - lo)) or 1.0
     voxel = extent / np.sqrt(max_points)  # a surface of this extent holds about max_points such cells
     for _ in range(12):
         cells = np.floor((points - lo) / voxel).astype(np.int64)  # at most sqrt(max_points) + 1 per axis
         dims = cells.max(0) + 1
-        keys = ((cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]) * len(observation.link_names) + labels
+        keys = ((cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]) * n_labels + labels
         _, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)
         if len(counts) <= max_points:
             break
@@ -63,6 +66,8 @@ def downsample_large(observation: Observation, max_points: int | None = MAX_OBSE
     cell_labels[inverse] = labels
     log.warning("observation of %d points: voxel-downsampled per label to %d points (voxel %.4g m) "
                 "to bound memory (limit %d)", n, m, voxel, max_points)
+    if not labelled:
+        return Observation(centroids, None, None, observation.init_root_pose)
     return Observation(centroids, cell_labels, list(observation.link_names), observation.init_root_pose)
 
 
@@ -74,6 +79,8 @@ class Estimate:
     joints: state of every movable joint (radians for revolute/continuous, metres for prismatic).
     time_s: seconds spent estimating (model loading and imports excluded).
     unobserved_parts: frame links of parts that had no observed points (their state comes from priors).
+    point_links: where the observation had no labels, for every observed point (input order) the
+        frame link of the part it was assigned to, or None for an outlier; None otherwise.
     """
 
     method: str
@@ -82,16 +89,21 @@ class Estimate:
     time_s: float = 0.0
     unobserved_parts: list[str] = field(default_factory=list)
     extras: dict[str, Any] = field(default_factory=dict)
+    point_links: list[str | None] | None = None
 
     def to_json(self) -> dict[str, Any]:
-        """The estimate contract's OUT.json (plus ``unobserved_parts``)."""
-        return {
+        """The estimate contract's OUT.json (plus ``unobserved_parts``; ``point_links`` only
+        where the method labelled the points itself)."""
+        out = {
             "method": self.method,
             "camera_T_link": {k: np.asarray(v, dtype=float).tolist() for k, v in self.camera_T_link.items()},
             "joints": {k: float(v) for k, v in self.joints.items()},
             "time_s": float(self.time_s),
             "unobserved_parts": list(self.unobserved_parts),
         }
+        if self.point_links is not None:
+            out["point_links"] = list(self.point_links)
+        return out
 
     @staticmethod
     def from_json(data: dict[str, Any]) -> "Estimate":
@@ -101,6 +113,7 @@ class Estimate:
             {k: float(v) for k, v in data["joints"].items()},
             float(data.get("time_s", 0.0)),
             list(data.get("unobserved_parts", [])),
+            point_links=list(data["point_links"]) if data.get("point_links") is not None else None,
         )
 
     def save(self, path: str | Path) -> None:
@@ -235,10 +248,20 @@ class Estimator:
     skipped: the init (or, in global mode, a registration of the whole object) is handed on and the
     joint solve fixes the root from the children. The child solver then gives the root pose (refined
     or kept) and every joint state.
+
+    Points without labels are assigned to parts by :mod:`artpose.point_assignment` first:
+    ``assignment_rounds`` assignments in all (each followed by a joint solve), the first keeping
+    points within ``assignment_start`` of the diagonal of the starting pose's model, the later
+    ones within ``assignment_outlier`` of the diagonal of the estimate's (the rest are outliers);
+    distances to ``assignment_samples`` surface samples per part with ``assignment_slack`` of the
+    diagonal along their tangent planes
+    (:func:`~artpose.point_assignment.surface_distance`).
     """
 
     def __init__(self, root_registrar: Any, child_solver: Any, name: str = "", root_points: int = 1024,
-                 min_root_points: int = 10, max_root_target: int = 800, seed: int = 0):
+                 min_root_points: int = 10, max_root_target: int = 800, seed: int = 0,
+                 assignment_rounds: int = 3, assignment_start: float = 0.1, assignment_outlier: float = 0.03,
+                 assignment_samples: int = 6000, assignment_slack: float = 0.01):
         self.root_registrar = root_registrar
         self.child_solver = child_solver
         self.name = name or f"{getattr(root_registrar, 'name', 'root')}+{getattr(child_solver, 'name', 'children')}"
@@ -248,6 +271,16 @@ class Estimator:
         check_number("min_root_points", min_root_points, integer=True, low=0)
         check_number("max_root_target", max_root_target, integer=True, low=3)
         check_number("seed", seed, integer=True, low=0)
+        check_number("assignment_rounds", assignment_rounds, integer=True, low=1)
+        check_number("assignment_start", assignment_start, low=0)
+        check_number("assignment_outlier", assignment_outlier, low=0)
+        check_number("assignment_samples", assignment_samples, integer=True, low=16)
+        check_number("assignment_slack", assignment_slack, low=0)
+        self.assignment_samples = int(assignment_samples)
+        self.assignment_slack = float(assignment_slack)
+        self.assignment_rounds = int(assignment_rounds)
+        self.assignment_start = float(assignment_start)
+        self.assignment_outlier = float(assignment_outlier)
         self.root_points = int(root_points)
         self.min_root_points = min_root_points
         self.max_root_target = max_root_target
@@ -324,17 +357,67 @@ class Estimator:
     def estimate(self, model: ArticulatedObject, observation: Observation) -> Estimate:
         start = time.perf_counter()
         observation.check_against(model.link_names)
+        if observation.labels is None:
+            return self._estimate_unlabelled(model, observation, start)
         # 1. the root part: registrar from the init (or globally)
         camera_T_root, info = self._root_pose(model, observation)
         # 2. the children (and the root refined) through the kinematics
         solution = self.child_solver.solve(model, observation, camera_T_root, None)
-        # 3. every link's pose from the root pose and the joint states
+        return self._estimate_of(model, solution, info, start)
+
+    def _estimate_of(self, model: ArticulatedObject, solution: Any, info: dict[str, Any], start: float) -> Estimate:
+        """Every link's pose from the solved root pose and joint states."""
         base_T_link = model.forward_kinematics(solution.q)
         camera_T_link = {name: solution.camera_T_root @ base_T_link[name] for name in model.link_names}
         info["kinematics"] = solution.extras
         info["kinematics_cost_m"] = float(solution.cost)
         return Estimate(self.name, camera_T_link, model.joint_dict(solution.q), time.perf_counter() - start,
                         list(solution.unobserved_parts), info)
+
+    def _estimate_unlabelled(self, model: ArticulatedObject, observation: Observation, start: float) -> Estimate:
+        """Points without labels: assign every point to its nearest part surface at the start (the
+        init, or a registration of the whole object), register the root to the root's points and
+        solve the joints; then, ``assignment_rounds - 1`` times, assign again at that estimate
+        (outliers beyond ``assignment_outlier`` of the diagonal) and solve again from it."""
+        from artpose.kinematics.samples import part_samples
+        from artpose.kinematics.states import initial_states
+        from artpose.kinematics.tree import KinematicTree
+        from artpose.point_assignment import assign_points, assigned_observation
+
+        tree = KinematicTree(model)
+        samples = part_samples(model, self.assignment_samples, self.seed)
+        slack = self.assignment_slack * model.diagonal
+        camera_T_root = observation.init_root_pose
+        if camera_T_root is None:
+            camera_T_root = self._whole_object_pose(model, observation)
+        q = initial_states(model, None)
+        diagonal = model.diagonal
+        assignment = assign_points(observation.points, samples, tree.poses(camera_T_root, q)[0],
+                                   self.assignment_start * diagonal, slack)
+        seen = assigned_observation(model, observation, assignment, observation.init_root_pose)
+        camera_T_root, info = self._root_pose(model, seen)
+        solution = self.child_solver.solve(model, seen, camera_T_root, None)
+        changed = []
+        for _ in range(self.assignment_rounds - 1):
+            previous = assignment
+            assignment = assign_points(observation.points, samples, tree.poses(solution.camera_T_root, solution.q)[0],
+                                       self.assignment_outlier * diagonal, slack)
+            changed.append(assignment.changed(previous))
+            seen = assigned_observation(model, observation, assignment, solution.camera_T_root)
+            solution = self.child_solver.solve(model, seen, solution.camera_T_root, None)
+        info.update(assignment_changed=changed, assignment_outliers=int((~assignment.inliers).sum()))
+        result = self._estimate_of(model, solution, info, start)
+        result.point_links = assignment.point_links(model)
+        return result
+
+    def _whole_object_pose(self, model: ArticulatedObject, observation: Observation) -> np.ndarray:
+        """camera_T_root from a global registration of the whole object (every joint at its prior
+        state) to the whole cloud: the start of an unlabelled observation without an init."""
+        from artpose.kinematics.samples import subsample
+
+        target = subsample(observation.points, self.max_root_target)
+        return np.asarray(register_with_normals(self.root_registrar, self._whole_source(model), target, None,
+                                                None).target_T_source, dtype=float)
 
     def __repr__(self) -> str:
         return f"Estimator({self.name!r}, {self.root_registrar!r}, {self.child_solver!r})"

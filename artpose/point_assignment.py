@@ -1,0 +1,88 @@
+"""Part labels for an unlabelled observation: every observed point goes to the part whose model
+surface, posed at the current estimate, lies nearest, or to none (an outlier) beyond a distance.
+
+An :class:`~artpose.pipeline.Estimator` given points without labels alternates this assignment
+with its usual root registration and joint solve (:func:`assigned_observation` turns an
+assignment into the labelled observation those steps take). Distances in metres, points in the
+camera frame.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from artpose.geometry import invert_pose, transform_points
+from artpose.model import ArticulatedObject
+from artpose.observation import Observation
+
+__all__ = ["PointAssignment", "assign_points", "assigned_observation", "surface_distance"]
+
+#: part index of a point assigned to no part (an outlier)
+OUTLIER = -1
+
+
+@dataclass
+class PointAssignment:
+    """part: (M,) int, the model part (index into ``model.parts``) of every observed point, in
+    input order, or -1 for an outlier; distance: (M,) metres from each point to the nearest
+    surface of its part (to the nearest part's for an outlier, :func:`surface_distance`)."""
+
+    part: np.ndarray
+    distance: np.ndarray
+
+    @property
+    def inliers(self) -> np.ndarray:
+        """(M,) bool: the points assigned to a part."""
+        return self.part != OUTLIER
+
+    def point_links(self, model: ArticulatedObject) -> list[str | None]:
+        """For every point, in input order, its part's frame link, or None for an outlier."""
+        frames = [part.frame_link for part in model.parts]
+        return [frames[p] if p != OUTLIER else None for p in self.part.tolist()]
+
+    def changed(self, other: "PointAssignment") -> float:
+        """Share of points whose part differs from ``other``'s."""
+        return float(np.mean(self.part != other.part)) if len(self.part) else 0.0
+
+
+def surface_distance(tree, normals: np.ndarray, local: np.ndarray, slack: float) -> np.ndarray:
+    """Distance (metres) of ``local`` (N, 3, part frame) to a part's surface as its samples
+    (``tree`` over them, their unit ``normals``) tell it: the distance to the nearest sample's
+    tangent plane, plus the part of the distance along that plane beyond ``slack`` (about the
+    sample spacing, so that the gaps between samples do not count, and points beyond the
+    surface's edge do)."""
+    dist, idx = tree.query(local)
+    offset = local - tree.points[idx]
+    normal = np.abs(np.einsum("ij,ij->i", normals[idx], offset))
+    tangential = np.sqrt(np.maximum(dist**2 - normal**2, 0.0))
+    return np.sqrt(normal**2 + np.maximum(tangential - slack, 0.0) ** 2)
+
+
+def assign_points(points: np.ndarray, samples, camera_T_part: list[np.ndarray], max_distance: float,
+                  slack: float) -> PointAssignment:
+    """Assign every point of ``points`` (M, 3), camera frame, to the part whose model surface
+    (``samples``: :class:`~artpose.kinematics.samples.PartSamples`, part frames, posed by
+    ``camera_T_part``, 4x4 per part) is nearest by :func:`surface_distance` (``slack`` metres);
+    a point farther than ``max_distance`` metres from every part is an outlier. Parts without
+    geometry get no points."""
+    best = np.full(len(points), np.inf)
+    part = np.full(len(points), OUTLIER, dtype=np.int64)
+    for p, tree in enumerate(samples.trees):
+        if tree is None:
+            continue
+        local = transform_points(invert_pose(camera_T_part[p]), points)
+        dist = surface_distance(tree, samples.normals[p], local, slack)
+        closer = dist < best
+        best[closer], part[closer] = dist[closer], p
+    part[best > max_distance] = OUTLIER
+    return PointAssignment(part, best)
+
+
+def assigned_observation(model: ArticulatedObject, observation: Observation, assignment: PointAssignment,
+                         init_root_pose: np.ndarray | None) -> Observation:
+    """The assigned points of ``observation`` labelled with their parts' frame links (outliers
+    left out), carrying ``init_root_pose``."""
+    keep = assignment.inliers
+    names = [part.frame_link for part in model.parts]
+    return Observation(observation.points[keep], assignment.part[keep], names, init_root_pose)
