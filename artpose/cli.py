@@ -37,6 +37,7 @@ def _choices(name: str, values: tuple[str, ...], doc: str) -> type[Enum]:
 _SPLITS = ("train", "val", "test")
 Protocol = _choices("Protocol", ("refine", "global", "both"),
                     "Evaluation protocol: refine (from a perturbed ground-truth pose), global (from scratch) or both.")
+Labels = _choices("Labels", ("given", "none"), "Evaluation: give the methods the points' part labels, or withhold them.")
 Backend = _choices("Backend", ("process", "serial", "dask"), "Where the evaluator runs its cases.")
 Split = _choices("Split", _SPLITS, "A benchmark split.")
 SplitOrAll = _choices("SplitOrAll", (*_SPLITS, "all"), "A benchmark split, or all of them.")
@@ -245,6 +246,7 @@ def evaluate_cmd(
     worst: int = typer.Option(2, "--worst", help="Pictures of the N worst cases per method and protocol (0: none)."),
     fresh: bool = typer.Option(False, "--fresh", help="Start over instead of resuming the run folder."),
     retry_failed: bool = typer.Option(False, "--retry-failed", help="When resuming, run failed cases again."),
+    labels: Labels = typer.Option(Labels.given, "--labels", help="Give the methods the points' part labels, or withhold them (the methods label the points; records gain point_accuracy)."),
 ) -> None:
     """Run methods over a split under a protocol; write runs/NAME (results.jsonl, table.md/.csv, summary.json, plots)."""
     _eval_threads()
@@ -260,7 +262,7 @@ def evaluate_cmd(
                                      worst_k=worst, seed=seed, max_angle_deg=max_angle_deg,
                                      max_translation_frac=max_trans_frac, workers=workers, backend=backend.value,
                                      scheduler=scheduler, fresh=fresh, retry_failed=retry_failed,
-                                     on_start=lambda total: bar(0, total),
+                                     labels=labels.value, on_start=lambda total: bar(0, total),
                                      on_record=lambda record: bar.step(_record_postfix(record)))
     for table in report.tables.values():
         typer.echo(table)

@@ -154,6 +154,10 @@ def run_task(task: CaseTask) -> dict[str, Any]:
         record.update(metrics.to_json())
         record.update(status="ok", time_s=time_s, unobserved_parts=list(estimate.unobserved_parts),
                       estimate=estimate.to_json())
+        if estimate.point_links is not None:
+            from evaluation.metrics import point_accuracy
+
+            record["point_accuracy"] = point_accuracy(model, observation, estimate.point_links)
     except Exception as exc:  # a failing case is a result, not a crash of the run
         record["error"] = f"{type(exc).__name__}: {' '.join(str(exc).split())}"
         if not isinstance(exc, ArtposeError):

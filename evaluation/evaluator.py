@@ -90,13 +90,14 @@ def evaluate(cases: Iterable[Any], methods: Sequence[str], out_dir: str | Path, 
              client: Any = None, scheduler: str | None = None, split_dir: str | None = None,
              method_options: Mapping[str, Any] | None = None, fresh: bool = False, retry_failed: bool = False,
              on_start: Callable[[int], None] | None = None,
-             on_record: Callable[[dict], None] | None = None) -> EvaluationRun:
+             on_record: Callable[[dict], None] | None = None, labels: str = "given") -> EvaluationRun:
     """Run ``methods`` over ``cases`` (artpose.data Case objects or anything with the same fields)
     under ``protocols`` into ``out_dir``; resumes what the folder already holds (``fresh``: start
-    over; ``retry_failed``: run the failed cases again)."""
+    over; ``retry_failed``: run the failed cases again). ``labels``: "given" hands the methods
+    the points' part labels, "none" withholds them (records then carry ``point_accuracy``)."""
     methods = _checked_methods(methods, backend)
     workers = max(1, int(workers or os.cpu_count() or 1))
-    protos = [Protocol(p, max_angle_deg, max_translation_frac, seed) for p in protocols]
+    protos = [Protocol(p, max_angle_deg, max_translation_frac, seed, labels) for p in protocols]
     cases = list(cases)
     tasks, skipped = build_tasks(cases, list(methods), protos, method_options)
     if skipped:
@@ -110,6 +111,8 @@ def evaluate(cases: Iterable[Any], methods: Sequence[str], out_dir: str | Path, 
         results = out_dir / RESULTS_FILE
         settings = {"version": 1, "seed": seed, "max_angle_deg": max_angle_deg,
                     "max_translation_frac": max_translation_frac, "split_dir": split_dir}
+        if labels != "given":  # labelled runs keep the settings their folders already hold
+            settings["labels"] = labels
         done = _resume(out_dir, settings, fresh, retry_failed)
         todo = [t for t in tasks if t.key not in done]
         log.info("%d tasks, %d already in %s, %d to run on %s x%d", len(tasks), len(tasks) - len(todo),

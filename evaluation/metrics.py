@@ -13,6 +13,10 @@ many cases live in :mod:`evaluation.stats`. Every field carries its unit in its 
   the truth.
 - ``joint_err_deg`` (revolute / continuous, wrapped to [0, 180]) or ``joint_err_m`` (prismatic).
 - ``success_<a>deg_<b>cm``: rotation error <= a degrees and translation error <= b centimetres.
+- ``point_accuracy`` (observations whose labels were withheld): share of the observed points, over
+  the points of parts with at least ``POINT_ACCURACY_MIN_POINTS`` labelled points, that the method
+  assigned to their labelled part (an outlier the method assigned to none counts as wrong: the
+  labels give every point a part).
 
 Parts without geometry (helper links) are skipped in part metrics; their joints still count.
 """
@@ -31,7 +35,8 @@ from artpose.observation import GroundTruth, Observation
 from artpose.pipeline import RIGID_TOL
 
 __all__ = ["SUCCESS_THRESHOLDS", "RELATIVE_SUCCESS_THRESHOLDS", "success_key", "relative_success_key", "ModelReference", "PartError", "JointError", "CaseMetrics",
-           "MetricsError", "score_estimate", "scored_parts", "wrap_angle"]
+           "MetricsError", "score_estimate", "scored_parts", "wrap_angle", "point_accuracy",
+           "POINT_ACCURACY_MIN_POINTS"]
 
 #: (degrees, metres) pairs; the first is the headline 5 degrees / 5 cm.
 SUCCESS_THRESHOLDS: tuple[tuple[float, float], ...] = ((5.0, 0.05), (2.0, 0.02), (1.0, 0.01))
@@ -39,6 +44,8 @@ SUCCESS_THRESHOLDS: tuple[tuple[float, float], ...] = ((5.0, 0.05), (2.0, 0.02),
 #: twentieth of a dishwasher's, so "5 deg / 5 % of the diagonal" compares categories of other sizes
 RELATIVE_SUCCESS_THRESHOLDS: tuple[tuple[float, float], ...] = ((5.0, 0.05),)
 ADD_POINTS_PER_PART = 256
+#: parts seen by fewer labelled points are left out of ``point_accuracy``
+POINT_ACCURACY_MIN_POINTS = 100
 
 
 class MetricsError(ArtposeError):
@@ -205,3 +212,23 @@ def score_estimate(reference: ModelReference, camera_T_link: Mapping[str, np.nda
     keys = [success_key(a, t) for a, t in thresholds] + [relative_success_key(a, f) for a, f in RELATIVE_SUCCESS_THRESHOLDS]
     success = {k: all(p.success[k] for p in parts) for k in keys}
     return CaseMetrics(parts, joint_errors, success)
+
+
+def point_accuracy(model: ArticulatedObject, observation: Observation, point_links: Sequence[str | None],
+                   min_points: int = POINT_ACCURACY_MIN_POINTS) -> float | None:
+    """Share of the points of ``observation`` (labelled: the truth) whose assigned link in
+    ``point_links`` (one per point, input order; None for an outlier) belongs to their labelled
+    part, over the points of parts with at least ``min_points`` labelled points; None when no part
+    has that many. Raises MetricsError when ``point_links`` does not hold one entry per point."""
+    if len(point_links) != len(observation.points):
+        raise MetricsError(f"estimate: expected point_links for each of the {len(observation.points)} observed "
+                           f"points, got {len(point_links)}")
+    part_of_label = np.array([model.part_of_link.get(n, -1) for n in observation.link_names], dtype=np.int64)
+    truth = part_of_label[observation.labels]
+    assigned = np.array([model.part_of_link.get(n, -1) if n is not None else -1 for n in point_links],
+                        dtype=np.int64)
+    parts, counts = np.unique(truth[truth >= 0], return_counts=True)
+    scored = np.isin(truth, parts[counts >= min_points])
+    if not scored.any():
+        return None
+    return float(np.mean(assigned[scored] == truth[scored]))

@@ -5,6 +5,9 @@
   states start unknown. The perturbation of a case derives from (seed, case id) only, never from
   worker order, so the same seed gives the same initial poses.
 - ``global``: no initial pose; only methods registered with ``global_mode`` can run.
+
+Either protocol gives the points with their part labels (``labels="given"``) or withholds them
+(``labels="none"``: the method must label the points itself and report ``point_links``).
 """
 from __future__ import annotations
 
@@ -22,6 +25,8 @@ from artpose.observation import Observation
 __all__ = ["Protocol", "PROTOCOLS", "case_rng", "parse_protocols", "root_problems"]
 
 PROTOCOLS = ("refine", "global")
+#: what a protocol does with the observation's part labels: hands them on, or withholds them
+LABEL_MODES = ("given", "none")
 
 
 def _real(value: Any) -> bool:
@@ -42,8 +47,11 @@ class Protocol:
     max_angle_deg: float = 30.0
     max_translation_frac: float = 0.05
     seed: int = 0
+    labels: str = "given"
 
     def __post_init__(self) -> None:
+        if self.labels not in LABEL_MODES:
+            raise ConfigError(f"labels {self.labels!r}: expected one of {', '.join(LABEL_MODES)}")
         if self.name not in PROTOCOLS:
             raise ConfigError(f"protocol {self.name!r}: expected one of {', '.join(PROTOCOLS)}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
@@ -68,12 +76,19 @@ class Protocol:
 
     def prepare(self, case_id: str, observation: Observation, camera_T_root: np.ndarray,
                 diagonal_m: float) -> Observation:
-        """The observation a method sees under this protocol (a copy; points unchanged)."""
+        """The observation a method sees under this protocol (a copy; points unchanged, labels
+        withheld under ``labels="none"``)."""
         init = self.initial_root_pose(case_id, camera_T_root, diagonal_m)
+        if self.labels == "none":
+            return Observation(observation.points, None, None, init)
         return Observation(observation.points, observation.labels, list(observation.link_names), init)
 
     def to_json(self) -> dict[str, Any]:
-        return asdict(self)
+        """The settings as a dict (``labels`` only when withheld, so labelled runs keep their settings)."""
+        out = asdict(self)
+        if self.labels == "given":
+            del out["labels"]
+        return out
 
 
 def parse_protocols(text: str) -> list[str]:

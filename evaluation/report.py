@@ -58,6 +58,7 @@ def _cell_strings(cell: Mapping[str, Any]) -> dict[str, str]:
         "success": _fmt(None if rate is None else 100 * rate, ".0f", "%"),
         "relative": _fmt(None if relative is None else 100 * relative, ".0f", "%"),
         "time": _fmt(cell["time_s"]["mean"], ".2f", "s"),
+        "points": _fmt(100 * cell["point_accuracy"]["mean"], ".1f", "%") if "point_accuracy" in cell else "—",
         "n": f"{cell['n_cases']}" + (f" ({cell['n_failed']} failed)" if cell["n_failed"] else ""),
     }
 
@@ -65,8 +66,11 @@ def _cell_strings(cell: Mapping[str, Any]) -> dict[str, str]:
 def format_table(summary: Mapping[str, Any], protocol: str, methods_order: Sequence[str] | None = None) -> str:
     """One protocol's Table-1 analog in Markdown."""
     cats = summary.get(protocol, {})
+    # runs whose labels were withheld get a column of the share of points assigned to their part
+    points = any("point_accuracy" in cell for methods in cats.values() for cell in methods.values())
     lines = ["| Category | Method | rotation error ↓ | translation error (m) ↓ | joint state error ↓ | "
-             "5°/5 cm ↑ | 5°/5 % ↑ | time ↓ | n |", "|---|---|---|---|---|---|---|---|---|"]
+             "5°/5 cm ↑ | 5°/5 % ↑ | " + ("points labelled ↑ | " if points else "") + "time ↓ | n |",
+             "|---|---|---|---|---|---|---|---|---|" + ("---|" if points else "")]
     for category in category_order(list(cats)):
         methods = list(cats[category])
         if methods_order:
@@ -75,7 +79,8 @@ def format_table(summary: Mapping[str, Any], protocol: str, methods_order: Seque
         for i, method in enumerate(methods):
             s = _cell_strings(cats[category][method])
             lines.append(f"| {label if i == 0 else ''} | {method} | {s['rot']} | {s['trans']} | {s['joints']} | "
-                         f"{s['success']} | {s['relative']} | {s['time']} | {s['n']} |")
+                         f"{s['success']} | {s['relative']} | " + (f"{s['points']} | " if points else "")
+                         + f"{s['time']} | {s['n']} |")
     return "\n".join(lines) + "\n"
 
 
@@ -95,6 +100,8 @@ def _csv_text(summary: Mapping[str, Any]) -> str:
                 for j in cell["joints"]:
                     rows.append((f"joint_err_{j['unit']}", j["index"], j["unit"], j[f"joint_err_{j['unit']}"]))
                 rows.append(("time_s", "", "s", cell["time_s"]))
+                if "point_accuracy" in cell:
+                    rows.append(("point_accuracy", "", "fraction", cell["point_accuracy"]))
                 for quantity, index, unit, st in rows:
                     writer.writerow([protocol, category, method, quantity, index, unit,
                                      *("" if st[k] is None else f"{st[k]:.6g}" for k in stat_keys)])

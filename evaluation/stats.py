@@ -91,7 +91,7 @@ def _cell(records: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     # a threshold some scored record lacks (records made before it existed) has no rate: counting
     # those records as failures would show a made-up 0 %
     success_keys = [k for k in success_keys if all(k in r.get("success", {}) for r in ok)]
-    return {
+    cell = {
         "n_cases": len(records),
         "n_failed": len(records) - len(ok),
         "parts": _part_series(ok),
@@ -101,6 +101,10 @@ def _cell(records: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
                          for k in success_keys},
         "time_s": Statistics.of(r["time_s"] for r in ok).to_json(),
     }
+    accuracy = [r["point_accuracy"] for r in ok if r.get("point_accuracy") is not None]
+    if accuracy:  # runs whose labels were withheld: how well the methods labelled the points
+        cell["point_accuracy"] = Statistics.of(accuracy).to_json()
+    return cell
 
 
 def _root_only(rec: Mapping[str, Any]) -> dict[str, Any]:
