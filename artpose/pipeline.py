@@ -260,7 +260,7 @@ class Estimator:
 
     def __init__(self, root_registrar: Any, child_solver: Any, name: str = "", root_points: int = 1024,
                  min_root_points: int = 10, max_root_target: int = 800, seed: int = 0,
-                 assignment_rounds: int = 3, assignment_start: float = 0.1, assignment_outlier: float = 0.03,
+                 assignment_rounds: int = 2, assignment_start: float = 0.1, assignment_outlier: float = 0.03,
                  assignment_samples: int = 6000, assignment_slack: float = 0.01):
         self.root_registrar = root_registrar
         self.child_solver = child_solver

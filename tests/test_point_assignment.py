@@ -1,0 +1,109 @@
+"""Estimation without part labels: the point assignment, point_links in OUT.json, the evaluator's
+labels switch and point_accuracy, and a regression on one built-in test case per category."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from artpose.errors import ArtposeError
+from artpose.observation import Observation
+
+BUILTIN = Path(__file__).resolve().parents[1] / "data" / "builtin"
+
+
+def _cases_per_category(n: int = 1):
+    from artpose.data import load_split
+
+    if not (BUILTIN / "manifest.json").is_file():
+        pytest.skip("data/builtin not present")
+    chosen: dict[str, list] = {}
+    for case in load_split(BUILTIN, split="test"):
+        if len(chosen.setdefault(case.category, [])) < n:
+            chosen[case.category].append(case)
+    return [c for cases in chosen.values() for c in cases]
+
+
+def test_assignment_at_the_true_pose_labels_most_points_and_rejects_far_ones():
+    from artpose.kinematics.samples import part_samples
+    from artpose.point_assignment import assign_points
+
+    case = _cases_per_category()[0]
+    model, obs, truth = case.load_model(), case.load_observation(), case.load_ground_truth()
+    poses = [truth.camera_T_link[p.frame_link] for p in model.parts]
+    far = obs.points.mean(0) + 10 * model.diagonal
+    points = np.vstack([obs.points, far])
+    a = assign_points(points, part_samples(model, 6000), poses, 0.03 * model.diagonal, 0.01 * model.diagonal)
+    truth_part = np.array([model.part_of_link[obs.link_names[label]] for label in obs.labels])
+    assert a.part[-1] == -1 and a.point_links(model)[-1] is None
+    assert np.mean(a.part[:-1] == truth_part) > 0.93
+
+
+def test_unlabelled_estimate_writes_point_links_and_labelled_does_not(tmp_path):
+    from artpose.pipeline import estimate_files
+
+    case = _cases_per_category()[0]
+    obs = case.load_observation()
+    truth = case.load_ground_truth()
+    model = case.load_model()
+    init = truth.camera_T_link[model.root_link]
+    Observation(obs.points, obs.labels, obs.link_names, init).save(tmp_path / "labelled.npz")
+    Observation(obs.points, None, None, init).save(tmp_path / "bare.npz")
+    estimate_files(case.model_path, [tmp_path / "labelled.npz", tmp_path / "bare.npz"], "icp+gtsam",
+                   output_dir=tmp_path / "out")
+    labelled = json.loads((tmp_path / "out" / "labelled.json").read_text())
+    bare = json.loads((tmp_path / "out" / "bare.json").read_text())
+    assert "point_links" not in labelled
+    assert len(bare["point_links"]) == len(obs.points)
+    frames = {p.frame_link for p in model.parts}
+    assert set(bare["point_links"]) <= frames | {None}
+
+
+def test_methods_that_need_labels_say_so():
+    from artpose import estimate
+
+    case = _cases_per_category()[0]
+    obs = case.load_observation()
+    bare = Observation(obs.points, None, None, None)
+    with pytest.raises(ArtposeError, match="needs labels"):
+        estimate(case.model_path, bare, method="dense")
+
+
+def test_protocol_withholds_labels_and_point_accuracy_counts_outliers_as_wrong():
+    from artpose.urdf import load_model
+    from evaluation.metrics import point_accuracy
+    from evaluation.protocols import Protocol
+
+    case = _cases_per_category()[0]
+    model, obs = load_model(case.model_path), case.load_observation()
+    seen = Protocol("refine", labels="none").prepare(case.id, obs, np.eye(4), 1.0)
+    assert seen.labels is None and seen.init_root_pose is not None
+    assert "labels" not in Protocol("refine").to_json()
+    links = [model.parts[model.part_of_link[obs.link_names[label]]].frame_link for label in obs.labels]
+    assert point_accuracy(model, obs, links) == 1.0
+    links[0] = None
+    assert point_accuracy(model, obs, links) < 1.0
+
+
+def test_icp_gtsam_without_labels_holds_its_accuracy_on_one_case_per_category():
+    """Refine protocol, labels withheld, icp+gtsam on one built-in test case per category; the
+    bounds sit below what the method reaches there."""
+    from evaluation.metrics import ModelReference, point_accuracy, relative_success_key, score_estimate
+    from evaluation.protocols import Protocol
+    from artpose.registry import get_method
+
+    method = get_method("icp+gtsam")
+    successes, accuracies = [], []
+    for case in _cases_per_category():
+        model, obs, truth = case.load_model(), case.load_observation(), case.load_ground_truth()
+        reference = ModelReference(model)
+        seen = Protocol("refine", labels="none").prepare(case.id, obs, truth.camera_T_link[model.root_link],
+                                                         reference.diagonal_m)
+        result = method.estimate(model, seen)
+        metrics = score_estimate(reference, result.camera_T_link, result.joints, truth, obs)
+        successes.append(metrics.success[relative_success_key(5.0, 0.05)])
+        accuracies.append(point_accuracy(model, obs, result.point_links))
+    assert sum(successes) >= len(successes) - 2
+    assert np.mean(accuracies) >= 0.9
