@@ -249,19 +249,21 @@ class Estimator:
     joint solve fixes the root from the children. The child solver then gives the root pose (refined
     or kept) and every joint state.
 
-    Points without labels are assigned to parts by :mod:`artpose.point_assignment` first:
-    ``assignment_rounds`` assignments in all (each followed by a joint solve), the first keeping
-    points within ``assignment_start`` of the diagonal of the starting pose's model, the later
-    ones within ``assignment_outlier`` of the diagonal of the estimate's (the rest are outliers);
-    distances to ``assignment_samples`` surface samples per part with ``assignment_slack`` of the
-    diagonal along their tangent planes
-    (:func:`~artpose.point_assignment.surface_distance`).
+    Points without labels are assigned to parts by :mod:`artpose.point_assignment` first, starting
+    from the whole object registered to the whole cloud: ``assignment_rounds`` assignments (each
+    followed by the root registration and the joint solve), the first keeping points within
+    ``assignment_start`` of the diagonal of the start's model, the later ones (and a last one at
+    the final estimate, the estimate's ``point_links``) within ``assignment_outlier`` of the
+    diagonal (the rest are outliers); distances to ``assignment_samples`` surface samples per part
+    with ``assignment_slack`` of the diagonal along their tangent planes
+    (:func:`~artpose.point_assignment.surface_distance`); a part given fewer than
+    ``assignment_min_points`` points gets none.
     """
 
     def __init__(self, root_registrar: Any, child_solver: Any, name: str = "", root_points: int = 1024,
                  min_root_points: int = 10, max_root_target: int = 800, seed: int = 0,
                  assignment_rounds: int = 2, assignment_start: float = 0.1, assignment_outlier: float = 0.03,
-                 assignment_samples: int = 6000, assignment_slack: float = 0.01):
+                 assignment_samples: int = 6000, assignment_slack: float = 0.01, assignment_min_points: int = 10):
         self.root_registrar = root_registrar
         self.child_solver = child_solver
         self.name = name or f"{getattr(root_registrar, 'name', 'root')}+{getattr(child_solver, 'name', 'children')}"
@@ -278,6 +280,8 @@ class Estimator:
         check_number("assignment_slack", assignment_slack, low=0)
         self.assignment_samples = int(assignment_samples)
         self.assignment_slack = float(assignment_slack)
+        check_number("assignment_min_points", assignment_min_points, integer=True, low=0)
+        self.assignment_min_points = int(assignment_min_points)
         self.assignment_rounds = int(assignment_rounds)
         self.assignment_start = float(assignment_start)
         self.assignment_outlier = float(assignment_outlier)
@@ -375,10 +379,13 @@ class Estimator:
                         list(solution.unobserved_parts), info)
 
     def _estimate_unlabelled(self, model: ArticulatedObject, observation: Observation, start: float) -> Estimate:
-        """Points without labels: assign every point to its nearest part surface at the start (the
-        init, or a registration of the whole object), register the root to the root's points and
-        solve the joints; then, ``assignment_rounds - 1`` times, assign again at that estimate
-        (outliers beyond ``assignment_outlier`` of the diagonal) and solve again from it."""
+        """Points without labels: from the start (the init or the whole object, every joint at its
+        prior state, registered to the whole cloud from the init or globally, whichever the cloud
+        fits better), ``assignment_rounds``
+        times: assign every point to its nearest part surface at the current estimate (outliers
+        beyond ``assignment_start`` of the diagonal in the first round, ``assignment_outlier``
+        later), register the root to the points assigned to it and solve the joints. The points
+        are assigned once more at the final estimate for ``point_links``."""
         from artpose.kinematics.samples import part_samples
         from artpose.kinematics.states import initial_states
         from artpose.kinematics.tree import KinematicTree
@@ -386,38 +393,55 @@ class Estimator:
 
         tree = KinematicTree(model)
         samples = part_samples(model, self.assignment_samples, self.seed)
-        slack = self.assignment_slack * model.diagonal
-        camera_T_root = observation.init_root_pose
-        if camera_T_root is None:
-            camera_T_root = self._whole_object_pose(model, observation)
-        q = initial_states(model, None)
         diagonal = model.diagonal
-        assignment = assign_points(observation.points, samples, tree.poses(camera_T_root, q)[0],
-                                   self.assignment_start * diagonal, slack)
-        seen = assigned_observation(model, observation, assignment, observation.init_root_pose)
-        camera_T_root, info = self._root_pose(model, seen)
-        solution = self.child_solver.solve(model, seen, camera_T_root, None)
-        changed = []
-        for _ in range(self.assignment_rounds - 1):
-            previous = assignment
-            assignment = assign_points(observation.points, samples, tree.poses(solution.camera_T_root, solution.q)[0],
-                                       self.assignment_outlier * diagonal, slack)
-            changed.append(assignment.changed(previous))
-            seen = assigned_observation(model, observation, assignment, solution.camera_T_root)
-            solution = self.child_solver.solve(model, seen, solution.camera_T_root, None)
+        q = initial_states(model, None)
+        threshold, changed, info = self.assignment_start * diagonal, [], {}
+
+        def assign(camera_T_root, q, threshold):
+            return assign_points(observation.points, samples, tree.poses(camera_T_root, q)[0], threshold,
+                                 self.assignment_slack * diagonal, self.assignment_min_points)
+
+        # the start: the init or the whole object registered from it, whichever the cloud fits better
+        starts = [pose for pose in (observation.init_root_pose, self._whole_object_pose(model, observation))
+                  if pose is not None]
+        fits = [assign(pose, q, threshold) for pose in starts]
+        best = int(np.argmin([np.minimum(a.distance, threshold).mean() for a in fits]))
+        camera_T_root, assignment, previous = starts[best], fits[best], None
+        info["assignment_start"] = "init" if observation.init_root_pose is not None and best == 0 else "whole object"
+        for round_ in range(self.assignment_rounds):
+            if round_:
+                previous, assignment = assignment, assign(camera_T_root, q, threshold)
+            if previous is not None:
+                changed.append(assignment.changed(previous))
+            # the root registered from the current estimate; the joint solve also weighs the init
+            camera_T_root, root_info = self._root_pose(
+                model, assigned_observation(model, observation, assignment, camera_T_root))
+            info.update(root_info)
+            seen = assigned_observation(model, observation, assignment, observation.init_root_pose)
+            solution = self.child_solver.solve(model, seen, camera_T_root, None)
+            camera_T_root, q, threshold = solution.camera_T_root, solution.q, self.assignment_outlier * diagonal
+        assignment = assign(camera_T_root, q, threshold)
         info.update(assignment_changed=changed, assignment_outliers=int((~assignment.inliers).sum()))
         result = self._estimate_of(model, solution, info, start)
         result.point_links = assignment.point_links(model)
         return result
 
     def _whole_object_pose(self, model: ArticulatedObject, observation: Observation) -> np.ndarray:
-        """camera_T_root from a global registration of the whole object (every joint at its prior
-        state) to the whole cloud: the start of an unlabelled observation without an init."""
+        """camera_T_root of the whole object (every joint at its prior state) registered to the
+        whole cloud, from ``init_root_pose`` (kept where the registration fails) or globally."""
+        from artpose.errors import RegistrationError
         from artpose.kinematics.samples import subsample
 
         target = subsample(observation.points, self.max_root_target)
-        return np.asarray(register_with_normals(self.root_registrar, self._whole_source(model), target, None,
-                                                None).target_T_source, dtype=float)
+        init = observation.init_root_pose
+        try:
+            result = register_with_normals(self.root_registrar, self._whole_source(model), target, init, None)
+        except RegistrationError as exc:
+            if init is None:
+                raise
+            log.warning("%s: whole-object registration failed (%s); starting from the init", self.name, exc)
+            return init
+        return np.asarray(result.target_T_source, dtype=float)
 
     def __repr__(self) -> str:
         return f"Estimator({self.name!r}, {self.root_registrar!r}, {self.child_solver!r})"

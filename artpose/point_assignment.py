@@ -60,12 +60,13 @@ def surface_distance(tree, normals: np.ndarray, local: np.ndarray, slack: float)
 
 
 def assign_points(points: np.ndarray, samples, camera_T_part: list[np.ndarray], max_distance: float,
-                  slack: float) -> PointAssignment:
+                  slack: float, min_points: int = 0) -> PointAssignment:
     """Assign every point of ``points`` (M, 3), camera frame, to the part whose model surface
     (``samples``: :class:`~artpose.kinematics.samples.PartSamples`, part frames, posed by
     ``camera_T_part``, 4x4 per part) is nearest by :func:`surface_distance` (``slack`` metres);
-    a point farther than ``max_distance`` metres from every part is an outlier. Parts without
-    geometry get no points."""
+    a point farther than ``max_distance`` metres from every part is an outlier, and so are the
+    points of a part that gets fewer than ``min_points`` (a few points near a part's surface say
+    less than none: an unseen part is placed by free space). Parts without geometry get no points."""
     best = np.full(len(points), np.inf)
     part = np.full(len(points), OUTLIER, dtype=np.int64)
     for p, tree in enumerate(samples.trees):
@@ -76,6 +77,8 @@ def assign_points(points: np.ndarray, samples, camera_T_part: list[np.ndarray], 
         closer = dist < best
         best[closer], part[closer] = dist[closer], p
     part[best > max_distance] = OUTLIER
+    counts = np.bincount(part[part != OUTLIER], minlength=len(samples.trees))
+    part[np.isin(part, np.flatnonzero(counts < min_points))] = OUTLIER
     return PointAssignment(part, best)
 
 
