@@ -250,20 +250,22 @@ class Estimator:
     or kept) and every joint state.
 
     Points without labels are assigned to parts by :mod:`artpose.point_assignment` first, starting
-    from the whole object registered to the whole cloud: ``assignment_rounds`` assignments (each
-    followed by the root registration and the joint solve), the first keeping points within
-    ``assignment_start`` of the diagonal of the start's model, the later ones (and a last one at
-    the final estimate, the estimate's ``point_links``) within ``assignment_outlier`` of the
-    diagonal (the rest are outliers); distances to ``assignment_samples`` surface samples per part
-    with ``assignment_slack`` of the diagonal along their tangent planes
+    from the init or the whole object registered to the whole cloud: ``assignment_rounds``
+    assignments (each followed by the root registration and the joint solve) keep the points
+    within ``assignment_start`` of the diagonal; of the solutions the one the cloud fits best is
+    kept, and its assignment within ``assignment_outlier`` of the diagonal (the rest outliers)
+    is the estimate's ``point_links``. Distances go to ``assignment_samples`` surface samples per
+    part with ``assignment_slack`` of the diagonal along their tangent planes
     (:func:`~artpose.point_assignment.surface_distance`); a part given fewer than
-    ``assignment_min_points`` points gets none.
+    ``assignment_min_points`` points gets none; the whole object is registered to at most
+    ``assignment_start_target`` points of the cloud.
     """
 
     def __init__(self, root_registrar: Any, child_solver: Any, name: str = "", root_points: int = 1024,
                  min_root_points: int = 10, max_root_target: int = 800, seed: int = 0,
                  assignment_rounds: int = 2, assignment_start: float = 0.1, assignment_outlier: float = 0.03,
-                 assignment_samples: int = 6000, assignment_slack: float = 0.01, assignment_min_points: int = 10):
+                 assignment_samples: int = 6000, assignment_slack: float = 0.01, assignment_min_points: int = 10,
+                 assignment_start_target: int = 800):
         self.root_registrar = root_registrar
         self.child_solver = child_solver
         self.name = name or f"{getattr(root_registrar, 'name', 'root')}+{getattr(child_solver, 'name', 'children')}"
@@ -282,6 +284,8 @@ class Estimator:
         self.assignment_slack = float(assignment_slack)
         check_number("assignment_min_points", assignment_min_points, integer=True, low=0)
         self.assignment_min_points = int(assignment_min_points)
+        check_number("assignment_start_target", assignment_start_target, integer=True, low=3)
+        self.assignment_start_target = int(assignment_start_target)
         self.assignment_rounds = int(assignment_rounds)
         self.assignment_start = float(assignment_start)
         self.assignment_outlier = float(assignment_outlier)
@@ -381,11 +385,12 @@ class Estimator:
     def _estimate_unlabelled(self, model: ArticulatedObject, observation: Observation, start: float) -> Estimate:
         """Points without labels: from the start (the init or the whole object, every joint at its
         prior state, registered to the whole cloud from the init or globally, whichever the cloud
-        fits better), ``assignment_rounds``
-        times: assign every point to its nearest part surface at the current estimate (outliers
-        beyond ``assignment_start`` of the diagonal in the first round, ``assignment_outlier``
-        later), register the root to the points assigned to it and solve the joints. The points
-        are assigned once more at the final estimate for ``point_links``."""
+        fits better), ``assignment_rounds`` times: assign every point within ``assignment_start``
+        of the diagonal to its nearest part surface at the current estimate, register the root to
+        the points assigned to it and solve the joints. Of the solutions the one the cloud fits
+        best (mean distance to the surface, cut at ``assignment_outlier`` of the diagonal) is
+        kept; its assignment, points beyond ``assignment_outlier`` made outliers, gives
+        ``point_links``."""
         from artpose.kinematics.samples import part_samples
         from artpose.kinematics.states import initial_states
         from artpose.kinematics.tree import KinematicTree
@@ -394,34 +399,37 @@ class Estimator:
         tree = KinematicTree(model)
         samples = part_samples(model, self.assignment_samples, self.seed)
         diagonal = model.diagonal
-        q = initial_states(model, None)
-        threshold, changed, info = self.assignment_start * diagonal, [], {}
+        cut = self.assignment_outlier * diagonal
 
-        def assign(camera_T_root, q, threshold):
-            return assign_points(observation.points, samples, tree.poses(camera_T_root, q)[0], threshold,
-                                 self.assignment_slack * diagonal, self.assignment_min_points)
+        def assign(camera_T_root, q):
+            return assign_points(observation.points, samples, tree.poses(camera_T_root, q)[0],
+                                 self.assignment_start * diagonal, self.assignment_slack * diagonal,
+                                 self.assignment_min_points)
+
+        def fit(assignment) -> float:
+            return float(np.minimum(assignment.distance, cut).mean())
 
         # the start: the init or the whole object registered from it, whichever the cloud fits better
+        q = initial_states(model, None)
         starts = [pose for pose in (observation.init_root_pose, self._whole_object_pose(model, observation))
                   if pose is not None]
-        fits = [assign(pose, q, threshold) for pose in starts]
-        best = int(np.argmin([np.minimum(a.distance, threshold).mean() for a in fits]))
-        camera_T_root, assignment, previous = starts[best], fits[best], None
-        info["assignment_start"] = "init" if observation.init_root_pose is not None and best == 0 else "whole object"
+        fits = [assign(pose, q) for pose in starts]
+        chosen = int(np.argmin([fit(a) for a in fits]))
+        camera_T_root, assignment, best, info = starts[chosen], fits[chosen], None, {}
+        info["assignment_start"] = "init" if observation.init_root_pose is not None and chosen == 0 else "whole object"
         for round_ in range(self.assignment_rounds):
-            if round_:
-                previous, assignment = assignment, assign(camera_T_root, q, threshold)
-            if previous is not None:
-                changed.append(assignment.changed(previous))
-            # the root registered from the current estimate; the joint solve also weighs the init
+            # the root registered from the current estimate; the first joint solve also weighs the init
             camera_T_root, root_info = self._root_pose(
                 model, assigned_observation(model, observation, assignment, camera_T_root))
-            info.update(root_info)
-            seen = assigned_observation(model, observation, assignment, observation.init_root_pose)
+            seen = assigned_observation(model, observation, assignment,
+                                        camera_T_root if round_ else observation.init_root_pose)
             solution = self.child_solver.solve(model, seen, camera_T_root, None)
-            camera_T_root, q, threshold = solution.camera_T_root, solution.q, self.assignment_outlier * diagonal
-        assignment = assign(camera_T_root, q, threshold)
-        info.update(assignment_changed=changed, assignment_outliers=int((~assignment.inliers).sum()))
+            camera_T_root, assignment = solution.camera_T_root, assign(solution.camera_T_root, solution.q)
+            if best is None or fit(assignment) < best[0]:
+                best = (fit(assignment), solution, assignment, dict(root_info, assignment_round=round_ + 1))
+        _, solution, assignment, root_info = best
+        assignment = assignment.within(cut)
+        info.update(root_info, assignment_outliers=int((~assignment.inliers).sum()))
         result = self._estimate_of(model, solution, info, start)
         result.point_links = assignment.point_links(model)
         return result
@@ -432,7 +440,7 @@ class Estimator:
         from artpose.errors import RegistrationError
         from artpose.kinematics.samples import subsample
 
-        target = subsample(observation.points, self.max_root_target)
+        target = subsample(observation.points, self.assignment_start_target)
         init = observation.init_root_pose
         try:
             result = register_with_normals(self.root_registrar, self._whole_source(model), target, init, None)

@@ -26,7 +26,7 @@ OUTLIER = -1
 class PointAssignment:
     """part: (M,) int, the model part (index into ``model.parts``) of every observed point, in
     input order, or -1 for an outlier; distance: (M,) metres from each point to the nearest
-    surface of its part (to the nearest part's for an outlier, :func:`surface_distance`)."""
+    surface of its part (:func:`surface_distance`; for an outlier to the nearest part's, inf beyond reach)."""
 
     part: np.ndarray
     distance: np.ndarray
@@ -41,22 +41,28 @@ class PointAssignment:
         frames = [part.frame_link for part in model.parts]
         return [frames[p] if p != OUTLIER else None for p in self.part.tolist()]
 
-    def changed(self, other: "PointAssignment") -> float:
-        """Share of points whose part differs from ``other``'s."""
-        return float(np.mean(self.part != other.part)) if len(self.part) else 0.0
+    def within(self, max_distance: float) -> "PointAssignment":
+        """This assignment with the points farther than ``max_distance`` metres made outliers."""
+        return PointAssignment(np.where(self.distance > max_distance, OUTLIER, self.part), self.distance)
 
 
-def surface_distance(tree, normals: np.ndarray, local: np.ndarray, slack: float) -> np.ndarray:
+def surface_distance(tree, normals: np.ndarray, local: np.ndarray, slack: float,
+                     bound: float = np.inf) -> np.ndarray:
     """Distance (metres) of ``local`` (N, 3, part frame) to a part's surface as its samples
-    (``tree`` over them, their unit ``normals``) tell it: the distance to the nearest sample's
-    tangent plane, plus the part of the distance along that plane beyond ``slack`` (about the
-    sample spacing, so that the gaps between samples do not count, and points beyond the
-    surface's edge do)."""
-    dist, idx = tree.query(local)
+    (``tree``, a :class:`~artpose.geometry.NearestNeighbours` over them, their unit ``normals``)
+    tell it: the distance to the nearest sample's tangent plane, plus the part of the distance
+    along that plane beyond ``slack`` (about the sample spacing, so that the gaps between samples
+    do not count, and points beyond the surface's edge do). Points farther than ``bound`` metres
+    from every sample get inf (their distance exceeds ``bound - slack``)."""
+    dist, idx = tree.tree.query(local, distance_upper_bound=bound)
+    out = np.full(len(local), np.inf)
+    near = np.isfinite(dist)
+    dist, idx, local = dist[near], idx[near], local[near]
     offset = local - tree.points[idx]
     normal = np.abs(np.einsum("ij,ij->i", normals[idx], offset))
     tangential = np.sqrt(np.maximum(dist**2 - normal**2, 0.0))
-    return np.sqrt(normal**2 + np.maximum(tangential - slack, 0.0) ** 2)
+    out[near] = np.sqrt(normal**2 + np.maximum(tangential - slack, 0.0) ** 2)
+    return out
 
 
 def assign_points(points: np.ndarray, samples, camera_T_part: list[np.ndarray], max_distance: float,
@@ -73,7 +79,8 @@ def assign_points(points: np.ndarray, samples, camera_T_part: list[np.ndarray], 
         if tree is None:
             continue
         local = transform_points(invert_pose(camera_T_part[p]), points)
-        dist = surface_distance(tree, samples.normals[p], local, slack)
+        # a point farther than max_distance + slack from every sample is farther than max_distance
+        dist = surface_distance(tree, samples.normals[p], local, slack, max_distance + slack)
         closer = dist < best
         best[closer], part[closer] = dist[closer], p
     part[best > max_distance] = OUTLIER
