@@ -265,7 +265,7 @@ class Estimator:
                  min_root_points: int = 10, max_root_target: int = 800, seed: int = 0,
                  assignment_rounds: int = 2, assignment_start: float = 0.1, assignment_outlier: float = 0.03,
                  assignment_samples: int = 6000, assignment_slack: float = 0.01, assignment_min_points: int = 10,
-                 assignment_start_target: int = 800):
+                 assignment_start_target: int = 800, assignment_settled: float = 0.05):
         self.root_registrar = root_registrar
         self.child_solver = child_solver
         self.name = name or f"{getattr(root_registrar, 'name', 'root')}+{getattr(child_solver, 'name', 'children')}"
@@ -286,6 +286,8 @@ class Estimator:
         self.assignment_min_points = int(assignment_min_points)
         check_number("assignment_start_target", assignment_start_target, integer=True, low=3)
         self.assignment_start_target = int(assignment_start_target)
+        check_number("assignment_settled", assignment_settled, low=0)
+        self.assignment_settled = float(assignment_settled)
         self.assignment_rounds = int(assignment_rounds)
         self.assignment_start = float(assignment_start)
         self.assignment_outlier = float(assignment_outlier)
@@ -424,9 +426,12 @@ class Estimator:
             seen = assigned_observation(model, observation, assignment,
                                         camera_T_root if round_ else observation.init_root_pose)
             solution = self.child_solver.solve(model, seen, camera_T_root, None)
+            previous = assignment
             camera_T_root, assignment = solution.camera_T_root, assign(solution.camera_T_root, solution.q)
             if best is None or fit(assignment) < best[0]:
                 best = (fit(assignment), solution, assignment, dict(root_info, assignment_round=round_ + 1))
+            if assignment.changed(previous) < self.assignment_settled:
+                break
         _, solution, assignment, root_info = best
         assignment = assignment.within(cut)
         info.update(root_info, assignment_outliers=int((~assignment.inliers).sum()))

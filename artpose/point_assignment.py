@@ -41,6 +41,10 @@ class PointAssignment:
         frames = [part.frame_link for part in model.parts]
         return [frames[p] if p != OUTLIER else None for p in self.part.tolist()]
 
+    def changed(self, other: "PointAssignment") -> float:
+        """Share of points whose part differs from ``other``'s."""
+        return float(np.mean(self.part != other.part)) if len(self.part) else 0.0
+
     def within(self, max_distance: float) -> "PointAssignment":
         """This assignment with the points farther than ``max_distance`` metres made outliers."""
         return PointAssignment(np.where(self.distance > max_distance, OUTLIER, self.part), self.distance)
