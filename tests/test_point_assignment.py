@@ -105,5 +105,24 @@ def test_icp_gtsam_without_labels_holds_its_accuracy_on_one_case_per_category():
         metrics = score_estimate(reference, result.camera_T_link, result.joints, truth, obs)
         successes.append(metrics.success[relative_success_key(5.0, 0.05)])
         accuracies.append(point_accuracy(model, obs, result.point_links))
-    assert sum(successes) >= len(successes) - 2
-    assert np.mean(accuracies) >= 0.9
+    assert sum(successes) >= len(successes) - 2  # it misses one of the seven (a washing machine's barely seen door)
+    assert np.mean(accuracies) >= 0.93  # it labels about 97 % of the points
+
+
+def test_evaluate_labels_none_reports_point_accuracy(tmp_path):
+    from typer.testing import CliRunner
+
+    from artpose.cli import app
+
+    _cases_per_category()  # skips without data/builtin
+    out = tmp_path / "run"
+    result = CliRunner().invoke(app, ["evaluate", str(BUILTIN), "--methods", "icp+gtsam", "--categories", "laptop",
+                                      "--per-category", "1", "--labels", "none", "--backend", "serial",
+                                      "--worst", "0", "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    assert "points labelled" in result.output
+    record = json.loads((out / "results.jsonl").read_text().splitlines()[0])
+    assert record["status"] == "ok" and record["point_accuracy"] > 0.9
+    assert len(record["estimate"]["point_links"]) > 0
+    bad = CliRunner().invoke(app, ["evaluate", str(BUILTIN), "--methods", "icp+gtsam", "--labels", "some"])
+    assert bad.exit_code != 0
