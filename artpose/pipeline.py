@@ -252,7 +252,8 @@ class Estimator:
     Points without labels are assigned to parts by :mod:`artpose.point_assignment` first, starting
     from the init or the whole object registered to the whole cloud: ``assignment_rounds``
     assignments (each followed by the root registration and the joint solve) keep the points
-    within ``assignment_start`` of the diagonal; of the solutions the one the cloud fits best is
+    within ``assignment_start`` of the diagonal (the rounds stop once an assignment changes fewer
+    than ``assignment_settled`` of the points); of the solutions the one the cloud fits best is
     kept, and its assignment within ``assignment_outlier`` of the diagonal (the rest outliers)
     is the estimate's ``point_links``. Distances go to ``assignment_samples`` surface samples per
     part with ``assignment_slack`` of the diagonal along their tangent planes
@@ -389,7 +390,8 @@ class Estimator:
         prior state, registered to the whole cloud from the init or globally, whichever the cloud
         fits better), ``assignment_rounds`` times: assign every point within ``assignment_start``
         of the diagonal to its nearest part surface at the current estimate, register the root to
-        the points assigned to it and solve the joints. Of the solutions the one the cloud fits
+        the points assigned to it and solve the joints, stopping once the assignment at a solution
+        changes fewer than ``assignment_settled`` of the points. Of the solutions the one the cloud fits
         best (mean distance to the surface, cut at ``assignment_outlier`` of the diagonal) is
         kept; its assignment, points beyond ``assignment_outlier`` made outliers, gives
         ``point_links``."""
