@@ -39,7 +39,7 @@ from artpose.observation import Observation, load_observation
 
 __all__ = ["POINT_CLOUD_SUFFIXES", "DEPTH_SUFFIXES", "PLAUSIBLE_DEPTH_M", "Intrinsics", "parse_intrinsics",
            "read_point_cloud", "points_array", "read_depth", "read_mask", "back_project", "read_labels",
-           "read_init", "require_labels", "read_input", "as_observation"]
+           "read_init", "read_input", "as_observation"]
 
 POINT_CLOUD_SUFFIXES = (".ply", ".pcd", ".xyz", ".pts")
 DEPTH_SUFFIXES = (".png", ".npy")
@@ -350,23 +350,14 @@ def read_init(init: Any) -> np.ndarray:
     return pose
 
 
-def require_labels(labels: np.ndarray | None, source: object) -> np.ndarray:
-    """``labels`` when given; otherwise refuse: the methods need a link label for every point."""
-    if labels is None:
-        raise ObservationError(f"{source}: expected per-point link labels, this input has none and the methods "
-                               "need them; give --labels FILE (labels= in Python): link indices into the model's "
-                               "link_names, one per point, or a label image for a depth image")
-    return labels
-
-
 # ---------------------------------------------------------------- observations
-def _observation(points: np.ndarray, labels: np.ndarray, link_names: list[str], init: np.ndarray | None,
+def _observation(points: np.ndarray, labels: np.ndarray | None, link_names: list[str], init: np.ndarray | None,
                  sources: Mapping[str, object]) -> Observation:
     """An Observation whose errors name their file: ``sources["labels"]`` or ``sources["init"]``
     for faults of those, ``sources["points"]`` for the rest (None: an in-memory value, the message
-    names the field alone)."""
+    names the field alone). Without ``labels`` the points are unlabelled (the methods assign them)."""
     try:
-        return Observation(points, labels, list(link_names), init)
+        return Observation(points, labels, list(link_names) if labels is not None else None, init)
     except ObservationError as exc:
         field = str(exc).split(":", 1)[0]
         source = sources.get({"init_root_pose": "init"}.get(field, field)) or sources["points"]
@@ -421,7 +412,7 @@ def _depth_observation(path: Path, model_link_names: list[str], intrinsics: Any,
         _check_depth_unit(depth[valid], path)
     points, pixels = back_project(depth, camera, valid)
     given = None if labels is None else read_labels(labels, len(points), pixels, depth.shape)
-    return _observation(points, require_labels(given, path), model_link_names,
+    return _observation(points, given, model_link_names,
                         None if init is None else read_init(init),
                         {"points": path, "labels": _source(labels), "init": _source(init)})
 
@@ -442,7 +433,7 @@ def read_input(path: str | Path, model_link_names: list[str], *, intrinsics: Any
     if suffix in POINT_CLOUD_SUFFIXES:
         points = read_point_cloud(path)
         given = None if labels is None else read_labels(labels, len(points))
-        return _observation(points, require_labels(given, path), list(model_link_names),
+        return _observation(points, given, list(model_link_names),
                             None if init is None else read_init(init),
                             {"points": path, "labels": _source(labels), "init": _source(init)})
     raise ObservationError(f"{path}: expected {_FORMS}, got {suffix or 'no suffix'!r}")
@@ -461,6 +452,6 @@ def as_observation(data: Any, model_link_names: list[str], *, labels: Any = None
         return _overridden(data, list(model_link_names), labels, init, None)
     points = points_array(data)
     given = None if labels is None else read_labels(labels, len(points) if points.ndim == 2 else None)
-    return _observation(points, require_labels(given, "points"), list(model_link_names),
+    return _observation(points, given, list(model_link_names),
                         None if init is None else read_init(init),
                         {"points": None, "labels": _source(labels), "init": _source(init)})

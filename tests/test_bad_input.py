@@ -361,7 +361,6 @@ INTRINSICS = "--intrinsics=100,100,5,4"
 INPUT_FORMS = {
     "ply with no points": (["{empty}", "--labels", "{labels}"], "at least one point"),
     "ply with a NaN point": (["{nan}", "--labels", "{labels}", "--init", "{init}"], "finite coordinates"),
-    "ply without labels": (["{cloud}", "--init", "{init}"], "give --labels FILE"),
     "labels of another length": (["{cloud}", "--labels", "{short}", "--init", "{init}"], "expected 64 labels"),
     "init not rigid": (["{cloud}", "--labels", "{labels}", "--init", "{bent}"], "rigid 4x4"),
     "depth all zeros": (["{zeros}", INTRINSICS, "--labels", "{label image}"], "valid depth"),

@@ -244,7 +244,6 @@ def _faults(tmp: Path) -> dict:
         "empty ply file": (dict(path=tmp / "empty.ply", labels=zeros_labels), "empty file"),
         "missing ply": (dict(path=tmp / "missing.ply"), "expected a point cloud file, found nothing"),
         "ply with NaN": (dict(path=write_cloud(tmp / "nan.ply", nan_points), labels=zeros_labels), "finite coordinates"),
-        "ply without labels": (dict(path=write_cloud(tmp / "cloud.ply", points)), "give --labels"),
         "labels of another length": (dict(path=write_cloud(tmp / "cloud.ply", points), labels=tmp / "short.npy"),
                                      "expected 64 labels"),
         "label out of range": (dict(path=write_cloud(tmp / "cloud.ply", points), labels=np.full(64, 7)), "values in [0, "),
@@ -276,7 +275,7 @@ def _faults(tmp: Path) -> dict:
 
 
 FAULT_NAMES = [
-    "ply without points", "empty ply file", "missing ply", "ply with NaN", "ply without labels",
+    "ply without points", "empty ply file", "missing ply", "ply with NaN",
     "labels of another length", "label out of range", "init not rigid", "init 3x3", "depth all zeros",
     "mask of another size", "label image of another size", "missing intrinsics", "negative intrinsics",
     "intrinsics of another image size", "depth npy in millimetres", "depth png in metres", "depth png of 8 bits",
@@ -309,9 +308,11 @@ def test_depth_scale_fixes_a_wrong_unit_and_must_be_positive(tmp_path):
         read_input(depth, ["base"], intrinsics=GOOD, depth_scale=-1.0)
 
 
-def test_python_forms_without_labels_or_with_bad_points_are_refused(scene):
-    with pytest.raises(ObservationError, match="give --labels FILE"):
-        artpose.estimate(scene.model, scene.points, init=scene.init, method=METHOD)
+def test_python_forms_without_labels_are_assigned_and_bad_points_are_refused(scene):
+    unlabelled = artpose.estimate(scene.model, scene.points, init=scene.init, method=METHOD)
+    assert len(unlabelled.point_links) == len(scene.points)
+    assert set(unlabelled.point_links) - {None} <= set(scene.model.link_names)
+    assert "point_links" in unlabelled.to_json()
     with pytest.raises(ObservationError, match="shape"):
         artpose.estimate(scene.model, scene.points[:, :2], labels=scene.labels, method=METHOD)
     with pytest.raises(ObservationError, match="at least one point"):
@@ -320,3 +321,19 @@ def test_python_forms_without_labels_or_with_bad_points_are_refused(scene):
 
     with pytest.raises(ObservationError, match="no positions"):
         artpose.estimate(scene.model, o3d.t.geometry.PointCloud(), labels=np.zeros(0, int), method=METHOD)
+
+
+def test_a_cloud_file_without_labels_is_an_unlabelled_observation_and_gets_point_links(scene, tmp_path):
+    from typer.testing import CliRunner
+
+    from artpose.cli import app
+
+    cloud = write_cloud(tmp_path / "cloud.ply", scene.points)
+    observation = read_input(cloud, scene.model.link_names)
+    assert observation.labels is None and not observation.has_labels
+    np.save(tmp_path / "init.npy", scene.init)
+    out = tmp_path / "out.json"
+    result = CliRunner().invoke(app, ["estimate", str(scene.model_dir), str(cloud), "--init", str(tmp_path / "init.npy"),
+                                      "-m", METHOD, "--output", str(out)])
+    assert result.exit_code == 0, result.output
+    assert len(json.loads(out.read_text())["point_links"]) == len(scene.points)
