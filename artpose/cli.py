@@ -457,6 +457,7 @@ app.add_typer(docs_app, name="docs")
 @docs_app.command("benchmarks")
 def docs_benchmarks_cmd(
     run: Path = typer.Option(Path("runs/benchmark"), "--run", help="Benchmark run folder (`artpose benchmark`)."),
+    evaluations: Optional[list[Path]] = typer.Option(None, "--evaluation", help="Further evaluation run folder (`artpose evaluate`), e.g. with labels withheld (repeatable)."),
     robustness: Optional[Path] = typer.Option(None, "--robustness", help="Robustness run folder (`artpose robustness`)."),
     speed: Optional[Path] = typer.Option(None, "--speed", help="pytest-benchmark JSON (`pytest benchmarks/ --benchmark-only --benchmark-json FILE`)."),
     out: Path = typer.Option(Path("docs/benchmarks.md"), "--out", help="The page to write (replaced whole)."),
@@ -465,7 +466,7 @@ def docs_benchmarks_cmd(
     """Rebuild the benchmarks page from run folders: tables, plots, environment and date."""
     from evaluation.benchmarks_page import write_benchmarks_page
 
-    typer.echo(str(write_benchmarks_page(run, out, robustness, speed, img_dir)))
+    typer.echo(str(write_benchmarks_page(run, out, robustness, speed, img_dir, evaluation_runs=evaluations or ())))
 
 
 # ---- shapes (artpose.shapes)

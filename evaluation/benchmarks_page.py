@@ -7,6 +7,8 @@ Its parts, each read from a folder or file that a command wrote:
 - the Table-1 analog of the benchmark run, per protocol: an overview (root part over all categories)
   and every category (the tables of :mod:`evaluation.report`), the accuracy-against-time plot and the
   error CDFs (the run's PNGs, copied into the image folder);
+- the overview tables of further evaluation run folders (``artpose evaluate``, e.g. with the labels
+  withheld), each under the command that remakes it;
 - robustness curves and tables when a robustness run folder (``artpose robustness``) is given;
 - a speed table when a pytest-benchmark JSON file (``pytest benchmarks/ --benchmark-only
   --benchmark-json FILE``) is given: per benchmark the median, minimum, mean and standard deviation
@@ -34,7 +36,7 @@ from evaluation.regression import load_summary
 from evaluation.report import format_table
 from evaluation.stats import ALL_CATEGORIES
 
-__all__ = ["write_benchmarks_page", "overview_tables", "speed_table", "environment_text", "run_date"]
+__all__ = ["write_benchmarks_page", "evaluate_command", "overview_tables", "speed_table", "environment_text", "run_date"]
 
 log = logging.getLogger(__name__)
 
@@ -202,14 +204,40 @@ def _speed_section(path: Path) -> list[str]:
             speed_table(data)]
 
 
+def evaluate_command(run_dir: Path) -> str:
+    """The ``artpose evaluate`` command of an evaluation run folder, from its settings (run.json)
+    and the methods and protocols its summary holds."""
+    settings = json.loads((run_dir / "run.json").read_text(encoding="utf-8"))
+    summary = load_summary(run_dir)
+    protocols = _protocols(summary)
+    methods = sorted({m for p in protocols for m in summary[p].get(ALL_CATEGORIES, {})})
+    command = (f"artpose evaluate {settings['split_dir']} "
+               f"--methods {','.join(methods)} --protocol {protocols[0] if len(protocols) == 1 else 'both'}")
+    if settings.get("labels", "given") != "given":
+        command += f" --labels {settings['labels']}"
+    return f"{command} --out {run_dir}"
+
+
+def _evaluation_section(run_dir: Path) -> list[str]:
+    settings = json.loads((run_dir / "run.json").read_text(encoding="utf-8"))
+    withheld = settings.get("labels", "given") != "given"
+    notes = _protocol_notes(run_dir)
+    lines = [f"## Evaluation: {run_dir.name}" + (" (part labels withheld)" if withheld else ""), "",
+             f"`{evaluate_command(run_dir)}` ({_record_counts(run_dir)})", ""]
+    for protocol, table in overview_tables(load_summary(run_dir)).items():
+        lines += [f"### Protocol: {protocol}", "", *notes.get(protocol, []), "", table]
+    return lines
+
+
 def default_commands(benchmark_run: Path, out: Path, robustness_run: Path | None, speed_json: Path | None,
-                     img_dir: Path | None) -> list[str]:
+                     img_dir: Path | None, evaluation_runs: Sequence[Path] = ()) -> list[str]:
     """The commands that remake the inputs and this page, as stated in its header."""
     docs = f"artpose docs benchmarks --run {benchmark_run}"
+    docs += "".join(f" --evaluation {run}" for run in evaluation_runs)
     docs += f" --robustness {robustness_run}" if robustness_run else ""
     docs += f" --speed {speed_json}" if speed_json else ""
     docs += f" --img-dir {img_dir}" if img_dir else ""
-    commands = [f"artpose benchmark --out {benchmark_run}"]
+    commands = [f"artpose benchmark --out {benchmark_run}", *(evaluate_command(run) for run in evaluation_runs)]
     if robustness_run:
         commands.append(f"artpose robustness --out {robustness_run}")
     if speed_json:
@@ -219,23 +247,27 @@ def default_commands(benchmark_run: Path, out: Path, robustness_run: Path | None
 
 def write_benchmarks_page(benchmark_run: str | Path, out: str | Path, robustness_run: str | Path | None = None,
                           speed_json: str | Path | None = None, img_dir: str | Path | None = None,
-                          commands: Sequence[str] | None = None) -> Path:
+                          commands: Sequence[str] | None = None, evaluation_runs: Sequence[str | Path] = ()) -> Path:
     """Write the benchmarks page ``out`` whole from a benchmark run folder (``artpose benchmark``),
-    optionally a robustness run folder and a pytest-benchmark JSON file; ``commands``: the commands
-    stated in its header (default: those that remake it from the given paths). Returns ``out``."""
+    optionally evaluation run folders (``artpose evaluate``), a robustness run folder and a
+    pytest-benchmark JSON file; ``commands``: the commands stated in its header (default: those
+    that remake it from the given paths). Returns ``out``."""
     benchmark_run, out = Path(benchmark_run), Path(out)
+    evaluation_runs = [Path(run) for run in evaluation_runs]
     robustness_run = Path(robustness_run) if robustness_run else None
     speed_json = Path(speed_json) if speed_json else None
     images = Path(img_dir) if img_dir else out.parent / "img"
     images.mkdir(parents=True, exist_ok=True)
     stated = list(commands) if commands else default_commands(benchmark_run, out, robustness_run, speed_json,
-                                                                Path(img_dir) if img_dir else None)
+                                                                Path(img_dir) if img_dir else None, evaluation_runs)
     lines = ["# Benchmarks", "",
              "This page is generated from run folders; edit the code, not the page. These commands remake it:", "",
              "```", *stated, "```", "",
              f"Benchmark run of {run_date(benchmark_run)} ({_record_counts(benchmark_run)}). Environment: "
              f"{environment_text(read_environment(benchmark_run))}", ""]
     lines += _benchmark_section(benchmark_run, images, out.parent)
+    for run in evaluation_runs:
+        lines += _evaluation_section(run)
     if robustness_run is not None:
         lines += _robustness_section(robustness_run, images, out.parent)
     if speed_json is not None:

@@ -120,3 +120,17 @@ def test_cli_writes_the_page(run_dir, tmp_path):
     assert result.exit_code == 0, (result.output, result.exception)
     assert result.output.strip() == str(out)
     assert "## Every category: protocol refine" in out.read_text()
+
+
+def test_an_evaluation_run_with_labels_withheld_gets_its_section_and_its_command(run_dir, tmp_path_factory, tmp_path):
+    unlabelled = tmp_path_factory.mktemp("unlabelled")
+    evaluate_split(tiny_split(tmp_path_factory), ["test-init"], unlabelled, protocols=("refine",), worst_k=0, workers=1,
+                   labels="none")
+    out = tmp_path / "benchmarks.md"
+    write_benchmarks_page(run_dir, out, evaluation_runs=[unlabelled])
+    text = out.read_text()
+    command = f"--methods test-init --protocol refine --labels none --out {unlabelled}"
+    assert f"## Evaluation: {unlabelled.name} (part labels withheld)" in text
+    assert text.count(command) == 2  # in the header's commands and above its tables
+    section = text.split("## Evaluation:")[1]
+    assert "| all (root part) | test-init |" in section
