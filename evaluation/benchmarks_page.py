@@ -211,7 +211,10 @@ def evaluate_command(run_dir: Path) -> str:
     summary = load_summary(run_dir)
     protocols = _protocols(summary)
     methods = sorted({m for p in protocols for m in summary[p].get(ALL_CATEGORIES, {})})
-    command = (f"artpose evaluate {settings['split_dir']} "
+    split_dir = Path(settings["split_dir"])
+    if split_dir.is_absolute() and split_dir.is_relative_to(Path.cwd()):  # as typed from the checkout
+        split_dir = split_dir.relative_to(Path.cwd())
+    command = (f"artpose evaluate {split_dir} "
                f"--methods {','.join(methods)} --protocol {protocols[0] if len(protocols) == 1 else 'both'}")
     if settings.get("labels", "given") != "given":
         command += f" --labels {settings['labels']}"
