@@ -58,7 +58,7 @@ _RANGES = (  # (fields, bound, ">" or ">="): GtsamJointSolver's numbers within t
     (("model_points",), 16, ">="), (("max_points_per_part", "scan_points"), 3, ">="), (("scan_states",), 2, ">="),
     (("max_outer", "lm_iterations", "association_k", "max_contenders", "few_points"), 1, ">="),
     (("flip_fit", "ambiguity"), 1, ">="),
-    (("barely_seen", "relabel_margin", "flip_slack", "contender_rounds", "seed"), 0, ">="),
+    (("barely_seen", "relabel_margin", "flip_slack", "flip_margin", "flip_floor", "contender_rounds", "seed"), 0, ">="),
     (("scan_truncate", "kernel_scale", "settle_rad"), 0, ">"),
 )
 
@@ -109,6 +109,8 @@ class GtsamJointSolver:
     flip_candidates: bool = True
     flip_fit: float = 1.2
     flip_slack: float = 0.003
+    flip_margin: float = 0.2
+    flip_floor: float = 0.001
     ambiguity: float = 1.25
     max_contenders: int = 2
     contender_rounds: int = 4
@@ -168,6 +170,31 @@ class GtsamJointSolver:
                 q[j] = states[int(np.argmin(costs))]
         return q
 
+    def _contenders(self, costs: list[float], flipped: list[bool]) -> list[int]:
+        """Indices of the candidates that get rounds, from their scanned ``costs`` (metres): a root
+        that is ambiguous alone (a box turned half round, a laptop seen from its screen side, a
+        registrar that slid along a face) sends on those about as good as the best; when all of them
+        are half-turns, the best given candidate joins them, for a half-turn must beat its fit."""
+        order = sorted(range(len(costs)), key=lambda i: costs[i])
+        contenders = [i for i in order[: self.max_contenders] if costs[i] <= self.ambiguity * costs[order[0]]]
+        if all(flipped[i] for i in contenders):
+            contenders.append(next(i for i in order if not flipped[i]))
+        return contenders
+
+    def _pick(self, results: list[tuple], flipped: list[bool], diagonal: float) -> tuple:
+        """The contender result (whole-object cost in metres, candidate index, ...) solved through:
+        the lowest cost, but a half-turn only when it is below the best given candidate's cost by
+        ``flip_margin`` of that cost and by at least ``flip_floor`` of the ``diagonal`` (metres)."""
+        best = min(results, key=lambda r: r[0])
+        given = [r for r in results if not flipped[r[1]]]
+        if not flipped[best[1]] or not given:
+            return best
+        anchor = min(given, key=lambda r: r[0])
+        margin = max(self.flip_margin * anchor[0], self.flip_floor * diagonal)
+        log.info("joint solve: half-turn cost %.6g m against the given pose's %.6g m (margin %.3g m)",
+                  best[0], anchor[0], margin)
+        return best if best[0] < anchor[0] - margin else anchor
+
     # ---------------------------------------------------------------- solve
     def solve(self, model: ArticulatedObject, observation: Observation, camera_T_root_init: np.ndarray,
               q_init: np.ndarray | None = None) -> KinematicSolution:
@@ -183,18 +210,16 @@ class GtsamJointSolver:
         observed_scan = [subsample(o, self.scan_points) for o in observed]
 
         # 1. the start: root candidates completed by joint scans, the best whole-object fit wins
-        candidates = root_candidates(model, samples, observed, camera_T_root_init, observation, truncate, self) \
-            if self.refine_root else [np.asarray(camera_T_root_init, dtype=float)]
+        candidates, flipped = root_candidates(model, samples, observed, camera_T_root_init, observation, truncate,
+                                              self) if self.refine_root else ([np.asarray(camera_T_root_init,
+                                                                                          dtype=float)], [False])
         scan_truncate = self.scan_truncate * diagonal
         scored = []
         for c in candidates:
             qc = q0 if q_init is not None else \
                 self._scan_all(model, tree, samples, observed_scan, c, q0, scan_truncate, fine=False)
             scored.append((whole_object_cost(model, c, qc, samples.trees, observed_scan, scan_truncate), c, qc))
-        order = sorted(range(len(scored)), key=lambda i: scored[i][0])
-        # a root that is ambiguous alone (a box turned half round, a laptop seen from its screen
-        # side, a registrar that slid along a face): the candidates about as good as the best go on
-        contenders = [i for i in order[: self.max_contenders] if scored[i][0] <= self.ambiguity * scored[order[0]][0]]
+        contenders = self._contenders([s[0] for s in scored], flipped)
         free_space = FreeSpace(observation.points, 0.02 * diagonal) if q_init is None else None
         used = [subsample(o, self.max_points_per_part) if has_geometry[p] else o[:0] for p, o in enumerate(observed)]
         starts = []
@@ -212,7 +237,7 @@ class GtsamJointSolver:
             state = self._rounds(model, tree, samples, used, camera_T_root, q, q, truncate, budget)
             results.append((whole_object_cost(model, state[0], state[1], samples.trees, used, truncate), i, *state))
         if len(starts) > 1:
-            _, i, camera_T_root, q, rounds, settled = min(results, key=lambda r: r[0])
+            _, i, camera_T_root, q, rounds, settled = self._pick(results, flipped, diagonal)
             q_prior = next(start_q for j, _, start_q in starts if j == i)
             if not settled:
                 camera_T_root, q, more, settled = self._rounds(model, tree, samples, used, camera_T_root, q, q_prior,
