@@ -13,7 +13,7 @@ Before that, the start is chosen: the root is often the part seen least, and a b
 looks the same turned half round, so the given root pose, the observation's init and their
 180-degree flips about the root's principal axes are each completed by a scan of every joint; the
 candidates that explain the whole object about as well as the best get a few rounds each and the
-best of them is solved through. Scans refine around their best minima, and a part that (almost)
+best of them is solved through, a half-turn only when it beats the given pose's fit by a margin. Scans refine around their best minima, and a part that (almost)
 nothing sees is kept where it would not have hidden observed points nor been seen against the
 background.
 """
@@ -84,6 +84,16 @@ class GtsamJointSolver:
     flip_candidates: also try the root turned half round about its principal axes; a candidate
         is kept when its root points fit within ``flip_fit`` times the given pose's fit plus
         ``flip_slack`` of the diagonal (mean truncated distance).
+    flip_margin, flip_floor: a half-turn is solved through instead of the best given pose only when
+        its whole-object cost after the contender rounds (mean truncated distance, metres) is below
+        the given pose's by ``flip_margin`` of that cost and by at least ``flip_floor`` of the
+        diagonal (when only half-turns scan best, the best given pose gets rounds too), when the
+        observation carries an init (a refinement; without one the half-turns compete freely). A
+        near-symmetric body (a box with a lens on one face) differs from its half-turn only in a few
+        points, so a half-turn within the noise is no evidence, and the given pose's basin, the prior
+        of a refinement, is kept: a right fit's cost varies by some 10 % from view to view (sampling
+        and depth noise), a real half-turn costs half again as much, and the floor (half the
+        benchmark's depth noise of 0.002 of the diagonal) holds where the costs are tiny.
     ambiguity, max_contenders: candidates whose scanned cost is within ``ambiguity`` times the
         best (at most ``max_contenders``) each get ``contender_rounds`` rounds, and the one that
         then explains the points best is solved through.
@@ -219,7 +229,10 @@ class GtsamJointSolver:
             qc = q0 if q_init is not None else \
                 self._scan_all(model, tree, samples, observed_scan, c, q0, scan_truncate, fine=False)
             scored.append((whole_object_cost(model, c, qc, samples.trees, observed_scan, scan_truncate), c, qc))
-        contenders = self._contenders([s[0] for s in scored], flipped)
+        # with an init (refinement) its basin is the prior: a half-turn must then beat the given
+        # pose by a margin; without one (global search) the half-turns compete freely
+        held = flipped if observation.init_root_pose is not None else [False] * len(flipped)
+        contenders = self._contenders([s[0] for s in scored], held)
         free_space = FreeSpace(observation.points, 0.02 * diagonal) if q_init is None else None
         used = [subsample(o, self.max_points_per_part) if has_geometry[p] else o[:0] for p, o in enumerate(observed)]
         starts = []
@@ -237,7 +250,7 @@ class GtsamJointSolver:
             state = self._rounds(model, tree, samples, used, camera_T_root, q, q, truncate, budget)
             results.append((whole_object_cost(model, state[0], state[1], samples.trees, used, truncate), i, *state))
         if len(starts) > 1:
-            _, i, camera_T_root, q, rounds, settled = self._pick(results, flipped, diagonal)
+            _, i, camera_T_root, q, rounds, settled = self._pick(results, held, diagonal)
             q_prior = next(start_q for j, _, start_q in starts if j == i)
             if not settled:
                 camera_T_root, q, more, settled = self._rounds(model, tree, samples, used, camera_T_root, q, q_prior,
