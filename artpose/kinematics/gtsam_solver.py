@@ -54,6 +54,14 @@ def _state_steps(model: ArticulatedObject, new_q: np.ndarray, q: np.ndarray) -> 
     return steps
 
 
+def _turned_away(candidates: list[np.ndarray], init: np.ndarray | None) -> list[bool]:
+    """Whether each candidate camera_T_root is turned more than 90 degrees from the observation's
+    init (a refinement's prior); all False without an init."""
+    if init is None:
+        return [False] * len(candidates)
+    return [float(rotation_angle(init[:3, :3].T @ c[:3, :3])) > np.pi / 2 for c in candidates]
+
+
 _RANGES = (  # (fields, bound, ">" or ">="): GtsamJointSolver's numbers within their sense
     (("model_points",), 16, ">="), (("max_points_per_part", "scan_points"), 3, ">="), (("scan_states",), 2, ">="),
     (("max_outer", "lm_iterations", "association_k", "max_contenders", "few_points"), 1, ">="),
@@ -84,11 +92,12 @@ class GtsamJointSolver:
     flip_candidates: also try the root turned half round about its principal axes; a candidate
         is kept when its root points fit within ``flip_fit`` times the given pose's fit plus
         ``flip_slack`` of the diagonal (mean truncated distance).
-    flip_margin, flip_floor: a half-turn is solved through instead of the best given pose only when
-        its whole-object cost after the contender rounds (mean truncated distance, metres) is below
-        the given pose's by ``flip_margin`` of that cost and by at least ``flip_floor`` of the
-        diagonal (when only half-turns scan best, the best given pose gets rounds too), when the
-        observation carries an init (a refinement; without one the half-turns compete freely). A
+    flip_margin, flip_floor: when the observation carries an init (a refinement; without one all
+        candidates compete freely), a candidate turned more than 90 degrees from it (a half-turn) is
+        solved through only when its whole-object cost after the contender rounds (mean truncated
+        distance, metres) is below the best candidate's near the init by ``flip_margin`` of that
+        cost and by at least ``flip_floor`` of the diagonal (when only half-turns scan best, the
+        best near the init gets rounds too). A
         near-symmetric body (a box with a lens on one face) differs from its half-turn only in a few
         points, so a half-turn within the noise is no evidence, and the given pose's basin, the prior
         of a refinement, is kept: a right fit's cost varies by some 10 % from view to view (sampling
@@ -180,28 +189,31 @@ class GtsamJointSolver:
                 q[j] = states[int(np.argmin(costs))]
         return q
 
-    def _contenders(self, costs: list[float], flipped: list[bool]) -> list[int]:
+    def _contenders(self, costs: list[float], held: list[bool]) -> list[int]:
         """Indices of the candidates that get rounds, from their scanned ``costs`` (metres): a root
         that is ambiguous alone (a box turned half round, a laptop seen from its screen side, a
         registrar that slid along a face) sends on those about as good as the best; when all of them
-        are half-turns, the best given candidate joins them, for a half-turn must beat its fit."""
+        are ``held`` (turned away from the init), the best one near the init joins them, for a held
+        one must beat its fit."""
         order = sorted(range(len(costs)), key=lambda i: costs[i])
         contenders = [i for i in order[: self.max_contenders] if costs[i] <= self.ambiguity * costs[order[0]]]
-        if all(flipped[i] for i in contenders):
-            contenders.append(next(i for i in order if not flipped[i]))
+        near = [i for i in order if not held[i]]
+        if near and all(held[i] for i in contenders):
+            contenders.append(near[0])
         return contenders
 
-    def _pick(self, results: list[tuple], flipped: list[bool], diagonal: float) -> tuple:
+    def _pick(self, results: list[tuple], held: list[bool], diagonal: float) -> tuple:
         """The contender result (whole-object cost in metres, candidate index, ...) solved through:
-        the lowest cost, but a half-turn only when it is below the best given candidate's cost by
-        ``flip_margin`` of that cost and by at least ``flip_floor`` of the ``diagonal`` (metres)."""
+        the lowest cost, but a ``held`` candidate (turned away from the init) only when it is below
+        the best other one's cost by ``flip_margin`` of that cost and by at least ``flip_floor`` of
+        the ``diagonal`` (metres)."""
         best = min(results, key=lambda r: r[0])
-        given = [r for r in results if not flipped[r[1]]]
-        if not flipped[best[1]] or not given:
+        given = [r for r in results if not held[r[1]]]
+        if not held[best[1]] or not given:
             return best
         anchor = min(given, key=lambda r: r[0])
         margin = max(self.flip_margin * anchor[0], self.flip_floor * diagonal)
-        log.info("joint solve: half-turn cost %.6g m against the given pose's %.6g m (margin %.3g m)",
+        log.debug("joint solve: turned-away cost %.6g m against %.6g m near the init (margin %.3g m)",
                   best[0], anchor[0], margin)
         return best if best[0] < anchor[0] - margin else anchor
 
@@ -220,18 +232,17 @@ class GtsamJointSolver:
         observed_scan = [subsample(o, self.scan_points) for o in observed]
 
         # 1. the start: root candidates completed by joint scans, the best whole-object fit wins
-        candidates, flipped = root_candidates(model, samples, observed, camera_T_root_init, observation, truncate,
-                                              self) if self.refine_root else ([np.asarray(camera_T_root_init,
-                                                                                          dtype=float)], [False])
+        candidates = root_candidates(model, samples, observed, camera_T_root_init, observation, truncate, self) \
+            if self.refine_root else [np.asarray(camera_T_root_init, dtype=float)]
         scan_truncate = self.scan_truncate * diagonal
         scored = []
         for c in candidates:
             qc = q0 if q_init is not None else \
                 self._scan_all(model, tree, samples, observed_scan, c, q0, scan_truncate, fine=False)
             scored.append((whole_object_cost(model, c, qc, samples.trees, observed_scan, scan_truncate), c, qc))
-        # with an init (refinement) its basin is the prior: a half-turn must then beat the given
-        # pose by a margin; without one (global search) the half-turns compete freely
-        held = flipped if observation.init_root_pose is not None else [False] * len(flipped)
+        # with an init (refinement) its basin is the prior: a candidate turned away from it must
+        # beat those near it by a margin; without one (global search) all compete freely
+        held = _turned_away(candidates, observation.init_root_pose)
         contenders = self._contenders([s[0] for s in scored], held)
         free_space = FreeSpace(observation.points, 0.02 * diagonal) if q_init is None else None
         used = [subsample(o, self.max_points_per_part) if has_geometry[p] else o[:0] for p, o in enumerate(observed)]

@@ -19,20 +19,18 @@ __all__ = ["root_candidates"]
 
 
 def root_candidates(model: ArticulatedObject, samples, observed: list[np.ndarray], camera_T_root_init: np.ndarray,
-                    observation: Observation, truncate: float,
-                    config: GtsamJointSolver) -> tuple[list[np.ndarray], list[bool]]:
-    """Start poses of the root (camera_T_root) and, for each, whether it is a half-turn: the given
-    one, the observation's init when it differs, and (``config.flip_candidates``) each turned half
-    round about the root's principal axes; a flip is kept when the observed root points fit it
-    within ``config.flip_fit`` times the best given pose's mean truncated distance plus
-    ``config.flip_slack`` of the diagonal."""
+                    observation: Observation, truncate: float, config: GtsamJointSolver) -> list[np.ndarray]:
+    """Start poses of the root (camera_T_root): the given one, the observation's init when it
+    differs, and (``config.flip_candidates``) each turned half round about the root's principal
+    axes; a flip is kept when the observed root points fit it within ``config.flip_fit`` times the
+    best given pose's mean truncated distance plus ``config.flip_slack`` of the diagonal."""
     bases = [np.asarray(camera_T_root_init, dtype=float)]
     if observation.init_root_pose is not None:
         other = observation.init_root_pose
         if not np.allclose(other, bases[0], atol=1e-9):
             bases.append(other)
     if not config.flip_candidates or not samples.has_geometry(0):
-        return bases, [False] * len(bases)
+        return bases
     points = samples.points[0]
     centre = points.mean(axis=0)
     _, _, axes = np.linalg.svd(points - centre, full_matrices=False)
@@ -46,14 +44,13 @@ def root_candidates(model: ArticulatedObject, samples, observed: list[np.ndarray
         candidates.extend(base @ f for f in flips)
     # keep the given poses, and the flips that fit the observed root about as well as they do
     root_obs = subsample(observed[0], config.scan_points)
-    stride = len(flips) + 1
     if len(root_obs) < config.few_points:
-        return candidates, [k % stride != 0 for k in range(len(candidates))]
+        return candidates
     fits = []
     for c in candidates:
         in_root = root_obs @ invert_pose(c)[:3, :3].T + invert_pose(c)[:3, 3]
         fits.append(float(np.minimum(samples.trees[0].query(in_root)[0], truncate).mean()))
+    stride = len(flips) + 1
     best_base = min(fits[i * stride] for i in range(len(bases)))
-    kept = [k for k, f in enumerate(fits)
+    return [c for k, (c, f) in enumerate(zip(candidates, fits))
             if k % stride == 0 or f <= config.flip_fit * best_base + config.flip_slack * model.diagonal]
-    return [candidates[k] for k in kept], [k % stride != 0 for k in kept]
