@@ -38,7 +38,7 @@ def _refine_case(model, seed):
 def test_a_start_within_30_degrees_of_a_near_symmetric_box_is_not_flipped(camera_model):
     """In seeds 1, 2 and 6 half-turns scan better than the start (the lens is the only cue and the
     start is up to 30 degrees off), so the best scans, which alone would get rounds, are all
-    half-turns: the given pose joins them and a half-turn must beat its solved fit."""
+    half-turns: the start (the init) joins them and a half-turn must beat its solved fit."""
     solver = GtsamJointSolver()
     errors, traps = [], 0
     for seed in range(8):
@@ -49,7 +49,7 @@ def test_a_start_within_30_degrees_of_a_near_symmetric_box_is_not_flipped(camera
         assert solution.extras["root_candidates"] == 4  # the start and its three half-turns
         order = np.argsort(costs, kind="stable")[: solver.max_contenders]
         best_scans = [i for i in order if costs[i] <= solver.ambiguity * costs[order[0]]]
-        if 0 not in best_scans:  # only half-turns among the best scans: the given pose joins them
+        if 0 not in best_scans:  # only half-turns among the best scans: the start joins them
             traps += 1
             assert solution.extras["solved_candidates"] == len(best_scans) + 1
             assert solution.extras["chosen_candidate"] == 0
@@ -70,4 +70,5 @@ def test_a_half_turn_wins_only_by_the_margin():
     assert pick(0.0031) == "given"  # 22 % better, but by less than the floor of 0.001 of the diagonal
     assert pick(0.0029) == "flip"  # better by both
     assert solver._pick([(0.001, 1, "flip")], [False, True], 1.0)[2] == "flip"  # no given result to beat
-    assert GtsamJointSolver(flip_margin=0.0, flip_floor=0.0)._pick([given, (0.0039, 1, "flip")], flipped, 1.0)[2] == "flip"
+    unguarded = GtsamJointSolver(flip_margin=0.0, flip_floor=0.0)
+    assert unguarded._pick([given, (0.0039, 1, "flip")], flipped, 1.0)[2] == "flip"

@@ -13,9 +13,9 @@ Before that, the start is chosen: the root is often the part seen least, and a b
 looks the same turned half round, so the given root pose, the observation's init and their
 180-degree flips about the root's principal axes are each completed by a scan of every joint; the
 candidates that explain the whole object about as well as the best get a few rounds each and the
-best of them is solved through, a half-turn only when it beats the given pose's fit by a margin. Scans refine around their best minima, and a part that (almost)
-nothing sees is kept where it would not have hidden observed points nor been seen against the
-background.
+best of them is solved through (under an init, one turned away from it only when it beats those
+near it by a margin). Scans refine around their best minima, and a part that (almost) nothing sees
+is kept where it would not have hidden observed points nor been seen against the background.
 """
 from __future__ import annotations
 
@@ -97,12 +97,12 @@ class GtsamJointSolver:
         solved through only when its whole-object cost after the contender rounds (mean truncated
         distance, metres) is below the best candidate's near the init by ``flip_margin`` of that
         cost and by at least ``flip_floor`` of the diagonal (when only half-turns scan best, the
-        best near the init gets rounds too). A
-        near-symmetric body (a box with a lens on one face) differs from its half-turn only in a few
-        points, so a half-turn within the noise is no evidence, and the given pose's basin, the prior
-        of a refinement, is kept: a right fit's cost varies by some 10 % from view to view (sampling
-        and depth noise), a real half-turn costs half again as much, and the floor (half the
-        benchmark's depth noise of 0.002 of the diagonal) holds where the costs are tiny.
+        best near the init gets rounds too). A near-symmetric body (a box with a lens on one face)
+        differs from its half-turn in a few points only, so a half-turn within the noise is no
+        evidence and the init's basin, the prior of a refinement, is kept: a right fit's cost
+        varies by under 10 % from view to view (sampling and depth noise), a half-turn at the true
+        joint states costs half again as much or more, and the floor (half the benchmark's depth
+        noise of 0.002 of the diagonal) holds where the costs are tiny.
     ambiguity, max_contenders: candidates whose scanned cost is within ``ambiguity`` times the
         best (at most ``max_contenders``) each get ``contender_rounds`` rounds, and the one that
         then explains the points best is solved through.
