@@ -58,17 +58,22 @@ def test_a_start_within_30_degrees_of_a_near_symmetric_box_is_not_flipped(camera
 
 
 def test_a_half_turn_wins_only_by_the_margin():
-    """Results are (whole-object cost in metres, candidate index, ...); candidate 1 is a half-turn."""
+    """Results are (whole-object cost in metres, candidate index, camera_T_root); the init is the
+    identity and candidate 1 ended turned half round about z from it."""
+    from artpose.geometry import axis_angle_matrix, make_pose
+
     solver = GtsamJointSolver(flip_margin=0.2, flip_floor=0.001)
-    flipped = [False, True]
-    given = (0.004, 0, "given")
+    init = np.eye(4)
+    turned = make_pose(axis_angle_matrix(np.array([0.0, 0.0, 1.0]), np.pi), np.zeros(3))
+    given = (0.004, 0, init)
 
-    def pick(flip_cost):
-        return solver._pick([given, (flip_cost, 1, "flip")], flipped, diagonal=1.0)[2]
+    def pick(flip_cost, solver=solver, root=turned):
+        return solver._pick([given, (flip_cost, 1, root)], init, diagonal=1.0)[1]
 
-    assert pick(0.0035) == "given"  # better, but by less than 20 % of the given cost
-    assert pick(0.0031) == "given"  # 22 % better, but by less than the floor of 0.001 of the diagonal
-    assert pick(0.0029) == "flip"  # better by both
-    assert solver._pick([(0.001, 1, "flip")], [False, True], 1.0)[2] == "flip"  # no given result to beat
-    unguarded = GtsamJointSolver(flip_margin=0.0, flip_floor=0.0)
-    assert unguarded._pick([given, (0.0039, 1, "flip")], flipped, 1.0)[2] == "flip"
+    assert pick(0.0035) == 0  # better, but by less than 20 % of the given cost
+    assert pick(0.0031) == 0  # 22 % better, but by less than the floor of 0.001 of the diagonal
+    assert pick(0.0029) == 1  # better by both
+    assert pick(0.0035, root=make_pose(np.eye(3), np.ones(3))) == 1  # ended near the init: no margin
+    assert solver._pick([given, (0.0035, 1, turned)], None, 1.0)[1] == 1  # no init: no margin
+    assert solver._pick([(0.001, 1, turned)], init, 1.0)[1] == 1  # nothing near the init to beat
+    assert pick(0.0039, solver=GtsamJointSolver(flip_margin=0.0, flip_floor=0.0)) == 1

@@ -96,8 +96,8 @@ class GtsamJointSolver:
         candidates compete freely), a candidate turned more than 90 degrees from it (a half-turn) is
         solved through only when its whole-object cost after the contender rounds (mean truncated
         distance, metres) is below the best candidate's near the init by ``flip_margin`` of that
-        cost and by at least ``flip_floor`` of the diagonal (when only half-turns scan best, the
-        best near the init gets rounds too). A near-symmetric body (a box with a lens on one face)
+        cost and by at least ``flip_floor`` of the diagonal (both judged where the rounds left the
+        root; when only half-turns scan best, the best near the init gets rounds too). A near-symmetric body (a box with a lens on one face)
         differs from its half-turn in a few points only, so a half-turn within the noise is no
         evidence and the init's basin, the prior of a refinement, is kept: a right fit's cost
         varies by under 10 % from view to view (sampling and depth noise), a half-turn at the true
@@ -202,14 +202,15 @@ class GtsamJointSolver:
             contenders.append(near[0])
         return contenders
 
-    def _pick(self, results: list[tuple], held: list[bool], diagonal: float) -> tuple:
-        """The contender result (whole-object cost in metres, candidate index, ...) solved through:
-        the lowest cost, but a ``held`` candidate (turned away from the init) only when it is below
-        the best other one's cost by ``flip_margin`` of that cost and by at least ``flip_floor`` of
-        the ``diagonal`` (metres)."""
+    def _pick(self, results: list[tuple], init: np.ndarray | None, diagonal: float) -> tuple:
+        """The contender result (whole-object cost in metres, candidate index, camera_T_root, ...)
+        solved through: the lowest cost, but one whose root ended turned more than 90 degrees from
+        the ``init`` only when it is below the best other one's cost by ``flip_margin`` of that cost
+        and by at least ``flip_floor`` of the ``diagonal`` (metres)."""
         best = min(results, key=lambda r: r[0])
-        given = [r for r in results if not held[r[1]]]
-        if not held[best[1]] or not given:
+        held = _turned_away([r[2] for r in results], init)
+        given = [r for r, h in zip(results, held) if not h]
+        if not held[results.index(best)] or not given:
             return best
         anchor = min(given, key=lambda r: r[0])
         margin = max(self.flip_margin * anchor[0], self.flip_floor * diagonal)
@@ -261,7 +262,7 @@ class GtsamJointSolver:
             state = self._rounds(model, tree, samples, used, camera_T_root, q, q, truncate, budget)
             results.append((whole_object_cost(model, state[0], state[1], samples.trees, used, truncate), i, *state))
         if len(starts) > 1:
-            _, i, camera_T_root, q, rounds, settled = self._pick(results, held, diagonal)
+            _, i, camera_T_root, q, rounds, settled = self._pick(results, observation.init_root_pose, diagonal)
             q_prior = next(start_q for j, _, start_q in starts if j == i)
             if not settled:
                 camera_T_root, q, more, settled = self._rounds(model, tree, samples, used, camera_T_root, q, q_prior,
