@@ -128,7 +128,7 @@ class GtsamJointSolver:
     flip_candidates: bool = True
     flip_fit: float = 1.2
     flip_slack: float = 0.003
-    flip_margin: float = 0.2
+    flip_margin: float = 0.1
     flip_floor: float = 0.001
     ambiguity: float = 1.25
     max_contenders: int = 2
