@@ -13,9 +13,9 @@ Before that, the start is chosen: the root is often the part seen least, and a b
 looks the same turned half round, so the given root pose, the observation's init and their
 180-degree flips about the root's principal axes are each completed by a scan of every joint; the
 candidates that explain the whole object about as well as the best get a few rounds each and the
-best of them is solved through. Scans refine around their best minima, and a part that (almost)
-nothing sees is kept where it would not have hidden observed points nor been seen against the
-background.
+best of them is solved through (under an init, one turned away from it only when it beats those
+near it by a margin). Scans refine around their best minima, and a part that (almost) nothing sees
+is kept where it would not have hidden observed points nor been seen against the background.
 """
 from __future__ import annotations
 
@@ -54,11 +54,19 @@ def _state_steps(model: ArticulatedObject, new_q: np.ndarray, q: np.ndarray) -> 
     return steps
 
 
+def _turned_away(candidates: list[np.ndarray], init: np.ndarray | None) -> list[bool]:
+    """Whether each candidate camera_T_root is turned more than 90 degrees from the observation's
+    init (a refinement's prior); all False without an init."""
+    if init is None:
+        return [False] * len(candidates)
+    return [float(rotation_angle(init[:3, :3].T @ c[:3, :3])) > np.pi / 2 for c in candidates]
+
+
 _RANGES = (  # (fields, bound, ">" or ">="): GtsamJointSolver's numbers within their sense
     (("model_points",), 16, ">="), (("max_points_per_part", "scan_points"), 3, ">="), (("scan_states",), 2, ">="),
     (("max_outer", "lm_iterations", "association_k", "max_contenders", "few_points"), 1, ">="),
     (("flip_fit", "ambiguity"), 1, ">="),
-    (("barely_seen", "relabel_margin", "flip_slack", "contender_rounds", "seed"), 0, ">="),
+    (("barely_seen", "relabel_margin", "flip_slack", "flip_margin", "flip_floor", "contender_rounds", "seed"), 0, ">="),
     (("scan_truncate", "kernel_scale", "settle_rad"), 0, ">"),
 )
 
@@ -84,6 +92,17 @@ class GtsamJointSolver:
     flip_candidates: also try the root turned half round about its principal axes; a candidate
         is kept when its root points fit within ``flip_fit`` times the given pose's fit plus
         ``flip_slack`` of the diagonal (mean truncated distance).
+    flip_margin, flip_floor: when the observation carries an init (a refinement; without one all
+        candidates compete freely), a candidate turned more than 90 degrees from it (a half-turn) is
+        solved through only when its whole-object cost after the contender rounds (mean truncated
+        distance, metres) is below the best candidate's near the init by ``flip_margin`` of that
+        cost and by at least ``flip_floor`` of the diagonal (both judged where the rounds left the
+        root; when only half-turns scan best, the best near the init gets rounds too). A near-symmetric body (a box with a lens on one face)
+        differs from its half-turn in a few points only, so a half-turn within the noise is no
+        evidence and the init's basin, the prior of a refinement, is kept: a right fit's cost
+        varies by under 10 % from view to view (sampling and depth noise), a half-turn at the true
+        joint states costs half again as much or more, and the floor (half the benchmark's depth
+        noise of 0.002 of the diagonal) holds where the costs are tiny.
     ambiguity, max_contenders: candidates whose scanned cost is within ``ambiguity`` times the
         best (at most ``max_contenders``) each get ``contender_rounds`` rounds, and the one that
         then explains the points best is solved through.
@@ -109,6 +128,8 @@ class GtsamJointSolver:
     flip_candidates: bool = True
     flip_fit: float = 1.2
     flip_slack: float = 0.003
+    flip_margin: float = 0.1
+    flip_floor: float = 0.001
     ambiguity: float = 1.25
     max_contenders: int = 2
     contender_rounds: int = 4
@@ -168,6 +189,35 @@ class GtsamJointSolver:
                 q[j] = states[int(np.argmin(costs))]
         return q
 
+    def _contenders(self, costs: list[float], held: list[bool]) -> list[int]:
+        """Indices of the candidates that get rounds, from their scanned ``costs`` (metres): a root
+        that is ambiguous alone (a box turned half round, a laptop seen from its screen side, a
+        registrar that slid along a face) sends on those about as good as the best; when all of them
+        are ``held`` (turned away from the init), the best one near the init joins them, for a held
+        one must beat its fit."""
+        order = sorted(range(len(costs)), key=lambda i: costs[i])
+        contenders = [i for i in order[: self.max_contenders] if costs[i] <= self.ambiguity * costs[order[0]]]
+        near = [i for i in order if not held[i]]
+        if near and all(held[i] for i in contenders):
+            contenders.append(near[0])
+        return contenders
+
+    def _pick(self, results: list[tuple], init: np.ndarray | None, diagonal: float) -> tuple:
+        """The contender result (whole-object cost in metres, candidate index, camera_T_root, ...)
+        solved through: the lowest cost, but one whose root ended turned more than 90 degrees from
+        the ``init`` only when it is below the best other one's cost by ``flip_margin`` of that cost
+        and by at least ``flip_floor`` of the ``diagonal`` (metres)."""
+        best = min(results, key=lambda r: r[0])
+        held = _turned_away([r[2] for r in results], init)
+        given = [r for r, h in zip(results, held) if not h]
+        if not held[results.index(best)] or not given:
+            return best
+        anchor = min(given, key=lambda r: r[0])
+        margin = max(self.flip_margin * anchor[0], self.flip_floor * diagonal)
+        log.debug("joint solve: turned-away cost %.6g m against %.6g m near the init (margin %.3g m)",
+                  best[0], anchor[0], margin)
+        return best if best[0] < anchor[0] - margin else anchor
+
     # ---------------------------------------------------------------- solve
     def solve(self, model: ArticulatedObject, observation: Observation, camera_T_root_init: np.ndarray,
               q_init: np.ndarray | None = None) -> KinematicSolution:
@@ -191,10 +241,10 @@ class GtsamJointSolver:
             qc = q0 if q_init is not None else \
                 self._scan_all(model, tree, samples, observed_scan, c, q0, scan_truncate, fine=False)
             scored.append((whole_object_cost(model, c, qc, samples.trees, observed_scan, scan_truncate), c, qc))
-        order = sorted(range(len(scored)), key=lambda i: scored[i][0])
-        # a root that is ambiguous alone (a box turned half round, a laptop seen from its screen
-        # side, a registrar that slid along a face): the candidates about as good as the best go on
-        contenders = [i for i in order[: self.max_contenders] if scored[i][0] <= self.ambiguity * scored[order[0]][0]]
+        # with an init (refinement) its basin is the prior: a candidate turned away from it must
+        # beat those near it by a margin; without one (global search) all compete freely
+        held = _turned_away(candidates, observation.init_root_pose)
+        contenders = self._contenders([s[0] for s in scored], held)
         free_space = FreeSpace(observation.points, 0.02 * diagonal) if q_init is None else None
         used = [subsample(o, self.max_points_per_part) if has_geometry[p] else o[:0] for p, o in enumerate(observed)]
         starts = []
@@ -212,7 +262,7 @@ class GtsamJointSolver:
             state = self._rounds(model, tree, samples, used, camera_T_root, q, q, truncate, budget)
             results.append((whole_object_cost(model, state[0], state[1], samples.trees, used, truncate), i, *state))
         if len(starts) > 1:
-            _, i, camera_T_root, q, rounds, settled = min(results, key=lambda r: r[0])
+            _, i, camera_T_root, q, rounds, settled = self._pick(results, observation.init_root_pose, diagonal)
             q_prior = next(start_q for j, _, start_q in starts if j == i)
             if not settled:
                 camera_T_root, q, more, settled = self._rounds(model, tree, samples, used, camera_T_root, q, q_prior,
