@@ -19,6 +19,11 @@ def _registrar_options(config: Any) -> dict[str, Any]:
     return {f.name: getattr(config, f.name) for f in dataclasses.fields(config)}
 
 
+def _seeded(settings: Any, default: type, seed: int) -> Any:
+    """``settings`` (``default()`` when none) with the method's seed."""
+    return dataclasses.replace(settings if settings is not None else default(), seed=seed)
+
+
 class _CheckedByBuilding:
     """A registrar configuration whose checks are its registrar's: made once when it is made."""
 
@@ -180,8 +185,7 @@ class DenseMethodConfig:
     def __post_init__(self) -> None:
         from baselines.dense import DenseConfig
 
-        dense = self.dense if self.dense is not None else DenseConfig()
-        object.__setattr__(self, "dense", dataclasses.replace(dense, seed=self.seed))
+        object.__setattr__(self, "dense", _seeded(self.dense, DenseConfig, self.seed))
 
     def build(self, name: str) -> Any:
         from baselines.dense import DenseEstimator
@@ -207,8 +211,7 @@ class KeypointMethodConfig:
     def __post_init__(self) -> None:
         from baselines.keypoint import KeypointConfig
 
-        keypoint = self.keypoint if self.keypoint is not None else KeypointConfig()
-        object.__setattr__(self, "keypoint", dataclasses.replace(keypoint, seed=self.seed))
+        object.__setattr__(self, "keypoint", _seeded(self.keypoint, KeypointConfig, self.seed))
 
     def build(self, name: str) -> Any:
         from baselines.keypoint import KeypointEstimator
