@@ -433,7 +433,9 @@ def _parse_joint(element: ET.Element) -> Joint:
         if upper is None and lower is not None:
             upper = 0.0
         if lower is not None and upper is not None and lower > upper:
-            raise ModelError(f"joint {name!r}: expected limit lower <= upper, got {lower} > {upper}")
+            # PartNet-Mobility releases give some limits as (upper, lower): the range is the same
+            log.warning("joint %r: limit lower=%g > upper=%g; read as [%g, %g]", name, lower, upper, upper, lower)
+            lower, upper = upper, lower
     if joint_type in (JointType.REVOLUTE, JointType.PRISMATIC) and lower is None:
         raise ModelError(f"joint {name!r}: expected a <limit lower upper> for a {joint_type.value} joint")
     return Joint(name, joint_type, parent.get("link"), child.get("link"),

@@ -201,7 +201,7 @@ def test_the_quirks_fixture_renders_with_joint_states_within_their_limits(quirks
 
 def test_messy_objects_work(tmp_path):
     """Dozens of OBJ pieces on one link, a movable link without a visual, a joint declared fixed,
-    twelve movable joints, and a mesh piece of more than 200,000 faces."""
+    twelve movable joints, limits in reversed order, and a mesh piece of more than 200,000 faces."""
     import trimesh
 
     body = [(f"piece-{i}.obj", _box_obj([0.02 * i, 0, 0], [0.02 * i + 0.02, 0.3, 0.2])) for i in range(24)]
@@ -211,7 +211,7 @@ def test_messy_objects_work(tmp_path):
     links = {"body": body, **buttons, "lens_cap": [("cap.obj", _box_obj([0.5, 0, 0.2], [0.55, 0.05, 0.25]))],
              "helper": []}
     joints += [_joint("cap", "body", "lens_cap", kind="fixed", limit=""),
-               _joint("helper", "body", "helper", kind="revolute", limit='<limit lower="-1" upper="1"/>')]
+               _joint("helper", "body", "helper", kind="revolute", limit='<limit lower="1" upper="-0.5"/>')]
     camera = _write_object(tmp_path / "dl" / "camera_1", links, joints, category="camera")
     sphere = trimesh.creation.icosphere(subdivisions=7, radius=0.1)
     assert len(sphere.faces) > 200_000
@@ -228,6 +228,7 @@ def test_messy_objects_work(tmp_path):
     gt = cases["camera_1"].load_ground_truth()
     assert len(gt.joints) == 13
     assert all(0.0 <= gt.joints[f"j{i}"] <= 0.01 for i in range(12))
+    assert model.joints["helper"].range == (-0.5, 1.0) and -0.5 <= gt.joints["helper"] <= 1.0
     assert "helper" not in gt.meta["visible_points_part"]  # no geometry: never seen, never counted
     assert len(cases["ball_1"].load_observation().points) > 0
 
@@ -240,7 +241,6 @@ def test_max_points_reach_8192(tmp_path):
 
 
 @pytest.mark.parametrize("fault, expected", [
-    ("reversed limits", r"mobility.urdf: joint 'j0': expected limit lower <= upper"),
     ("missing mesh", r"mesh 'textured_objs/gone.obj': expected a file"),
     ("bad meta.json", r"meta.json: expected a JSON object"),
     ("empty folder", r"expected mobility.urdf in it or in its folders"),
@@ -250,7 +250,7 @@ def test_max_points_reach_8192(tmp_path):
 def test_faulty_objects_are_refused_naming_the_file(tmp_path, fault, expected):
     box = [("box.obj", _box_obj([0, 0, 0], [0.1, 0.1, 0.1]))]
     links = {"a": box, "b": [("b.obj", _box_obj([0.2, 0, 0], [0.3, 0.1, 0.1]))]}
-    limit = '<limit lower="1" upper="0"/>' if fault == "reversed limits" else '<limit lower="0" upper="1"/>'
+    limit = '<limit lower="0" upper="1"/>'
     folder = _write_object(tmp_path / "dl" / "obj", links, [_joint("j0", "a", "b", limit=limit)], category="thing")
     path = tmp_path / "dl"
     if fault == "missing mesh":

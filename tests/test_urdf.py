@@ -144,8 +144,6 @@ def test_good_minimal_file_loads_with_scale_and_origin(tmp_path):
     (link("a") + link("b") + joint("j", "a", "b", extra='<origin rpy="nan 0 0"/><limit lower="0" upper="1"/>'),
      BOX_OBJ, "finite"),
     (link("a") + link("b") + joint("j", "a", "b", axis="0 0 0"), BOX_OBJ, "non-zero axis"),
-    (link("a") + link("b") + joint("j", "a", "b", extra='<limit lower="1" upper="0.5"/>'), BOX_OBJ,
-     "lower <= upper"),
     (link("a") + link("b") + joint("j", "a", "b", kind="prismatic", extra=""), BOX_OBJ, "expected a <limit"),
     (link("a") + link("b") + joint("j", "a", "c"), BOX_OBJ, "not defined"),
     (link("a", mesh=None) + link("b", mesh=None) + joint("j", "a", "b"), BOX_OBJ, "link with a mesh"),
@@ -230,3 +228,11 @@ def test_mesh_windings_are_made_consistent_and_outward(quirks_dir, tmp_path):
     again = load_model(mixed)
     for a, b in zip(model.parts, again.parts):
         assert np.array_equal(a.mesh.faces, b.mesh.faces) and np.array_equal(a.mesh.vertices, b.mesh.vertices)
+
+
+def test_limits_in_reversed_order_are_read_as_the_same_range(tmp_path, caplog):
+    body = link("a") + link("b") + joint("j", "a", "b", extra='<limit lower="1" upper="0.5"/>')
+    with caplog.at_level("WARNING", logger="artpose.urdf"):
+        model = load_model(write_urdf(tmp_path, body, BOX_OBJ))
+    assert model.joints["j"].range == (0.5, 1.0)
+    assert "read as [0.5, 1]" in caplog.text
