@@ -35,8 +35,9 @@ def _choices(name: str, values: tuple[str, ...], doc: str) -> type[Enum]:
 # artpose.data.SPLITS, evaluation.benchmark.PRESETS), written out so that `artpose --help` imports none
 # of those modules; the library functions take the plain strings (`.value`)
 _SPLITS = ("train", "val", "test")
-Protocol = _choices("Protocol", ("refine", "global", "both"),
-                    "Evaluation protocol: refine (from a perturbed ground-truth pose), global (from scratch) or both.")
+Protocol = _choices("Protocol", ("refine", "global", "global-up", "both", "all"),
+                    "Evaluation protocol: refine (from a perturbed ground-truth pose), global (from scratch), "
+                    "global-up (from scratch, given a tilted up direction), both (refine and global) or all.")
 Labels = _choices("Labels", ("given", "none"), "Evaluation: give the methods the points' part labels, or withhold them.")
 Backend = _choices("Backend", ("process", "serial", "dask"), "Where the evaluator runs its cases.")
 Split = _choices("Split", _SPLITS, "A benchmark split.")
@@ -145,10 +146,12 @@ def estimate_cmd(
     labels: Optional[Path] = typer.Option(None, "--labels", help="Per-point link indices into the model's link names: an .npy (one per point, in the points' order) or, for a depth image, a label image of its size (.png or .npy)."),
     init: Optional[Path] = typer.Option(None, "--init", help="A guess of camera_T_<root link>: a rigid 4x4 as .npy or JSON (a list of lists, or {\"init_root_pose\": ...})."),
     depth_scale: Optional[float] = typer.Option(None, "--depth-scale", help="Depth images: metres per depth unit (default 0.001 for .png, 1 for .npy)."),
+    up: Optional[str] = typer.Option(None, "--up", help="The direction against gravity in the camera frame, X,Y,Z (normalised); gravity-aware methods search about it."),
+    model_up: Optional[str] = typer.Option(None, "--model-up", help="The model's own up axis in its root-link frame, X,Y,Z (default 0,0,1)."),
 ) -> None:
     """Estimate every link's pose and every joint state; JSON to OUT.json, DIR/, or stdout (one
     indented object for one observation, one compact line per observation for several).
-    --intrinsics, --mask, --labels, --init and --depth-scale apply to every INPUT."""
+    --intrinsics, --mask, --labels, --init, --depth-scale, --up and --model-up apply to every INPUT."""
     import json
 
     from artpose.configuration import parse_assignments
@@ -158,7 +161,8 @@ def estimate_cmd(
     # only for several observations and only on a terminal, so a captured stderr holds nothing but the final lines
     with _progress("estimate", "obs", min_total=2, disable=None) as bar:
         results = estimate_files(model, observations, method, output, output_dir, progress=bar, intrinsics=intrinsics,
-                                 mask=mask, labels=labels, init=init, depth_scale=depth_scale, **overrides)
+                                 mask=mask, labels=labels, init=init, depth_scale=depth_scale, up=up,
+                                 model_up=model_up, **overrides)
     if output is None and output_dir is None:
         for _, result in results:
             typer.echo(json.dumps(result.to_json(), indent=1 if len(results) == 1 else None))
@@ -255,15 +259,16 @@ def _eval_threads() -> None:
 def evaluate_cmd(
     split_dir: Path = typer.Argument(..., help="A benchmark folder (manifest.json), e.g. data/builtin."),
     methods: str = typer.Option(..., "--methods", help="Comma-separated method names (`artpose methods`), or variants NAME\\[key=value;...], e.g. reaper\\[ensemble=3]."),
-    protocol: Protocol = typer.Option(Protocol.refine, "--protocol", help="Refine from a perturbed pose, global from scratch, or both."),
+    protocol: Protocol = typer.Option(Protocol.refine, "--protocol", help="Refine from a perturbed pose, global from scratch, global-up from scratch given the up direction tilted by --up-tilt-deg, both (refine and global) or all."),
     name: Optional[str] = typer.Option(None, "--name", help="Run name: writes runs/NAME (default: the split folder's name)."),
     out: Optional[Path] = typer.Option(None, "--out", help="Run folder (overrides --name)."),
     split: Split = typer.Option(Split.test, "--split", help="The split to evaluate."),
     categories: Optional[str] = typer.Option(None, "--categories", help="Comma-separated categories (default all)."),
     per_category: Optional[int] = typer.Option(None, "--per-category", help="At most N cases per category."),
-    seed: int = typer.Option(0, "--seed", help="Seed of the refine protocol's perturbations."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the refine protocol's perturbations and the global-up tilts."),
     max_angle_deg: float = typer.Option(30.0, "--max-angle-deg", help="Refine: largest initial rotation error (deg)."),
     max_trans_frac: float = typer.Option(0.05, "--max-trans-frac", help="Refine: largest initial translation error (fraction of the diagonal)."),
+    up_tilt_deg: float = typer.Option(3.0, "--up-tilt-deg", help="Global-up: the error of the up direction given to the methods (deg)."),
     workers: Optional[int] = typer.Option(None, "--workers", help="Worker processes (default: number of cores)."),
     backend: Backend = typer.Option(Backend.process, "--backend", help="Worker processes here, this process alone, or a dask cluster."),
     scheduler: Optional[str] = typer.Option(None, "--scheduler", help="dask: scheduler address (default: a local cluster)."),
@@ -286,7 +291,8 @@ def evaluate_cmd(
                                      worst_k=worst, seed=seed, max_angle_deg=max_angle_deg,
                                      max_translation_frac=max_trans_frac, workers=workers, backend=backend.value,
                                      scheduler=scheduler, fresh=fresh, retry_failed=retry_failed,
-                                     labels=labels.value, on_start=lambda total: bar(0, total),
+                                     labels=labels.value, up_tilt_deg=up_tilt_deg,
+                                     on_start=lambda total: bar(0, total),
                                      on_record=lambda record: bar.step(_record_postfix(record)))
     for table in report.tables.values():
         typer.echo(table)
@@ -297,11 +303,12 @@ def evaluate_cmd(
 def benchmark_cmd(
     preset: Preset = typer.Option(Preset.default, "--preset", help="default (3 test cases per category, about 1 min on 2 cores) or full (every test case)."),
     methods: Optional[str] = typer.Option(None, "--methods", help="Comma-separated methods or variants NAME\\[key=value;...] (default: every registered one)."),
-    protocol: Protocol = typer.Option(Protocol.both, "--protocol", help="Refine from a perturbed pose, global from scratch, or both."),
+    protocol: Protocol = typer.Option(Protocol.both, "--protocol", help="Refine from a perturbed pose, global from scratch, global-up from scratch given the up direction tilted by --up-tilt-deg, both (refine and global) or all."),
     data: Path = typer.Option(Path("data/builtin"), "--data", help="Benchmark folder; made with defaults when missing."),
     out: Path = typer.Option(Path("runs/benchmark"), "--out", help="Run folder (resumed when it holds a run)."),
     workers: Optional[int] = typer.Option(None, "--workers", help="Worker processes (default: number of cores)."),
-    seed: int = typer.Option(0, "--seed", help="Seed of the refine protocol's perturbations."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the refine protocol's perturbations and the global-up tilts."),
+    up_tilt_deg: float = typer.Option(3.0, "--up-tilt-deg", help="Global-up: the error of the up direction given to the methods (deg)."),
     fresh: bool = typer.Option(False, "--fresh", help="Start over instead of resuming the run folder."),
     retry_failed: bool = typer.Option(False, "--retry-failed", help="When resuming, run failed cases again."),
 ) -> None:
@@ -314,6 +321,7 @@ def benchmark_cmd(
         run, report = run_benchmark(preset=preset.value, methods=_eval_methods(methods),
                                     protocols=parse_protocols(protocol.value), data_dir=data, out_dir=out,
                                     workers=workers, seed=seed, fresh=fresh, retry_failed=retry_failed,
+                                    up_tilt_deg=up_tilt_deg,
                                     on_data_progress=lambda done, total, case_id: data_bar(done, total),
                                     on_start=lambda total: bar(0, total),
                                     on_record=lambda record: bar.step(_record_postfix(record)))

@@ -16,8 +16,10 @@ order of the points, or for a depth image a label image of its size whose pixel 
 index) index the model's ``link_names``. A depth image's points come in row-major pixel order
 (row by row, left to right), which is also the order of per-point labels given for it. ``init`` is
 a 4x4 guess of camera_T_<URDF root link>, as ``.npy`` or JSON (a list of lists, or
-``{"init_root_pose": ...}``). Every fault raises an ObservationError naming the file and what was
-expected.
+``{"init_root_pose": ...}``). ``up`` (the direction against gravity, camera frame) and
+``model_up`` (the model's up axis, root-link frame) are three numbers each, as a string
+``"X,Y,Z"`` or a sequence; given here they replace an ``.npz``'s own. Every fault raises an
+ObservationError naming the file and what was expected.
 """
 from __future__ import annotations
 
@@ -28,18 +30,18 @@ import sys
 import tempfile
 from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from artpose.errors import ConfigError, ObservationError
-from artpose.observation import Observation, load_observation
+from artpose.observation import DIRECTION_KEYS, Observation, load_observation, unit_direction
 
 __all__ = ["POINT_CLOUD_SUFFIXES", "DEPTH_SUFFIXES", "PLAUSIBLE_DEPTH_M", "Intrinsics", "parse_intrinsics",
            "read_point_cloud", "points_array", "read_depth", "read_mask", "back_project", "read_labels",
-           "read_init", "read_input", "as_observation"]
+           "read_init", "read_direction", "read_input", "as_observation"]
 
 POINT_CLOUD_SUFFIXES = (".ply", ".pcd", ".xyz", ".pts")
 DEPTH_SUFFIXES = (".png", ".npy")
@@ -350,6 +352,27 @@ def read_init(init: Any) -> np.ndarray:
     return pose
 
 
+def read_direction(value: Any, what: str) -> np.ndarray:
+    """A (3,) unit vector of a string ``"X,Y,Z"`` or three numbers (a sequence or an array);
+    ObservationError naming ``what`` unless they are three finite numbers, not all zero."""
+    if isinstance(value, str):
+        try:
+            value = [float(t) for t in value.replace(" ", "").split(",")]
+        except ValueError:
+            raise ObservationError(f"{what}: expected a direction of three numbers X,Y,Z, got {value!r:.80}") from None
+    return unit_direction(value, what)
+
+
+def _with_directions(observation: Observation, directions: Mapping[str, np.ndarray]) -> Observation:
+    """``observation`` with the given ``up`` / ``model_up`` replaced (itself when none is given)."""
+    return replace(observation, **directions) if directions else observation
+
+
+def _read_directions(up: Any, model_up: Any) -> dict[str, np.ndarray]:
+    return {name: read_direction(value, name) for name, value in (("up", up), ("model_up", model_up))
+            if value is not None}
+
+
 # ---------------------------------------------------------------- observations
 def _observation(points: np.ndarray, labels: np.ndarray | None, link_names: list[str], init: np.ndarray | None,
                  sources: Mapping[str, object]) -> Observation:
@@ -380,15 +403,17 @@ def _source(value: Any) -> object | None:
 
 def _overridden(observation: Observation, model_link_names: list[str], labels: Any, init: Any,
                 source: object | None) -> Observation:
-    """``observation`` with ``labels`` (indexing the model's link names) and/or ``init`` replaced."""
+    """``observation`` with ``labels`` (indexing the model's link names) and/or ``init`` replaced
+    (its ``up`` and ``model_up`` kept)."""
     if labels is None and init is None:
         return observation
     new_labels, names = observation.labels, observation.link_names
     if labels is not None:
         new_labels, names = read_labels(labels, len(observation.points)), model_link_names
     new_init = observation.init_root_pose if init is None else read_init(init)
-    return _observation(observation.points, new_labels, names, new_init,
-                        {"points": source, "labels": _source(labels), "init": _source(init)})
+    kept = {name: getattr(observation, name) for name in DIRECTION_KEYS if getattr(observation, name) is not None}
+    return _with_directions(_observation(observation.points, new_labels, names, new_init,
+                                         {"points": source, "labels": _source(labels), "init": _source(init)}), kept)
 
 
 def _depth_observation(path: Path, model_link_names: list[str], intrinsics: Any, mask: Any, labels: Any,
@@ -418,12 +443,20 @@ def _depth_observation(path: Path, model_link_names: list[str], intrinsics: Any,
 
 
 def read_input(path: str | Path, model_link_names: list[str], *, intrinsics: Any = None, mask: Any = None,
-               labels: Any = None, init: Any = None, depth_scale: float | None = None) -> Observation:
+               labels: Any = None, init: Any = None, depth_scale: float | None = None, up: Any = None,
+               model_up: Any = None) -> Observation:
     """The Observation of one input file, chosen by suffix: ``.npz`` (the contract's observation;
-    ``labels`` / ``init``, when given, replace its own), a point cloud file (.ply, .pcd, .xyz,
-    .pts) or a depth image (.png, .npy; needs ``intrinsics``). Labels given here index
-    ``model_link_names``; see the module's docstring for every form."""
-    path = Path(path)
+    ``labels`` / ``init`` / ``up`` / ``model_up``, when given, replace its own), a point cloud file
+    (.ply, .pcd, .xyz, .pts) or a depth image (.png, .npy; needs ``intrinsics``). Labels given here
+    index ``model_link_names``; see the module's docstring for every form."""
+    directions = _read_directions(up, model_up)
+    return _with_directions(_read_file(Path(path), model_link_names, intrinsics, mask, labels, init, depth_scale),
+                            directions)
+
+
+def _read_file(path: Path, model_link_names: list[str], intrinsics: Any, mask: Any, labels: Any, init: Any,
+               depth_scale: float | None) -> Observation:
+    """:func:`read_input` without the directions."""
     suffix = path.suffix.lower()
     if suffix in DEPTH_SUFFIXES:
         return _depth_observation(path, list(model_link_names), intrinsics, mask, labels, init, depth_scale)
@@ -440,18 +473,22 @@ def read_input(path: str | Path, model_link_names: list[str], *, intrinsics: Any
 
 
 def as_observation(data: Any, model_link_names: list[str], *, labels: Any = None, init: Any = None,
-                   intrinsics: Any = None, mask: Any = None, depth_scale: float | None = None) -> Observation:
-    """The Observation of ``data``: an Observation (itself when neither ``labels`` nor ``init`` is
-    given, else a copy with them replaced), a path of any form :func:`read_input` reads, an (N, 3)
-    array (camera frame, metres), or an Open3D point cloud (legacy or tensor)."""
+                   intrinsics: Any = None, mask: Any = None, depth_scale: float | None = None, up: Any = None,
+                   model_up: Any = None) -> Observation:
+    """The Observation of ``data``: an Observation (itself when none of ``labels``, ``init``,
+    ``up`` and ``model_up`` is given, else a copy with them replaced), a path of any form
+    :func:`read_input` reads, an (N, 3) array (camera frame, metres), or an Open3D point cloud
+    (legacy or tensor)."""
     if isinstance(data, (str, os.PathLike)):
         return read_input(data, model_link_names, intrinsics=intrinsics, mask=mask, labels=labels, init=init,
-                          depth_scale=depth_scale)
+                          depth_scale=depth_scale, up=up, model_up=model_up)
+    directions = _read_directions(up, model_up)
     _refuse_depth_options("points", intrinsics, mask, depth_scale)
     if isinstance(data, Observation):
-        return _overridden(data, list(model_link_names), labels, init, None)
+        return _with_directions(_overridden(data, list(model_link_names), labels, init, None), directions)
     points = points_array(data)
     given = None if labels is None else read_labels(labels, len(points) if points.ndim == 2 else None)
-    return _observation(points, given, list(model_link_names),
-                        None if init is None else read_init(init),
-                        {"points": None, "labels": _source(labels), "init": _source(init)})
+    return _with_directions(_observation(points, given, list(model_link_names),
+                                         None if init is None else read_init(init),
+                                         {"points": None, "labels": _source(labels), "init": _source(init)}),
+                            directions)

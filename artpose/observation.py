@@ -2,7 +2,9 @@
 
 An observation .npz holds ``points`` (M, 3) float, camera frame, metres; optional ``labels`` (M,) int,
 index into ``link_names``, with ``link_names`` (L,) str, URDF link names (both or neither); optional
-``init_root_pose`` (4, 4), a guess of camera_T_<URDF root link>. Ground truth sits beside it as ``<stem>.gt.json``.
+``init_root_pose`` (4, 4), a guess of camera_T_<URDF root link>; optional ``up`` (3,), the direction
+against gravity in the camera frame, and ``model_up`` (3,), the model's own up axis in its root-link
+frame (absent: +z). Ground truth sits beside it as ``<stem>.gt.json``.
 """
 from __future__ import annotations
 
@@ -21,19 +23,51 @@ from artpose.errors import ObservationError, OutputError
 from artpose.geometry import is_rigid
 
 __all__ = ["Observation", "GroundTruth", "load_observation", "atomic_write_bytes", "atomic_write_text",
-           "ground_truth_path", "npz_bytes"]
+           "ground_truth_path", "npz_bytes", "unit_direction", "DIRECTION_KEYS"]
+
+#: the optional direction fields of an observation and keys of its .npz: ``up`` (camera frame) and
+#: ``model_up`` (root-link frame)
+DIRECTION_KEYS = ("up", "model_up")
+
+
+def unit_direction(value: Any, what: str) -> np.ndarray:
+    """``value`` (three real numbers) as a (3,) float64 unit vector; ObservationError naming
+    ``what`` unless it is three finite numbers, not all zero."""
+    try:
+        vector = np.asarray(value)
+    except (TypeError, ValueError):
+        vector = np.zeros(0)
+    if vector.dtype == object or not np.issubdtype(vector.dtype, np.number) \
+            or np.issubdtype(vector.dtype, np.complexfloating):
+        raise ObservationError(f"{what}: expected a direction of three real numbers X,Y,Z, got {value!r:.80}")
+    if vector.shape != (3,):
+        got = f"{vector.size} numbers" if vector.ndim == 1 else f"shape {vector.shape}"
+        raise ObservationError(f"{what}: expected a direction of three numbers X,Y,Z, got {got}")
+    vector = vector.astype(np.float64)
+    if not np.all(np.isfinite(vector)):
+        raise ObservationError(f"{what}: expected a direction of three finite numbers X,Y,Z, got {vector.tolist()}")
+    norm = float(np.linalg.norm(vector))
+    if norm < 1e-12:
+        raise ObservationError(f"{what}: expected a nonzero direction X,Y,Z, got {vector.tolist()}")
+    return vector / norm
 
 
 @dataclass
 class Observation:
     """A partial point cloud (camera frame, metres) with, optionally, per-point link labels:
     ``labels`` (M,) int index into ``link_names`` (URDF link names), or None (and ``link_names``
-    None or empty) for an unlabelled cloud."""
+    None or empty) for an unlabelled cloud. ``init_root_pose``: a guess of camera_T_<root link>
+    (4x4), or None. ``up``: the unit direction against gravity in the camera frame (3,), or None
+    when unknown; ``model_up``: the model's up axis in its root-link frame (3,, unit), None meaning
+    +z. Both are normalised on construction; methods without a gravity-aware mode ignore them.
+    A copy with some fields changed is ``dataclasses.replace(observation, ...)``."""
 
     points: np.ndarray
     labels: np.ndarray | None = None
     link_names: list[str] | None = None
     init_root_pose: np.ndarray | None = None
+    up: np.ndarray | None = None
+    model_up: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.validate()
@@ -57,6 +91,9 @@ class Observation:
             self.link_names = []
         self._validate_init()
         self.points = points.astype(np.float64, copy=False)
+        for name in DIRECTION_KEYS:
+            if getattr(self, name) is not None:
+                setattr(self, name, unit_direction(getattr(self, name), name))
 
     @property
     def has_labels(self) -> bool:
@@ -116,11 +153,15 @@ class Observation:
             arrays["link_names"] = np.array(self.link_names, dtype=str)
         if self.init_root_pose is not None:
             arrays["init_root_pose"] = self.init_root_pose
+        arrays.update({name: getattr(self, name) for name in DIRECTION_KEYS if getattr(self, name) is not None})
         atomic_write_bytes(path, npz_bytes(arrays))
 
     def __repr__(self) -> str:
         links = self.link_names if self.labels is not None else "unlabelled"
-        return f"Observation(points={len(self.points)}, links={links}, init={'yes' if self.init_root_pose is not None else 'no'})"
+        up = "".join(f", {name}={np.round(getattr(self, name), 3).tolist()}" for name in DIRECTION_KEYS
+                     if getattr(self, name) is not None)
+        return (f"Observation(points={len(self.points)}, links={links}, "
+                f"init={'yes' if self.init_root_pose is not None else 'no'}{up})")
 
 
 def npz_bytes(arrays: Mapping[str, np.ndarray]) -> bytes:
@@ -158,6 +199,7 @@ def load_observation(path: str | Path) -> Observation:
             points = data["points"]
             labels, names = (data["labels"], data["link_names"]) if given else (None, None)
             init = data["init_root_pose"] if "init_root_pose" in data.files else None
+            directions = {name: data[name] for name in DIRECTION_KEYS if name in data.files}
     except ObservationError:
         raise
     except (OSError, ValueError, zipfile.BadZipFile, EOFError, KeyError) as exc:
@@ -167,7 +209,7 @@ def load_observation(path: str | Path) -> Observation:
             raise ObservationError(f"{path}: link_names: expected a 1-D array of strings, got {names.dtype} {names.shape}")
         names = [n.decode() if isinstance(n, bytes) else str(n) for n in names.tolist()]
     try:
-        return Observation(points, labels, names, init)
+        return Observation(points, labels, names, init, **directions)
     except ObservationError as exc:
         raise ObservationError(f"{path}: {exc}") from None
 

@@ -11,7 +11,7 @@ import logging
 import time
 import weakref
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -67,8 +67,8 @@ def downsample_large(observation: Observation, max_points: int | None = MAX_OBSE
     log.warning("observation of %d points: voxel-downsampled per label to %d points (voxel %.4g m) "
                 "to bound memory (limit %d)", n, m, voxel, max_points)
     if not labelled:
-        return Observation(centroids, None, None, observation.init_root_pose)
-    return Observation(centroids, cell_labels, list(observation.link_names), observation.init_root_pose)
+        return replace(observation, points=centroids)
+    return replace(observation, points=centroids, labels=cell_labels, link_names=list(observation.link_names))
 
 
 @dataclass
@@ -169,7 +169,8 @@ def _as_observation(points: Any, model: ArticulatedObject, labels: Any = None, i
                     **inputs: Any) -> Observation:
     """The Observation of ``points`` in any input form (:func:`artpose.inputs.as_observation`):
     an Observation, a path, an (N, 3) array or an Open3D point cloud; ``labels`` index the model's
-    link names; ``inputs`` are the depth image's ``intrinsics``, ``mask`` and ``depth_scale``."""
+    link names; ``inputs`` are ``up`` and ``model_up`` and the depth image's ``intrinsics``, ``mask``
+    and ``depth_scale``."""
     from artpose.inputs import as_observation
 
     return as_observation(points, model.link_names, labels=labels, init=init, **inputs)
@@ -210,8 +211,9 @@ class MethodRun:
 
 
 def estimate(model: ArticulatedObject | str | Path, points: Any, labels: Any = None, init: Any = None,
-             method: str | Method = "auto", overrides: Mapping[str, Any] | None = None, *,
-             intrinsics: Any = None, mask: Any = None, depth_scale: float | None = None, **options: Any) -> Estimate:
+             up: Any = None, model_up: Any = None, method: str | Method = "auto",
+             overrides: Mapping[str, Any] | None = None, *, intrinsics: Any = None, mask: Any = None,
+             depth_scale: float | None = None, **options: Any) -> Estimate:
     """Estimate every link's camera_T_link and every joint state of ``model`` seen in ``points``.
 
     ``points`` is an Observation, a path (an observation .npz, a point cloud file, a depth image
@@ -230,8 +232,8 @@ def estimate(model: ArticulatedObject | str | Path, points: Any, labels: Any = N
 
     model = _as_model(model)
     max_observed = options.pop("max_observed_points", MAX_OBSERVED_POINTS)
-    observation = _as_observation(points, model, labels, init, intrinsics=intrinsics, mask=mask,
-                                  depth_scale=depth_scale)
+    observation = _as_observation(points, model, labels, init, up=up, model_up=model_up, intrinsics=intrinsics,
+                                  mask=mask, depth_scale=depth_scale)
     observation = _checked_observation(observation, model, max_observed)
     if isinstance(method, str):
         return MethodRun(model, get_method(method, **options, **dict(overrides or {})), method)(observation)
@@ -503,12 +505,13 @@ def _output_targets(paths: list[Path], output: str | Path | None,
 def estimate_files(model_path: str | Path, observation_paths: list[str | Path], method: str = "auto",
                    output: str | Path | None = None, output_dir: str | Path | None = None,
                    progress: Any = None, *, intrinsics: Any = None, mask: Any = None, labels: Any = None,
-                   init: Any = None, depth_scale: float | None = None, **options: Any) -> list[tuple[Path, Estimate]]:
+                   init: Any = None, depth_scale: float | None = None, up: Any = None, model_up: Any = None,
+                   **options: Any) -> list[tuple[Path, Estimate]]:
     """Load the model once, estimate every observation with ``method`` and write the contract's
     OUT.json: to ``output`` (one observation only), or ``output_dir/<obs stem>.json`` per
     observation, or nowhere (the caller prints). Each path is an input in any file form
-    (:func:`artpose.inputs.read_input`; ``intrinsics``, ``mask``, ``labels``, ``init`` and
-    ``depth_scale`` apply to every one). Every observation is loaded and checked against the model
+    (:func:`artpose.inputs.read_input`; ``intrinsics``, ``mask``, ``labels``, ``init``,
+    ``depth_scale``, ``up`` and ``model_up`` apply to every one). Every observation is loaded and checked against the model
     before the first is estimated. ``time_s`` counts the estimation alone.
     ``progress(done, total)`` is called after each observation."""
     from artpose.inputs import read_input
@@ -523,7 +526,7 @@ def estimate_files(model_path: str | Path, observation_paths: list[str | Path], 
     observations = []  # every observation is loaded and checked before any is estimated: a bad one leaves nothing written
     for path in paths:
         observation = read_input(path, model.link_names, intrinsics=intrinsics, mask=mask, labels=labels, init=init,
-                                 depth_scale=depth_scale)
+                                 depth_scale=depth_scale, up=up, model_up=model_up)
         observation = _checked_observation(observation, model, max_observed)
         if observation.init_root_pose is None and run.needs_init:
             raise _no_init_error(method, f"{path}: ")

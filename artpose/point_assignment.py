@@ -8,7 +8,7 @@ camera frame.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -96,7 +96,8 @@ def assign_points(points: np.ndarray, samples, camera_T_part: list[np.ndarray], 
 def assigned_observation(model: ArticulatedObject, observation: Observation, assignment: PointAssignment,
                          init_root_pose: np.ndarray | None) -> Observation:
     """The assigned points of ``observation`` labelled with their parts' frame links (outliers
-    left out), carrying ``init_root_pose``."""
+    left out), carrying ``init_root_pose`` (and the observation's ``up`` and ``model_up``)."""
     keep = assignment.inliers
     names = [part.frame_link for part in model.parts]
-    return Observation(observation.points[keep], assignment.part[keep], names, init_root_pose)
+    return replace(observation, points=observation.points[keep], labels=assignment.part[keep], link_names=names,
+                   init_root_pose=init_root_pose)

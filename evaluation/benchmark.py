@@ -91,8 +91,11 @@ def evaluate_split(split_dir: str | Path, methods: Sequence[str], out_dir: str |
         raise ConfigError(f"{split_dir}: split {split!r} holds no cases for categories {categories}")
     run = evaluate(cases, methods, out_dir, protocols=protocols, split_dir=str(Path(split_dir).resolve()),
                    **evaluate_options)
-    skipped = {"global": [f"Not run (no global mode): {', '.join(s.split('/')[0] for s in run.skipped)}."]} \
-        if run.skipped else {}
+    by_protocol: dict[str, list[str]] = defaultdict(list)
+    for item in run.skipped:  # "method/protocol"; a method name may hold "/" (a variant's value)
+        method, protocol = item.rsplit("/", 1)
+        by_protocol[protocol].append(method)
+    skipped = {protocol: [f"Not run (no global mode): {', '.join(names)}."] for protocol, names in by_protocol.items()}
     report = write_report(out_dir, run.records, worst_k=worst_k, pictures=pictures, methods_order=list(methods),
                           notes=notes, protocol_notes=skipped)
     return run, report

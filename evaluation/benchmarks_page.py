@@ -32,6 +32,7 @@ from artpose.errors import DataError
 from artpose.observation import atomic_write_bytes, atomic_write_text
 
 from evaluation.environment import read_environment
+from evaluation.protocols import protocol_order
 from evaluation.regression import load_summary
 from evaluation.report import format_table
 from evaluation.stats import ALL_CATEGORIES
@@ -78,7 +79,7 @@ def environment_text(environment: Mapping[str, Any] | None) -> str:
 
 
 def _protocols(summary: Mapping[str, Any]) -> list[str]:
-    return [p for p in ("refine", "global") if p in summary] + sorted(set(summary) - {"refine", "global"})
+    return protocol_order(list(summary))
 
 
 def overview_tables(summary: Mapping[str, Any]) -> dict[str, str]:

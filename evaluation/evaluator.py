@@ -90,14 +90,16 @@ def evaluate(cases: Iterable[Any], methods: Sequence[str], out_dir: str | Path, 
              client: Any = None, scheduler: str | None = None, split_dir: str | None = None,
              method_options: Mapping[str, Any] | None = None, fresh: bool = False, retry_failed: bool = False,
              on_start: Callable[[int], None] | None = None,
-             on_record: Callable[[dict], None] | None = None, labels: str = "given") -> EvaluationRun:
+             on_record: Callable[[dict], None] | None = None, labels: str = "given",
+             up_tilt_deg: float = 3.0) -> EvaluationRun:
     """Run ``methods`` over ``cases`` (artpose.data Case objects or anything with the same fields)
     under ``protocols`` into ``out_dir``; resumes what the folder already holds (``fresh``: start
     over; ``retry_failed``: run the failed cases again). ``labels``: "given" hands the methods
-    the points' part labels, "none" withholds them (records then carry ``point_accuracy``)."""
+    the points' part labels, "none" withholds them (records then carry ``point_accuracy``).
+    ``up_tilt_deg``: the global-up protocol's tilt of the up direction (degrees)."""
     methods = _checked_methods(methods, backend)
     workers = max(1, int(workers or os.cpu_count() or 1))
-    protos = [Protocol(p, max_angle_deg, max_translation_frac, seed, labels) for p in protocols]
+    protos = [Protocol(p, max_angle_deg, max_translation_frac, seed, labels, up_tilt_deg) for p in protocols]
     cases = list(cases)
     tasks, skipped = build_tasks(cases, list(methods), protos, method_options)
     if skipped:
@@ -113,6 +115,8 @@ def evaluate(cases: Iterable[Any], methods: Sequence[str], out_dir: str | Path, 
                     "max_translation_frac": max_translation_frac, "split_dir": split_dir}
         if labels != "given":  # labelled runs keep the settings their folders already hold
             settings["labels"] = labels
+        if "global-up" in protocols:  # a folder without the setting holds no global-up record
+            settings["up_tilt_deg"] = up_tilt_deg
         done = _resume(out_dir, settings, fresh, retry_failed)
         todo = [t for t in tasks if t.key not in done]
         log.info("%d tasks, %d already in %s, %d to run on %s x%d", len(tasks), len(tasks) - len(todo),
@@ -166,7 +170,7 @@ def _resume(out_dir: Path, settings: dict[str, Any], fresh: bool,
         results.unlink(missing_ok=True)
         (out_dir / RUN_FILE).unlink(missing_ok=True)
         (out_dir / ENVIRONMENT_FILE).unlink(missing_ok=True)
-    check_run_settings(out_dir, settings)
+    check_run_settings(out_dir, settings, added=("up_tilt_deg",))
     record_environment(out_dir)
     done = keyed_records(results, read_records(results, repair=True))
     if retry_failed and any(r["status"] != "ok" for r in done.values()):

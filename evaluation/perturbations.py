@@ -18,7 +18,7 @@ Level 0 of the noise axes is the clean observation (2048 points). Randomness der
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -94,7 +94,7 @@ def _subsample(obs: Observation, n: int, rng: np.random.Generator) -> Observatio
     if len(obs.points) <= n:
         return obs
     keep = np.sort(rng.choice(len(obs.points), size=n, replace=False))
-    return Observation(obs.points[keep], obs.labels[keep], obs.link_names)
+    return replace(obs, points=obs.points[keep], labels=obs.labels[keep])
 
 
 def _add_outliers(obs: Observation, fraction: float, diagonal: float, rng: np.random.Generator) -> Observation:
@@ -108,7 +108,7 @@ def _add_outliers(obs: Observation, fraction: float, diagonal: float, rng: np.ra
     lo, hi = points.min(0) - 0.1 * diagonal, points.max(0) + 0.1 * diagonal
     outliers = rng.uniform(lo, hi, size=(n_out, 3))
     nearest = cKDTree(points).query(outliers)[1]
-    return Observation(np.concatenate([points, outliers]), np.concatenate([labels, labels[nearest]]), obs.link_names)
+    return replace(obs, points=np.concatenate([points, outliers]), labels=np.concatenate([labels, labels[nearest]]))
 
 
 def _part_labels(model: Any, obs: Observation) -> np.ndarray:
@@ -134,7 +134,7 @@ def _boundary_flips(model: Any, obs: Observation, fraction: float, rng: np.rando
     order = np.lexsort((rng.random(len(distance)), distance))[:n_flip]
     labels = obs.labels.copy()
     labels[order] = obs.labels[source[order]]
-    return Observation(obs.points, labels, obs.link_names)
+    return replace(obs, labels=labels)
 
 
 def _random_flips(obs: Observation, fraction: float, rng: np.random.Generator) -> Observation:
@@ -148,7 +148,7 @@ def _random_flips(obs: Observation, fraction: float, rng: np.random.Generator) -
     shift = rng.integers(1, len(present), size=n_flip)
     labels = obs.labels.copy()
     labels[which] = present[(index + shift) % len(present)]
-    return Observation(obs.points, labels, obs.link_names)
+    return replace(obs, labels=labels)
 
 
 def _occlude(obs: Observation, fraction: float, rng: np.random.Generator) -> Observation:
@@ -158,7 +158,7 @@ def _occlude(obs: Observation, fraction: float, rng: np.random.Generator) -> Obs
     normal = np.array([np.cos(angle), np.sin(angle), 0.0])  # across the view (camera z is the ray)
     side = obs.points @ normal
     keep = side <= np.quantile(side, 1.0 - fraction)
-    return Observation(obs.points[keep], obs.labels[keep], obs.link_names)
+    return replace(obs, points=obs.points[keep], labels=obs.labels[keep])
 
 
 def _init_pose(camera_T_root: np.ndarray, angle_deg: float, diagonal: float, rng: np.random.Generator) -> np.ndarray:
@@ -190,7 +190,7 @@ def perturb(model: Any, clean_hi: Observation, truth: GroundTruth, perturbation:
     if not perturbation.is_clean:
         if axis == "depth_noise":
             noise = rng.normal(0.0, level * diagonal, size=len(obs.points))
-            obs = Observation(obs.points * (1.0 + noise / obs.points[:, 2])[:, None], obs.labels, obs.link_names)
+            obs = replace(obs, points=obs.points * (1.0 + noise / obs.points[:, 2])[:, None])
         elif axis == "outliers":
             obs = _add_outliers(obs, level, diagonal, rng)
         elif axis == "boundary_flips":
@@ -201,4 +201,4 @@ def perturb(model: Any, clean_hi: Observation, truth: GroundTruth, perturbation:
             obs = _occlude(obs, level, rng)
         elif axis == "combined":
             obs = _add_outliers(_random_flips(obs, 0.1 * level, rng), 0.2 * level, diagonal, rng)
-    return Observation(obs.points, obs.labels, obs.link_names, init)
+    return replace(obs, init_root_pose=init)

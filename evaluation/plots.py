@@ -12,6 +12,8 @@ import numpy as np
 
 from artpose.observation import atomic_write_bytes
 
+from evaluation.protocols import protocol_order
+
 __all__ = ["plot_error_cdfs", "plot_accuracy_vs_time"]
 
 log = logging.getLogger(__name__)
@@ -102,7 +104,7 @@ def plot_accuracy_vs_time(summary: Mapping[str, Any], path: str | Path, category
     """Per protocol (one panel each) and method: mean time per object against the root part's
     5 deg / 5 cm success rate over all categories."""
     plt = _pyplot()
-    order = [p for p in ("refine", "global") if p in summary] + sorted(set(summary) - {"refine", "global"})
+    order = protocol_order(list(summary))
     protocols = [p for p in order if summary[p].get(category)] or ["refine"]
     fig, axes = plt.subplots(1, len(protocols), figsize=(7.5 * len(protocols), 6), dpi=90, squeeze=False)
     colours = plt.get_cmap("tab10")

@@ -5,6 +5,10 @@
   states start unknown. The perturbation of a case derives from (seed, case id) only, never from
   worker order, so the same seed gives the same initial poses.
 - ``global``: no initial pose; only methods registered with ``global_mode`` can run.
+- ``global-up``: no initial pose, but the up direction a robot would know: ``up`` = the true
+  direction of the model's up axis (+z of the root link) in the camera frame, tilted by exactly
+  ``up_tilt_deg`` degrees about a horizontal axis drawn from (seed, case id); global-mode methods
+  only (those without a gravity-aware mode ignore ``up``).
 
 Either protocol gives the points with their part labels (``labels="given"``) or withholds them
 (``labels="none"``: the method must label the points itself and report ``point_links``).
@@ -13,18 +17,24 @@ from __future__ import annotations
 
 import hashlib
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 
 from artpose.errors import ConfigError
-from artpose.geometry import perturb_pose
+from artpose.geometry import axis_angle_matrix, perturb_pose
 from artpose.observation import Observation
 
-__all__ = ["Protocol", "PROTOCOLS", "case_rng", "parse_protocols", "root_problems"]
+__all__ = ["Protocol", "PROTOCOLS", "GLOBAL_PROTOCOLS", "PROTOCOL_GROUPS", "case_rng", "parse_protocols",
+           "protocol_order", "root_problems", "tilted_up"]
 
-PROTOCOLS = ("refine", "global")
+PROTOCOLS = ("refine", "global", "global-up")
+#: the protocols without an initial pose: only global-mode methods run under them
+GLOBAL_PROTOCOLS = ("global", "global-up")
+#: names of protocol groups parse_protocols accepts beside the protocols' own
+PROTOCOL_GROUPS = {"both": ("refine", "global"), "all": PROTOCOLS}
 #: what a protocol does with the observation's part labels: hands them on, or withholds them
 LABEL_MODES = ("given", "none")
 
@@ -41,13 +51,16 @@ def case_rng(seed: int, case_id: str) -> np.random.Generator:
 
 @dataclass(frozen=True)
 class Protocol:
-    """One protocol with its settings (degrees and fraction of the diagonal, as reported)."""
+    """One protocol with its settings (degrees and fraction of the diagonal, as reported):
+    ``max_angle_deg`` and ``max_translation_frac`` bound the refine init's error, ``up_tilt_deg``
+    is the global-up protocol's error of the up direction (degrees)."""
 
     name: str = "refine"
     max_angle_deg: float = 30.0
     max_translation_frac: float = 0.05
     seed: int = 0
     labels: str = "given"
+    up_tilt_deg: float = 3.0
 
     def __post_init__(self) -> None:
         if self.labels not in LABEL_MODES:
@@ -61,14 +74,16 @@ class Protocol:
         if not _real(self.max_translation_frac) or not 0.0 <= self.max_translation_frac < math.inf:
             raise ConfigError("max_translation_frac: expected a finite fraction of the object diagonal >= 0, got "
                               f"{self.max_translation_frac!r}")
+        if not _real(self.up_tilt_deg) or not 0.0 <= self.up_tilt_deg <= 90.0:
+            raise ConfigError(f"up_tilt_deg: expected a number of degrees in [0, 90], got {self.up_tilt_deg!r}")
 
     @property
     def needs_global_mode(self) -> bool:
-        return self.name == "global"
+        return self.name in GLOBAL_PROTOCOLS
 
     def initial_root_pose(self, case_id: str, camera_T_root: np.ndarray, diagonal_m: float) -> np.ndarray | None:
-        """The init given to the method for this case (None under ``global``)."""
-        if self.name == "global":
+        """The init given to the method for this case (None under the global protocols)."""
+        if self.needs_global_mode:
             return None
         rng = case_rng(self.seed, case_id)
         return perturb_pose(np.asarray(camera_T_root, dtype=float), rng, np.radians(self.max_angle_deg),
@@ -77,29 +92,59 @@ class Protocol:
     def prepare(self, case_id: str, observation: Observation, camera_T_root: np.ndarray,
                 diagonal_m: float) -> Observation:
         """The observation a method sees under this protocol (a copy; points unchanged, labels
-        withheld under ``labels="none"``)."""
-        init = self.initial_root_pose(case_id, camera_T_root, diagonal_m)
+        withheld under ``labels="none"``, ``up`` given under ``global-up``: :func:`tilted_up`)."""
+        seen = replace(observation, init_root_pose=self.initial_root_pose(case_id, camera_T_root, diagonal_m))
+        if self.name == "global-up":
+            seen = replace(seen, up=tilted_up(camera_T_root, self.up_tilt_deg, case_rng(self.seed, case_id)),
+                           model_up=None)
         if self.labels == "none":
-            return Observation(observation.points, None, None, init)
-        return Observation(observation.points, observation.labels, list(observation.link_names), init)
+            return replace(seen, labels=None, link_names=None)
+        return seen
 
     def to_json(self) -> dict[str, Any]:
-        """The settings as a dict (``labels`` only when withheld, so labelled runs keep their settings)."""
+        """The settings as a dict (``labels`` only when withheld and ``up_tilt_deg`` only under
+        ``global-up``, so the other protocols keep the settings their run folders hold)."""
         out = asdict(self)
         if self.labels == "given":
             del out["labels"]
+        if self.name != "global-up":
+            del out["up_tilt_deg"]
         return out
 
 
+def tilted_up(camera_T_root: np.ndarray, tilt_deg: float, rng: np.random.Generator,
+              model_up: np.ndarray | None = None) -> np.ndarray:
+    """The unit up direction (camera frame) of the root link's ``model_up`` (None: +z) at the
+    pose ``camera_T_root``, turned by ``tilt_deg`` degrees about a horizontal axis (perpendicular to
+    the true up) at an angle drawn from ``rng``."""
+    axis_up = np.array([0.0, 0.0, 1.0]) if model_up is None else np.asarray(model_up, dtype=float)
+    true_up = np.asarray(camera_T_root, dtype=float)[:3, :3] @ (axis_up / np.linalg.norm(axis_up))
+    helper = np.eye(3)[int(np.argmin(np.abs(true_up)))]  # the camera axis least along the up direction
+    first = np.cross(true_up, helper)
+    first /= np.linalg.norm(first)
+    second = np.cross(true_up, first)
+    angle = rng.uniform(0.0, 2.0 * np.pi)
+    axis = np.cos(angle) * first + np.sin(angle) * second
+    up = axis_angle_matrix(axis, np.radians(tilt_deg)) @ true_up
+    return up / np.linalg.norm(up)
+
+
 def parse_protocols(text: str) -> list[str]:
-    """``refine``, ``global`` or ``both`` -> list of protocol names."""
-    if text == "both":
-        return list(PROTOCOLS)
+    """A protocol name, a group (``both``: refine and global; ``all``: every protocol) or a
+    comma list of names -> list of protocol names."""
+    if text in PROTOCOL_GROUPS:
+        return list(PROTOCOL_GROUPS[text])
     names = [t.strip() for t in text.split(",") if t.strip()]
     bad = [n for n in names if n not in PROTOCOLS]
     if bad or not names:
-        raise ConfigError(f"--protocol {text!r}: expected refine, global, both or a comma list of them")
+        raise ConfigError(f"--protocol {text!r}: expected {', '.join(PROTOCOLS)}, {', '.join(PROTOCOL_GROUPS)} "
+                          "or a comma list of them")
     return names
+
+
+def protocol_order(protocols: Sequence[str]) -> list[str]:
+    """``protocols`` in report order: the known ones as in PROTOCOLS, then the rest alphabetically."""
+    return [p for p in PROTOCOLS if p in protocols] + sorted(set(protocols) - set(PROTOCOLS))
 
 
 def root_problems(split_dir, split: str | None = "test", source_points: int = 1024, min_target: int = 16, seed: int = 0,

@@ -21,6 +21,7 @@ from typing import Any
 from artpose.observation import atomic_write_text
 
 from evaluation.environment import read_environment
+from evaluation.protocols import protocol_order
 from evaluation.stats import ALL_CATEGORIES, summarize_records
 
 __all__ = ["Report", "write_report", "format_table", "category_order", "worst_records"]
@@ -174,13 +175,16 @@ def write_report(out_dir: str | Path, records: Sequence[Mapping[str, Any]], *, w
     summary = summarize_records(records)
     run_path = out_dir / "run.json"
     run = json.loads(run_path.read_text()) if run_path.is_file() else {}
-    protocols = [p for p in ("refine", "global") if p in summary] + sorted(set(summary) - {"refine", "global"})
+    protocols = protocol_order(list(summary))
     tables = {p: format_table(summary, p, methods_order) for p in protocols}
     files = []
     about = {"refine": f"Initial root pose perturbed from the truth up to {run.get('max_angle_deg', '?')}° and "
                        f"{run.get('max_translation_frac', '?')} of the object diagonal (seed {run.get('seed', '?')}); "
                        "joint states start unknown.",
-             "global": "No initial pose; only methods with a global mode."}
+             "global": "No initial pose; only methods with a global mode.",
+             "global-up": f"No initial pose; the up direction given, the root link's +z in the camera frame tilted by "
+                          f"{run.get('up_tilt_deg', '?')}° (seed {run.get('seed', '?')}); only methods with a global "
+                          "mode (those without a gravity-aware mode ignore it)."}
     protocol_notes = protocol_notes or {}
     table_md = "".join(f"## Protocol: {p}\n\n" + "\n".join([about.get(p, ""), *notes, *protocol_notes.get(p, ())])
                        + "\n\n" + tables[p] + "\n" for p in protocols)

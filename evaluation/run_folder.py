@@ -7,7 +7,7 @@ import json
 import logging
 import os
 import time
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -115,10 +115,11 @@ def keyed_records(path: Path, records: Iterable[Any]) -> dict[tuple[str, str, st
     return keyed
 
 
-def check_run_settings(out_dir: Path, config: dict[str, Any]) -> None:
+def check_run_settings(out_dir: Path, config: dict[str, Any], added: Sequence[str] = ()) -> None:
     """Write ``config`` (the settings a run's records depend on) to ``out_dir/run.json``, or, when
     the folder holds an earlier run, raise ConfigError if any of them differs (a resume must not
-    mix records made under other settings)."""
+    mix records made under other settings). A setting named in ``added`` that the earlier run
+    lacks (its records do not depend on it) is added to its run.json instead."""
     path = out_dir / RUN_FILE
     if path.is_file():
         try:
@@ -130,9 +131,12 @@ def check_run_settings(out_dir: Path, config: dict[str, Any]) -> None:
             raise DataError(f"{path}: expected the run settings as a JSON object, got {type(old).__name__}; "
                             "fix or delete it, or use --fresh")
         for key in config:
-            if old.get(key) != config.get(key):
+            if old.get(key) != config.get(key) and not (key in added and key not in old):
                 raise ConfigError(f"{out_dir}: holds a run with {key}={old.get(key)!r}, this one has "
                                   f"{config.get(key)!r}; expected the same settings to resume (use another --out)")
+        new = {key: config[key] for key in added if key in config and key not in old}
+        if new:
+            atomic_write_text(path, json.dumps({**old, **new}, indent=1, sort_keys=True))
     else:
         atomic_write_text(path, json.dumps(config, indent=1, sort_keys=True))
 

@@ -99,6 +99,11 @@ OBSERVATIONS = {
     "init not rigid": (lambda g: npz_bytes(_variant(g, init_root_pose=_bad_rotation())), "rigid 4x4"),
     "init with NaN": (lambda g: npz_bytes(_variant(g, init_root_pose=_nan_pose())), "rigid 4x4"),
     "init (3, 3)": (lambda g: npz_bytes(_variant(g, init_root_pose=np.eye(3))), "rigid 4x4"),
+    "up of two numbers": (lambda g: npz_bytes(_variant(g, up=np.array([0.0, 1.0]))), "up: expected a direction of three"),
+    "up all zeros": (lambda g: npz_bytes(_variant(g, up=np.zeros(3))), "up: expected a nonzero direction"),
+    "up of strings": (lambda g: npz_bytes(_variant(g, up=np.array(["0", "1", "0"]))), "three real numbers"),
+    "model_up with NaN": (lambda g: npz_bytes(_variant(g, model_up=np.array([0.0, np.nan, 1.0]))),
+                          "model_up: expected a direction of three finite numbers"),
 }
 
 
@@ -374,6 +379,11 @@ INPUT_FORMS = {
     "depth scale not positive": (["{depth}", INTRINSICS, "--depth-scale", "0"], "positive number"),
     "intrinsics with a cloud": (["{cloud}", INTRINSICS, "--labels", "{labels}"], "only with a depth image"),
     "unknown suffix": (["{labels}.txt"], "a point cloud file"),
+    "--up not numbers": (["{cloud}", "--labels", "{labels}", "--up", "0,up,1"], "up: expected a direction of three"),
+    "--up of two numbers": (["{cloud}", "--labels", "{labels}", "--up", "0,1"], "three numbers X,Y,Z, got 2 numbers"),
+    "--model-up zero": (["{cloud}", "--labels", "{labels}", "--model-up", "0,0,0"],
+                        "model_up: expected a nonzero direction"),
+    "--up infinite": (["{depth}", INTRINSICS, "--up", "0,inf,1"], "finite numbers"),
 }
 
 

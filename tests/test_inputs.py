@@ -337,3 +337,16 @@ def test_a_cloud_file_without_labels_is_an_unlabelled_observation_and_gets_point
                                       "-m", METHOD, "--output", str(out)])
     assert result.exit_code == 0, result.output
     assert len(json.loads(out.read_text())["point_links"]) == len(scene.points)
+
+
+def test_up_and_model_up_reach_the_observation_and_leave_other_methods_unchanged(scene, reference, tmp_path):
+    """``up`` / ``model_up`` given as strings or arrays replace the file's own, survive a label
+    override, and a method without a gravity-aware mode estimates exactly as without them."""
+    npz, expected = reference
+    observation = read_input(npz, scene.model.link_names, up="0,-2,0", model_up=[0, 0, 1])
+    np.testing.assert_allclose(observation.up, [0.0, -1.0, 0.0])
+    np.testing.assert_allclose(observation.model_up, [0.0, 0.0, 1.0])
+    observation.save(tmp_path / "up.npz")
+    relabelled = read_input(tmp_path / "up.npz", scene.model.link_names, labels=scene.labels)
+    np.testing.assert_allclose(relabelled.up, [0.0, -1.0, 0.0])
+    _same_estimate(artpose.estimate(scene.model, npz, up=(0.0, -1.0, 0.0), model_up="0,0,1", method=METHOD), expected)

@@ -120,3 +120,32 @@ def test_an_observation_without_labels_loads_saves_and_says_what_needs_labels(tm
         obs.points_of_link("base")
     with pytest.raises(ObservationError, match="expected none without labels"):
         Observation(np.ones((3, 3)), None, ["base"])
+
+
+def test_up_and_model_up_are_normalised_saved_and_loaded(tmp_path):
+    obs = make_obs(up=[0.0, -2.0, 0.0], model_up=(1, 0, 1))
+    np.testing.assert_allclose(obs.up, [0.0, -1.0, 0.0])
+    np.testing.assert_allclose(obs.model_up, np.array([1.0, 0.0, 1.0]) / np.sqrt(2))
+    obs.save(tmp_path / "up.npz")
+    back = load_observation(tmp_path / "up.npz")
+    np.testing.assert_allclose(back.up, obs.up)
+    np.testing.assert_allclose(back.model_up, obs.model_up)
+    make_obs().save(tmp_path / "none.npz")
+    plain = load_observation(tmp_path / "none.npz")
+    assert plain.up is None and plain.model_up is None
+    # a copy made by dataclasses.replace keeps them, as downsampling and the protocols do
+    from dataclasses import replace
+
+    np.testing.assert_allclose(replace(obs, points=obs.points[:4], labels=obs.labels[:4]).up, obs.up)
+
+
+@pytest.mark.parametrize("field, value, match", [
+    ("up", [0.0, 0.0, 0.0], "up: expected a nonzero direction"),
+    ("up", [0.0, 1.0], "up: expected a direction of three numbers X,Y,Z, got 2 numbers"),
+    ("up", [0.0, np.nan, 1.0], "up: expected a direction of three finite numbers"),
+    ("model_up", ["a", "b", "c"], "model_up: expected a direction of three real numbers"),
+    ("model_up", np.eye(3), r"model_up: expected a direction of three numbers X,Y,Z, got shape \(3, 3\)"),
+])
+def test_bad_up_directions(field, value, match):
+    with pytest.raises(ObservationError, match=match):
+        make_obs(**{field: value})

@@ -183,10 +183,10 @@ def test_the_choices_are_the_librarys_names():
     from artpose.data import SPLITS
     from evaluation.benchmark import PRESETS
     from evaluation.evaluator import BACKENDS
-    from evaluation.protocols import PROTOCOLS
+    from evaluation.protocols import PROTOCOL_GROUPS, PROTOCOLS
 
     values = lambda enum: tuple(member.value for member in enum)  # noqa: E731
-    assert values(cli.Protocol) == (*PROTOCOLS, "both")
+    assert values(cli.Protocol) == (*PROTOCOLS, *PROTOCOL_GROUPS)
     assert values(cli.Backend) == BACKENDS
     assert values(cli.Split) == SPLITS and values(cli.SplitOrAll) == (*SPLITS, "all")
     assert values(cli.Preset) == tuple(PRESETS)
