@@ -11,8 +11,14 @@ many cases live in :mod:`evaluation.stats`. Every field carries its unit in its 
   bounding-box diagonal.
 - ``add_m``: ADD, the mean distance between the part's model points posed by the estimate and by
   the truth.
+- ``rot_err_sym_deg``: the symmetry-aware rotation error, the smallest rotation error against the
+  truth turned by any of the part's self-symmetries (:mod:`evaluation.symmetry`; rotations about
+  the part's centre, so the translation error needs no symmetric twin); ``add_s_m``: ADD-S, the mean
+  distance from each model point posed by the estimate to the nearest one posed by the truth.
 - ``joint_err_deg`` (revolute / continuous, wrapped to [0, 180]) or ``joint_err_m`` (prismatic).
-- ``success_<a>deg_<b>cm``: rotation error <= a degrees and translation error <= b centimetres.
+- ``success_<a>deg_<b>cm``: rotation error <= a degrees and translation error <= b centimetres;
+  ``success_<a>deg_<b>pct`` the same with b % of the object diagonal, and
+  ``success_sym_<a>deg_<b>pct`` with the symmetry-aware rotation error.
 - ``point_accuracy`` (observations whose labels were withheld): share of the observed points, over
   the points of parts with at least ``POINT_ACCURACY_MIN_POINTS`` labelled points, that the method
   assigned to their labelled part (an outlier the method assigned to none counts as wrong: the
@@ -34,7 +40,10 @@ from artpose.model import ArticulatedObject
 from artpose.observation import GroundTruth, Observation
 from artpose.pipeline import RIGID_TOL
 
-__all__ = ["SUCCESS_THRESHOLDS", "RELATIVE_SUCCESS_THRESHOLDS", "success_key", "relative_success_key", "ModelReference", "PartError", "JointError", "CaseMetrics",
+from evaluation.symmetry import add_s, part_symmetries, symmetric_rotation_error_deg
+
+__all__ = ["SUCCESS_THRESHOLDS", "RELATIVE_SUCCESS_THRESHOLDS", "success_key", "relative_success_key",
+           "symmetric_success_key", "ModelReference", "PartError", "JointError", "CaseMetrics",
            "MetricsError", "score_estimate", "scored_parts", "wrap_angle", "point_accuracy",
            "POINT_ACCURACY_MIN_POINTS"]
 
@@ -60,14 +69,20 @@ def relative_success_key(max_rot_deg: float, max_trans_frac: float) -> str:
     return f"success_{max_rot_deg:g}deg_{max_trans_frac * 100:g}pct"
 
 
+def symmetric_success_key(max_rot_deg: float, max_trans_frac: float) -> str:
+    """The key of :func:`relative_success_key`'s threshold scored with the symmetry-aware rotation error."""
+    return f"success_sym_{max_rot_deg:g}deg_{max_trans_frac * 100:g}pct"
+
+
 def scored_parts(model: ArticulatedObject) -> list:
     """The parts that part metrics score: those with geometry (helper links are skipped)."""
     return [p for p in model.parts if not p.mesh.is_empty and p.mesh.triangle_areas.sum() > 0]
 
 
 class ModelReference:
-    """What scoring needs of one model, computed once: per part its centre and ADD points (part
-    frame), the object diagonal, and which observation links belong to which part."""
+    """What scoring needs of one model, computed once: per part its centre, ADD points and
+    self-symmetries (part frame; :func:`evaluation.symmetry.part_symmetries`), the object
+    diagonal, and which observation links belong to which part."""
 
     def __init__(self, model: ArticulatedObject, add_points: int = ADD_POINTS_PER_PART, seed: int = 0):
         self.model = model
@@ -76,6 +91,8 @@ class ModelReference:
         self.centre = {p.index: _surface_centroid(p.mesh.vertices, p.mesh.faces) for p in self.parts}
         samples = model.sample_part_points(add_points, seed=seed)
         self.add_points = {p.index: samples[p.index] for p in self.parts}
+        self.symmetries = {p.index: part_symmetries(p.mesh, self.centre[p.index], self.add_points[p.index])
+                           for p in self.parts}
 
     def __repr__(self) -> str:
         return f"ModelReference({self.model.name!r}, parts={[p.index for p in self.parts]}, diagonal_m={self.diagonal_m:.3f})"
@@ -89,7 +106,8 @@ def _surface_centroid(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
 
 @dataclass
 class PartError:
-    """Errors of one part (``index`` into model.parts, root = 0); ``n_obs`` observed points."""
+    """Errors of one part (``index`` into model.parts, root = 0); ``n_obs`` observed points;
+    ``rot_err_sym_deg`` and ``add_s_m`` the symmetry-aware rotation error and ADD-S."""
 
     index: int
     frame_link: str
@@ -99,6 +117,8 @@ class PartError:
     trans_err_frac: float
     add_m: float
     success: dict[str, bool] = field(default_factory=dict)
+    rot_err_sym_deg: float | None = None
+    add_s_m: float | None = None
 
 
 @dataclass
@@ -182,13 +202,16 @@ def score_estimate(reference: ModelReference, camera_T_link: Mapping[str, np.nda
         centre = reference.centre[part.index][None]
         trans = float(np.linalg.norm(transform_points(est, centre) - transform_points(gt, centre)))
         pts = reference.add_points[part.index]
-        add = float(np.linalg.norm(transform_points(est, pts) - transform_points(gt, pts), axis=1).mean())
+        est_pts, gt_pts = transform_points(est, pts), transform_points(gt, pts)
+        add = float(np.linalg.norm(est_pts - gt_pts, axis=1).mean())
         rot = float(rotation_error_deg(est, gt))
+        rot_sym = symmetric_rotation_error_deg(est, gt, reference.symmetries[part.index])
         ok = {success_key(a, t): bool(rot <= a and trans <= t) for a, t in thresholds}
-        ok.update({relative_success_key(a, f): bool(rot <= a and trans <= f * reference.diagonal_m)
-                   for a, f in RELATIVE_SUCCESS_THRESHOLDS})
+        for a, f in RELATIVE_SUCCESS_THRESHOLDS:
+            ok[relative_success_key(a, f)] = bool(rot <= a and trans <= f * reference.diagonal_m)
+            ok[symmetric_success_key(a, f)] = bool(rot_sym <= a and trans <= f * reference.diagonal_m)
         parts.append(PartError(part.index, part.frame_link, counts[part.index], rot, trans,
-                               trans / reference.diagonal_m, add, ok))
+                               trans / reference.diagonal_m, add, ok, rot_sym, add_s(est_pts, gt_pts)))
     joint_errors: list[JointError] = []
     for index, joint in enumerate(model.movable_joints):
         if joint.name not in joints:
@@ -209,7 +232,8 @@ def score_estimate(reference: ModelReference, camera_T_link: Mapping[str, np.nda
         else:
             err.joint_err_m = abs(delta)
         joint_errors.append(err)
-    keys = [success_key(a, t) for a, t in thresholds] + [relative_success_key(a, f) for a, f in RELATIVE_SUCCESS_THRESHOLDS]
+    keys = [success_key(a, t) for a, t in thresholds] + [key(a, f) for a, f in RELATIVE_SUCCESS_THRESHOLDS
+                                                         for key in (relative_success_key, symmetric_success_key)]
     success = {k: all(p.success[k] for p in parts) for k in keys}
     return CaseMetrics(parts, joint_errors, success)
 

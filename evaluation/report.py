@@ -30,6 +30,7 @@ log = logging.getLogger(__name__)
 
 HEADLINE_SUCCESS = "success_5deg_5cm"
 RELATIVE_SUCCESS = "success_5deg_5pct"  # 5 deg / 5 % of the object diagonal: comparable across object sizes
+SYMMETRIC_SUCCESS = "success_sym_5deg_5pct"  # the same with the symmetry-aware rotation error
 
 
 def category_order(categories: Sequence[str]) -> list[str]:
@@ -52,12 +53,16 @@ def _cell_strings(cell: Mapping[str, Any]) -> dict[str, str]:
     trans = ", ".join(_fmt(p["trans_err_m"]["mean"], ".3f") for p in cell["parts"]) or "—"
     joints = ", ".join(_fmt(j[f"joint_err_{j['unit']}"]["mean"], ".1f" if j["unit"] == "deg" else ".3f",
                             "°" if j["unit"] == "deg" else " m") for j in cell["joints"]) or "—"
+    rot_sym = ", ".join(_fmt(p["rot_err_sym_deg"]["mean"], ".1f", "°") for p in cell["parts"]
+                        if "rot_err_sym_deg" in p) or "—"
     rate = cell["success_rate"].get(HEADLINE_SUCCESS)
     relative = cell["success_rate"].get(RELATIVE_SUCCESS)  # None in records made before this threshold existed
+    symmetric = cell["success_rate"].get(SYMMETRIC_SUCCESS)
     return {
-        "rot": rot, "trans": trans, "joints": joints,
+        "rot": rot, "trans": trans, "joints": joints, "rot_sym": rot_sym,
         "success": _fmt(None if rate is None else 100 * rate, ".0f", "%"),
         "relative": _fmt(None if relative is None else 100 * relative, ".0f", "%"),
+        "symmetric": _fmt(None if symmetric is None else 100 * symmetric, ".0f", "%"),
         "time": _fmt(cell["time_s"]["mean"], ".2f", "s"),
         "points": _fmt(100 * cell["point_accuracy"]["mean"], ".1f", "%") if "point_accuracy" in cell else "—",
         "n": f"{cell['n_cases']}" + (f" ({cell['n_failed']} failed)" if cell["n_failed"] else ""),
@@ -65,13 +70,17 @@ def _cell_strings(cell: Mapping[str, Any]) -> dict[str, str]:
 
 
 def format_table(summary: Mapping[str, Any], protocol: str, methods_order: Sequence[str] | None = None) -> str:
-    """One protocol's Table-1 analog in Markdown."""
+    """One protocol's Table-1 analog in Markdown; records scored with the symmetry-aware errors add
+    the columns "rotation error (sym)" and "5°/5 % (sym)" (:mod:`evaluation.symmetry`)."""
     cats = summary.get(protocol, {})
+    cells = [cell for methods in cats.values() for cell in methods.values()]
     # runs whose labels were withheld get a column of the share of points assigned to their part
-    points = any("point_accuracy" in cell for methods in cats.values() for cell in methods.values())
-    lines = ["| Category | Method | rotation error ↓ | translation error (m) ↓ | joint state error ↓ | "
-             "5°/5 cm ↑ | 5°/5 % ↑ | " + ("points labelled ↑ | " if points else "") + "time ↓ | n |",
-             "|---|---|---|---|---|---|---|---|---|" + ("---|" if points else "")]
+    points = any("point_accuracy" in cell for cell in cells)
+    sym = any(SYMMETRIC_SUCCESS in cell["success_rate"] for cell in cells)
+    lines = ["| Category | Method | rotation error ↓ | " + ("rotation error (sym) ↓ | " if sym else "")
+             + "translation error (m) ↓ | joint state error ↓ | 5°/5 cm ↑ | 5°/5 % ↑ | "
+             + ("5°/5 % (sym) ↑ | " if sym else "") + ("points labelled ↑ | " if points else "") + "time ↓ | n |",
+             "|---|---|---|---|---|---|---|---|---|" + ("---|" if points else "") + ("---|---|" if sym else "")]
     for category in category_order(list(cats)):
         methods = list(cats[category])
         if methods_order:
@@ -79,8 +88,9 @@ def format_table(summary: Mapping[str, Any], protocol: str, methods_order: Seque
         label = "all (root part)" if category == ALL_CATEGORIES else category.replace("_", " ")
         for i, method in enumerate(methods):
             s = _cell_strings(cats[category][method])
-            lines.append(f"| {label if i == 0 else ''} | {method} | {s['rot']} | {s['trans']} | {s['joints']} | "
-                         f"{s['success']} | {s['relative']} | " + (f"{s['points']} | " if points else "")
+            lines.append(f"| {label if i == 0 else ''} | {method} | {s['rot']} | " + (f"{s['rot_sym']} | " if sym else "")
+                         + f"{s['trans']} | {s['joints']} | {s['success']} | {s['relative']} | "
+                         + (f"{s['symmetric']} | " if sym else "") + (f"{s['points']} | " if points else "")
                          + f"{s['time']} | {s['n']} |")
     return "\n".join(lines) + "\n"
 
@@ -96,8 +106,9 @@ def _csv_text(summary: Mapping[str, Any]) -> str:
                 rows = []
                 for p in cell["parts"]:
                     for key, unit in (("rot_err_deg", "deg"), ("trans_err_m", "m"), ("trans_err_frac", "diagonal"),
-                                      ("add_m", "m")):
-                        rows.append((key, p["index"], unit, p[key]))
+                                      ("add_m", "m"), ("rot_err_sym_deg", "deg"), ("add_s_m", "m")):
+                        if key in p:
+                            rows.append((key, p["index"], unit, p[key]))
                 for j in cell["joints"]:
                     rows.append((f"joint_err_{j['unit']}", j["index"], j["unit"], j[f"joint_err_{j['unit']}"]))
                 rows.append(("time_s", "", "s", cell["time_s"]))

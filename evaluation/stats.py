@@ -16,9 +16,11 @@ import numpy as np
 
 from evaluation.metrics import RELATIVE_SUCCESS_THRESHOLDS, SUCCESS_THRESHOLDS, relative_success_key, success_key
 
-__all__ = ["PERCENTILES", "Statistics", "summarize_records", "ALL_CATEGORIES"]
+__all__ = ["PERCENTILES", "PART_ERRORS", "Statistics", "summarize_records", "ALL_CATEGORIES"]
 
 PERCENTILES = (25, 75, 90, 95)
+#: the per-part error series of a cell, by record key
+PART_ERRORS = ("rot_err_deg", "trans_err_m", "trans_err_frac", "add_m", "rot_err_sym_deg", "add_s_m")
 ALL_CATEGORIES = "all"
 
 
@@ -59,8 +61,9 @@ def _part_series(records: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
         for part in rec.get("parts", []):
             cell = by_index[int(part["index"])]
             links[int(part["index"])].add(part["frame_link"])
-            for key in ("rot_err_deg", "trans_err_m", "trans_err_frac", "add_m"):
-                cell[key].append(part[key])
+            for key in PART_ERRORS:
+                if part.get(key) is not None:  # records made before the symmetry-aware errors lack those
+                    cell[key].append(part[key])
     out = []
     for index in sorted(by_index):
         cell = by_index[index]
