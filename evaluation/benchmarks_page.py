@@ -5,7 +5,8 @@ Its parts, each read from a folder or file that a command wrote:
 - a header: the commands that regenerate the page, the date of the run and the environment it ran in
   (``environment.json`` of the benchmark run folder);
 - the Table-1 analog of the benchmark run, per protocol: an overview (root part over all categories)
-  and every category (the tables of :mod:`evaluation.report`), the accuracy-against-time plot and the
+  and every category (the tables of :mod:`evaluation.report`), the accuracy-against-time plots (one
+  of them part success against median time of every method under the global protocols) and the
   error CDFs (the run's PNGs, copied into the image folder);
 - the overview tables of further evaluation run folders (``artpose evaluate``, e.g. with the labels
   withheld), each under the command that remakes it;
@@ -32,7 +33,8 @@ from artpose.errors import DataError
 from artpose.observation import atomic_write_bytes, atomic_write_text
 
 from evaluation.environment import read_environment
-from evaluation.protocols import protocol_order
+from evaluation.plots import GLOBAL_SUCCESS_PLOT
+from evaluation.protocols import PROTOCOL_GROUPS, protocol_order
 from evaluation.regression import load_summary
 from evaluation.report import format_table
 from evaluation.stats import ALL_CATEGORIES
@@ -42,8 +44,10 @@ __all__ = ["write_benchmarks_page", "evaluate_command", "overview_tables", "spee
 log = logging.getLogger(__name__)
 
 BENCHMARK_PLOTS = (("accuracy_vs_time.png", "accuracy against time"),
+                   (GLOBAL_SUCCESS_PLOT, "part success against median time, global protocols"),
                    ("cdf_refine.png", "error CDFs, refine protocol"),
-                   ("cdf_global.png", "error CDFs, global protocol"))
+                   ("cdf_global.png", "error CDFs, global protocol"),
+                   ("cdf_global-up.png", "error CDFs, global-up protocol"))
 """PNGs of a benchmark run folder (evaluation.report.write_report), with their captions."""
 
 LEGEND = (
@@ -205,6 +209,15 @@ def _speed_section(path: Path) -> list[str]:
             speed_table(data)]
 
 
+def protocol_option(protocols: Sequence[str]) -> str:
+    """The ``--protocol`` value that selects ``protocols``: one name, or a group's name
+    (evaluation.protocols.PROTOCOL_GROUPS; the first whose protocols are ``protocols``)."""
+    if len(protocols) == 1:
+        return protocols[0]
+    group = next((name for name, members in PROTOCOL_GROUPS.items() if set(members) == set(protocols)), None)
+    return group or ",".join(protocols)
+
+
 def evaluate_command(run_dir: Path) -> str:
     """The ``artpose evaluate`` command of an evaluation run folder, from its settings (run.json)
     and the methods and protocols its summary holds."""
@@ -216,9 +229,11 @@ def evaluate_command(run_dir: Path) -> str:
     if split_dir.is_absolute() and split_dir.is_relative_to(Path.cwd()):  # as typed from the checkout
         split_dir = split_dir.relative_to(Path.cwd())
     command = (f"artpose evaluate {split_dir} "
-               f"--methods {','.join(methods)} --protocol {protocols[0] if len(protocols) == 1 else 'both'}")
+               f"--methods {','.join(methods)} --protocol {protocol_option(protocols)}")
     if settings.get("labels", "given") != "given":
         command += f" --labels {settings['labels']}"
+    if "global-up" in protocols:
+        command += f" --up-tilt-deg {settings.get('up_tilt_deg', 3.0):g}"
     return f"{command} --out {run_dir}"
 
 
@@ -241,7 +256,9 @@ def default_commands(benchmark_run: Path, out: Path, robustness_run: Path | None
     docs += f" --robustness {robustness_run}" if robustness_run else ""
     docs += f" --speed {speed_json}" if speed_json else ""
     docs += f" --img-dir {img_dir}" if img_dir else ""
-    commands = [f"artpose benchmark --out {benchmark_run}", *(evaluate_command(run) for run in evaluation_runs)]
+    protocols = _protocols(load_summary(benchmark_run))
+    option = "" if set(protocols) <= set(PROTOCOL_GROUPS["both"]) else f" --protocol {protocol_option(protocols)}"
+    commands = [f"artpose benchmark{option} --out {benchmark_run}", *(evaluate_command(run) for run in evaluation_runs)]
     if robustness_run:
         commands.append(f"artpose robustness --out {robustness_run}")
     if speed_json:

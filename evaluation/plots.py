@@ -1,4 +1,5 @@
-"""Report plots (matplotlib, Agg): error CDFs per method and accuracy against time."""
+"""Report plots (matplotlib, Agg): error CDFs per method, accuracy against time, and part success
+against median time under the global protocols."""
 from __future__ import annotations
 
 import io
@@ -12,9 +13,13 @@ import numpy as np
 
 from artpose.observation import atomic_write_bytes
 
-from evaluation.protocols import protocol_order
+from evaluation.protocols import GLOBAL_PROTOCOLS, protocol_order
 
-__all__ = ["plot_error_cdfs", "plot_accuracy_vs_time"]
+__all__ = ["plot_error_cdfs", "plot_accuracy_vs_time", "part_success_and_time", "plot_global_success_vs_time",
+           "GLOBAL_SUCCESS_PLOT"]
+
+#: the file name of :func:`plot_global_success_vs_time`'s plot in a run folder
+GLOBAL_SUCCESS_PLOT = "success_vs_time_global.png"
 
 log = logging.getLogger(__name__)
 
@@ -119,5 +124,48 @@ def plot_accuracy_vs_time(summary: Mapping[str, Any], path: str | Path, category
         ax.set(xlabel="mean time per object (s)", ylabel=f"root-part {success_key.replace('success_', '')} success",
                xscale="log", ylim=(-0.03, 1.05), title=f"accuracy against time — {protocol}")
         ax.grid(alpha=0.3)
+    fig.tight_layout()
+    return _save(fig, Path(path))
+
+
+def part_success_and_time(summary: Mapping[str, Any], protocol: str,
+                          success_key: str = "success_5deg_5pct") -> dict[str, tuple[float, float]]:
+    """Per method of ``protocol``: (part success, median time per object in seconds). Part success
+    is the share of cases, over every category, whose every part meets ``success_key`` (failures
+    count as misses); methods without a finished case are left out."""
+    cells = summary.get(protocol, {})
+    out = {}
+    for method, pooled in cells.get("all", {}).items():
+        per_category = [c[method] for category, c in cells.items() if category != "all" and method in c]
+        n = sum(cell["n_cases"] for cell in per_category)
+        if pooled["time_s"]["median"] is None or n == 0:
+            continue
+        hits = sum(cell["success_rate"].get(success_key, 0.0) * cell["n_cases"] for cell in per_category)
+        out[method] = (hits / n, pooled["time_s"]["median"])
+    return out
+
+
+def plot_global_success_vs_time(summary: Mapping[str, Any], path: str | Path,
+                                success_key: str = "success_5deg_5pct") -> Path:
+    """One plot of every method measured under the global protocols of one run: part success
+    (every part within 5 deg and 5 % of the diagonal, over all cases) against median time per
+    object; a colour per method, a marker per protocol."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(8.5, 6), dpi=90)
+    colours = plt.get_cmap("tab10")
+    methods = sorted({m for p in GLOBAL_PROTOCOLS for m in summary.get(p, {}).get("all", {})})
+    for marker, protocol in zip("o^", GLOBAL_PROTOCOLS):
+        points = part_success_and_time(summary, protocol, success_key)
+        for method, (rate, median) in sorted(points.items()):
+            i = methods.index(method)
+            ax.scatter([median], [rate], color=colours(i % 10), marker=marker,
+                       label=protocol if method == min(points) else None)
+            ax.annotate(method, (median, rate), fontsize=7, xytext=(4, 4 - 9 * (i % 3)), textcoords="offset points")
+    ax.set(xlabel="median time per object (s)", xscale="log", ylim=(-0.03, 1.05),
+           ylabel=f"part success ({success_key.replace('success_', '').replace('_', ' ')}, every part)",
+           title="global protocols: part success against time")
+    ax.grid(alpha=0.3)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=8, loc="lower right")
     fig.tight_layout()
     return _save(fig, Path(path))

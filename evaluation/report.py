@@ -21,7 +21,7 @@ from typing import Any
 from artpose.observation import atomic_write_text
 
 from evaluation.environment import read_environment
-from evaluation.protocols import protocol_order
+from evaluation.protocols import GLOBAL_PROTOCOLS, protocol_order
 from evaluation.stats import ALL_CATEGORIES, summarize_records
 
 __all__ = ["Report", "write_report", "format_table", "category_order", "worst_records"]
@@ -71,15 +71,15 @@ def _cell_strings(cell: Mapping[str, Any]) -> dict[str, str]:
 
 def format_table(summary: Mapping[str, Any], protocol: str, methods_order: Sequence[str] | None = None) -> str:
     """One protocol's Table-1 analog in Markdown; records scored with the symmetry-aware errors add
-    the columns "rotation error (sym)" and "5°/5 % (sym)" (:mod:`evaluation.symmetry`)."""
+    the columns "5°/5 % (sym)" and "rotation error (sym)" (:mod:`evaluation.symmetry`)."""
     cats = summary.get(protocol, {})
     cells = [cell for methods in cats.values() for cell in methods.values()]
     # runs whose labels were withheld get a column of the share of points assigned to their part
     points = any("point_accuracy" in cell for cell in cells)
     sym = any(SYMMETRIC_SUCCESS in cell["success_rate"] for cell in cells)
-    lines = ["| Category | Method | rotation error ↓ | " + ("rotation error (sym) ↓ | " if sym else "")
-             + "translation error (m) ↓ | joint state error ↓ | 5°/5 cm ↑ | 5°/5 % ↑ | "
-             + ("5°/5 % (sym) ↑ | " if sym else "") + ("points labelled ↑ | " if points else "") + "time ↓ | n |",
+    lines = ["| Category | Method | rotation error ↓ | translation error (m) ↓ | joint state error ↓ | "
+             "5°/5 cm ↑ | 5°/5 % ↑ | " + ("5°/5 % (sym) ↑ | rotation error (sym) ↓ | " if sym else "")
+             + ("points labelled ↑ | " if points else "") + "time ↓ | n |",
              "|---|---|---|---|---|---|---|---|---|" + ("---|" if points else "") + ("---|---|" if sym else "")]
     for category in category_order(list(cats)):
         methods = list(cats[category])
@@ -88,10 +88,9 @@ def format_table(summary: Mapping[str, Any], protocol: str, methods_order: Seque
         label = "all (root part)" if category == ALL_CATEGORIES else category.replace("_", " ")
         for i, method in enumerate(methods):
             s = _cell_strings(cats[category][method])
-            lines.append(f"| {label if i == 0 else ''} | {method} | {s['rot']} | " + (f"{s['rot_sym']} | " if sym else "")
-                         + f"{s['trans']} | {s['joints']} | {s['success']} | {s['relative']} | "
-                         + (f"{s['symmetric']} | " if sym else "") + (f"{s['points']} | " if points else "")
-                         + f"{s['time']} | {s['n']} |")
+            lines.append(f"| {label if i == 0 else ''} | {method} | {s['rot']} | {s['trans']} | {s['joints']} | "
+                         f"{s['success']} | {s['relative']} | " + (f"{s['symmetric']} | {s['rot_sym']} | " if sym else "")
+                         + (f"{s['points']} | " if points else "") + f"{s['time']} | {s['n']} |")
     return "\n".join(lines) + "\n"
 
 
@@ -215,13 +214,17 @@ def write_report(out_dir: str | Path, records: Sequence[Mapping[str, Any]], *, w
         lines.append(f"Made with Python {environment.get('python')} on {cpu.get('model') or cpu.get('machine')} "
                      f"({' '.join(cpu.get('simd', [])) or 'no SIMD flags read'}): {packages}.\n")
     if plots and records:
-        from evaluation.plots import plot_accuracy_vs_time, plot_error_cdfs
+        from evaluation.plots import (GLOBAL_SUCCESS_PLOT, plot_accuracy_vs_time, plot_error_cdfs,
+                                      plot_global_success_vs_time)
 
         for p in protocols:
             files.append(plot_error_cdfs(records, p, out_dir / f"cdf_{p}.png"))
             lines.append(f"![error CDFs, {p}](cdf_{p}.png)\n")
         files.append(plot_accuracy_vs_time(summary, out_dir / "accuracy_vs_time.png"))
         lines.append("![accuracy against time](accuracy_vs_time.png)\n")
+        if any(p in summary for p in GLOBAL_PROTOCOLS):
+            files.append(plot_global_success_vs_time(summary, out_dir / GLOBAL_SUCCESS_PLOT))
+            lines.append(f"![part success against time, global protocols]({GLOBAL_SUCCESS_PLOT})\n")
     if pictures and worst_k > 0:
         for stale in (out_dir / "worst").glob("*.png"):  # pictures of an earlier report of this folder
             stale.unlink()

@@ -134,3 +134,17 @@ def test_an_evaluation_run_with_labels_withheld_gets_its_section_and_its_command
     assert text.count(command) == 2  # in the header's commands and above its tables
     section = text.split("## Evaluation:")[1]
     assert "| all (root part) | test-init |" in section
+
+
+def test_page_shows_part_success_against_time_of_the_global_protocols(run_dir, tmp_path):
+    from evaluation.plots import part_success_and_time
+
+    out = tmp_path / "benchmarks.md"
+    text = write_benchmarks_page(run_dir, out).read_text()
+    image = tmp_path / "img" / "benchmark_success_vs_time_global.png"
+    assert image.read_bytes()[:8] == PNG and "(img/benchmark_success_vs_time_global.png)" in text
+    points = part_success_and_time(load_summary(run_dir), "global")
+    assert list(points) == ["test-centroid"]  # test-init has no global mode
+    rate, median = points["test-centroid"]
+    assert 0.0 <= rate <= 1.0 and median > 0.0
+    assert f"artpose benchmark --out {run_dir}" in text  # refine and global: the default protocols

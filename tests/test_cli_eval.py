@@ -176,3 +176,28 @@ def test_show_refuses_a_malformed_estimate_json(split, tmp_path, data, expected)
                                       "--out", str(tmp_path / "a.png")])
     assert isinstance(result.exception, ArtposeError) and expected in str(result.exception), result.exception
     assert not (tmp_path / "a.png").exists()
+
+
+def test_global_up_runs_global_methods_into_its_own_rows_and_records_its_tilt(split, tmp_path):
+    """The global-up protocol: only global-mode methods, its own table, its tilt in run.json (added
+    to a folder that held only other protocols), and the success-against-time plot of the
+    global protocols."""
+    out = tmp_path / "run"
+    _ok(_evaluate(split, out, "--methods", "test-init,test-centroid", "--protocol", "both"))
+    assert "up_tilt_deg" not in json.loads((out / "run.json").read_text())
+    text = _ok(_evaluate(split, out, "--methods", "test-init,test-centroid", "--protocol", "all",
+                         "--up-tilt-deg", "5"))
+    assert "(4 new)" in text  # test-centroid under global-up alone
+    assert json.loads((out / "run.json").read_text())["up_tilt_deg"] == 5.0
+    table = (out / "table.md").read_text()
+    assert "## Protocol: global-up" in table and "tilted by 5.0°" in table
+    global_up = table.split("## Protocol: global-up")[1]
+    assert "test-centroid" in global_up and "| test-init |" not in global_up
+    assert "Not run (no global mode): test-init." in global_up
+    assert "5°/5 % (sym) ↑" in table and "rotation error (sym) ↓" in table
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["run"]["up_tilt_deg"] == 5.0 and "global-up" in summary["summary"]
+    assert (out / "success_vs_time_global.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert (out / "cdf_global-up.png").is_file()
+    refused = _evaluate(split, out, "--methods", "test-centroid", "--protocol", "global-up", "--up-tilt-deg", "3")
+    assert "up_tilt_deg=5.0" in str(refused.exception)  # a resume under another tilt is refused

@@ -201,3 +201,28 @@ def test_records_made_before_a_threshold_existed_give_it_no_rate():
 
     row = next(line for line in format_table(summarize_records(old), "refine").splitlines() if "| a |" in line)
     assert row.split("|")[6:8] == [" 100% ", " — "]
+
+
+def test_global_up_gives_no_init_and_the_true_up_tilted_by_the_setting():
+    from artpose.observation import Observation
+
+    truth = make_pose(axis_angle_matrix(np.array([1.0, 0.0, 0.0]), 1.2), np.array([0.0, 0.0, 2.0]))
+    true_up = truth[:3, :3] @ [0.0, 0.0, 1.0]
+    observation = Observation(np.random.default_rng(0).normal(size=(20, 3)), np.zeros(20, int), ["base"])
+    proto = Protocol("global-up", seed=3, up_tilt_deg=4.0)
+    seen = proto.prepare("oven_000_v00", observation, truth, 1.0)
+    assert seen.init_root_pose is None and seen.model_up is None and proto.needs_global_mode
+    assert np.degrees(np.arccos(np.clip(seen.up @ true_up, -1, 1))) == pytest.approx(4.0, abs=1e-6)
+    again = Protocol("global-up", seed=3, up_tilt_deg=4.0).prepare("oven_000_v00", observation, truth, 1.0)
+    assert np.array_equal(seen.up, again.up)
+    assert not np.allclose(seen.up, proto.prepare("oven_000_v01", observation, truth, 1.0).up)
+    withheld = Protocol("global-up", labels="none").prepare("c", observation, truth, 1.0)
+    assert withheld.labels is None and withheld.up is not None
+    assert Protocol("global").prepare("c", observation, truth, 1.0).up is None
+    assert "up_tilt_deg" in proto.to_json() and "up_tilt_deg" not in Protocol("global").to_json()
+    assert parse_protocols("all") == ["refine", "global", "global-up"]
+    assert parse_protocols("global,global-up") == ["global", "global-up"]
+    from artpose.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="up_tilt_deg: expected a number of degrees in"):
+        Protocol("global-up", up_tilt_deg=-1.0)
