@@ -91,3 +91,35 @@ def test_help_shows_the_variant_syntax_with_its_brackets(command):
     result = CliRunner().invoke(app, [command, "--help"], terminal_width=200)
     assert result.exit_code == 0
     assert "NAME[key=value;...]" in result.output
+
+
+def test_up_and_model_up_options_reach_every_observation_and_leave_other_methods_unchanged(
+        quirks_dir, observations, tmp_path, monkeypatch):
+    """--up / --model-up apply to every INPUT (seen by the method as Observation.up / model_up,
+    normalised); a method without a gravity-aware mode writes the same poses with them."""
+    import artpose.pipeline as pipeline
+
+    seen = []
+    run_call = pipeline.MethodRun.__call__
+
+    def recording(self, observation):
+        seen.append((observation.up, observation.model_up))
+        return run_call(self, observation)
+
+    plain = CliRunner().invoke(app, ["estimate", str(quirks_dir), *map(str, observations[0]), "-m", "icp+gtsam",
+                                     "--output-dir", str(tmp_path / "plain")])
+    assert plain.exit_code == 0, plain.output
+    monkeypatch.setattr(pipeline.MethodRun, "__call__", recording)
+    given = CliRunner().invoke(app, ["estimate", str(quirks_dir), *map(str, observations[0]), "-m", "icp+gtsam",
+                                     "--up", "0,-2,0", "--model-up", "0, 0, 1", "--output-dir", str(tmp_path / "up")])
+    assert given.exit_code == 0, given.output
+    assert len(seen) == 2
+    for up, model_up in seen:
+        np.testing.assert_allclose(up, [0.0, -1.0, 0.0])
+        np.testing.assert_allclose(model_up, [0.0, 0.0, 1.0])
+    for name in ("view0.json", "view1.json"):
+        a, b = (json.loads((tmp_path / d / name).read_text()) for d in ("plain", "up"))
+        for link in a["camera_T_link"]:  # within 1e-12: several threads may reorder sums
+            np.testing.assert_allclose(a["camera_T_link"][link], b["camera_T_link"][link], rtol=0, atol=1e-12)
+        assert a["joints"].keys() == b["joints"].keys()
+        np.testing.assert_allclose(list(a["joints"].values()), list(b["joints"].values()), rtol=0, atol=1e-12)

@@ -24,8 +24,7 @@ def _box(size, centre=(0.0, 0.0, 0.0)) -> Mesh:
 
 def _symmetries(mesh: Mesh) -> np.ndarray:
     samples = mesh.sample(400, np.random.default_rng(0))
-    centre = samples.mean(0)  # the box's centre, up to sampling: the area-weighted one is exact
-    areas = mesh.triangle_areas
+    areas = mesh.triangle_areas  # the area-weighted centroid: the box's centre
     centre = (areas[:, None] * mesh.vertices[mesh.faces].mean(1)).sum(0) / areas.sum()
     return part_symmetries(mesh, centre, samples)
 
@@ -64,3 +63,23 @@ def test_a_half_turned_estimate_of_a_symmetric_part_scores_zero_symmetry_aware_e
     # a turn that is no symmetry still counts
     tilted = truth @ make_pose(np.array([[1.0, 0, 0], [0, np.cos(0.2), -np.sin(0.2)], [0, np.sin(0.2), np.cos(0.2)]]))
     assert symmetric_rotation_error_deg(tilted, truth, symmetries) == pytest.approx(np.degrees(0.2), abs=1e-4)
+
+
+def _cylinder(radius: float = 0.1, height: float = 0.3, segments: int = 72) -> Mesh:
+    angles = np.linspace(0.0, 2.0 * np.pi, segments, endpoint=False)
+    ring = np.stack([radius * np.cos(angles), radius * np.sin(angles), np.zeros(segments)], axis=1)
+    vertices = np.concatenate([ring, ring + [0.0, 0.0, height], [[0.0, 0.0, 0.0], [0.0, 0.0, height]]])
+    faces = []
+    for i in range(segments):
+        j, n = (i + 1) % segments, segments
+        faces += [[i, j, n + j], [i, n + j, n + i], [2 * n, j, i], [2 * n + 1, n + i, n + j]]
+    return Mesh(vertices, np.array(faces))
+
+
+def test_a_body_of_revolution_keeps_its_turns_about_its_axis():
+    symmetries = _symmetries(_cylinder())
+    about_axis = [s for s in symmetries if np.allclose(s[:3, :3] @ [0.0, 0.0, 1.0], [0.0, 0.0, 1.0], atol=1e-6)]
+    assert len(about_axis) >= 180  # the identity and every 2 degree turn
+    truth = make_pose(None, np.array([0.0, 0.0, 1.5]))
+    spun = truth @ make_pose(np.array([[np.cos(0.65), -np.sin(0.65), 0], [np.sin(0.65), np.cos(0.65), 0], [0, 0, 1.0]]))
+    assert symmetric_rotation_error_deg(spun, truth, symmetries) <= 1.0 < float(rotation_error_deg(spun, truth))
