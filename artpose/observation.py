@@ -58,8 +58,9 @@ class Observation:
     ``labels`` (M,) int index into ``link_names`` (URDF link names), or None (and ``link_names``
     None or empty) for an unlabelled cloud. ``init_root_pose``: a guess of camera_T_<root link>
     (4x4), or None. ``up``: the unit direction against gravity in the camera frame (3,), or None
-    when unknown; ``model_up``: the model's up axis in its root-link frame (3,), None meaning +z. Both are normalised on construction; methods without a gravity-aware mode ignore them.
-    A copy with some fields changed is ``dataclasses.replace(observation, ...)``."""
+    when unknown; ``model_up``: the model's up axis in its root-link frame (3,), None meaning +z.
+    Both are normalised on construction; methods without a gravity-aware mode ignore them. A copy
+    with some fields changed is ``dataclasses.replace(observation, ...)``."""
 
     points: np.ndarray
     labels: np.ndarray | None = None

@@ -220,7 +220,10 @@ def estimate(model: ArticulatedObject | str | Path, points: Any, labels: Any = N
     with ``intrinsics``, an optional ``mask`` and ``depth_scale``), an (N, 3) array (camera frame,
     metres) or an Open3D point cloud (legacy or tensor); see :mod:`artpose.inputs`. ``labels``
     (per-point link indices into ``model.link_names``, an array or a file) and ``init`` (a 4x4
-    guess of camera_T_<root link>, an array or a file) replace the observation's own.
+    guess of camera_T_<root link>, an array or a file) replace the observation's own, as do ``up``
+    (the direction against gravity in the camera frame) and ``model_up`` (the model's up axis in its
+    root-link frame, default +z): three numbers each, or a string ``"X,Y,Z"``; methods without a
+    gravity-aware mode ignore them.
 
     ``method`` is a registered name (``artpose methods`` lists them; the default ``auto`` refines
     an ``init_root_pose`` with reaper-fast and searches with keypoint without one) or a method

@@ -55,8 +55,9 @@ LEGEND = (
     "Translation is the distance between estimated and true part centres in metres; joint errors are "
     "degrees (revolute) or metres (prismatic). 5°/5 cm: share of cases whose every part is within 5° and "
     "5 cm; 5°/5 %: the same with 5 % of the object's diagonal (5 cm is a tenth of a pair of scissors and a "
-    "twentieth of a dishwasher); 5°/5 % (sym) and rotation error (sym): the same with the rotation error taken
-up to the part's self-symmetries (an honest flip of a symmetric part counts as right). Time: the method's own estimate time per object (model loading excluded), "
+    "twentieth of a dishwasher); 5°/5 % (sym) and rotation error (sym): the same with the rotation error "
+    "taken up to the part's self-symmetries (an honest flip of a symmetric part counts as right). Time: the "
+    "method's own estimate time per object (model loading excluded), "
     "inside parallel workers: compare times within one table. n: cases (failed cases count against "
     "success, not in the error means).")
 
