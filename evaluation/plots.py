@@ -158,12 +158,13 @@ def plot_global_success_vs_time(summary: Mapping[str, Any], path: str | Path,
         points = part_success_and_time(summary, protocol, success_key)
         for method, (rate, median) in sorted(points.items()):
             i = methods.index(method)
-            ax.scatter([median], [rate], color=colours(i % 10), marker=marker,
-                       label=protocol if method == min(points) else None)
+            ax.scatter([median], [rate], color=colours(i % 10), marker=marker)
             ax.annotate(method, (median, rate), fontsize=7, xytext=(4, 4 - 9 * (i % 3)), textcoords="offset points")
+        if points:  # the legend names the protocols by marker
+            ax.scatter([], [], color="0.4", marker=marker, label=protocol)
     ax.set(xlabel="median time per object (s)", xscale="log", ylim=(-0.03, 1.05),
-           ylabel=f"part success ({success_key.replace('success_', '').replace('_', ' ')}, every part)",
-           title="global protocols: part success against time")
+           ylabel=f"part success ({success_key.replace('success_', '').replace('_', ' ')}: every part, all cases)",
+           title="global protocols: part success against median time")
     ax.grid(alpha=0.3)
     if ax.get_legend_handles_labels()[0]:
         ax.legend(fontsize=8, loc="lower right")
