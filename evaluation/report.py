@@ -21,6 +21,7 @@ from typing import Any
 from artpose.observation import atomic_write_text
 
 from evaluation.environment import read_environment
+from evaluation.protocols import GLOBAL_PROTOCOLS, protocol_order
 from evaluation.stats import ALL_CATEGORIES, summarize_records
 
 __all__ = ["Report", "write_report", "format_table", "category_order", "worst_records"]
@@ -29,6 +30,7 @@ log = logging.getLogger(__name__)
 
 HEADLINE_SUCCESS = "success_5deg_5cm"
 RELATIVE_SUCCESS = "success_5deg_5pct"  # 5 deg / 5 % of the object diagonal: comparable across object sizes
+SYMMETRIC_SUCCESS = "success_sym_5deg_5pct"  # the same with the symmetry-aware rotation error
 
 
 def category_order(categories: Sequence[str]) -> list[str]:
@@ -51,12 +53,16 @@ def _cell_strings(cell: Mapping[str, Any]) -> dict[str, str]:
     trans = ", ".join(_fmt(p["trans_err_m"]["mean"], ".3f") for p in cell["parts"]) or "—"
     joints = ", ".join(_fmt(j[f"joint_err_{j['unit']}"]["mean"], ".1f" if j["unit"] == "deg" else ".3f",
                             "°" if j["unit"] == "deg" else " m") for j in cell["joints"]) or "—"
+    rot_sym = ", ".join(_fmt(p["rot_err_sym_deg"]["mean"], ".1f", "°") for p in cell["parts"]
+                        if "rot_err_sym_deg" in p) or "—"
     rate = cell["success_rate"].get(HEADLINE_SUCCESS)
     relative = cell["success_rate"].get(RELATIVE_SUCCESS)  # None in records made before this threshold existed
+    symmetric = cell["success_rate"].get(SYMMETRIC_SUCCESS)
     return {
-        "rot": rot, "trans": trans, "joints": joints,
+        "rot": rot, "trans": trans, "joints": joints, "rot_sym": rot_sym,
         "success": _fmt(None if rate is None else 100 * rate, ".0f", "%"),
         "relative": _fmt(None if relative is None else 100 * relative, ".0f", "%"),
+        "symmetric": _fmt(None if symmetric is None else 100 * symmetric, ".0f", "%"),
         "time": _fmt(cell["time_s"]["mean"], ".2f", "s"),
         "points": _fmt(100 * cell["point_accuracy"]["mean"], ".1f", "%") if "point_accuracy" in cell else "—",
         "n": f"{cell['n_cases']}" + (f" ({cell['n_failed']} failed)" if cell["n_failed"] else ""),
@@ -64,13 +70,17 @@ def _cell_strings(cell: Mapping[str, Any]) -> dict[str, str]:
 
 
 def format_table(summary: Mapping[str, Any], protocol: str, methods_order: Sequence[str] | None = None) -> str:
-    """One protocol's Table-1 analog in Markdown."""
+    """One protocol's Table-1 analog in Markdown; records scored with the symmetry-aware errors add
+    the columns "5°/5 % (sym)" and "rotation error (sym)" (:mod:`evaluation.symmetry`)."""
     cats = summary.get(protocol, {})
+    cells = [cell for methods in cats.values() for cell in methods.values()]
     # runs whose labels were withheld get a column of the share of points assigned to their part
-    points = any("point_accuracy" in cell for methods in cats.values() for cell in methods.values())
+    points = any("point_accuracy" in cell for cell in cells)
+    sym = any(SYMMETRIC_SUCCESS in cell["success_rate"] for cell in cells)
     lines = ["| Category | Method | rotation error ↓ | translation error (m) ↓ | joint state error ↓ | "
-             "5°/5 cm ↑ | 5°/5 % ↑ | " + ("points labelled ↑ | " if points else "") + "time ↓ | n |",
-             "|---|---|---|---|---|---|---|---|---|" + ("---|" if points else "")]
+             "5°/5 cm ↑ | 5°/5 % ↑ | " + ("5°/5 % (sym) ↑ | rotation error (sym) ↓ | " if sym else "")
+             + ("points labelled ↑ | " if points else "") + "time ↓ | n |",
+             "|---|---|---|---|---|---|---|---|---|" + ("---|" if points else "") + ("---|---|" if sym else "")]
     for category in category_order(list(cats)):
         methods = list(cats[category])
         if methods_order:
@@ -79,8 +89,8 @@ def format_table(summary: Mapping[str, Any], protocol: str, methods_order: Seque
         for i, method in enumerate(methods):
             s = _cell_strings(cats[category][method])
             lines.append(f"| {label if i == 0 else ''} | {method} | {s['rot']} | {s['trans']} | {s['joints']} | "
-                         f"{s['success']} | {s['relative']} | " + (f"{s['points']} | " if points else "")
-                         + f"{s['time']} | {s['n']} |")
+                         f"{s['success']} | {s['relative']} | " + (f"{s['symmetric']} | {s['rot_sym']} | " if sym else "")
+                         + (f"{s['points']} | " if points else "") + f"{s['time']} | {s['n']} |")
     return "\n".join(lines) + "\n"
 
 
@@ -95,8 +105,9 @@ def _csv_text(summary: Mapping[str, Any]) -> str:
                 rows = []
                 for p in cell["parts"]:
                     for key, unit in (("rot_err_deg", "deg"), ("trans_err_m", "m"), ("trans_err_frac", "diagonal"),
-                                      ("add_m", "m")):
-                        rows.append((key, p["index"], unit, p[key]))
+                                      ("add_m", "m"), ("rot_err_sym_deg", "deg"), ("add_s_m", "m")):
+                        if key in p:
+                            rows.append((key, p["index"], unit, p[key]))
                 for j in cell["joints"]:
                     rows.append((f"joint_err_{j['unit']}", j["index"], j["unit"], j[f"joint_err_{j['unit']}"]))
                 rows.append(("time_s", "", "s", cell["time_s"]))
@@ -174,13 +185,16 @@ def write_report(out_dir: str | Path, records: Sequence[Mapping[str, Any]], *, w
     summary = summarize_records(records)
     run_path = out_dir / "run.json"
     run = json.loads(run_path.read_text()) if run_path.is_file() else {}
-    protocols = [p for p in ("refine", "global") if p in summary] + sorted(set(summary) - {"refine", "global"})
+    protocols = protocol_order(list(summary))
     tables = {p: format_table(summary, p, methods_order) for p in protocols}
     files = []
     about = {"refine": f"Initial root pose perturbed from the truth up to {run.get('max_angle_deg', '?')}° and "
                        f"{run.get('max_translation_frac', '?')} of the object diagonal (seed {run.get('seed', '?')}); "
                        "joint states start unknown.",
-             "global": "No initial pose; only methods with a global mode."}
+             "global": "No initial pose; only methods with a global mode.",
+             "global-up": f"No initial pose; the up direction given, the root link's +z in the camera frame tilted by "
+                          f"{run.get('up_tilt_deg', '?')}° (seed {run.get('seed', '?')}); only methods with a global "
+                          "mode (those without a gravity-aware mode ignore it)."}
     protocol_notes = protocol_notes or {}
     table_md = "".join(f"## Protocol: {p}\n\n" + "\n".join([about.get(p, ""), *notes, *protocol_notes.get(p, ())])
                        + "\n\n" + tables[p] + "\n" for p in protocols)
@@ -200,13 +214,17 @@ def write_report(out_dir: str | Path, records: Sequence[Mapping[str, Any]], *, w
         lines.append(f"Made with Python {environment.get('python')} on {cpu.get('model') or cpu.get('machine')} "
                      f"({' '.join(cpu.get('simd', [])) or 'no SIMD flags read'}): {packages}.\n")
     if plots and records:
-        from evaluation.plots import plot_accuracy_vs_time, plot_error_cdfs
+        from evaluation.plots import (GLOBAL_SUCCESS_PLOT, plot_accuracy_vs_time, plot_error_cdfs,
+                                      plot_global_success_vs_time)
 
         for p in protocols:
             files.append(plot_error_cdfs(records, p, out_dir / f"cdf_{p}.png"))
             lines.append(f"![error CDFs, {p}](cdf_{p}.png)\n")
         files.append(plot_accuracy_vs_time(summary, out_dir / "accuracy_vs_time.png"))
         lines.append("![accuracy against time](accuracy_vs_time.png)\n")
+        if any(p in summary for p in GLOBAL_PROTOCOLS):
+            files.append(plot_global_success_vs_time(summary, out_dir / GLOBAL_SUCCESS_PLOT))
+            lines.append(f"![part success against time, global protocols]({GLOBAL_SUCCESS_PLOT})\n")
     if pictures and worst_k > 0:
         for stale in (out_dir / "worst").glob("*.png"):  # pictures of an earlier report of this folder
             stale.unlink()
