@@ -71,6 +71,18 @@ def downsample_large(observation: Observation, max_points: int | None = MAX_OBSE
     return Observation(centroids, cell_labels, list(observation.link_names), observation.init_root_pose)
 
 
+def _json_hypothesis(hypothesis: Mapping[str, Any]) -> dict[str, Any]:
+    """A hypothesis as plain JSON values (arrays as nested lists, numpy scalars as floats)."""
+    def plain(value: Any) -> Any:
+        if isinstance(value, np.ndarray):
+            return value.tolist()
+        if isinstance(value, (np.floating, np.integer, np.bool_)):
+            return value.item()
+        return value
+
+    return {str(k): plain(v) for k, v in hypothesis.items()}
+
+
 @dataclass
 class Estimate:
     """Per-link poses and joint states of one observation.
@@ -81,6 +93,12 @@ class Estimate:
     unobserved_parts: frame links of parts that had no observed points (their state comes from priors).
     point_links: where the observation had no labels, for every observed point (input order) the
         frame link of the part it was assigned to, or None for an outlier; None otherwise.
+    hypotheses: from a method that searched for the root pose, the distinct root poses it
+        weighed, best first: dicts with ``camera_T_root`` (4x4 nested list, metres) and ``cost``
+        (lower is better, comparable within one estimate), and what else the method knows of
+        each; None from other methods.
+    ambiguous: from such a method, whether the runner-up hypothesis explains the observation as
+        well as the best within the noise (a body symmetric where it is seen); None otherwise.
     """
 
     method: str
@@ -90,10 +108,13 @@ class Estimate:
     unobserved_parts: list[str] = field(default_factory=list)
     extras: dict[str, Any] = field(default_factory=dict)
     point_links: list[str | None] | None = None
+    hypotheses: list[dict[str, Any]] | None = None
+    ambiguous: bool | None = None
 
     def to_json(self) -> dict[str, Any]:
         """The estimate contract's OUT.json (plus ``unobserved_parts``; ``point_links`` only
-        where the method labelled the points itself)."""
+        where the method labelled the points itself; ``hypotheses`` and ``ambiguous`` only from
+        a method that searched)."""
         out = {
             "method": self.method,
             "camera_T_link": {k: np.asarray(v, dtype=float).tolist() for k, v in self.camera_T_link.items()},
@@ -103,6 +124,10 @@ class Estimate:
         }
         if self.point_links is not None:
             out["point_links"] = list(self.point_links)
+        if self.hypotheses is not None:
+            out["hypotheses"] = [_json_hypothesis(h) for h in self.hypotheses]
+        if self.ambiguous is not None:
+            out["ambiguous"] = bool(self.ambiguous)
         return out
 
     @staticmethod
@@ -114,6 +139,8 @@ class Estimate:
             float(data.get("time_s", 0.0)),
             list(data.get("unobserved_parts", [])),
             point_links=list(data["point_links"]) if data.get("point_links") is not None else None,
+            hypotheses=[dict(h) for h in data["hypotheses"]] if data.get("hypotheses") is not None else None,
+            ambiguous=bool(data["ambiguous"]) if data.get("ambiguous") is not None else None,
         )
 
     def save(self, path: str | Path) -> None:

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
 __all__ = ["IcpConfig", "KissConfig", "GreedyConfig", "FpfhConfig", "FpfhIcpConfig", "DenseMethodConfig",
-           "KeypointMethodConfig"]
+           "KeypointMethodConfig", "SearchConfig", "SearchMethodConfig"]
 
 
 def _registrar_options(config: Any) -> dict[str, Any]:
@@ -219,3 +219,97 @@ class KeypointMethodConfig:
         estimator = KeypointEstimator(self.keypoint)
         estimator.name = name
         return estimator
+
+
+ROTATION_GROUPS = ("cube", "icosahedral")
+
+
+@dataclass(frozen=True)
+class SearchConfig:
+    """The settings of the global search (:class:`baselines.search_method.SearchEstimator`):
+    hypotheses, their verification, how many are refined."""
+
+    rotations: str = "icosahedral"
+    """start rotations without an up vector: "cube" (24) or "icosahedral" (60)"""
+    yaw_steps: int = 12
+    """with an up vector: start rotations about it, evenly spaced"""
+    tilts: int = 0
+    """with an up vector: each yaw also tilted towards this many directions (0: upright only)"""
+    tilt_deg: float = 5.0
+    """the tilt of those extra starts, degrees"""
+    points: int = 200
+    """observed root points the coarse ICP steps use at most"""
+    iterations: int = 10
+    """coarse point-to-plane ICP steps of every start"""
+    robust_scale: float = 0.05
+    """scale of the coarse steps' Cauchy weights, a fraction of the object diagonal"""
+    grid_cells: int = 32
+    """voxels along the model's longest side of the coarse steps' nearest-point lookup (0: exact KD-tree)"""
+    verify: int = 16
+    """distinct hypotheses (lowest root fit first) given joint scans and a whole-object score"""
+    check_points: int = 128
+    """observed points per part in the whole-object score"""
+    scan_states: int = 12
+    """states of each joint's coarse scan in the verification"""
+    free_margin: float = 0.02
+    """depth tolerance of the free-space term, a fraction of the object diagonal"""
+    free_weight: float = 0.05
+    """weight of the free-space term (share of seen-through model points) beside the fit (diagonals)"""
+    refine_top: int = 2
+    """hypotheses refined by the refine method at most, best score first"""
+    refine_ratio: float = 1.5
+    """besides the best, only those scoring within this factor of its score are refined"""
+    ambiguity: float = 1.1
+    """the estimate is ambiguous when the runner-up's refined score is within this factor of the best's"""
+    report: int = 5
+    """hypotheses written to the estimate at most (best first)"""
+    seed: int = 0
+    """seeds the model samples"""
+
+    def __post_init__(self) -> None:
+        from artpose.errors import ConfigError
+        from artpose.options import check_number
+
+        if self.rotations not in ROTATION_GROUPS:
+            raise ConfigError(f"rotations: expected one of {', '.join(ROTATION_GROUPS)}, got {self.rotations!r}")
+        for name in ("yaw_steps", "points", "iterations", "verify", "check_points", "scan_states", "refine_top",
+                     "report"):
+            check_number(name, getattr(self, name), integer=True, low=1)
+        for name in ("tilts", "grid_cells", "seed"):
+            check_number(name, getattr(self, name), integer=True, low=0)
+        for name in ("tilt_deg", "free_margin", "free_weight"):
+            check_number(name, getattr(self, name), low=0)
+        check_number("robust_scale", self.robust_scale, low=0, op=">")
+        for name in ("refine_ratio", "ambiguity"):
+            check_number(name, getattr(self, name), low=1)
+
+
+@dataclass(frozen=True)
+class SearchMethodConfig:
+    """A global method: the search's root-pose hypotheses refined by a refine method from each
+    (:class:`baselines.search_method.SearchEstimator`)."""
+
+    refine: Any = field(default=None, metadata={"role": "method"})
+    """the method that refines each chosen hypothesis as an initial root pose (a preset name or table)"""
+    search: SearchConfig = field(default_factory=SearchConfig)
+    """the hypotheses, their verification and how many are refined (a table of the fields that differ)"""
+    seed: int = 0
+    """seeds the search and the refine method"""
+
+    needs_init: ClassVar[bool] = False
+
+    def __post_init__(self) -> None:
+        from artpose.errors import ConfigError
+
+        if self.refine is None:
+            raise ConfigError("SearchMethodConfig: expected a refine method configuration")
+        if getattr(self.refine, "needs_init", True) is not True:
+            raise ConfigError("SearchMethodConfig: expected a refine method (one that refines an init) as refine")
+        search = SearchConfig(**self.search) if isinstance(self.search, dict) else self.search
+        object.__setattr__(self, "search", _seeded(search, SearchConfig, self.seed))
+
+    def build(self, name: str) -> Any:
+        from baselines.search_method import SearchEstimator
+
+        refine = dataclasses.replace(self.refine, seed=self.seed).build(name)
+        return SearchEstimator(refine, self.search, name)

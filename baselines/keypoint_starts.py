@@ -9,14 +9,16 @@ from typing import TYPE_CHECKING
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from artpose.geometry import NearestNeighbours, make_pose, rotation_error_deg, rotvec_to_matrix
+from artpose.geometry import NearestNeighbours, make_pose, rotation_error_deg
 from artpose.model import ArticulatedObject
+from baselines.batched_icp import point_to_plane_steps
 from baselines.dense_features import kabsch
 
 if TYPE_CHECKING:
     from baselines.keypoint import KeypointConfig
 
-__all__ = ["cube_rotations", "distinct_best", "ransac_rotations", "rigid_screen", "root_starts", "start_rotations"]
+__all__ = ["cube_rotations", "distinct_best", "placed_behind", "ransac_rotations", "rigid_screen", "root_starts",
+           "start_rotations"]
 
 
 def distinct_best(costs: np.ndarray, poses: np.ndarray, keep: int, scale: float,
@@ -74,14 +76,20 @@ def root_starts(model: ArticulatedObject, problem: dict, init: np.ndarray | None
     rotations = list(start_rotations(cfg.seed))
     rotations += ransac_rotations(problem, model, cfg)
     rotations = np.stack(rotations)
-    # the observed root points lie on its near side: put the root's box centre a fifth of its
-    # depth (along the viewing ray, for each rotation) behind their centroid (the fraction
-    # that lands closest to the true root on the built-in split)
+    return rotations, placed_behind(rotations, obs_centroid, base_points, model_centroid)
+
+
+def placed_behind(rotations: np.ndarray, obs_centroid: np.ndarray, model_points: np.ndarray,
+                  model_centre: np.ndarray, fraction: float = 0.2) -> np.ndarray:
+    """Translations (B, 3) of camera_T_model for rotations (B, 3, 3) that put ``model_centre``
+    (model frame) ``fraction`` of the model's depth along the viewing ray (the extent of
+    ``model_points``, model frame, turned by each rotation) behind ``obs_centroid`` (camera frame):
+    observed points lie on a model's near side (0.2 lands closest to the true root on the
+    built-in split)."""
     ray = obs_centroid / max(np.linalg.norm(obs_centroid), 1e-12)
-    depth = np.einsum("bij,nj,i->bn", rotations, base_points - model_centroid, ray)
-    behind = 0.2 * (depth.max(axis=1) - depth.min(axis=1))
-    translations = obs_centroid[None] + behind[:, None] * ray - rotations @ model_centroid
-    return rotations, translations
+    depth = np.einsum("bij,nj,i->bn", rotations, model_points - model_centre, ray)
+    behind = fraction * (depth.max(axis=1) - depth.min(axis=1))
+    return obs_centroid[None] + behind[:, None] * ray - rotations @ model_centre
 
 
 def ransac_rotations(problem: dict, model: ArticulatedObject, cfg: KeypointConfig) -> list[np.ndarray]:
@@ -118,21 +126,6 @@ def rigid_screen(model: ArticulatedObject, problem: dict, rotations: np.ndarray,
     if len(root_points) > n_screen:
         root_points = root_points[rng.choice(len(root_points), n_screen, replace=False)]
     tree = NearestNeighbours(problem["samples"][0])
-    model_normals = problem["normals"][0]
-    sigma = cfg.robust_scale * model.diagonal
-    poses = make_pose(rotations, translations)
-    for _ in range(iterations):
-        # Cauchy-weighted point-to-plane Gauss-Newton step per start, in the camera frame
-        local = np.einsum("bji,bmj->bmi", poses[:, :3, :3], root_points[None] - poses[:, None, :3, 3])
-        dist, index = tree.query(local)
-        weights = 1.0 / (1.0 + (dist / sigma) ** 2)
-        source = np.einsum("bij,bmj->bmi", poses[:, :3, :3], tree.points[index]) + poses[:, None, :3, 3]
-        normal = np.einsum("bij,bmj->bmi", poses[:, :3, :3], model_normals[index])
-        residual = np.einsum("bmi,bmi->bm", normal, source - root_points[None])
-        jacobian = np.concatenate([np.cross(source, normal), normal], axis=-1)  # (B, M, 6)
-        hessian = np.einsum("bmi,bm,bmj->bij", jacobian, weights, jacobian)
-        hessian += 1e-6 * np.trace(hessian, axis1=1, axis2=2)[:, None, None] * np.eye(6)
-        step = -np.linalg.solve(hessian, np.einsum("bmi,bm,bm->bi", jacobian, weights, residual)[..., None])[..., 0]
-        delta = make_pose(rotvec_to_matrix(step[:, :3]), step[:, 3:])
-        poses = delta @ poses
+    poses = point_to_plane_steps(make_pose(rotations, translations), root_points, tree, problem["normals"][0],
+                                 cfg.robust_scale * model.diagonal, iterations)
     return poses[:, :3, :3], poses[:, :3, 3]

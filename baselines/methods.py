@@ -1,7 +1,7 @@
 """Registers the classical methods' configuration kinds (entry point ``artpose.methods`` -> :func:`register`).
 
 Registrars: ``icp``, ``kiss-icp``, ``greedy``, ``fpfh-ransac+icp``; whole methods: ``dense``,
-``keypoint`` (:mod:`baselines.configs`, imported on first use so ``artpose methods`` stays fast).
+``keypoint``, ``search`` (:mod:`baselines.configs`, imported on first use so ``artpose methods`` stays fast).
 The named methods made of them are presets in ``artpose/methods.toml``.
 """
 from __future__ import annotations
@@ -15,6 +15,7 @@ _KINDS = {
     ("registrar", "fpfh-ransac+icp"): "baselines.configs:FpfhIcpConfig",
     ("method", "dense"): "baselines.configs:DenseMethodConfig",
     ("method", "keypoint"): "baselines.configs:KeypointMethodConfig",
+    ("method", "search"): "baselines.configs:SearchMethodConfig",
 }
 
 
