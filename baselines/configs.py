@@ -221,7 +221,7 @@ class KeypointMethodConfig:
         return estimator
 
 
-ROTATION_GROUPS = ("cube", "icosahedral")
+ROTATION_GROUPS = ("cube", "icosahedral", "icosahedral-2")
 
 
 @dataclass(frozen=True)
@@ -229,8 +229,9 @@ class SearchConfig:
     """The settings of the global search (:class:`baselines.search_method.SearchEstimator`):
     hypotheses, their verification, how many are refined."""
 
-    rotations: str = "icosahedral"
-    """start rotations without an up vector: "cube" (24) or "icosahedral" (60)"""
+    rotations: str = "icosahedral-2"
+    """start rotations without an up vector: "cube" (24), "icosahedral" (60) or "icosahedral-2"
+    (120: the 60 and the 60 turned by a seeded rotation)"""
     yaw_steps: int = 12
     """with an up vector: start rotations about it, evenly spaced"""
     tilts: int = 0
@@ -245,7 +246,9 @@ class SearchConfig:
     """scale of the coarse steps' Cauchy weights, a fraction of the object diagonal"""
     grid_cells: int = 32
     """voxels along the model's longest side of the coarse steps' nearest-point lookup (0: exact KD-tree)"""
-    verify: int = 16
+    exact_iterations: int = 3
+    """exact (KD-tree) ICP steps of the distinct hypotheses after the looked-up ones"""
+    verify: int = 24
     """distinct hypotheses (lowest root fit first) given joint scans and a whole-object score"""
     check_points: int = 128
     """observed points per part in the whole-object score"""
@@ -275,7 +278,7 @@ class SearchConfig:
         for name in ("yaw_steps", "points", "iterations", "verify", "check_points", "scan_states", "refine_top",
                      "report"):
             check_number(name, getattr(self, name), integer=True, low=1)
-        for name in ("tilts", "grid_cells", "seed"):
+        for name in ("tilts", "grid_cells", "exact_iterations", "seed"):
             check_number(name, getattr(self, name), integer=True, low=0)
         for name in ("tilt_deg", "free_margin", "free_weight"):
             check_number(name, getattr(self, name), low=0)

@@ -1,10 +1,12 @@
 """Root-pose hypotheses from scratch: start rotations covering SO(3) (or, where the observation
 says which way is up, the turns about that axis), each placed behind the observed root points and
-refined by a few batched point-to-plane ICP steps on a few hundred of them, the distinct ones
-ranked by how well the root part explains its points (camera_T_root, metres).
+refined by a few batched point-to-plane ICP steps on a few hundred of them (nearest points looked
+up in a voxel grid), the distinct ones given a few exact steps and ranked by how well the root part
+explains its points (camera_T_root, metres).
 
-The rotations: the cube's 24 or the icosahedron's 60 (every rotation lies within 62 or 45
-degrees, median 36 or 26, of one of them; ICP from there closes most of the gap), or
+The rotations: the cube's 24, the icosahedron's 60 or those 60 twice, the second time turned
+(every rotation lies within 62, 45 or about 35 degrees of one of them; ICP from there closes most
+of the gap), or
 ``yaw_steps`` turns about ``up`` of the rotation that carries the model's up axis onto it, each
 also tilted by ``tilt_deg`` towards ``tilts`` directions. An observation whose root is barely
 seen registers the whole object (every joint at its prior state) to the whole cloud instead.
@@ -57,9 +59,15 @@ def observed_up(observation: Observation) -> tuple[np.ndarray | None, np.ndarray
     return up / np.linalg.norm(up), model_up
 
 
-def start_rotations(group: str) -> np.ndarray:
-    """camera_R_root starts (B, 3, 3) covering SO(3): "cube" (24) or "icosahedral" (60)."""
-    return cube_rotations() if group == "cube" else Rotation.create_group("I").as_matrix()
+def start_rotations(group: str, seed: int = 0) -> np.ndarray:
+    """camera_R_root starts (B, 3, 3) covering SO(3): "cube" (24), "icosahedral" (60) or
+    "icosahedral-2" (120: the 60 as they are and turned by one rotation drawn from ``seed``)."""
+    if group == "cube":
+        return cube_rotations()
+    icosahedral = Rotation.create_group("I").as_matrix()
+    if group == "icosahedral":
+        return icosahedral
+    return np.concatenate([icosahedral, Rotation.random(random_state=seed).as_matrix() @ icosahedral])
 
 
 def _aligning(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -124,7 +132,8 @@ def _lookup(model: ArticulatedObject, model_points: np.ndarray, cells: int):
 
 def root_hypotheses(model: ArticulatedObject, observation: Observation, rotations: np.ndarray, *,
                     points: int = 300, iterations: int = 8, robust_scale: float = 0.05, keep: int = 8,
-                    min_root_points: int = 10, grid_cells: int = 32, seed: int = 0) -> RootHypotheses:
+                    min_root_points: int = 10, grid_cells: int = 32, exact_iterations: int = 3,
+                    seed: int = 0) -> RootHypotheses:
     """The ``keep`` best distinct root poses from ``rotations`` (B, 3, 3) placed behind the
     observed root points and refined by ``iterations`` Cauchy-weighted (``robust_scale`` of the
     diagonal) point-to-plane ICP steps on at most ``points`` of them."""
@@ -134,8 +143,17 @@ def root_hypotheses(model: ArticulatedObject, observation: Observation, rotation
     starts = make_pose(rotations, placed_behind(rotations, observed.mean(0), model_points, centre))
     sigma = robust_scale * model.diagonal
     poses = point_to_plane_steps(starts, observed, tree, normals, sigma, iterations)
-    local = np.einsum("bji,bmj->bmi", poses[:, :3, :3], observed[None] - poses[:, None, :3, 3])
-    dist = tree.query(local)[0]
-    fits = (dist / (1.0 + dist / sigma)).mean(axis=1)
-    chosen = distinct_best(fits, poses, keep, model.diagonal)
-    return RootHypotheses(poses[chosen], fits[chosen], len(starts))
+    chosen = distinct_best(_fits(poses, observed, tree, sigma), poses, keep, model.diagonal)
+    poses = poses[chosen]
+    if exact_iterations and not isinstance(tree, NearestNeighbours):  # the survivors' last steps exact
+        tree = NearestNeighbours(model_points)
+        poses = point_to_plane_steps(poses, observed, tree, normals, sigma, exact_iterations)
+    fits = _fits(poses, observed, tree, sigma)
+    order = np.argsort(fits, kind="stable")
+    return RootHypotheses(poses[order], fits[order], len(starts))
+
+
+def _fits(poses: np.ndarray, observed: np.ndarray, tree, sigma: float) -> np.ndarray:
+    """Mean Cauchy-truncated distance (B,), metres, of the observed points to the model at each pose."""
+    dist = tree.query((observed[None] - poses[:, None, :3, 3]) @ poses[:, :3, :3])[0]
+    return (dist / (1.0 + dist / sigma)).mean(axis=1)

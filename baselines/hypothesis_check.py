@@ -62,6 +62,9 @@ class HypothesisCheck:
         else:
             self.observed = [subsample(observation.points, points_per_part * len(model.parts))]
         self.parts = [p for p in range(len(model.parts)) if self.samples.has_geometry(p)]
+        # the samples' spacing per part: the side of the surface area each sample stands for
+        self.spacing = [float(np.sqrt(part.mesh.triangle_areas.sum() / max(len(points), 1))) if len(points) else 0.0
+                        for part, points in zip(model.parts, self.samples.points)]
         self.free_points = [subsample(self.samples.points[p], model_points) for p in range(len(model.parts))]
         self.free_normals = [subsample(self.samples.normals[p], model_points) for p in range(len(model.parts))]
         self.free_space = FreeSpace(observation.points, free_margin * self.diagonal)
@@ -83,21 +86,28 @@ class HypothesisCheck:
             q[self.tree.part_joint[p].joint_index] = states[int(np.argmin(costs))]
         return q
 
+    def _distances(self, part: int, camera_T_part: np.ndarray, points: np.ndarray) -> np.ndarray:
+        """Distances (metres) of camera-frame ``points`` to the part's surface, from the nearest
+        sample: along its normal, plus what lies beyond the samples' spacing along the tangent
+        plane (so the sampling density sets no floor under a right fit), cut at the truncation."""
+        local = transform_points(invert_pose(camera_T_part), points)
+        dist, idx = self.samples.trees[part].query(local)
+        offset = local - self.samples.points[part][idx]
+        normal = np.abs(np.einsum("mi,mi->m", offset, self.samples.normals[part][idx]))
+        tangent = np.sqrt(np.maximum(dist**2 - normal**2, 0.0))
+        beyond = np.maximum(tangent - self.spacing[part], 0.0)
+        return np.minimum(np.sqrt(normal**2 + beyond**2), self.truncate)
+
     def _fit(self, camera_T_part: list[np.ndarray]) -> float:
-        """Mean truncated distance (metres) of the observed points to their parts' models (an
+        """Mean truncated distance (metres) of the observed points to their parts' surfaces (an
         unlabelled cloud: to the nearest part's)."""
-        trees = self.samples.trees
         if not self.labelled:
-            dist = np.full(len(self.observed[0]), self.truncate)
-            for p in self.parts:
-                local = transform_points(invert_pose(camera_T_part[p]), self.observed[0])
-                dist = np.minimum(dist, trees[p].query(local)[0])
-            return float(dist.mean())
+            return float(np.min([self._distances(p, camera_T_part[p], self.observed[0]) for p in self.parts],
+                                axis=0).mean())
         total, count = 0.0, 0
         for p in self.parts:
             if len(self.observed[p]):
-                local = transform_points(invert_pose(camera_T_part[p]), self.observed[p])
-                total += float(np.minimum(trees[p].query(local)[0], self.truncate).sum())
+                total += float(self._distances(p, camera_T_part[p], self.observed[p]).sum())
                 count += len(self.observed[p])
         return total / max(count, 1)
 

@@ -49,7 +49,7 @@ class SearchEstimator:
         s = self.settings
         up, model_up = observed_up(observation)
         if up is None:
-            return start_rotations(s.rotations), s.rotations
+            return start_rotations(s.rotations, s.seed), s.rotations
         return up_rotations(up, model_up, s.yaw_steps, s.tilt_deg, s.tilts), "up"
 
     def _verified(self, model: ArticulatedObject, observation: Observation,
@@ -59,7 +59,8 @@ class SearchEstimator:
         s = self.settings
         rotations, _ = self._rotations(observation)
         found = root_hypotheses(model, observation, rotations, points=s.points, iterations=s.iterations,
-                                robust_scale=s.robust_scale, keep=s.verify, grid_cells=s.grid_cells, seed=s.seed)
+                                robust_scale=s.robust_scale, keep=s.verify, grid_cells=s.grid_cells,
+                                exact_iterations=s.exact_iterations, seed=s.seed)
         out = []
         for pose in found.poses:
             q = check.joint_states(pose)
