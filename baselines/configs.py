@@ -238,6 +238,9 @@ class SearchConfig:
     """with an up vector: each yaw also tilted towards this many directions (0: upright only)"""
     tilt_deg: float = 5.0
     """the tilt of those extra starts, degrees"""
+    depths: tuple[float, ...] = (0.2, 0.5)
+    """each start rotation placed with the model's centre these fractions of its depth (along the
+    viewing ray) behind the observed root points' centroid"""
     points: int = 200
     """observed root points the coarse ICP steps use at most"""
     iterations: int = 10
@@ -283,6 +286,8 @@ class SearchConfig:
         for name in ("tilt_deg", "free_margin", "free_weight"):
             check_number(name, getattr(self, name), low=0)
         check_number("robust_scale", self.robust_scale, low=0, op=">")
+        if not self.depths or not all(isinstance(d, (int, float)) and 0.0 <= d <= 1.0 for d in self.depths):
+            raise ConfigError(f"depths: expected one or more fractions in [0, 1], got {self.depths!r}")
         for name in ("refine_ratio", "ambiguity"):
             check_number(name, getattr(self, name), low=1)
 

@@ -131,16 +131,18 @@ def _lookup(model: ArticulatedObject, model_points: np.ndarray, cells: int):
 
 
 def root_hypotheses(model: ArticulatedObject, observation: Observation, rotations: np.ndarray, *,
-                    points: int = 300, iterations: int = 8, robust_scale: float = 0.05, keep: int = 8,
+                    depths: tuple[float, ...] = (0.2, 0.5), points: int = 300, iterations: int = 8, robust_scale: float = 0.05, keep: int = 8,
                     min_root_points: int = 10, grid_cells: int = 32, exact_iterations: int = 3,
                     seed: int = 0) -> RootHypotheses:
-    """The ``keep`` best distinct root poses from ``rotations`` (B, 3, 3) placed behind the
-    observed root points and refined by ``iterations`` Cauchy-weighted (``robust_scale`` of the
+    """The ``keep`` best distinct root poses from ``rotations`` (B, 3, 3), each placed behind the
+    observed root points by each of ``depths`` (fractions of the model's depth along the viewing
+    ray: a box seen face on or over an edge hides a different share of itself), refined by ``iterations`` Cauchy-weighted (``robust_scale`` of the
     diagonal) point-to-plane ICP steps on at most ``points`` of them."""
     observed, model_points, normals = _root_problem(model, observation, points, min_root_points, seed)
     tree = _lookup(model, model_points, grid_cells)
     centre = 0.5 * (model_points.min(0) + model_points.max(0))
-    starts = make_pose(rotations, placed_behind(rotations, observed.mean(0), model_points, centre))
+    starts = np.concatenate([make_pose(rotations, placed_behind(rotations, observed.mean(0), model_points, centre, d))
+                             for d in depths])
     sigma = robust_scale * model.diagonal
     poses = point_to_plane_steps(starts, observed, tree, normals, sigma, iterations)
     chosen = distinct_best(_fits(poses, observed, tree, sigma), poses, keep, model.diagonal)

@@ -53,20 +53,22 @@ class SearchEstimator:
         return up_rotations(up, model_up, s.yaw_steps, s.tilt_deg, s.tilts), "up"
 
     def _verified(self, model: ArticulatedObject, observation: Observation,
-                  check: HypothesisCheck) -> tuple[list[dict[str, Any]], int]:
-        """Every distinct hypothesis with its joint states and verdict, best score first; and how
-        many start poses there were."""
+                  check: HypothesisCheck) -> tuple[list[dict[str, Any]], int, float]:
+        """Every distinct hypothesis with its joint states and verdict, best score first; how many
+        start poses there were; the seconds spent making the hypotheses (verification aside)."""
         s = self.settings
+        start = time.perf_counter()
         rotations, _ = self._rotations(observation)
-        found = root_hypotheses(model, observation, rotations, points=s.points, iterations=s.iterations,
+        found = root_hypotheses(model, observation, rotations, depths=tuple(s.depths), points=s.points, iterations=s.iterations,
                                 robust_scale=s.robust_scale, keep=s.verify, grid_cells=s.grid_cells,
                                 exact_iterations=s.exact_iterations, seed=s.seed)
+        search_s = time.perf_counter() - start
         out = []
         for pose in found.poses:
             q = check.joint_states(pose)
             out.append({"camera_T_root": pose, "q": q, "verdict": check.verdict(pose, q), "refined": False})
         out.sort(key=lambda h: h["verdict"].score)
-        return out, found.starts
+        return out, found.starts, search_s
 
     def _refined(self, model: ArticulatedObject, observation: Observation, hypothesis: dict[str, Any],
                  check: HypothesisCheck) -> dict[str, Any]:
@@ -85,7 +87,8 @@ class SearchEstimator:
         s = self.settings
         check = HypothesisCheck(model, observation, points_per_part=s.check_points, scan_states=s.scan_states,
                                 free_margin=s.free_margin, free_weight=s.free_weight, seed=s.seed)
-        hypotheses, starts = self._verified(model, observation, check)
+        hypotheses, starts, search_s = self._verified(model, observation, check)
+        verified = time.perf_counter()
         best_coarse = hypotheses[0]["verdict"].score
         chosen = [h for h in hypotheses[: s.refine_top] if h["verdict"].score <= s.refine_ratio * best_coarse]
         refined = [self._refined(model, observation, h, check) for h in chosen]
@@ -94,7 +97,8 @@ class SearchEstimator:
         ranked = _distinct(refined, model.diagonal) + rest
         result = refined[0]["estimate"]
         extras = {"search": {"mode": self._rotations(observation)[1], "starts": starts,
-                             "verified": len(hypotheses), "refined": len(refined)},
+                             "verified": len(hypotheses), "refined": len(refined), "hypotheses_s": search_s,
+                             "verify_s": verified - start - search_s, "refine_s": time.perf_counter() - verified},
                   "refine": result.extras}
         return Estimate(self.name, result.camera_T_link, result.joints, time.perf_counter() - start,
                         list(result.unobserved_parts), extras, result.point_links,
