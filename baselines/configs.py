@@ -241,9 +241,9 @@ class SearchConfig:
     depths: tuple[float, ...] = (0.2, 0.5)
     """each start rotation placed with the model's centre these fractions of its depth (along the
     viewing ray) behind the observed root points' centroid"""
-    points: int = 200
+    points: int = 150
     """observed root points the coarse ICP steps use at most"""
-    iterations: int = 10
+    iterations: int = 8
     """coarse point-to-plane ICP steps of every start"""
     robust_scale: float = 0.05
     """scale of the coarse steps' Cauchy weights, a fraction of the object diagonal"""
