@@ -266,7 +266,9 @@ class SearchConfig:
     refine_ratio: float = 1.5
     """besides the best, only those scoring within this factor of its score are refined"""
     ambiguity: float = 1.1
-    """the estimate is ambiguous when the runner-up's refined score is within this factor of the best's"""
+    """the estimate is ambiguous when the runner-up's refined score is within this factor of the best's ..."""
+    ambiguity_floor: float = 0.003
+    """... or within this much of it (object diagonals: the scores of one pose vary by that much)"""
     report: int = 5
     """hypotheses written to the estimate at most (best first)"""
     seed: int = 0
@@ -283,7 +285,7 @@ class SearchConfig:
             check_number(name, getattr(self, name), integer=True, low=1)
         for name in ("tilts", "grid_cells", "exact_iterations", "seed"):
             check_number(name, getattr(self, name), integer=True, low=0)
-        for name in ("tilt_deg", "free_margin", "free_weight"):
+        for name in ("tilt_deg", "free_margin", "free_weight", "ambiguity_floor"):
             check_number(name, getattr(self, name), low=0)
         check_number("robust_scale", self.robust_scale, low=0, op=">")
         if not self.depths or not all(isinstance(d, (int, float)) and 0.0 <= d <= 1.0 for d in self.depths):

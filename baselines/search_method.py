@@ -10,7 +10,8 @@ whole object explains best kept.
 3. refinement: the best one, and the others scoring within ``refine_ratio`` of it (at most
    ``refine_top`` in all), are refined by the refine method from that init and scored again;
 4. the lowest refined score wins; the estimate carries every hypothesis (best first) and whether
-   the runner-up explains the observation as well as the winner within ``ambiguity``.
+   the runner-up explains the observation as well as the winner within the noise (``ambiguity``
+   times its score, or ``ambiguity_floor`` more).
 
 An observation that carries ``init_root_pose`` goes to the refine method alone.
 """
@@ -103,7 +104,7 @@ class SearchEstimator:
         return Estimate(self.name, result.camera_T_link, result.joints, time.perf_counter() - start,
                         list(result.unobserved_parts), extras, result.point_links,
                         hypotheses=[_as_json(h) for h in ranked[: s.report]],
-                        ambiguous=_ambiguous(ranked, s.ambiguity))
+                        ambiguous=_ambiguous(ranked, s.ambiguity, s.ambiguity_floor))
 
     def __repr__(self) -> str:
         return f"SearchEstimator({self.name!r}, {self.refine!r})"
@@ -122,10 +123,15 @@ def _distinct(ranked: list[dict[str, Any]], diagonal: float, min_angle_deg: floa
     return kept
 
 
-def _ambiguous(ranked: list[dict[str, Any]], ambiguity: float) -> bool:
-    """Whether the runner-up refined hypothesis scores within ``ambiguity`` times the best's score."""
+def _ambiguous(ranked: list[dict[str, Any]], ambiguity: float, floor: float) -> bool:
+    """Whether the runner-up refined hypothesis scores within ``ambiguity`` times the best's score,
+    or within ``floor`` (diagonals) of it: the scores of one pose vary by that much with the
+    sampling of the model and the sensor noise."""
     refined = [h for h in ranked if h["refined"]]
-    return len(refined) > 1 and refined[1]["verdict"].score <= ambiguity * refined[0]["verdict"].score
+    if len(refined) < 2:
+        return False
+    best, runner_up = refined[0]["verdict"].score, refined[1]["verdict"].score
+    return runner_up <= max(ambiguity * best, best + floor)
 
 
 def _as_json(hypothesis: dict[str, Any]) -> dict[str, Any]:
