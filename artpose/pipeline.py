@@ -248,7 +248,7 @@ def estimate(model: ArticulatedObject | str | Path, points: Any, labels: Any = N
     guess of camera_T_<root link>, an array or a file) replace the observation's own.
 
     ``method`` is a registered name (``artpose methods`` lists them; the default ``auto`` refines
-    an ``init_root_pose`` with reaper-fast and searches with keypoint without one) or a method
+    an ``init_root_pose`` with reaper-fast and searches with search+reaper-fast without one) or a method
     object. ``overrides`` change the named method's configuration by dotted key
     (``{"registrar.polish": 5}``), as keyword ``options`` do by bare key. Without an
     initial root pose the method must work in global mode or raise ArtposeError.

@@ -37,17 +37,17 @@ log = logging.getLogger(__name__)
 
 
 class SearchEstimator:
-    """A global method made of the search (``settings``: a :class:`baselines.configs.SearchConfig`)
+    """A global method made of the search (``config``: a :class:`baselines.configs.SearchConfig`)
     and a ``refine`` method (one that refines ``init_root_pose``); see the module docstring."""
 
     needs_init = False
 
-    def __init__(self, refine: Any, settings: Any, name: str = "search"):
-        self.refine, self.settings, self.name = refine, settings, name
+    def __init__(self, refine: Any, config: Any, name: str = "search"):
+        self.refine, self.config, self.name = refine, config, name
 
     def _rotations(self, observation: Observation) -> tuple[np.ndarray, str]:
         """Start rotations and the search's mode ("up" or the rotation group's name)."""
-        s = self.settings
+        s = self.config
         up, model_up = observed_up(observation)
         if up is None:
             return start_rotations(s.rotations, s.seed), s.rotations
@@ -57,7 +57,7 @@ class SearchEstimator:
                   check: HypothesisCheck) -> tuple[list[dict[str, Any]], int, float]:
         """Every distinct hypothesis with its joint states and verdict, best score first; how many
         start poses there were; the seconds spent making the hypotheses (verification aside)."""
-        s = self.settings
+        s = self.config
         start = time.perf_counter()
         rotations, _ = self._rotations(observation)
         found = root_hypotheses(model, observation, rotations, depths=tuple(s.depths), points=s.points, iterations=s.iterations,
@@ -85,7 +85,7 @@ class SearchEstimator:
         if observation.init_root_pose is not None:  # an init to refine: the refine method alone
             return self.refine.estimate(model, observation)
         start = time.perf_counter()
-        s = self.settings
+        s = self.config
         check = HypothesisCheck(model, observation, points_per_part=s.check_points, scan_states=s.scan_states,
                                 free_margin=s.free_margin, free_weight=s.free_weight, seed=s.seed)
         hypotheses, starts, search_s = self._verified(model, observation, check)
