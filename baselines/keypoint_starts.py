@@ -26,14 +26,17 @@ def distinct_best(costs: np.ndarray, poses: np.ndarray, keep: int, scale: float,
     """Indices of the ``keep`` lowest costs among poses (B, 4, 4) that differ from every better
     one kept by ``min_angle_deg`` or ``min_shift`` x scale (many starts end in the same place;
     keeping copies would crowd out the other basins)."""
+    order = np.argsort(costs, kind="stable")
+    rotations, translations = poses[order, None, :3, :3], poses[order, :3, 3]
+    apart = (rotation_error_deg(rotations, np.swapaxes(rotations, 0, 1)) > min_angle_deg) | \
+        (np.linalg.norm(translations[:, None] - translations[None], axis=-1) > min_shift * scale)  # (B, B)
     chosen: list[int] = []
-    for i in np.argsort(costs, kind="stable"):
-        if all(rotation_error_deg(poses[i], poses[j]) > min_angle_deg
-               or np.linalg.norm(poses[i, :3, 3] - poses[j, :3, 3]) > min_shift * scale for j in chosen):
-            chosen.append(int(i))
+    for i in range(len(order)):
+        if apart[i, chosen].all():
+            chosen.append(i)
         if len(chosen) == keep:
             break
-    return np.array(chosen, dtype=np.int64)
+    return order[np.array(chosen, dtype=np.int64)]
 
 
 def start_rotations(seed: int = 0) -> np.ndarray:
