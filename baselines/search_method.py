@@ -13,7 +13,8 @@ whole object explains best kept.
    the runner-up explains the observation as well as the winner within the noise (``ambiguity``
    times its score, or ``ambiguity_floor`` more).
 
-An observation that carries ``init_root_pose`` goes to the refine method alone.
+An observation that carries ``init_root_pose`` adds it as one more hypothesis, always refined,
+and kept unless another explains the observation clearly better (beyond the noise).
 """
 from __future__ import annotations
 
@@ -82,8 +83,6 @@ class SearchEstimator:
                 "estimate": result}
 
     def estimate(self, model: ArticulatedObject, observation: Observation) -> Estimate:
-        if observation.init_root_pose is not None:  # an init to refine: the refine method alone
-            return self.refine.estimate(model, observation)
         start = time.perf_counter()
         s = self.config
         check = HypothesisCheck(model, observation, points_per_part=s.check_points, scan_states=s.scan_states,
@@ -93,7 +92,11 @@ class SearchEstimator:
         best_coarse = hypotheses[0]["verdict"].score
         chosen = [h for h in hypotheses[: s.refine_top] if h["verdict"].score <= s.refine_ratio * best_coarse]
         refined = [self._refined(model, observation, h, check) for h in chosen]
+        if observation.init_root_pose is not None:  # the given init: one more hypothesis, the prior
+            init = {"camera_T_root": np.asarray(observation.init_root_pose, dtype=float), "init": True}
+            refined.append(dict(self._refined(model, observation, init, check), init=True))
         refined.sort(key=lambda h: h["verdict"].score)
+        refined = _init_first(refined, s.ambiguity, s.ambiguity_floor)
         rest = [h for h in hypotheses if not any(h is c for c in chosen)]
         ranked = _distinct(refined, model.diagonal) + rest
         result = refined[0]["estimate"]
@@ -123,17 +126,32 @@ def _distinct(ranked: list[dict[str, Any]], diagonal: float, min_angle_deg: floa
     return kept
 
 
+def _within_noise(best: float, other: float, ambiguity: float, floor: float) -> bool:
+    """Whether score ``other`` is within ``ambiguity`` times score ``best``, or within ``floor``
+    (diagonals) of it: the scores of one pose vary by that much with the sampling of the model and
+    the sensor noise."""
+    return other <= max(ambiguity * best, best + floor)
+
+
 def _ambiguous(ranked: list[dict[str, Any]], ambiguity: float, floor: float) -> bool:
-    """Whether the runner-up refined hypothesis scores within ``ambiguity`` times the best's score,
-    or within ``floor`` (diagonals) of it: the scores of one pose vary by that much with the
-    sampling of the model and the sensor noise."""
+    """Whether the runner-up refined hypothesis scores within the noise of the best one."""
     refined = [h for h in ranked if h["refined"]]
-    if len(refined) < 2:
-        return False
-    best, runner_up = refined[0]["verdict"].score, refined[1]["verdict"].score
-    return runner_up <= max(ambiguity * best, best + floor)
+    return len(refined) > 1 and _within_noise(refined[0]["verdict"].score, refined[1]["verdict"].score,
+                                              ambiguity, floor)
+
+
+def _init_first(refined: list[dict[str, Any]], ambiguity: float, floor: float) -> list[dict[str, Any]]:
+    """The refined hypotheses, best score first, but the given init's refinement first whenever its
+    score is within the noise of the best (an init is the caller's knowledge: a hypothesis turned
+    away from it must explain the observation clearly better)."""
+    init = next((h for h in refined if h.get("init")), None)
+    if init is None or init is refined[0] or \
+            not _within_noise(refined[0]["verdict"].score, init["verdict"].score, ambiguity, floor):
+        return refined
+    return [init] + [h for h in refined if h is not init]
 
 
 def _as_json(hypothesis: dict[str, Any]) -> dict[str, Any]:
     return {"camera_T_root": np.asarray(hypothesis["camera_T_root"], dtype=float).tolist(),
-            **hypothesis["verdict"].as_dict(), "refined": hypothesis["refined"]}
+            **hypothesis["verdict"].as_dict(), "refined": hypothesis["refined"],
+            "from_init": bool(hypothesis.get("init", False))}

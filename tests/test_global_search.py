@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from artpose.errors import ConfigError
-from artpose.geometry import rotation_error_deg
+from artpose.geometry import axis_angle_matrix, rotation_error_deg
 from artpose.pipeline import Estimate
 from artpose.registry import get_method
 from baselines.configs import SearchConfig
@@ -65,6 +65,21 @@ def test_up_restricts_the_search_to_turns_about_it(oven, search, oven_view):
     assert _root_error_deg(oven, estimate, camera_T_root) < 5.0
 
 
+def test_an_init_is_one_more_hypothesis(oven, search, oven_view):
+    observation, camera_T_root = oven_view
+    near, far = camera_T_root.copy(), camera_T_root.copy()
+    near[:3, :3] = axis_angle_matrix(np.array([0.0, 1.0, 0.0]), np.radians(10.0)) @ camera_T_root[:3, :3]
+    far[:3, :3] = axis_angle_matrix(np.array([1.0, 0.0, 0.0]), np.radians(100.0)) @ camera_T_root[:3, :3]
+    try:
+        for init in (near, far):
+            observation.init_root_pose = init
+            estimate = search.estimate(oven, observation)
+            assert _root_error_deg(oven, estimate, camera_T_root) < 5.0
+            assert sum(h["from_init"] for h in estimate.hypotheses) <= 1
+    finally:
+        observation.init_root_pose = None
+
+
 def test_up_rotations_carry_the_model_up_onto_the_up():
     up = np.array([0.3, -0.9, 0.1]) / np.linalg.norm([0.3, -0.9, 0.1])
     rotations = up_rotations(up, np.array([0.0, 0.0, 1.0]), 8, tilt_deg=5.0, tilts=3)
@@ -82,7 +97,7 @@ def test_hypotheses_go_to_out_json_best_first(oven, search, oven_view):
     assert len(hypotheses) >= 2 and isinstance(data["ambiguous"], bool)
     np.testing.assert_allclose(hypotheses[0]["camera_T_root"], estimate.camera_T_link[oven.root_link], atol=1e-9)
     refined = [h["cost"] for h in hypotheses if h["refined"]]
-    assert refined == sorted(refined) and hypotheses[0]["refined"]
+    assert refined == sorted(refined) and hypotheses[0]["refined"] and not hypotheses[0]["from_init"]
     back = Estimate.from_json(data)
     assert back.hypotheses == hypotheses and back.ambiguous == data["ambiguous"]
     plain = Estimate("m", estimate.camera_T_link, estimate.joints).to_json()
