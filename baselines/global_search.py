@@ -51,12 +51,19 @@ def observed_up(observation: Observation) -> tuple[np.ndarray | None, np.ndarray
     from the observation's ``up`` and ``model_up`` (+z when not given)."""
     up = getattr(observation, "up", None)
     model_up = getattr(observation, "model_up", None)
-    model_up = DEFAULT_MODEL_UP if model_up is None else np.asarray(model_up, dtype=float)
-    model_up = model_up / np.linalg.norm(model_up)
-    if up is None:
-        return None, model_up
-    up = np.asarray(up, dtype=float)
-    return up / np.linalg.norm(up), model_up
+    model_up = _unit("model_up", DEFAULT_MODEL_UP if model_up is None else model_up)
+    return (None if up is None else _unit("up", up)), model_up
+
+
+def _unit(name: str, vector) -> np.ndarray:
+    """``vector`` (3,) scaled to unit length; ObservationError unless it is a finite nonzero 3-vector."""
+    from artpose.errors import ObservationError
+
+    value = np.asarray(vector, dtype=float).reshape(-1)
+    norm = float(np.linalg.norm(value)) if value.shape == (3,) else 0.0
+    if not np.isfinite(norm) or norm < 1e-9:
+        raise ObservationError(f"{name}: expected a finite nonzero (3,) direction, got {vector!r}")
+    return value / norm
 
 
 def start_rotations(group: str, seed: int = 0) -> np.ndarray:

@@ -117,6 +117,18 @@ def test_a_symmetric_observation_is_ambiguous(tmp_path, search):
     assert rotation_error_deg(first, second) > 15.0
 
 
+def test_a_bad_up_is_refused(oven, search, oven_view):
+    from artpose.errors import ObservationError
+
+    observation, _ = oven_view
+    observation.up = np.zeros(3)
+    try:
+        with pytest.raises(ObservationError, match="up"):
+            search.estimate(oven, observation)
+    finally:
+        del observation.up
+
+
 def test_settings_are_checked():
     with pytest.raises(ConfigError, match="rotations"):
         SearchConfig(rotations="dodecahedral")
