@@ -137,7 +137,7 @@ def methods_cmd(
 def estimate_cmd(
     model: Path = typer.Argument(..., help="A .urdf file or a PartNet-Mobility folder (its mobility.urdf)."),
     observations: list[Path] = typer.Argument(..., metavar="INPUT...", help="Observation .npz files (points, labels, link_names, optional init_root_pose), point cloud files (.ply, .pcd, .xyz, .pts; camera frame, metres) or depth images (16-bit .png in millimetres, .npy in metres)."),
-    method: str = typer.Option("auto", "--method", "-m", help="A registered method (`artpose methods`); auto: reaper-fast from an init, keypoint without one."),
+    method: str = typer.Option("auto", "--method", "-m", help="A registered method (`artpose methods`); auto: reaper-fast from an init, search+reaper-fast without one."),
     set_fields: Optional[list[str]] = typer.Option(None, "--set", help="KEY=VALUE override of the method's configuration (dotted key, e.g. registrar.polish=5; repeatable; `artpose methods NAME` lists the keys)."),
     output: Optional[Path] = typer.Option(None, "--output", "-o", help="OUT.json for one observation."),
     output_dir: Optional[Path] = typer.Option(None, "--output-dir", help="Write DIR/<obs stem>.json per observation."),
