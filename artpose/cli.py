@@ -303,7 +303,7 @@ def evaluate_cmd(
 def benchmark_cmd(
     preset: Preset = typer.Option(Preset.default, "--preset", help="default (3 test cases per category, about 1 min on 2 cores) or full (every test case)."),
     methods: Optional[str] = typer.Option(None, "--methods", help="Comma-separated methods or variants NAME\\[key=value;...] (default: every registered one)."),
-    protocol: Protocol = typer.Option(Protocol.both, "--protocol", help="Refine from a perturbed pose, global from scratch, global-up from scratch given the up direction tilted by --up-tilt-deg, both (refine and global) or all."),
+    protocol: Protocol = typer.Option(Protocol.all, "--protocol", help="Refine from a perturbed pose, global from scratch, global-up from scratch given the up direction tilted by --up-tilt-deg, both (refine and global) or all three."),
     data: Path = typer.Option(Path("data/builtin"), "--data", help="Benchmark folder; made with defaults when missing."),
     out: Path = typer.Option(Path("runs/benchmark"), "--out", help="Run folder (resumed when it holds a run)."),
     workers: Optional[int] = typer.Option(None, "--workers", help="Worker processes (default: number of cores)."),

@@ -102,7 +102,7 @@ def evaluate_split(split_dir: str | Path, methods: Sequence[str], out_dir: str |
 
 
 def run_benchmark(*, preset: str = "default", methods: Sequence[str] | None = None,
-                  protocols: Sequence[str] = ("refine", "global"), data_dir: str | Path = DEFAULT_DATA,
+                  protocols: Sequence[str] = ("refine", "global", "global-up"), data_dir: str | Path = DEFAULT_DATA,
                   out_dir: str | Path = "runs/benchmark",
                   on_data_progress: Callable[[int, int, str], None] | None = None,
                   **evaluate_options: Any) -> tuple[EvaluationRun, Report]:
