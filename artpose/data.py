@@ -31,7 +31,8 @@ from artpose.render import Camera, RaycastScene, RenderNoise, render, sample_vie
 
 __all__ = ["SPLITS", "MANIFEST", "MANIFEST_VERSION", "Case", "split_counts", "make_split", "load_manifest", "load_split",
            "PlannedInstance", "RenderSettings", "write_benchmark", "check_settings", "instance_split", "seed_sequence",
-           "no_progress",
+           "no_progress", "plan_instances", "start_or_resume", "view_files", "checked_categories", "make_model",
+           "finished_manifest", "part_meta", "load_model_cached", "manifest_text",
            "summarise_split", "format_summary", "write_preview"]
 
 log = logging.getLogger(__name__)
@@ -51,7 +52,7 @@ def no_progress(done: int, total: int, case_id: str) -> None:
 
 
 # ---------------------------------------------------------------------------- loading
-def _load_model_cached(path: str | Path) -> ArticulatedObject:
+def load_model_cached(path: str | Path) -> ArticulatedObject:
     """The model at ``path``, cached per process by its URDF file's path, mtime, size and inode, so
     a folder written again in the same process (a regenerated benchmark) is read again."""
     from artpose.urdf import load_model, resolve_urdf_path
@@ -85,7 +86,7 @@ class Case:
 
     def load_model(self) -> ArticulatedObject:
         """The instance's model (cached per process: cases of one instance share it)."""
-        return _load_model_cached(str(self.model_path))
+        return load_model_cached(str(self.model_path))
 
     def load_observation(self) -> Observation:
         return load_observation(self.observation_path)
@@ -194,15 +195,25 @@ def check_settings(views, seed, max_points, view_ranges: dict[str, Any]) -> None
         raise ConfigError(f"distance_range: expected positive distances, got {tuple(view_ranges['distance_range'])}")
 
 
-def _remove_temporaries(out: Path, instances: Sequence["PlannedInstance"], views: int) -> None:
+def view_files(out: Path, instances: Sequence["PlannedInstance"], views: int) -> dict[Path, set[str]]:
+    """The files of the views' cases that a benchmark folder ``out`` holds, by folder."""
+    expected: dict[Path, set[str]] = {}
+    for instance in instances:
+        expected.setdefault(out / instance.split, set()).update(
+            f"{instance.name}_v{view:02d}{ext}" for view in range(views) for ext in (".npz", ".gt.json"))
+    return expected
+
+
+def _remove_temporaries(out: Path, instances: Sequence["PlannedInstance"], case_files: dict[Path, set[str]]) -> None:
     """Remove what an interrupted run of this writer left half-written, so a resumed folder ends up
     as an uninterrupted run's: temporary instance folders (``models/.<instance>.XXXX``) and
-    temporary files (``.<file>.XXXX.tmp``) of the manifest, the settings and the cases' files."""
+    temporary files (``.<file>.XXXX.tmp``) of the manifest, the settings and the cases' files
+    (``case_files``: their names by folder)."""
     expected = {out: {MANIFEST, PARTIAL}}
     for instance in instances:
         expected.setdefault(out / "models", set()).add(instance.name)
-        expected.setdefault(out / instance.split, set()).update(
-            f"{instance.name}_v{view:02d}{ext}" for view in range(views) for ext in (".npz", ".gt.json"))
+    for folder, names in case_files.items():
+        expected.setdefault(folder, set()).update(names)
     for folder, names in expected.items():
         if not folder.is_dir():
             continue
@@ -224,11 +235,12 @@ def _make_config(categories, instances, views, seed, settings: "RenderSettings")
     }
 
 
-def _dumps(data: Any) -> str:
+def manifest_text(data: Any) -> str:
+    """``data`` as a benchmark folder's JSON files hold it: indented, keys sorted, a final newline."""
     return json.dumps(data, indent=1, sort_keys=True) + "\n"
 
 
-def _make_model(write: Callable[[Path], Path], models_dir: Path, name: str) -> Path:
+def make_model(write: Callable[[Path], Path], models_dir: Path, name: str) -> Path:
     """The instance folder ``models_dir/name``, written by ``write(temporary folder)`` (which returns
     the folder it wrote) into a temporary folder and renamed into place so an interrupted run never
     leaves half a model behind; kept when already there."""
@@ -264,13 +276,13 @@ def _render_case(model: ArticulatedObject, rng: np.random.Generator, camera: Cam
     raise DataError(f"{meta.get('case')}: expected a view that sees the object, {attempts} draws saw nothing")
 
 
-def _part_meta(model: ArticulatedObject, visible_points: dict[str, int]) -> dict[str, Any]:
+def part_meta(model: ArticulatedObject, visible_points: dict[str, int]) -> dict[str, Any]:
     # parts without geometry (helper links) can never be seen and are left out of the counts
     per_part = {p.name: int(sum(visible_points.get(n, 0) for n in p.links)) for p in model.parts if not p.mesh.is_empty}
     return {"parts": [p.name for p in model.parts], "root_part": model.root_part.name, "visible_points_part": per_part}
 
 
-def _checked_categories(categories: Sequence[str] | None,
+def checked_categories(categories: Sequence[str] | None,
                         instance_factory: InstanceFactory | None) -> tuple[list[str], InstanceFactory]:
     """The categories to make (default: every procedural one) and the factory that makes an
     instance (default: :func:`artpose.shapes.make_instance`), checked: known names, each once."""
@@ -289,7 +301,7 @@ def _checked_categories(categories: Sequence[str] | None,
     return categories, instance_factory
 
 
-def _finished_manifest(out: Path, config: dict[str, Any]) -> dict[str, Any]:
+def finished_manifest(out: Path, config: dict[str, Any]) -> dict[str, Any]:
     """The manifest of the complete benchmark at ``out``, which must have been made with ``config``."""
     existing = load_manifest(out)
     if existing.get("config") != config:
@@ -299,18 +311,20 @@ def _finished_manifest(out: Path, config: dict[str, Any]) -> dict[str, Any]:
     return existing
 
 
-def _start_or_resume(out: Path, config: dict[str, Any], instances: Sequence["PlannedInstance"], views: int) -> None:
+def start_or_resume(out: Path, config: dict[str, Any], instances: Sequence["PlannedInstance"],
+                    case_files: dict[Path, set[str]]) -> None:
     """Mark ``out`` as an unfinished benchmark made with ``config``: a new one in an empty or
-    missing folder, or the resume of one made with the same settings (its temporaries removed)."""
+    missing folder, or the resume of one made with the same settings (its temporaries removed;
+    ``case_files``: the names of the cases' files by folder)."""
     partial_path = out / PARTIAL
     if partial_path.is_file():
         if json.loads(partial_path.read_text()) != config:
             raise OutputError(f"{out}: holds an unfinished benchmark made with other settings; expected the same "
                               "settings to resume it (choose another --out)")
-        _remove_temporaries(out, instances, views)
+        _remove_temporaries(out, instances, case_files)
     elif out.is_dir() and any(out.iterdir()):
         raise OutputError(f"{out}: expected an empty or missing folder for a new benchmark, it holds other files")
-    atomic_write_text(partial_path, _dumps(config))
+    atomic_write_text(partial_path, manifest_text(config))
 
 
 def make_split(
@@ -336,11 +350,19 @@ def make_split(
     drawn uniformly over every joint's range. Resumable: finished models and cases are kept, the
     manifest is written last; a folder made with other settings is refused.
     """
-    categories, instance_factory = _checked_categories(categories, instance_factory)
+    categories, instance_factory = checked_categories(categories, instance_factory)
     view_ranges = {"distance_range": distance_range, "elevation_range": elevation_range, "azimuth_range": azimuth_range}
     counts = _check_settings(instances, views, seed, max_points, view_ranges)
     settings = RenderSettings(camera, noise, max_points, view_ranges)
     config = _make_config(categories, instances, views, seed, settings)
+    planned = plan_instances(categories, instances, seed, instance_factory, counts)
+    return write_benchmark(out, config, planned, views, seed, settings, progress)
+
+
+def plan_instances(categories: Sequence[str], instances: int, seed: int, instance_factory: InstanceFactory,
+                   counts: tuple[int, int, int]) -> list["PlannedInstance"]:
+    """Per category ``instances`` procedural instances made by ``instance_factory`` from seeds drawn
+    from ``seed``, split by ``counts`` (:func:`split_counts`)."""
     planned = []
     for category in categories:
         for index in range(instances):
@@ -348,7 +370,7 @@ def make_split(
             write = partial(instance_factory, category, instance_seed)
             planned.append(PlannedInstance(f"{category}_{index:03d}", category, instance_split(index, counts), index,
                                            write, {"instance_seed": instance_seed}))
-    return write_benchmark(out, config, planned, views, seed, settings, progress)
+    return planned
 
 
 @dataclass(frozen=True)
@@ -395,11 +417,11 @@ def write_benchmark(out: str | Path, config: dict[str, Any], instances: Sequence
     out = Path(out)
     manifest_path, partial_path = out / MANIFEST, out / PARTIAL
     if manifest_path.is_file():
-        return _finished_manifest(out, config)
-    _start_or_resume(out, config, instances, views)
+        return finished_manifest(out, config)
+    start_or_resume(out, config, instances, view_files(out, instances, views))
     total, done, entries = len(instances) * views, 0, []
     for instance in instances:
-        model_dir = _make_model(instance.write, out / "models", instance.name)
+        model_dir = make_model(instance.write, out / "models", instance.name)
         model = None
         for view in range(views):
             case_id = f"{instance.name}_v{view:02d}"
@@ -412,19 +434,19 @@ def write_benchmark(out: str | Path, config: dict[str, Any], instances: Sequence
                 "ground_truth": gt_path.relative_to(out).as_posix(),
             })
             if not (observation_path.is_file() and gt_path.is_file()):  # ground truth is written last
-                model = model or _load_model_cached(str(model_dir))
+                model = model or load_model_cached(str(model_dir))
                 rng = np.random.default_rng(seed_sequence(seed, instance.category, instance.key, view))
                 meta = {"case": case_id, "category": instance.category, "instance": instance.name,
                         "split": instance.split, "view": view, **instance.meta}
                 rendered = _render_case(model, rng, settings.camera, settings.noise, settings.max_points,
                                         settings.view_ranges, meta)
-                rendered.ground_truth.meta.update(_part_meta(model, rendered.ground_truth.meta["visible_points"]))
+                rendered.ground_truth.meta.update(part_meta(model, rendered.ground_truth.meta["visible_points"]))
                 rendered.observation.save(observation_path)
                 rendered.ground_truth.save(gt_path)
             done += 1
             progress(done, total, case_id)
     manifest = {"version": MANIFEST_VERSION, "seed": int(seed), "config": config, "cases": entries}
-    atomic_write_text(manifest_path, _dumps(manifest))
+    atomic_write_text(manifest_path, manifest_text(manifest))
     partial_path.unlink(missing_ok=True)
     log.info("%s: %d cases of %d categories", out, len(entries), len({i.category for i in instances}))
     return manifest

@@ -378,15 +378,20 @@ class Estimator:
                     root_message=result.message)
         return result.target_T_source, info
 
-    def estimate(self, model: ArticulatedObject, observation: Observation) -> Estimate:
+    def estimate(self, model: ArticulatedObject, observation: Observation, *,
+                 q_init: np.ndarray | None = None) -> Estimate:
+        """Every link's pose and every joint state of ``model`` seen in ``observation``. ``q_init``
+        ((J,) joint states in ``model.joint_names`` order, radians or metres), when given, starts
+        the child solver there instead of at scanned states (a tracker's previous frame); None
+        leaves the estimate as it is without it."""
         start = time.perf_counter()
         observation.check_against(model.link_names)
         if observation.labels is None:
-            return self._estimate_unlabelled(model, observation, start)
+            return self._estimate_unlabelled(model, observation, start, q_init)
         # 1. the root part: registrar from the init (or globally)
         camera_T_root, info = self._root_pose(model, observation)
         # 2. the children (and the root refined) through the kinematics
-        solution = self.child_solver.solve(model, observation, camera_T_root, None)
+        solution = self.child_solver.solve(model, observation, camera_T_root, q_init)
         return self._estimate_of(model, solution, info, start)
 
     def _estimate_of(self, model: ArticulatedObject, solution: Any, info: dict[str, Any], start: float) -> Estimate:
@@ -398,7 +403,8 @@ class Estimator:
         return Estimate(self.name, camera_T_link, model.joint_dict(solution.q), time.perf_counter() - start,
                         list(solution.unobserved_parts), info)
 
-    def _estimate_unlabelled(self, model: ArticulatedObject, observation: Observation, start: float) -> Estimate:
+    def _estimate_unlabelled(self, model: ArticulatedObject, observation: Observation, start: float,
+                             q_init: np.ndarray | None = None) -> Estimate:
         """Points without labels: from the start (the init or the whole object, every joint at its
         prior state, registered to the whole cloud from the init or globally, whichever the cloud
         fits better), ``assignment_rounds`` times: assign every point within ``assignment_start``
@@ -407,7 +413,8 @@ class Estimator:
         changes fewer than ``assignment_settled`` of the points. Of the solutions the one the cloud fits
         best (mean distance to the surface, cut at ``assignment_outlier`` of the diagonal) is
         kept; its assignment, points beyond ``assignment_outlier`` made outliers, gives
-        ``point_links``."""
+        ``point_links``. ``q_init`` replaces the prior states of the start and starts every
+        joint solve there."""
         from artpose.kinematics.samples import part_samples
         from artpose.kinematics.states import initial_states
         from artpose.kinematics.tree import KinematicTree
@@ -427,7 +434,7 @@ class Estimator:
             return float(np.minimum(assignment.distance, cut).mean())
 
         # the start: the init or the whole object registered from it, whichever the cloud fits better
-        q = initial_states(model, None)
+        q = initial_states(model, q_init)
         starts = [pose for pose in (observation.init_root_pose, self._whole_object_pose(model, observation))
                   if pose is not None]
         fits = [assign(pose, q) for pose in starts]
@@ -440,7 +447,7 @@ class Estimator:
                 model, assigned_observation(model, observation, assignment, camera_T_root))
             seen = assigned_observation(model, observation, assignment,
                                         camera_T_root if round_ else observation.init_root_pose)
-            solution = self.child_solver.solve(model, seen, camera_T_root, None)
+            solution = self.child_solver.solve(model, seen, camera_T_root, q_init)
             previous = assignment
             camera_T_root, assignment = solution.camera_T_root, assign(solution.camera_T_root, solution.q)
             if best is None or fit(assignment) < best[0]:

@@ -25,7 +25,7 @@ from artpose.model import ArticulatedObject
 from artpose.observation import GroundTruth, Observation
 
 __all__ = ["Camera", "RenderNoise", "RaycastScene", "Hits", "RenderedObservation", "look_at",
-           "sample_viewpoint", "render"]
+           "sample_viewpoint", "viewpoint_pose", "render"]
 
 log = logging.getLogger(__name__)
 
@@ -161,8 +161,18 @@ def sample_viewpoint(
     if distance_range[0] <= 0 or diagonal <= 0:
         raise ConfigError(f"distance_range, diagonal: expected positive values, got {distance_range}, {diagonal}")
     distance = rng.uniform(*distance_range) * diagonal
-    elevation = np.radians(rng.uniform(*elevation_range))
-    azimuth = np.radians(rng.uniform(*azimuth_range))
+    elevation = rng.uniform(*elevation_range)
+    azimuth = rng.uniform(*azimuth_range)
+    return viewpoint_pose(centre_base, distance, elevation, azimuth, up_base)
+
+
+def viewpoint_pose(centre_base: np.ndarray, distance_m: float, elevation_deg: float, azimuth_deg: float,
+                   up_base: np.ndarray = (0.0, 0.0, 1.0)) -> tuple[np.ndarray, dict[str, float]]:
+    """camera_T_base looking at ``centre_base`` (base frame, metres) from ``distance_m`` metres, at
+    ``elevation_deg`` above the plane normal to ``up_base`` and ``azimuth_deg`` about it (degrees),
+    with the values as a dict (metres, degrees)."""
+    distance = float(distance_m)
+    elevation, azimuth = np.radians(elevation_deg), np.radians(azimuth_deg)
     up = np.asarray(up_base, dtype=float) / np.linalg.norm(up_base)
     # an orthonormal ground plane (e1, e2) normal to up; for up = +z it is (x, y)
     e1 = np.cross([0.0, 1.0, 0.0], up) if abs(up[1]) < 0.9 else np.cross(up, [0.0, 0.0, 1.0])
