@@ -167,6 +167,38 @@ def estimate_cmd(
             typer.echo(f"{path}: {result.method} {result.time_s * 1000:.1f} ms", err=True)
 
 
+# ---- track (artpose.tracking)
+@app.command("track")
+def track_cmd(
+    model: Path = typer.Argument(..., help="A .urdf file or a PartNet-Mobility folder (its mobility.urdf)."),
+    frames: list[Path] = typer.Argument(..., metavar="FRAMES...", help="Observation files in order (.npz, point cloud files), or a sequence folder (its *.npz sorted by name, e.g. one made by `artpose data make --sequences`)."),
+    method: str = typer.Option("icp+gtsam", "--method", "-m", help="The per-frame refine method, warm-started from the previous frame (default icp+gtsam with small budgets: `artpose.tracking.FRAME_OVERRIDES`)."),
+    set_fields: Optional[list[str]] = typer.Option(None, "--set", help="KEY=VALUE override of the per-frame method's configuration (dotted key; repeatable)."),
+    reinit: str = typer.Option("auto", "--reinit", help="The global method that re-initialises a lost track (and starts one without --init)."),
+    init: Optional[Path] = typer.Option(None, "--init", help="camera_T_<root link> of the first frame: a rigid 4x4 as .npy or JSON (default: the re-initialisation method)."),
+    lost_residual: float = typer.Option(0.007, "--lost-residual", help="A frame whose median point-to-surface distance exceeds this fraction of the object diagonal counts as lost."),
+    output: Optional[Path] = typer.Option(None, "--output", "-o", help="One tracks file (JSON: every frame's OUT.json, lost and re-initialised counts, frames per second)."),
+    output_dir: Optional[Path] = typer.Option(None, "--output-dir", help="Write DIR/<frame stem>.json per frame (the estimate contract's OUT.json with a track entry)."),
+) -> None:
+    """Track an object over frames: each frame estimated from the previous one's root pose and
+    joint states, re-initialised by a global method when the fit says the track is lost. JSON to
+    the tracks file, DIR/, or stdout; written whole or not at all."""
+    import json
+
+    from artpose.configuration import parse_assignments
+    from artpose.tracking import track_files
+
+    overrides = parse_assignments(set_fields or [])
+    with _progress("track", "frame", min_total=2, disable=None) as bar:
+        summary = track_files(model, frames, method, overrides, reinit, init, output, output_dir, progress=bar,
+                              lost_residual=lost_residual)
+    if output is None and output_dir is None:
+        typer.echo(json.dumps(summary, indent=1))
+    fps = f"{summary['fps']:.1f}" if summary["fps"] else "-"
+    typer.echo(f"{summary['n_frames']} frames, {summary['lost_frames']} lost, {summary['reinitialised_frames']} "
+               f"re-initialised, {fps} frames/s", err=True)
+
+
 # ---- data (artpose.data, artpose.render)
 @data_app.command("make", context_settings={"allow_extra_args": True})
 def data_make_cmd(
