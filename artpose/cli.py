@@ -325,6 +325,32 @@ def evaluate_cmd(
     typer.echo(f"{out_dir}: {len(run.records)} results ({run.n_new} new) in {run.wall_s:.1f} s; report {out_dir / 'report.md'}")
 
 
+@app.command("evaluate-track")
+def evaluate_track_cmd(
+    split_dir: Path = typer.Argument(..., help="A sequence folder (`artpose data make --sequences N`)."),
+    methods: str = typer.Option("icp+gtsam", "--methods", help="Comma-separated per-frame methods or variants NAME\\[key=value;...] (icp+gtsam: with the tracker's small budgets)."),
+    refine: Optional[str] = typer.Option(None, "--refine", help="Also estimate every frame alone with this method under the refine protocol (the reference)."),
+    reinit: str = typer.Option("auto", "--reinit", help="The global method that re-initialises a lost track."),
+    out: Path = typer.Option(Path("runs/track"), "--out", help="Run folder: tracks.jsonl, summary.json, table.md (resumed)."),
+    split: Split = typer.Option(Split.test, "--split", help="The split whose sequences are tracked."),
+    categories: Optional[str] = typer.Option(None, "--categories", help="Comma-separated categories (default all)."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the first frame's (and the refine frames') perturbed init."),
+    lost_residual: float = typer.Option(0.007, "--lost-residual", help="Lost: median point-to-surface distance above this fraction of the diagonal."),
+    fresh: bool = typer.Option(False, "--fresh", help="Start over instead of resuming the run folder."),
+) -> None:
+    """Track every sequence of a split, score every frame; per-frame errors, lost tracks, frames per second."""
+    _eval_threads()
+    from evaluation.tracks import evaluate_tracks
+
+    with _progress("evaluate-track", "sequence") as bar:
+        run = evaluate_tracks(split_dir, _eval_methods(methods) or [], out, split=split.value,
+                              categories=_eval_methods(categories), refine=refine, reinit=reinit, seed=seed,
+                              lost_residual=lost_residual, fresh=fresh, on_start=lambda total: bar(0, total),
+                              on_record=lambda record: bar.step(f"{record['method']} {record['sequence']}"))
+    typer.echo(run.table)
+    typer.echo(f"{out}: {len(run.records)} records ({run.n_new} new); table {out / 'table.md'}")
+
+
 @app.command("benchmark")
 def benchmark_cmd(
     preset: Preset = typer.Option(Preset.default, "--preset", help="default (3 test cases per category, about 1 min on 2 cores) or full (every test case)."),

@@ -9,8 +9,9 @@ either, from the re-initialisation method.
 
 After each frame the fit is judged by its residual (:func:`fit_residual`): the median distance
 (metres) of the observed points to their part's model surface at the estimate. When
-it exceeds ``lost_residual`` of the diagonal the track counts as lost on that frame and the
-re-initialisation method (``reinit``, a global method) estimates the frame from scratch; its
+it exceeds ``lost_residual`` of the diagonal the track counts as lost on that frame: the frame is
+refined again from its estimate by the method at its full budget, and when that still does not
+fit, the re-initialisation method (``reinit``, a global method) estimates the frame from scratch; its
 estimate replaces the tracked one when it fits clearly better (``reinit_margin``), and the next frame starts from whichever
 was kept.
 """
@@ -53,7 +54,7 @@ REINIT_METHOD = "auto"
 @dataclass
 class TrackedFrame:
     """One tracked frame: the estimate (``time_s``: the tracker's whole step, re-initialisation
-    included), the fit's residual (metres), whether the track was lost on it, whether the
+    included; ``extras["cpu_s"]``: the same step's CPU seconds in this thread), the fit's residual (metres), whether the track was lost on it, whether the
     re-initialisation's estimate was kept, and where the frame started from (``init``: the given
     initial root pose, ``previous``: the previous frame, ``global``: the re-initialisation method)."""
 
@@ -182,7 +183,7 @@ class Tracker:
 
     def step(self, observation: Observation) -> TrackedFrame:
         """Estimate the next frame ``observation`` (camera frame, metres; checked against the model)."""
-        start = time.perf_counter()
+        start, cpu_start = time.perf_counter(), time.thread_time()
         observation.check_against(self.model.link_names)
         if self._frames == 0 or self._q is None:
             result, source = self._first(observation)
@@ -190,22 +191,40 @@ class Tracker:
             seen = Observation(observation.points, observation.labels, observation.link_names, self._root)
             result, source = self._run(self.method, self.method_name, seen, self._q), "previous"
         residual = fit_residual(self.model, result, observation)
-        lost = not residual <= self.lost_residual * self.model.diagonal
+        limit = self.lost_residual * self.model.diagonal
+        lost = not residual <= limit
         reinitialised, extras = False, {}
         if lost and source != "global":
-            log.info("frame %d: residual %.4g m over the limit, re-initialising with %s", self._frames, residual,
-                     self.reinit_name)
-            again = self._global(observation)
-            residual_again = fit_residual(self.model, again, observation)
-            extras["reinit_residual_m"] = residual_again
-            if residual_again < self.reinit_margin * residual:
-                result, residual, reinitialised = again, residual_again, True
+            result, residual, reinitialised, extras = self._recover(observation, result, residual, limit)
         self._root = np.asarray(result.camera_T_link[self.model.root_link], dtype=float)
         self._q = np.array([result.joints[name] for name in self.model.joint_names], dtype=float)
         result.time_s = time.perf_counter() - start
+        extras["cpu_s"] = time.thread_time() - cpu_start
         frame = TrackedFrame(result, residual, bool(lost), reinitialised, source, self._frames, extras)
         self._frames += 1
         return frame
+
+    def _recover(self, observation: Observation, result: Estimate, residual: float,
+                 limit: float) -> tuple[Estimate, float, bool, dict[str, Any]]:
+        """A lost frame: refined again from its estimate by the method without the per-frame
+        overrides, then, when still over ``limit`` (metres), estimated from scratch by the
+        re-initialisation method (kept only when it fits clearly better); (estimate, residual,
+        re-initialised, extras)."""
+        seen = Observation(observation.points, observation.labels, observation.link_names,
+                           np.asarray(result.camera_T_link[self.model.root_link], dtype=float))
+        again = self._run(self.first_method, self.method_name, seen, None)
+        extras = {"refined_residual_m": fit_residual(self.model, again, observation)}
+        if extras["refined_residual_m"] < residual:
+            result, residual = again, extras["refined_residual_m"]
+        if residual <= limit:
+            return result, residual, False, extras
+        log.info("frame %d: residual %.4g m over the limit, re-initialising with %s", self._frames, residual,
+                 self.reinit_name)
+        fresh = self._global(observation)
+        extras["reinit_residual_m"] = fit_residual(self.model, fresh, observation)
+        if extras["reinit_residual_m"] < self.reinit_margin * residual:
+            return fresh, extras["reinit_residual_m"], True, extras
+        return result, residual, False, extras
 
     def track(self, observations: Iterable[Observation],
               progress: Callable[[int, int], None] | None = None) -> list[TrackedFrame]:
