@@ -154,6 +154,7 @@ def estimate_cmd(
     from artpose.configuration import parse_assignments
     from artpose.pipeline import estimate_files
 
+    _fast_exit()
     overrides = parse_assignments(set_fields or [])
     # only for several observations and only on a terminal, so a captured stderr holds nothing but the final lines
     with _progress("estimate", "obs", min_total=2, disable=None) as bar:
@@ -188,6 +189,7 @@ def track_cmd(
     from artpose.configuration import parse_assignments
     from artpose.tracking import track_files
 
+    _fast_exit()
     overrides = parse_assignments(set_fields or [])
     with _progress("track", "frame", min_total=2, disable=None) as bar:
         summary = track_files(model, frames, method, overrides, reinit, init, output, output_dir, progress=bar,
@@ -214,8 +216,11 @@ def data_make_cmd(
     depth_noise_diag: float = typer.Option(0.002, "--depth-noise-diag", help="Depth noise std as a fraction of the object's diagonal (the built-in benchmark's)."),
     depth_noise_m: float = typer.Option(0.0, "--depth-noise-m", help="Metric depth noise: a constant std in metres, added to the relative one."),
     depth_noise_z2: float = typer.Option(0.0, "--depth-noise-z2", help="Metric depth noise growing with depth: std += this x z^2 (z in metres), as depth cameras'."),
+    sequences: Optional[int] = typer.Option(None, "--sequences", help="Sequences per instance instead of views: trajectories of a smoothly moving camera and joints, rendered frame by frame (docs/tracking.md)."),
+    frames: int = typer.Option(30, "--frames", help="With --sequences: frames per sequence."),
 ) -> None:
-    """Generate a benchmark split folder: models, observations, ground truth and a manifest."""
+    """Generate a benchmark split folder: models, observations, ground truth and a manifest
+    (with --sequences: sequences of frames instead of views)."""
     from dataclasses import replace
 
     from artpose.data import make_split
@@ -235,14 +240,22 @@ def data_make_cmd(
         noise = replace(RenderNoise.default(), depth_sigma_diag=depth_noise_diag, depth_sigma_m=depth_noise_m,
                         depth_sigma_z2=depth_noise_z2)
         on_case = lambda done, total, case_id: bar(done, total)  # noqa: E731
-        if models:
+        if sequences is not None:
+            from artpose.sequences import SequenceMotion, make_sequences
+
+            if models:
+                raise ConfigError("--sequences: expected procedural categories (with --models, views only)")
+            manifest = make_sequences(out, names, instances, sequences, seed, motion=SequenceMotion(frames=frames),
+                                      max_points=max_points, noise=noise, progress=on_case)
+        elif models:
             manifest = make_model_split(out, [*models, *extra], views, seed, split_file, max_points=max_points,
                                         noise=noise, progress=on_case)
         else:
             manifest = make_split(out, names, instances, views, seed, max_points=max_points, noise=noise,
                                   progress=on_case)
     splits = {s: sum(c["split"] == s for c in manifest["cases"]) for s in ("train", "val", "test")}
-    typer.echo(f"{out}: {len(manifest['cases'])} cases ({', '.join(f'{k} {v}' for k, v in splits.items())}) "
+    held = f"{len(manifest['sequences'])} sequences, " if "sequences" in manifest else ""
+    typer.echo(f"{out}: {held}{len(manifest['cases'])} cases ({', '.join(f'{k} {v}' for k, v in splits.items())}) "
                f"of {len(manifest['config']['categories'])} categories")
 
 
@@ -517,6 +530,7 @@ def docs_benchmarks_cmd(
     run: Path = typer.Option(Path("runs/benchmark"), "--run", help="Benchmark run folder (`artpose benchmark`)."),
     evaluations: Optional[list[Path]] = typer.Option(None, "--evaluation", help="Further evaluation run folder (`artpose evaluate`), e.g. with labels withheld (repeatable)."),
     robustness: Optional[Path] = typer.Option(None, "--robustness", help="Robustness run folder (`artpose robustness`)."),
+    tracks: Optional[list[Path]] = typer.Option(None, "--track", help="Tracking run folder (`artpose evaluate-track`; repeatable)."),
     speed: Optional[Path] = typer.Option(None, "--speed", help="pytest-benchmark JSON (`pytest benchmarks/ --benchmark-only --benchmark-json FILE`)."),
     out: Path = typer.Option(Path("docs/benchmarks.md"), "--out", help="The page to write (replaced whole)."),
     img_dir: Optional[Path] = typer.Option(None, "--img-dir", help="Where the page's PNGs go (default: img/ beside the page)."),
@@ -524,7 +538,8 @@ def docs_benchmarks_cmd(
     """Rebuild the benchmarks page from run folders: tables, plots, environment and date."""
     from evaluation.benchmarks_page import write_benchmarks_page
 
-    typer.echo(str(write_benchmarks_page(run, out, robustness, speed, img_dir, evaluation_runs=evaluations or ())))
+    typer.echo(str(write_benchmarks_page(run, out, robustness, speed, img_dir, evaluation_runs=evaluations or (),
+                                         track_runs=tracks or ())))
 
 
 # ---- shapes (artpose.shapes)
@@ -548,11 +563,31 @@ def shapes_make_cmd(
 
 
 # ---------------------------------------------------------------- entry point
+_FAST_EXIT: set[str] = set()
+"""commands that ask :func:`main` to end the process without the interpreter's teardown once they
+succeed (their files are written and closed): tearing down Open3D, GTSAM and torch costs a few
+tenths of a second, paid by every `artpose estimate` call"""
+
+
+def _fast_exit() -> None:
+    """Mark the running command as one whose successful end skips the interpreter's teardown."""
+    _FAST_EXIT.add("on")
+
+
 def main() -> None:
     from artpose.errors import ArtposeError
 
     try:
         app()
+    except SystemExit as exc:
+        if _FAST_EXIT and exc.code in (0, None):
+            import os
+
+            sys.stdout.flush()
+            sys.stderr.flush()
+            logging.shutdown()
+            os._exit(0)
+        raise
     except ArtposeError as exc:
         msg = " ".join(str(exc).split())
         typer.echo(f"artpose: error: {msg}", err=True)

@@ -17,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 import tomllib
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -96,25 +97,52 @@ class AutoConfig:
 
     def build(self, name: str) -> "AutoMethod":
         refine, search = (dataclasses.replace(c, seed=self.seed) for c in (self.with_init, self.without_init))
-        return AutoMethod(refine.build(name), search.build(name), name)
+        return AutoMethod(partial(refine.build, name), partial(search.build, name), name)
 
 
 class AutoMethod:
-    """Estimates with ``refine`` when the observation carries ``init_root_pose``, else with ``search``."""
+    """Estimates with ``refine`` when the observation carries ``init_root_pose``, else with ``search``.
+
+    Either may be given as a method or as a function of no arguments that builds it; such a one is
+    built on first use (building a method loads its packages and checkpoints: a run that sees only
+    initialised observations never builds the search). :meth:`prepare` builds the one an observation
+    needs ahead of its estimate, so that the build stays out of the estimate's time.
+    """
 
     needs_init = False
 
     def __init__(self, refine: Any, search: Any, name: str = "auto"):
-        self.refine, self.search, self.name = refine, search, name
+        self._methods = {True: refine, False: search}
+        self.name = name
+
+    def method_for(self, with_init: bool) -> Any:
+        """The method of observations with (True) or without (False) an initial root pose, built now
+        when it has not been yet."""
+        method = self._methods[bool(with_init)]
+        if not hasattr(method, "estimate"):
+            method = self._methods[bool(with_init)] = method()
+        return method
+
+    @property
+    def refine(self) -> Any:
+        return self.method_for(True)
+
+    @property
+    def search(self) -> Any:
+        return self.method_for(False)
+
+    def prepare(self, observation: Any) -> None:
+        """Build the method ``observation`` needs (with or without its ``init_root_pose``)."""
+        self.method_for(observation.init_root_pose is not None)
 
     def estimate(self, model: Any, observation: Any) -> Any:
-        method = self.refine if observation.init_root_pose is not None else self.search
+        method = self.method_for(observation.init_root_pose is not None)
         result = method.estimate(model, observation)
         result.extras["auto"] = getattr(method, "name", "")
         return result
 
     def __repr__(self) -> str:
-        return f"AutoMethod({self.refine!r}, {self.search!r})"
+        return f"AutoMethod({self._methods[True]!r}, {self._methods[False]!r})"
 
 
 # ---------------------------------------------------------------- configurations from data

@@ -22,6 +22,7 @@ from artpose.observation import Observation, atomic_write_text
 from artpose.registration import register_with_normals
 
 __all__ = ["Estimate", "Method", "MethodRun", "Estimator", "estimate", "estimate_files", "downsample_large",
+           "prepare_method",
            "MAX_OBSERVED_POINTS"]
 
 log = logging.getLogger(__name__)
@@ -184,6 +185,14 @@ def _checked_observation(observation: Observation, model: ArticulatedObject,
     return observation
 
 
+def prepare_method(method: Any, observation: Observation) -> None:
+    """Let ``method`` build what it needs for ``observation`` (its ``prepare``, where it has one),
+    so that the building stays out of the estimate's time."""
+    prepare = getattr(method, "prepare", None)
+    if prepare is not None:
+        prepare(observation)
+
+
 @dataclass
 class MethodRun:
     """One method bound to one model: estimates one observation at a time, times the method's
@@ -201,6 +210,7 @@ class MethodRun:
         return bool(getattr(self.method, "needs_init", False))
 
     def __call__(self, observation: Observation) -> Estimate:
+        prepare_method(self.method, observation)
         start = time.perf_counter()
         result = self.method.estimate(self.model, observation)
         result.time_s = time.perf_counter() - start

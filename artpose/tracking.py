@@ -152,6 +152,10 @@ class Tracker:
         self.reinit_name = reinit
         if getattr(self.reinit, "needs_init", False):
             raise ConfigError(f"reinit {reinit!r}: expected a global method (one that needs no initial root pose)")
+        for built, with_init in ((self.method, True), (self.first_method, True), (self.reinit, False)):
+            build = getattr(built, "method_for", None)  # a method built on first use: built now, outside the frames
+            if build is not None:
+                build(with_init)
         self.lost_residual = float(lost_residual)
         self.init = None if init is None else _checked_pose(init)
         self.reset(self.init)

@@ -9,6 +9,8 @@ Its parts, each read from a folder or file that a command wrote:
   error CDFs (the run's PNGs, copied into the image folder);
 - the overview tables of further evaluation run folders (``artpose evaluate``, e.g. with the labels
   withheld), each under the command that remakes it;
+- the tracking tables of tracking run folders (``artpose evaluate-track``): per-frame errors of
+  tracked sequences against the refine protocol on the same frames, lost tracks, frames per second;
 - robustness curves and tables when a robustness run folder (``artpose robustness``) is given;
 - a speed table when a pytest-benchmark JSON file (``pytest benchmarks/ --benchmark-only
   --benchmark-json FILE``) is given: per benchmark the median, minimum, mean and standard deviation
@@ -232,15 +234,41 @@ def _evaluation_section(run_dir: Path) -> list[str]:
     return lines
 
 
+TRACK_LEGEND = (
+    "Each sequence is tracked from its first frame's refine-protocol init (the truth perturbed up to 30° and 5 % "
+    "of the diagonal), every later frame warm-started from the previous one's root pose and joint states; "
+    "`refine` rows estimate every frame alone from its own perturbed init. Errors are means over the frames "
+    "(per-part lists root first); all parts: the mean over every part of every frame. Lost: frames whose fit "
+    "(median point-to-surface distance) exceeded the limit after the per-frame step; re-init: frames whose "
+    "estimate came from the global re-initialisation. Frames/s: frames over the tracker's wall time, one "
+    "thread; frames/CPU s: over its CPU time (comparable on a shared machine).")
+
+
+def _tracking_section(run_dir: Path) -> list[str]:
+    from evaluation.tracks import format_track_table, track_command
+
+    path = run_dir / "summary.json"
+    try:
+        summary = json.loads(path.read_text(encoding="utf-8"))
+        summary["settings"]["methods"]
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise DataError(f"{path}: expected the summary.json of a tracking run (`artpose evaluate-track`) ({exc})") from None
+    return [f"## Tracking: {run_dir.name}", "", f"`{track_command(summary, run_dir)}` (run of {run_date(run_dir)})", "",
+            TRACK_LEGEND, "", format_track_table(summary)]
+
+
 def default_commands(benchmark_run: Path, out: Path, robustness_run: Path | None, speed_json: Path | None,
-                     img_dir: Path | None, evaluation_runs: Sequence[Path] = ()) -> list[str]:
+                     img_dir: Path | None, evaluation_runs: Sequence[Path] = (),
+                     track_runs: Sequence[Path] = ()) -> list[str]:
     """The commands that remake the inputs and this page, as stated in its header."""
     docs = f"artpose docs benchmarks --run {benchmark_run}"
     docs += "".join(f" --evaluation {run}" for run in evaluation_runs)
+    docs += "".join(f" --track {run}" for run in track_runs)
     docs += f" --robustness {robustness_run}" if robustness_run else ""
     docs += f" --speed {speed_json}" if speed_json else ""
     docs += f" --img-dir {img_dir}" if img_dir else ""
-    commands = [f"artpose benchmark --out {benchmark_run}", *(evaluate_command(run) for run in evaluation_runs)]
+    commands = [f"artpose benchmark --out {benchmark_run}", *(evaluate_command(run) for run in evaluation_runs),
+                *(_track_command_of(run) for run in track_runs)]
     if robustness_run:
         commands.append(f"artpose robustness --out {robustness_run}")
     if speed_json:
@@ -248,21 +276,31 @@ def default_commands(benchmark_run: Path, out: Path, robustness_run: Path | None
     return commands + [f"{docs} --out {out}"]
 
 
+def _track_command_of(run_dir: Path) -> str:
+    from evaluation.tracks import track_command
+
+    return track_command(json.loads((run_dir / "summary.json").read_text(encoding="utf-8")), run_dir)
+
+
 def write_benchmarks_page(benchmark_run: str | Path, out: str | Path, robustness_run: str | Path | None = None,
                           speed_json: str | Path | None = None, img_dir: str | Path | None = None,
-                          commands: Sequence[str] | None = None, evaluation_runs: Sequence[str | Path] = ()) -> Path:
+                          commands: Sequence[str] | None = None, evaluation_runs: Sequence[str | Path] = (),
+                          track_runs: Sequence[str | Path] = ()) -> Path:
     """Write the benchmarks page ``out`` whole from a benchmark run folder (``artpose benchmark``),
-    optionally evaluation run folders (``artpose evaluate``), a robustness run folder and a
-    pytest-benchmark JSON file; ``commands``: the commands stated in its header (default: those
-    that remake it from the given paths). Returns ``out``."""
+    optionally evaluation run folders (``artpose evaluate``), tracking run folders (``artpose
+    evaluate-track``), a robustness run folder and a pytest-benchmark JSON file; ``commands``: the
+    commands stated in its header (default: those that remake it from the given paths). Returns ``out``."""
     benchmark_run, out = Path(benchmark_run), Path(out)
     evaluation_runs = [Path(run) for run in evaluation_runs]
+    track_runs = [Path(run) for run in track_runs]
+    track_sections = [line for run in track_runs for line in _tracking_section(run)]  # a bad folder: nothing written
     robustness_run = Path(robustness_run) if robustness_run else None
     speed_json = Path(speed_json) if speed_json else None
     images = Path(img_dir) if img_dir else out.parent / "img"
     images.mkdir(parents=True, exist_ok=True)
     stated = list(commands) if commands else default_commands(benchmark_run, out, robustness_run, speed_json,
-                                                                Path(img_dir) if img_dir else None, evaluation_runs)
+                                                                Path(img_dir) if img_dir else None, evaluation_runs,
+                                                                track_runs)
     lines = ["# Benchmarks", "",
              "This page is generated from run folders; edit the code, not the page. These commands remake it:", "",
              "```", *stated, "```", "",
@@ -271,6 +309,7 @@ def write_benchmarks_page(benchmark_run: str | Path, out: str | Path, robustness
     lines += _benchmark_section(benchmark_run, images, out.parent)
     for run in evaluation_runs:
         lines += _evaluation_section(run)
+    lines += track_sections
     if robustness_run is not None:
         lines += _robustness_section(robustness_run, images, out.parent)
     if speed_json is not None:

@@ -24,6 +24,7 @@ import numpy as np
 
 from artpose.errors import ConfigError
 from artpose.observation import GroundTruth, atomic_write_text
+from artpose.pipeline import prepare_method
 from artpose.registry import parse_method
 
 from evaluation.perturbations import AXES, Perturbation, clean_render, perturb
@@ -98,6 +99,7 @@ def _run_task(task: _Task) -> list[dict[str, Any]]:
             record["n_points"] = int(len(obs.points))
             if runner is None:
                 raise runner_error
+            prepare_method(runner, obs)
             start = time.perf_counter()
             estimate = runner.estimate(model, obs)
             record["time_s"] = time.perf_counter() - start
