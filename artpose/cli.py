@@ -577,10 +577,13 @@ def _fast_exit() -> None:
 def main() -> None:
     from artpose.errors import ArtposeError
 
+    _FAST_EXIT.clear()
+    # only as the program's entry point (called from its top level), never inside another program
+    entry = sys._getframe(1).f_back is None
     try:
         app()
     except SystemExit as exc:
-        if _FAST_EXIT and exc.code in (0, None):
+        if entry and _FAST_EXIT and exc.code in (0, None):
             import os
 
             sys.stdout.flush()

@@ -121,8 +121,8 @@ class Tracker:
 
     model: the object. method, overrides: the per-frame refine method (a registered name) and its
     configuration overrides (dotted keys; the default method's go over :data:`FRAME_OVERRIDES`);
-    the first frame, started from an init without joint states, gets the
-    method without the overrides. reinit, reinit_overrides: the re-initialisation method (a global method).
+    the first frame, started from an init without joint states, and a lost frame's second try get
+    the method with ``overrides`` alone (its full budgets). reinit, reinit_overrides: the re-initialisation method (a global method).
     init: camera_T_<root link> (4x4, metres) of the first frame, or None (the first frame's own
     init, else the re-initialisation method). lost_residual: the residual, as a fraction of the
     object diagonal, above which the track counts as lost. reinit_margin: the re-initialisation's
@@ -140,10 +140,11 @@ class Tracker:
         check_number("lost_residual", lost_residual, low=0)
         check_number("reinit_margin", reinit_margin, low=0)
         self.reinit_margin = float(reinit_margin)
-        overrides = {**(FRAME_OVERRIDES if method == FRAME_METHOD else {}), **dict(overrides or {})}
+        given = dict(overrides or {})
+        budgets = {**FRAME_OVERRIDES, **given} if method == FRAME_METHOD else given
         self.model = model
-        self.method = get_method(method, **overrides)
-        self.first_method = get_method(method) if overrides else self.method
+        self.method = get_method(method, **budgets)
+        self.first_method = get_method(method, **given) if budgets != given else self.method
         self.method_name = method
         if not _takes_q_init(self.method):
             log.info("%s: its estimate takes no joint-state init; frames start from the previous root pose only",
