@@ -5,7 +5,8 @@ with ``overrides``; by default icp+gtsam with small budgets, :data:`FRAME_OVERRI
 the previous frame's root pose (the observation's ``init_root_pose``) and joint states (handed to
 the method's joint solve as ``q_init`` where its ``estimate`` takes one). The first frame starts
 from the tracker's ``init`` (or the observation's own init) without joint states, or, without
-either, from the re-initialisation method.
+either, from the re-initialisation method. A frame in which some part is barely seen is estimated
+from the previous root pose with its joints scanned (``min_part_points``).
 
 After each frame the fit is judged by its residual (:func:`fit_residual`): the median distance
 (metres) of the observed points to their part's model surface at the estimate. When
@@ -128,17 +129,23 @@ class Tracker:
     object diagonal, above which the track counts as lost. reinit_margin: the re-initialisation's
     estimate is kept when its residual is below this fraction of the tracked one's (a body that
     looks alike turned half round fits about as well either way, and the track is the prior).
+    min_part_points: a frame in which a part with geometry is seen by fewer labelled points is
+    estimated by the method at its full budget from the previous root pose, its joints scanned
+    rather than started at the previous states (the scans keep an unseen part out of where it would
+    have hidden observed points or been seen; a previous state is no evidence); 0: never.
     """
 
     def __init__(self, model: ArticulatedObject, method: str = FRAME_METHOD,
                  overrides: Mapping[str, Any] | None = None, reinit: str = REINIT_METHOD,
                  reinit_overrides: Mapping[str, Any] | None = None, init: np.ndarray | None = None,
-                 lost_residual: float = 0.007, reinit_margin: float = 0.8):
+                 lost_residual: float = 0.007, reinit_margin: float = 0.8, min_part_points: int = 15):
         from artpose.options import check_number
         from artpose.registry import get_method
 
         check_number("lost_residual", lost_residual, low=0)
         check_number("reinit_margin", reinit_margin, low=0)
+        check_number("min_part_points", min_part_points, integer=True, low=0)
+        self.min_part_points = int(min_part_points)
         self.reinit_margin = float(reinit_margin)
         given = dict(overrides or {})
         budgets = {**FRAME_OVERRIDES, **given} if method == FRAME_METHOD else given
@@ -194,7 +201,10 @@ class Tracker:
             result, source = self._first(observation)
         else:
             seen = Observation(observation.points, observation.labels, observation.link_names, self._root)
-            result, source = self._run(self.method, self.method_name, seen, self._q), "previous"
+            if self._barely_seen(observation):  # the joint scans' free-space check places what no point shows
+                result, source = self._run(self.first_method, self.method_name, seen, None), "previous"
+            else:
+                result, source = self._run(self.method, self.method_name, seen, self._q), "previous"
         residual = fit_residual(self.model, result, observation)
         limit = self.lost_residual * self.model.diagonal
         lost = not residual <= limit
@@ -208,6 +218,16 @@ class Tracker:
         frame = TrackedFrame(result, residual, bool(lost), reinitialised, source, self._frames, extras)
         self._frames += 1
         return frame
+
+    def _barely_seen(self, observation: Observation) -> bool:
+        """Whether a part with geometry is seen by fewer than ``min_part_points`` labelled points."""
+        if observation.labels is None or self.min_part_points == 0:
+            return False
+        counts = np.bincount(observation.labels, minlength=len(observation.link_names))
+        per_part = np.zeros(len(self.model.parts), dtype=np.int64)
+        for name, count in zip(observation.link_names, counts):
+            per_part[self.model.part_of_link[name]] += int(count)
+        return any(per_part[p.index] < self.min_part_points for p in self.model.parts if not p.mesh.is_empty)
 
     def _recover(self, observation: Observation, result: Estimate, residual: float,
                  limit: float) -> tuple[Estimate, float, bool, dict[str, Any]]:
