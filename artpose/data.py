@@ -32,7 +32,7 @@ from artpose.render import Camera, RaycastScene, RenderNoise, render, sample_vie
 __all__ = ["SPLITS", "MANIFEST", "MANIFEST_VERSION", "Case", "split_counts", "make_split", "load_manifest", "load_split",
            "PlannedInstance", "RenderSettings", "write_benchmark", "check_settings", "instance_split", "seed_sequence",
            "no_progress", "plan_instances", "start_or_resume", "view_files", "checked_categories", "make_model",
-           "finished_manifest", "part_meta", "load_model_cached", "manifest_text",
+           "finished_manifest", "part_meta", "load_model_cached", "manifest_text", "render_settings",
            "summarise_split", "format_summary", "write_preview"]
 
 log = logging.getLogger(__name__)
@@ -386,6 +386,15 @@ class PlannedInstance:
     key: int
     write: Callable[[Path], Path]
     meta: dict[str, Any]
+
+
+def render_settings(*, max_points: int = 2048, camera: Camera = Camera(), noise: RenderNoise = RenderNoise.default(),
+                    distance_range: tuple[float, float] = (1.5, 2.5), elevation_range: tuple[float, float] = (10.0, 60.0),
+                    azimuth_range: tuple[float, float] = (0.0, 360.0)) -> "RenderSettings":
+    """The :class:`RenderSettings` of :func:`make_split`'s rendering keywords (its defaults)."""
+    return RenderSettings(camera, noise, max_points, {"distance_range": distance_range,
+                                                      "elevation_range": elevation_range,
+                                                      "azimuth_range": azimuth_range})
 
 
 @dataclass(frozen=True)

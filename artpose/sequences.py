@@ -29,12 +29,13 @@ import numpy as np
 
 from artpose.data import (MANIFEST, MANIFEST_VERSION, PARTIAL, InstanceFactory, PlannedInstance, Progress,
                           RenderSettings, checked_categories, check_settings, finished_manifest, load_manifest,
-                          load_model_cached, make_model, manifest_text, no_progress, part_meta, plan_instances, seed_sequence,
+                          load_model_cached, make_model, manifest_text, no_progress, part_meta, plan_instances, render_settings,
+                          seed_sequence,
                           split_counts, start_or_resume)
 from artpose.errors import ConfigError, DataError, ObservationError
 from artpose.model import ArticulatedObject
 from artpose.observation import atomic_write_text
-from artpose.render import Camera, RaycastScene, RenderNoise, render, viewpoint_pose
+from artpose.render import RaycastScene, render, viewpoint_pose
 
 __all__ = ["SequenceMotion", "TrackSequence", "make_sequences", "write_sequences", "load_sequences",
            "trajectory", "frame_name"]
@@ -44,17 +45,20 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class SequenceMotion:
-    """How a sequence moves: ``frames`` frames ``1 / fps`` seconds apart; the camera's azimuth turns
-    ``camera_deg_per_frame`` degrees per frame (elevation sways up to ``elevation_sway_deg`` degrees,
-    distance up to ``distance_sway`` of itself); every joint moves at most ``joint_range_per_frame``
-    of its range per frame (a continuous joint: of a whole turn)."""
+    """How a sequence moves (see :func:`trajectory`)."""
 
     frames: int = 30
+    """frames per sequence"""
     fps: float = 30.0
+    """frames per second: frame k is at k / fps seconds"""
     camera_deg_per_frame: float = 1.0
+    """degrees the camera's azimuth turns per frame"""
     elevation_sway_deg: float = 5.0
+    """degrees the camera's elevation sways by at most"""
     distance_sway: float = 0.05
+    """fraction of its distance the camera's distance sways by at most"""
     joint_range_per_frame: float = 0.02
+    """fraction of a joint's range it moves per frame at most (a continuous joint: of a whole turn)"""
 
     def __post_init__(self) -> None:
         if not isinstance(self.frames, (int, np.integer)) or isinstance(self.frames, bool) or self.frames < 1:
@@ -147,26 +151,22 @@ def make_sequences(
     seed: int = 0,
     *,
     motion: SequenceMotion = SequenceMotion(),
-    max_points: int = 2048,
-    camera: Camera = Camera(),
-    noise: RenderNoise = RenderNoise.default(),
-    distance_range: tuple[float, float] = (1.5, 2.5),
-    elevation_range: tuple[float, float] = (10.0, 60.0),
-    azimuth_range: tuple[float, float] = (0.0, 360.0),
     progress: Progress = no_progress,
     instance_factory: InstanceFactory | None = None,
+    **rendering: Any,
 ) -> dict[str, Any]:
     """Generate a sequence folder at ``out`` (see the module docstring) and return its manifest:
     per category ``instances`` procedural instances (split train / val / test by instance, as
     :func:`artpose.data.make_split` splits them), each with ``sequences`` sequences of
-    ``motion.frames`` frames. Resumable frame by frame; a folder made with other settings is refused."""
+    ``motion.frames`` frames. ``rendering``: :func:`artpose.data.render_settings`' keywords (the
+    point cap, camera, noise and the first frame's viewpoint ranges), as ``make_split`` takes them.
+    Resumable frame by frame; a folder made with other settings is refused."""
     categories, instance_factory = checked_categories(categories, instance_factory)
-    view_ranges = {"distance_range": distance_range, "elevation_range": elevation_range, "azimuth_range": azimuth_range}
     counts = split_counts(instances)
     if not isinstance(sequences, (int, np.integer)) or isinstance(sequences, bool) or sequences < 1:
         raise ConfigError(f"sequences: expected an integer of at least 1 per instance, got {sequences!r}")
-    check_settings(1, seed, max_points, view_ranges)
-    settings = RenderSettings(camera, noise, max_points, view_ranges)
+    settings = render_settings(**rendering)
+    check_settings(1, seed, settings.max_points, settings.view_ranges)
     config = {"categories": list(categories), "instances_per_category": int(instances),
               "sequences_per_instance": int(sequences), "motion": motion.to_json(), "seed": int(seed),
               **settings.to_json(), "split_counts": dict(zip(("train", "val", "test"), counts))}
