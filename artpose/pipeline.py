@@ -11,7 +11,7 @@ import logging
 import time
 import weakref
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -68,8 +68,20 @@ def downsample_large(observation: Observation, max_points: int | None = MAX_OBSE
     log.warning("observation of %d points: voxel-downsampled per label to %d points (voxel %.4g m) "
                 "to bound memory (limit %d)", n, m, voxel, max_points)
     if not labelled:
-        return Observation(centroids, None, None, observation.init_root_pose)
-    return Observation(centroids, cell_labels, list(observation.link_names), observation.init_root_pose)
+        return replace(observation, points=centroids)
+    return replace(observation, points=centroids, labels=cell_labels, link_names=list(observation.link_names))
+
+
+def _json_hypothesis(hypothesis: Mapping[str, Any]) -> dict[str, Any]:
+    """A hypothesis as plain JSON values (arrays as nested lists, numpy scalars as floats)."""
+    def plain(value: Any) -> Any:
+        if isinstance(value, np.ndarray):
+            return value.tolist()
+        if isinstance(value, (np.floating, np.integer, np.bool_)):
+            return value.item()
+        return value
+
+    return {str(k): plain(v) for k, v in hypothesis.items()}
 
 
 @dataclass
@@ -82,6 +94,12 @@ class Estimate:
     unobserved_parts: frame links of parts that had no observed points (their state comes from priors).
     point_links: where the observation had no labels, for every observed point (input order) the
         frame link of the part it was assigned to, or None for an outlier; None otherwise.
+    hypotheses: from a method that searched for the root pose, the distinct root poses it
+        weighed, best first: dicts with ``camera_T_root`` (4x4 nested list, metres) and ``cost``
+        (lower is better, comparable within one estimate), and what else the method knows of
+        each; None from other methods.
+    ambiguous: from such a method, whether the runner-up hypothesis explains the observation as
+        well as the best within the noise (a body symmetric where it is seen); None otherwise.
     """
 
     method: str
@@ -91,10 +109,13 @@ class Estimate:
     unobserved_parts: list[str] = field(default_factory=list)
     extras: dict[str, Any] = field(default_factory=dict)
     point_links: list[str | None] | None = None
+    hypotheses: list[dict[str, Any]] | None = None
+    ambiguous: bool | None = None
 
     def to_json(self) -> dict[str, Any]:
         """The estimate contract's OUT.json (plus ``unobserved_parts``; ``point_links`` only
-        where the method labelled the points itself)."""
+        where the method labelled the points itself; ``hypotheses`` and ``ambiguous`` only from
+        a method that searched)."""
         out = {
             "method": self.method,
             "camera_T_link": {k: np.asarray(v, dtype=float).tolist() for k, v in self.camera_T_link.items()},
@@ -104,6 +125,10 @@ class Estimate:
         }
         if self.point_links is not None:
             out["point_links"] = list(self.point_links)
+        if self.hypotheses is not None:
+            out["hypotheses"] = [_json_hypothesis(h) for h in self.hypotheses]
+        if self.ambiguous is not None:
+            out["ambiguous"] = bool(self.ambiguous)
         return out
 
     @staticmethod
@@ -115,6 +140,8 @@ class Estimate:
             float(data.get("time_s", 0.0)),
             list(data.get("unobserved_parts", [])),
             point_links=list(data["point_links"]) if data.get("point_links") is not None else None,
+            hypotheses=[dict(h) for h in data["hypotheses"]] if data.get("hypotheses") is not None else None,
+            ambiguous=bool(data["ambiguous"]) if data.get("ambiguous") is not None else None,
         )
 
     def save(self, path: str | Path) -> None:
@@ -170,7 +197,8 @@ def _as_observation(points: Any, model: ArticulatedObject, labels: Any = None, i
                     **inputs: Any) -> Observation:
     """The Observation of ``points`` in any input form (:func:`artpose.inputs.as_observation`):
     an Observation, a path, an (N, 3) array or an Open3D point cloud; ``labels`` index the model's
-    link names; ``inputs`` are the depth image's ``intrinsics``, ``mask`` and ``depth_scale``."""
+    link names; ``inputs`` are ``up`` and ``model_up`` and the depth image's ``intrinsics``, ``mask``
+    and ``depth_scale``."""
     from artpose.inputs import as_observation
 
     return as_observation(points, model.link_names, labels=labels, init=init, **inputs)
@@ -220,18 +248,22 @@ class MethodRun:
 
 
 def estimate(model: ArticulatedObject | str | Path, points: Any, labels: Any = None, init: Any = None,
-             method: str | Method = "auto", overrides: Mapping[str, Any] | None = None, *,
-             intrinsics: Any = None, mask: Any = None, depth_scale: float | None = None, **options: Any) -> Estimate:
+             up: Any = None, model_up: Any = None, method: str | Method = "auto",
+             overrides: Mapping[str, Any] | None = None, *, intrinsics: Any = None, mask: Any = None,
+             depth_scale: float | None = None, **options: Any) -> Estimate:
     """Estimate every link's camera_T_link and every joint state of ``model`` seen in ``points``.
 
     ``points`` is an Observation, a path (an observation .npz, a point cloud file, a depth image
     with ``intrinsics``, an optional ``mask`` and ``depth_scale``), an (N, 3) array (camera frame,
     metres) or an Open3D point cloud (legacy or tensor); see :mod:`artpose.inputs`. ``labels``
     (per-point link indices into ``model.link_names``, an array or a file) and ``init`` (a 4x4
-    guess of camera_T_<root link>, an array or a file) replace the observation's own.
+    guess of camera_T_<root link>, an array or a file) replace the observation's own, as do ``up``
+    (the direction against gravity in the camera frame) and ``model_up`` (the model's up axis in its
+    root-link frame, default +z): three numbers each, or a string ``"X,Y,Z"``; methods without a
+    gravity-aware mode ignore them.
 
     ``method`` is a registered name (``artpose methods`` lists them; the default ``auto`` refines
-    an ``init_root_pose`` with reaper-fast and searches with keypoint without one) or a method
+    an ``init_root_pose`` with reaper-fast and searches with search+reaper-fast without one) or a method
     object. ``overrides`` change the named method's configuration by dotted key
     (``{"registrar.polish": 5}``), as keyword ``options`` do by bare key. Without an
     initial root pose the method must work in global mode or raise ArtposeError.
@@ -240,8 +272,8 @@ def estimate(model: ArticulatedObject | str | Path, points: Any, labels: Any = N
 
     model = _as_model(model)
     max_observed = options.pop("max_observed_points", MAX_OBSERVED_POINTS)
-    observation = _as_observation(points, model, labels, init, intrinsics=intrinsics, mask=mask,
-                                  depth_scale=depth_scale)
+    observation = _as_observation(points, model, labels, init, up=up, model_up=model_up, intrinsics=intrinsics,
+                                  mask=mask, depth_scale=depth_scale)
     observation = _checked_observation(observation, model, max_observed)
     if isinstance(method, str):
         return MethodRun(model, get_method(method, **options, **dict(overrides or {})), method)(observation)
@@ -520,12 +552,13 @@ def _output_targets(paths: list[Path], output: str | Path | None,
 def estimate_files(model_path: str | Path, observation_paths: list[str | Path], method: str = "auto",
                    output: str | Path | None = None, output_dir: str | Path | None = None,
                    progress: Any = None, *, intrinsics: Any = None, mask: Any = None, labels: Any = None,
-                   init: Any = None, depth_scale: float | None = None, **options: Any) -> list[tuple[Path, Estimate]]:
+                   init: Any = None, depth_scale: float | None = None, up: Any = None, model_up: Any = None,
+                   **options: Any) -> list[tuple[Path, Estimate]]:
     """Load the model once, estimate every observation with ``method`` and write the contract's
     OUT.json: to ``output`` (one observation only), or ``output_dir/<obs stem>.json`` per
     observation, or nowhere (the caller prints). Each path is an input in any file form
-    (:func:`artpose.inputs.read_input`; ``intrinsics``, ``mask``, ``labels``, ``init`` and
-    ``depth_scale`` apply to every one). Every observation is loaded and checked against the model
+    (:func:`artpose.inputs.read_input`; ``intrinsics``, ``mask``, ``labels``, ``init``,
+    ``depth_scale``, ``up`` and ``model_up`` apply to every one). Every observation is loaded and checked against the model
     before the first is estimated. ``time_s`` counts the estimation alone.
     ``progress(done, total)`` is called after each observation."""
     from artpose.inputs import read_input
@@ -540,7 +573,7 @@ def estimate_files(model_path: str | Path, observation_paths: list[str | Path], 
     observations = []  # every observation is loaded and checked before any is estimated: a bad one leaves nothing written
     for path in paths:
         observation = read_input(path, model.link_names, intrinsics=intrinsics, mask=mask, labels=labels, init=init,
-                                 depth_scale=depth_scale)
+                                 depth_scale=depth_scale, up=up, model_up=model_up)
         observation = _checked_observation(observation, model, max_observed)
         if observation.init_root_pose is None and run.needs_init:
             raise _no_init_error(method, f"{path}: ")

@@ -5,7 +5,8 @@ Its parts, each read from a folder or file that a command wrote:
 - a header: the commands that regenerate the page, the date of the run and the environment it ran in
   (``environment.json`` of the benchmark run folder);
 - the Table-1 analog of the benchmark run, per protocol: an overview (root part over all categories)
-  and every category (the tables of :mod:`evaluation.report`), the accuracy-against-time plot and the
+  and every category (the tables of :mod:`evaluation.report`), the accuracy-against-time plots (one
+  of them part success against median time of every method under the global protocols) and the
   error CDFs (the run's PNGs, copied into the image folder);
 - the overview tables of further evaluation run folders (``artpose evaluate``, e.g. with the labels
   withheld), each under the command that remakes it;
@@ -34,6 +35,8 @@ from artpose.errors import DataError
 from artpose.observation import atomic_write_bytes, atomic_write_text
 
 from evaluation.environment import read_environment
+from evaluation.plots import GLOBAL_SUCCESS_PLOT
+from evaluation.protocols import PROTOCOL_GROUPS, protocol_order
 from evaluation.regression import load_summary
 from evaluation.report import format_table
 from evaluation.stats import ALL_CATEGORIES
@@ -43,8 +46,10 @@ __all__ = ["write_benchmarks_page", "evaluate_command", "overview_tables", "spee
 log = logging.getLogger(__name__)
 
 BENCHMARK_PLOTS = (("accuracy_vs_time.png", "accuracy against time"),
+                   (GLOBAL_SUCCESS_PLOT, "part success against median time, global protocols"),
                    ("cdf_refine.png", "error CDFs, refine protocol"),
-                   ("cdf_global.png", "error CDFs, global protocol"))
+                   ("cdf_global.png", "error CDFs, global protocol"),
+                   ("cdf_global-up.png", "error CDFs, global-up protocol"))
 """PNGs of a benchmark run folder (evaluation.report.write_report), with their captions."""
 
 LEGEND = (
@@ -52,7 +57,9 @@ LEGEND = (
     "Translation is the distance between estimated and true part centres in metres; joint errors are "
     "degrees (revolute) or metres (prismatic). 5°/5 cm: share of cases whose every part is within 5° and "
     "5 cm; 5°/5 %: the same with 5 % of the object's diagonal (5 cm is a tenth of a pair of scissors and a "
-    "twentieth of a dishwasher). Time: the method's own estimate time per object (model loading excluded), "
+    "twentieth of a dishwasher); 5°/5 % (sym) and rotation error (sym): the same with the rotation error "
+    "taken up to the part's self-symmetries (an honest flip of a symmetric part counts as right). Time: the "
+    "method's own estimate time per object (model loading excluded), "
     "inside parallel workers: compare times within one table. n: cases (failed cases count against "
     "success, not in the error means).")
 
@@ -80,7 +87,7 @@ def environment_text(environment: Mapping[str, Any] | None) -> str:
 
 
 def _protocols(summary: Mapping[str, Any]) -> list[str]:
-    return [p for p in ("refine", "global") if p in summary] + sorted(set(summary) - {"refine", "global"})
+    return protocol_order(list(summary))
 
 
 def overview_tables(summary: Mapping[str, Any]) -> dict[str, str]:
@@ -206,6 +213,15 @@ def _speed_section(path: Path) -> list[str]:
             speed_table(data)]
 
 
+def protocol_option(protocols: Sequence[str]) -> str:
+    """The ``--protocol`` value that selects ``protocols``: one name, or a group's name
+    (evaluation.protocols.PROTOCOL_GROUPS; the first whose protocols are ``protocols``)."""
+    if len(protocols) == 1:
+        return protocols[0]
+    group = next((name for name, members in PROTOCOL_GROUPS.items() if set(members) == set(protocols)), None)
+    return group or ",".join(protocols)
+
+
 def evaluate_command(run_dir: Path) -> str:
     """The ``artpose evaluate`` command of an evaluation run folder, from its settings (run.json)
     and the methods and protocols its summary holds."""
@@ -217,9 +233,11 @@ def evaluate_command(run_dir: Path) -> str:
     if split_dir.is_absolute() and split_dir.is_relative_to(Path.cwd()):  # as typed from the checkout
         split_dir = split_dir.relative_to(Path.cwd())
     command = (f"artpose evaluate {split_dir} "
-               f"--methods {','.join(methods)} --protocol {protocols[0] if len(protocols) == 1 else 'both'}")
+               f"--methods {','.join(methods)} --protocol {protocol_option(protocols)}")
     if settings.get("labels", "given") != "given":
         command += f" --labels {settings['labels']}"
+    if "global-up" in protocols:
+        command += f" --up-tilt-deg {settings.get('up_tilt_deg', 3.0):g}"
     return f"{command} --out {run_dir}"
 
 
@@ -267,7 +285,9 @@ def default_commands(benchmark_run: Path, out: Path, robustness_run: Path | None
     docs += f" --robustness {robustness_run}" if robustness_run else ""
     docs += f" --speed {speed_json}" if speed_json else ""
     docs += f" --img-dir {img_dir}" if img_dir else ""
-    commands = [f"artpose benchmark --out {benchmark_run}", *(evaluate_command(run) for run in evaluation_runs),
+    protocols = _protocols(load_summary(benchmark_run))
+    option = "" if set(protocols) <= set(PROTOCOL_GROUPS["both"]) else f" --protocol {protocol_option(protocols)}"
+    commands = [f"artpose benchmark{option} --out {benchmark_run}", *(evaluate_command(run) for run in evaluation_runs),
                 *(_track_command_of(run) for run in track_runs)]
     if robustness_run:
         commands.append(f"artpose robustness --out {robustness_run}")
