@@ -123,8 +123,8 @@ class Tracker:
     model: the object. method, overrides: the per-frame refine method (a registered name) and its
     configuration overrides (dotted keys; the default method's go over :data:`FRAME_OVERRIDES`);
     the first frame, started from an init without joint states, and a lost frame's second try get
-    the method with ``overrides`` alone (its full budgets). reinit, reinit_overrides: the re-initialisation method (a global method).
-    init: camera_T_<root link> (4x4, metres) of the first frame, or None (the first frame's own
+    the method with ``overrides`` alone (its full budgets). reinit, reinit_overrides: the
+    re-initialisation method (a global method) and its overrides. init: camera_T_<root link> (4x4, metres) of the first frame, or None (the first frame's own
     init, else the re-initialisation method). lost_residual: the residual, as a fraction of the
     object diagonal, above which the track counts as lost. reinit_margin: the re-initialisation's
     estimate is kept when its residual is below this fraction of the tracked one's (a body that
@@ -231,8 +231,7 @@ class Tracker:
 
     def _recover(self, observation: Observation, result: Estimate, residual: float,
                  limit: float) -> tuple[Estimate, float, bool, dict[str, Any]]:
-        """A lost frame: refined again from its estimate by the method without the per-frame
-        overrides, then, when still over ``limit`` (metres), estimated from scratch by the
+        """A lost frame: refined again from its estimate by the method at its full budget, then, when still over ``limit`` (metres), estimated from scratch by the
         re-initialisation method (kept only when it fits clearly better); (estimate, residual,
         re-initialised, extras)."""
         seen = Observation(observation.points, observation.labels, observation.link_names,
