@@ -157,6 +157,7 @@ def estimate_cmd(
     from artpose.configuration import parse_assignments
     from artpose.pipeline import estimate_files
 
+    _fast_exit()
     overrides = parse_assignments(set_fields or [])
     # only for several observations and only on a terminal, so a captured stderr holds nothing but the final lines
     with _progress("estimate", "obs", min_total=2, disable=None) as bar:
@@ -169,6 +170,39 @@ def estimate_cmd(
     else:
         for path, result in results:
             typer.echo(f"{path}: {result.method} {result.time_s * 1000:.1f} ms", err=True)
+
+
+# ---- track (artpose.tracking)
+@app.command("track")
+def track_cmd(
+    model: Path = typer.Argument(..., help="A .urdf file or a PartNet-Mobility folder (its mobility.urdf)."),
+    frames: list[Path] = typer.Argument(..., metavar="FRAMES...", help="Observation files in order (.npz, point cloud files), or a sequence folder (its *.npz sorted by name, e.g. one made by `artpose data make --sequences`)."),
+    method: str = typer.Option("icp+gtsam", "--method", "-m", help="The per-frame refine method, warm-started from the previous frame (default icp+gtsam with small budgets: `artpose.tracking.FRAME_OVERRIDES`)."),
+    set_fields: Optional[list[str]] = typer.Option(None, "--set", help="KEY=VALUE override of the per-frame method's configuration (dotted key; repeatable)."),
+    reinit: str = typer.Option("auto", "--reinit", help="The global method that re-initialises a lost track (and starts one without --init)."),
+    init: Optional[Path] = typer.Option(None, "--init", help="camera_T_<root link> of the first frame: a rigid 4x4 as .npy or JSON (default: the re-initialisation method)."),
+    lost_residual: float = typer.Option(0.007, "--lost-residual", help="A frame whose median point-to-surface distance exceeds this fraction of the object diagonal counts as lost."),
+    output: Optional[Path] = typer.Option(None, "--output", "-o", help="One tracks file (JSON: every frame's OUT.json, lost and re-initialised counts, frames per second)."),
+    output_dir: Optional[Path] = typer.Option(None, "--output-dir", help="Write DIR/<frame stem>.json per frame (the estimate contract's OUT.json with a track entry)."),
+) -> None:
+    """Track an object over frames: each frame estimated from the previous one's root pose and
+    joint states, re-initialised by a global method when the fit says the track is lost. JSON to
+    the tracks file, DIR/, or stdout; written whole or not at all."""
+    import json
+
+    from artpose.configuration import parse_assignments
+    from artpose.tracking import track_files
+
+    _fast_exit()
+    overrides = parse_assignments(set_fields or [])
+    with _progress("track", "frame", min_total=2, disable=None) as bar:
+        summary = track_files(model, frames, method, overrides, reinit, init, output, output_dir, progress=bar,
+                              lost_residual=lost_residual)
+    if output is None and output_dir is None:
+        typer.echo(json.dumps(summary, indent=1))
+    fps = f"{summary['fps']:.1f}" if summary["fps"] else "-"
+    typer.echo(f"{summary['n_frames']} frames, {summary['lost_frames']} lost, {summary['reinitialised_frames']} "
+               f"re-initialised, {fps} frames/s", err=True)
 
 
 # ---- data (artpose.data, artpose.render)
@@ -186,8 +220,11 @@ def data_make_cmd(
     depth_noise_diag: float = typer.Option(0.002, "--depth-noise-diag", help="Depth noise std as a fraction of the object's diagonal (the built-in benchmark's)."),
     depth_noise_m: float = typer.Option(0.0, "--depth-noise-m", help="Metric depth noise: a constant std in metres, added to the relative one."),
     depth_noise_z2: float = typer.Option(0.0, "--depth-noise-z2", help="Metric depth noise growing with depth: std += this x z^2 (z in metres), as depth cameras'."),
+    sequences: Optional[int] = typer.Option(None, "--sequences", help="Sequences per instance instead of views: trajectories of a smoothly moving camera and joints, rendered frame by frame (docs/tracking.md)."),
+    frames: int = typer.Option(30, "--frames", help="With --sequences: frames per sequence."),
 ) -> None:
-    """Generate a benchmark split folder: models, observations, ground truth and a manifest."""
+    """Generate a benchmark split folder: models, observations, ground truth and a manifest
+    (with --sequences: sequences of frames instead of views)."""
     from dataclasses import replace
 
     from artpose.data import make_split
@@ -207,14 +244,22 @@ def data_make_cmd(
         noise = replace(RenderNoise.default(), depth_sigma_diag=depth_noise_diag, depth_sigma_m=depth_noise_m,
                         depth_sigma_z2=depth_noise_z2)
         on_case = lambda done, total, case_id: bar(done, total)  # noqa: E731
-        if models:
+        if sequences is not None:
+            from artpose.sequences import SequenceMotion, make_sequences
+
+            if models:
+                raise ConfigError("--sequences: expected procedural categories (with --models, views only)")
+            manifest = make_sequences(out, names, instances, sequences, seed, motion=SequenceMotion(frames=frames),
+                                      max_points=max_points, noise=noise, progress=on_case)
+        elif models:
             manifest = make_model_split(out, [*models, *extra], views, seed, split_file, max_points=max_points,
                                         noise=noise, progress=on_case)
         else:
             manifest = make_split(out, names, instances, views, seed, max_points=max_points, noise=noise,
                                   progress=on_case)
     splits = {s: sum(c["split"] == s for c in manifest["cases"]) for s in ("train", "val", "test")}
-    typer.echo(f"{out}: {len(manifest['cases'])} cases ({', '.join(f'{k} {v}' for k, v in splits.items())}) "
+    held = f"{len(manifest['sequences'])} sequences, " if "sequences" in manifest else ""
+    typer.echo(f"{out}: {held}{len(manifest['cases'])} cases ({', '.join(f'{k} {v}' for k, v in splits.items())}) "
                f"of {len(manifest['config']['categories'])} categories")
 
 
@@ -297,6 +342,32 @@ def evaluate_cmd(
     for table in report.tables.values():
         typer.echo(table)
     typer.echo(f"{out_dir}: {len(run.records)} results ({run.n_new} new) in {run.wall_s:.1f} s; report {out_dir / 'report.md'}")
+
+
+@app.command("evaluate-track")
+def evaluate_track_cmd(
+    split_dir: Path = typer.Argument(..., help="A sequence folder (`artpose data make --sequences N`)."),
+    methods: str = typer.Option("icp+gtsam", "--methods", help="Comma-separated per-frame methods or variants NAME\\[key=value;...] (icp+gtsam: with the tracker's small budgets)."),
+    refine: Optional[str] = typer.Option(None, "--refine", help="Also estimate every frame alone with this method under the refine protocol (the reference)."),
+    reinit: str = typer.Option("auto", "--reinit", help="The global method that re-initialises a lost track."),
+    out: Path = typer.Option(Path("runs/track"), "--out", help="Run folder: tracks.jsonl, summary.json, table.md (resumed)."),
+    split: Split = typer.Option(Split.test, "--split", help="The split whose sequences are tracked."),
+    categories: Optional[str] = typer.Option(None, "--categories", help="Comma-separated categories (default all)."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the first frame's (and the refine frames') perturbed init."),
+    lost_residual: float = typer.Option(0.007, "--lost-residual", help="Lost: median point-to-surface distance above this fraction of the diagonal."),
+    fresh: bool = typer.Option(False, "--fresh", help="Start over instead of resuming the run folder."),
+) -> None:
+    """Track every sequence of a split, score every frame; per-frame errors, lost tracks, frames per second."""
+    _eval_threads()
+    from evaluation.tracks import evaluate_tracks
+
+    with _progress("evaluate-track", "sequence") as bar:
+        run = evaluate_tracks(split_dir, _eval_methods(methods) or [], out, split=split.value,
+                              categories=_eval_methods(categories), refine=refine, reinit=reinit, seed=seed,
+                              lost_residual=lost_residual, fresh=fresh, on_start=lambda total: bar(0, total),
+                              on_record=lambda record: bar.step(f"{record['method']} {record['sequence']}"))
+    typer.echo(run.table)
+    typer.echo(f"{out}: {len(run.records)} records ({run.n_new} new); table {out / 'table.md'}")
 
 
 @app.command("benchmark")
@@ -467,6 +538,7 @@ def docs_benchmarks_cmd(
     run: Path = typer.Option(Path("runs/benchmark"), "--run", help="Benchmark run folder (`artpose benchmark`)."),
     evaluations: Optional[list[Path]] = typer.Option(None, "--evaluation", help="Further evaluation run folder (`artpose evaluate`), e.g. with labels withheld (repeatable)."),
     robustness: Optional[Path] = typer.Option(None, "--robustness", help="Robustness run folder (`artpose robustness`)."),
+    tracks: Optional[list[Path]] = typer.Option(None, "--track", help="Tracking run folder (`artpose evaluate-track`; repeatable)."),
     speed: Optional[Path] = typer.Option(None, "--speed", help="pytest-benchmark JSON (`pytest benchmarks/ --benchmark-only --benchmark-json FILE`)."),
     out: Path = typer.Option(Path("docs/benchmarks.md"), "--out", help="The page to write (replaced whole)."),
     img_dir: Optional[Path] = typer.Option(None, "--img-dir", help="Where the page's PNGs go (default: img/ beside the page)."),
@@ -474,7 +546,8 @@ def docs_benchmarks_cmd(
     """Rebuild the benchmarks page from run folders: tables, plots, environment and date."""
     from evaluation.benchmarks_page import write_benchmarks_page
 
-    typer.echo(str(write_benchmarks_page(run, out, robustness, speed, img_dir, evaluation_runs=evaluations or ())))
+    typer.echo(str(write_benchmarks_page(run, out, robustness, speed, img_dir, evaluation_runs=evaluations or (),
+                                         track_runs=tracks or ())))
 
 
 # ---- shapes (artpose.shapes)
@@ -498,11 +571,34 @@ def shapes_make_cmd(
 
 
 # ---------------------------------------------------------------- entry point
+_FAST_EXIT: set[str] = set()
+"""commands that ask :func:`main` to end the process without the interpreter's teardown once they
+succeed (their files are written and closed): tearing down Open3D, GTSAM and torch costs a few
+tenths of a second, paid by every `artpose estimate` call"""
+
+
+def _fast_exit() -> None:
+    """Mark the running command as one whose successful end skips the interpreter's teardown."""
+    _FAST_EXIT.add("on")
+
+
 def main() -> None:
     from artpose.errors import ArtposeError
 
+    _FAST_EXIT.clear()
+    # only as the program's entry point (called from its top level), never inside another program
+    entry = sys._getframe(1).f_back is None
     try:
         app()
+    except SystemExit as exc:
+        if entry and _FAST_EXIT and exc.code in (0, None):
+            import os
+
+            sys.stdout.flush()
+            sys.stderr.flush()
+            logging.shutdown()
+            os._exit(0)
+        raise
     except ArtposeError as exc:
         msg = " ".join(str(exc).split())
         typer.echo(f"artpose: error: {msg}", err=True)
