@@ -449,6 +449,24 @@ def robustness_cmd(
     typer.echo(f"{out}: {len(records)} records; {', '.join(str(p) for p in written.values())}")
 
 
+@app.command("profile")
+def profile_cmd(
+    out: Path = typer.Option(Path("runs/speed.json"), "--out", help="The JSON file to write."),
+    work_dir: Path = typer.Option(Path("runs/speed-objects"), "--work-dir", help="Where the test objects are made (once)."),
+    methods: str = typer.Option("icp+gtsam,reaper-fast", "--methods", help="Comma-separated method names."),
+    rounds: int = typer.Option(2, "--rounds", help="Timed passes over the objects per figure."),
+) -> None:
+    """Where estimates on real-sized many-part objects spend their time: per-stage profile, time
+    against points and parts, hostile input (evaluation.speed; thread CPU time, one warm process)."""
+    from evaluation.speed import run_speed
+
+    doc = run_speed(out, work_dir, _eval_methods(methods), rounds=rounds, progress=lambda what: typer.echo(f"{what} ..."))
+    for name, row in doc["profile"].items():
+        typer.echo(f"{name}: median {row['median_ms']:.1f} ms per estimate; "
+                   + ", ".join(f"{k} {v:.1f}" for k, v in row["stages_ms"].items()))
+    typer.echo(str(out))
+
+
 # ---- docs (evaluation.benchmarks_page)
 docs_app = typer.Typer(no_args_is_help=True, help="Pages of docs/ generated from run folders.")
 app.add_typer(docs_app, name="docs")
@@ -460,13 +478,15 @@ def docs_benchmarks_cmd(
     evaluations: Optional[list[Path]] = typer.Option(None, "--evaluation", help="Further evaluation run folder (`artpose evaluate`), e.g. with labels withheld (repeatable)."),
     robustness: Optional[Path] = typer.Option(None, "--robustness", help="Robustness run folder (`artpose robustness`)."),
     speed: Optional[Path] = typer.Option(None, "--speed", help="pytest-benchmark JSON (`pytest benchmarks/ --benchmark-only --benchmark-json FILE`)."),
+    profile: Optional[Path] = typer.Option(None, "--profile", help="Speed profile JSON (`artpose profile --out FILE`)."),
     out: Path = typer.Option(Path("docs/benchmarks.md"), "--out", help="The page to write (replaced whole)."),
     img_dir: Optional[Path] = typer.Option(None, "--img-dir", help="Where the page's PNGs go (default: img/ beside the page)."),
 ) -> None:
     """Rebuild the benchmarks page from run folders: tables, plots, environment and date."""
     from evaluation.benchmarks_page import write_benchmarks_page
 
-    typer.echo(str(write_benchmarks_page(run, out, robustness, speed, img_dir, evaluation_runs=evaluations or ())))
+    typer.echo(str(write_benchmarks_page(run, out, robustness, speed, img_dir, evaluation_runs=evaluations or (),
+                                         profile_json=profile)))
 
 
 # ---- shapes (artpose.shapes)

@@ -12,7 +12,10 @@ Its parts, each read from a folder or file that a command wrote:
 - robustness curves and tables when a robustness run folder (``artpose robustness``) is given;
 - a speed table when a pytest-benchmark JSON file (``pytest benchmarks/ --benchmark-only
   --benchmark-json FILE``) is given: per benchmark the median, minimum, mean and standard deviation
-  of one call in milliseconds, and the number of rounds.
+  of one call in milliseconds, and the number of rounds;
+- a speed profile when a profile JSON file (``artpose profile --out FILE``, :mod:`evaluation.speed`)
+  is given: per method the milliseconds per stage of an estimate on real-sized many-part objects,
+  the time against points and parts (a plot, with the fitted slopes) and the cost of hostile input.
 
 The page is written atomically; images go to ``img_dir`` (default: ``img/`` beside the page) and are
 linked relative to the page.
@@ -36,7 +39,8 @@ from evaluation.regression import load_summary
 from evaluation.report import format_table
 from evaluation.stats import ALL_CATEGORIES
 
-__all__ = ["write_benchmarks_page", "evaluate_command", "overview_tables", "speed_table", "environment_text", "run_date"]
+__all__ = ["write_benchmarks_page", "evaluate_command", "overview_tables", "speed_table", "profile_tables",
+           "environment_text", "run_date"]
 
 log = logging.getLogger(__name__)
 
@@ -204,6 +208,59 @@ def _speed_section(path: Path) -> list[str]:
             speed_table(data)]
 
 
+def profile_tables(doc: Mapping[str, Any]) -> list[str]:
+    """Markdown lines of a speed profile document (:func:`evaluation.speed.run_speed`): the
+    per-stage table, the scaling table with its fits and the hostile-input table."""
+    profile = doc["profile"]
+    methods = list(profile)
+    stages = list(dict.fromkeys(k for row in profile.values() for k in row["stages_ms"]))
+    lines = ["| stage (ms per estimate) | " + " | ".join(methods) + " |", "|---|" + "---:|" * len(methods)]
+    for stage in stages:
+        lines.append(f"| {stage} | " + " | ".join(f"{profile[m]['stages_ms'].get(stage, 0.0):.1f}" for m in methods) + " |")
+    for key in ("mean_ms", "median_ms", "p90_ms"):
+        lines.append(f"| **whole estimate, {key[:-3]}** | " + " | ".join(f"**{profile[m][key]:.1f}**" for m in methods) + " |")
+    lines.append("")
+    for key, unit in (("points", "points"), ("parts", "parts")):
+        block = doc["scaling"][key]
+        fixed = f"{block['parts']}-part cabinets" if key == "points" else f"{block['points']}-point observations"
+        lines += [f"Median ms per estimate against {unit} ({fixed}):", "",
+                  f"| method | " + " | ".join(str(s) for s in block["sizes"]) + " | log-log slope | ms per "
+                  + ("1k points" if key == "points" else "part") + " |",
+                  "|---|" + "---:|" * (len(block["sizes"]) + 2)]
+        for name, times in block["median_ms"].items():
+            fit = block["fit"][name]
+            per = fit["ms_per_unit"] * (1000 if key == "points" else 1)
+            lines.append(f"| {name} | " + " | ".join(f"{t:.1f}" for t in times) + f" | {fit['loglog_slope']:.2f} | {per:.2f} |")
+        lines.append("")
+    hostile = doc["hostile"]
+    lines += [f"Hostile input ({hostile['perturbation']}; {hostile['points']} clean points, "
+              f"{hostile['hostile_points']} hostile), median ms per estimate:", "",
+              "| method | clean | hostile | ratio |", "|---|---:|---:|---:|"]
+    lines += [f"| {m} | {hostile[m]['clean_ms']:.1f} | {hostile[m]['hostile_ms']:.1f} | {hostile[m]['ratio']:.2f} |"
+              for m in methods if m in hostile]
+    return lines + [""]
+
+
+def _profile_section(path: Path, img_dir: Path, page_dir: Path) -> list[str]:
+    from evaluation.plots import plot_speed_scaling
+
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+        doc["profile"], doc["scaling"]["points"], doc["hostile"]
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise DataError(f"{path}: expected a speed profile JSON file of `artpose profile` ({exc})") from None
+    objects = doc.get("objects", {})
+    link = _copy_image(plot_speed_scaling(doc["scaling"], img_dir / "speed_scaling.png"), img_dir,
+                       "speed_scaling.png", page_dir)
+    return ["## Speed on real-sized objects", "",
+            f"`artpose profile`, {doc.get('date', 'an unknown date')}, Python {doc.get('python', '?')} on "
+            f"{doc.get('cpu', 'an unknown CPU')}; {doc.get('timer', '')}. Objects: procedural cabinets "
+            f"(`artpose.shapes.cabinet`) of {', '.join(str(p) for p in objects.get('parts', []))} parts, "
+            f"{objects.get('points', '?')}-point observations, {objects.get('cases', '?')} cases, refine protocol's "
+            "init. A stage's time excludes the stages it calls; other: what no stage covers.", "",
+            *profile_tables(doc), f"![speed against points and parts]({link})", ""]
+
+
 def evaluate_command(run_dir: Path) -> str:
     """The ``artpose evaluate`` command of an evaluation run folder, from its settings (run.json)
     and the methods and protocols its summary holds."""
@@ -233,36 +290,43 @@ def _evaluation_section(run_dir: Path) -> list[str]:
 
 
 def default_commands(benchmark_run: Path, out: Path, robustness_run: Path | None, speed_json: Path | None,
-                     img_dir: Path | None, evaluation_runs: Sequence[Path] = ()) -> list[str]:
+                     img_dir: Path | None, evaluation_runs: Sequence[Path] = (),
+                     profile_json: Path | None = None) -> list[str]:
     """The commands that remake the inputs and this page, as stated in its header."""
     docs = f"artpose docs benchmarks --run {benchmark_run}"
     docs += "".join(f" --evaluation {run}" for run in evaluation_runs)
     docs += f" --robustness {robustness_run}" if robustness_run else ""
     docs += f" --speed {speed_json}" if speed_json else ""
+    docs += f" --profile {profile_json}" if profile_json else ""
     docs += f" --img-dir {img_dir}" if img_dir else ""
     commands = [f"artpose benchmark --out {benchmark_run}", *(evaluate_command(run) for run in evaluation_runs)]
     if robustness_run:
         commands.append(f"artpose robustness --out {robustness_run}")
     if speed_json:
         commands.append(f"pytest benchmarks/ --benchmark-only --benchmark-json {speed_json}")
+    if profile_json:
+        commands.append(f"artpose profile --out {profile_json}")
     return commands + [f"{docs} --out {out}"]
 
 
 def write_benchmarks_page(benchmark_run: str | Path, out: str | Path, robustness_run: str | Path | None = None,
                           speed_json: str | Path | None = None, img_dir: str | Path | None = None,
-                          commands: Sequence[str] | None = None, evaluation_runs: Sequence[str | Path] = ()) -> Path:
+                          commands: Sequence[str] | None = None, evaluation_runs: Sequence[str | Path] = (),
+                          profile_json: str | Path | None = None) -> Path:
     """Write the benchmarks page ``out`` whole from a benchmark run folder (``artpose benchmark``),
-    optionally evaluation run folders (``artpose evaluate``), a robustness run folder and a
-    pytest-benchmark JSON file; ``commands``: the commands stated in its header (default: those
+    optionally evaluation run folders (``artpose evaluate``), a robustness run folder, a
+    pytest-benchmark JSON file and a speed profile JSON file (``artpose profile``); ``commands``: the commands stated in its header (default: those
     that remake it from the given paths). Returns ``out``."""
     benchmark_run, out = Path(benchmark_run), Path(out)
     evaluation_runs = [Path(run) for run in evaluation_runs]
     robustness_run = Path(robustness_run) if robustness_run else None
     speed_json = Path(speed_json) if speed_json else None
+    profile_json = Path(profile_json) if profile_json else None
     images = Path(img_dir) if img_dir else out.parent / "img"
     images.mkdir(parents=True, exist_ok=True)
     stated = list(commands) if commands else default_commands(benchmark_run, out, robustness_run, speed_json,
-                                                                Path(img_dir) if img_dir else None, evaluation_runs)
+                                                                Path(img_dir) if img_dir else None, evaluation_runs,
+                                                                profile_json)
     lines = ["# Benchmarks", "",
              "This page is generated from run folders; edit the code, not the page. These commands remake it:", "",
              "```", *stated, "```", "",
@@ -275,6 +339,8 @@ def write_benchmarks_page(benchmark_run: str | Path, out: str | Path, robustness
         lines += _robustness_section(robustness_run, images, out.parent)
     if speed_json is not None:
         lines += _speed_section(speed_json)
+    if profile_json is not None:
+        lines += _profile_section(profile_json, images, out.parent)
     text = "\n".join(lines).rstrip("\n") + "\n"
     atomic_write_text(out, text)
     log.info("wrote %s (%d lines)", out, text.count("\n"))

@@ -12,7 +12,7 @@ import numpy as np
 
 from artpose.observation import atomic_write_bytes
 
-__all__ = ["plot_error_cdfs", "plot_accuracy_vs_time"]
+__all__ = ["plot_error_cdfs", "plot_accuracy_vs_time", "plot_speed_scaling"]
 
 log = logging.getLogger(__name__)
 
@@ -117,5 +117,28 @@ def plot_accuracy_vs_time(summary: Mapping[str, Any], path: str | Path, category
         ax.set(xlabel="mean time per object (s)", ylabel=f"root-part {success_key.replace('success_', '')} success",
                xscale="log", ylim=(-0.03, 1.05), title=f"accuracy against time — {protocol}")
         ax.grid(alpha=0.3)
+    fig.tight_layout()
+    return _save(fig, Path(path))
+
+
+def plot_speed_scaling(scaling: Mapping[str, Any], path: str | Path) -> Path:
+    """Median milliseconds per estimate against the points per observation (left) and the parts
+    per object (right), one line per method, log-log; ``scaling`` as
+    :func:`evaluation.speed.scaling` returns it."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for ax, key, label in ((axes[0], "points", "points per observation"), (axes[1], "parts", "parts per object")):
+        block = scaling[key]
+        for name, times in block["median_ms"].items():
+            slope = block["fit"][name]["loglog_slope"]
+            ax.plot(block["sizes"], times, marker="o", label=f"{name} (slope {slope:.2f})")
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel(label)
+        ax.set_ylabel("median time per estimate (ms)")
+        fixed = f"{block['parts']} parts" if key == "points" else f"{block['points']} points"
+        ax.set_title(f"time against {key} ({fixed})")
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend()
     fig.tight_layout()
     return _save(fig, Path(path))

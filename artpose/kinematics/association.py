@@ -33,6 +33,31 @@ def associate(tree, normals: np.ndarray, points_part: np.ndarray, camera_in_part
     return dist, idx
 
 
+def _nearest_other(samples, part_T_camera, others: list[int], p: int, points: np.ndarray,
+                   bound: np.ndarray) -> np.ndarray:
+    """For each camera-frame point of part ``p``, the part among ``others`` (not ``p``) whose model is
+    nearest, when nearer than its ``bound`` (metres), else ``p``; ties go to the first such part.
+    One box test over all the parts at once: only points nearer to a part's model box than their
+    bound are looked up in its tree."""
+    rivals = [r for r in others if r != p]
+    if not rivals:
+        return np.full(len(points), p)
+    inverse = np.stack([part_T_camera[r] for r in rivals])
+    in_rivals = points[None] @ np.swapaxes(inverse[:, :3, :3], 1, 2) + inverse[:, None, :3, 3]  # (R, M, 3)
+    lower = np.stack([samples.trees[r].bounds[0] for r in rivals])[:, None]
+    upper = np.stack([samples.trees[r].bounds[1] for r in rivals])[:, None]
+    box = np.linalg.norm(in_rivals - np.clip(in_rivals, lower, upper), axis=-1)  # (R, M): lower bounds
+    distances = np.full(box.shape, np.inf)
+    for k, r in enumerate(rivals):
+        near = np.flatnonzero(box[k] < bound)
+        if len(near):
+            distances[k, near] = samples.trees[r].tree.query(in_rivals[k, near],
+                                                             distance_upper_bound=float(bound[near].max()))[0]
+    nearest = np.argmin(distances, axis=0)
+    best = distances[nearest, np.arange(len(points))]
+    return np.where(best < bound, np.asarray(rivals)[nearest], p)
+
+
 def associate_all(samples, used, camera_T_part, diagonal, relabel_margin: float, association_k: int):
     """Observed points grouped by part and matched to model points (``association_k``: see
     :func:`associate`): (groups, [(part, model index, distance)]). With ``relabel_margin`` (a
@@ -59,20 +84,7 @@ def associate_all(samples, used, camera_T_part, diagonal, relabel_margin: float,
             if not far.any():
                 continue
             points = groups[p][far]
-            best_r = np.full(len(points), p)
-            best_d = dist[far] - margin
-            for r in others:
-                if r == p:
-                    continue
-                in_r = points @ part_T_camera[r][:3, :3].T + part_T_camera[r][:3, 3]
-                # only points nearer to the box around r's model than to their best part so far can
-                # be nearer to r's model
-                near = np.flatnonzero(samples.trees[r].box_distances(in_r) < best_d)
-                if len(near) == 0:
-                    continue
-                d_r = samples.trees[r].tree.query(in_r[near], distance_upper_bound=float(best_d[near].max()))[0]
-                closer = d_r < best_d[near]
-                best_r[near[closer]], best_d[near[closer]] = r, d_r[closer]
+            best_r = _nearest_other(samples, part_T_camera, others, p, points, dist[far] - margin)
             leave = np.flatnonzero(far)[best_r != p]
             if len(leave) == 0:
                 continue
