@@ -32,11 +32,11 @@ STAGES: tuple[tuple[str, str, str], ...] = (
     ("artpose.kinematics.gtsam_solver", "whole_object_cost", "joint solve: whole-object costs"),
     ("artpose.kinematics.gtsam_solver", "associate_all", "joint solve: association"),
     ("artpose.kinematics.gtsam_solver", "GtsamJointSolver._graph", "joint solve: graph building"),
-    ("artpose.kinematics.gtsam_solver", "part_error", "joint solve: factor evaluation"),
+    ("artpose.kinematics.gtsam_solver", "parts_error", "joint solve: factor evaluation"),
     ("artpose.kinematics.gtsam_solver", "GtsamJointSolver._lm", "joint solve: LM (GTSAM)"),
     ("artpose.kinematics.gtsam_solver", "GtsamJointSolver.solve", "joint solve: other"),
 )
-"""The timed functions. ``part_error`` is looked up where the factor graph binds it, so its time
+"""The timed functions. ``parts_error`` is looked up where the factor graph binds it, so its time
 counts the residuals and jacobians GTSAM asks for; "LM (GTSAM)" is what the solves spend outside
 them (linear algebra, the C++ <-> Python crossings)."""
 

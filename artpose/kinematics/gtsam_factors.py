@@ -4,11 +4,14 @@ forward kinematics with its analytic jacobians (point-to-plane or point-to-point
 sqrt weight / sigma), and the soft barrier at a joint's limits."""
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from artpose.kinematics.tree import KinematicTree
 
-__all__ = ["ROOT_KEY", "joint_key", "limit_error", "part_error", "part_residual"]
+__all__ = ["ROOT_KEY", "joint_key", "limit_error", "part_error", "parts_error", "part_residual", "StackedParts",
+           "stacked_residual"]
 
 ROOT_KEY = 0
 
@@ -74,6 +77,81 @@ def part_error(tree, part, x_part, normals_part, y_camera, scale, plane, this, v
     camera_T_root = values.atPose3(ROOT_KEY).matrix()
     q = np.array([values.atDouble(joint_key(j)) for j in range(tree.num_joints)])
     return part_residual(tree, part, camera_T_root, q, x_part, normals_part, y_camera, scale, plane, jacobians)
+
+
+@dataclass
+class StackedParts:
+    """Every part's correspondences stacked for one factor: ``part`` (R,) the part of each row,
+    model points ``x`` and normals ``normals`` (R, 3) in their part frames, observed ``y`` (R, 3)
+    in the camera frame, ``scale`` (R,) (sqrt weight / sigma); ``joints`` the joints that move any
+    of the parts (the factor's keys after the root), ``rows[c]`` the rows that ``joints[c]`` moves
+    and ``segments`` each block's (part, slice of its rows)."""
+
+    part: np.ndarray
+    x: np.ndarray
+    normals: np.ndarray
+    y: np.ndarray
+    scale: np.ndarray
+    joints: list[int]
+    rows: list[np.ndarray]
+    segments: list[tuple[int, slice]]
+
+    @staticmethod
+    def of(tree: KinematicTree, blocks: list[tuple]) -> "StackedParts":
+        """From blocks [(part, x_part, normals_part, y_camera, scale)], in order."""
+        part = np.concatenate([np.full(len(b[1]), b[0]) for b in blocks])
+        joints = sorted({j for b in blocks for j in tree.chain_joints(b[0])})
+        moves = {j: [p for p in range(tree.num_parts) if j in tree.chain_joints(p)] for j in joints}
+        rows = [np.flatnonzero(np.isin(part, moves[j])) for j in joints]
+        ends = np.cumsum([len(b[1]) for b in blocks])
+        segments = [(b[0], slice(int(e - len(b[1])), int(e))) for b, e in zip(blocks, ends)]
+        return StackedParts(part, *(np.concatenate([b[k] for b in blocks]) for k in range(1, 5)), joints, rows,
+                            segments)
+
+
+def stacked_residual(tree: KinematicTree, stacked: StackedParts, camera_T_root: np.ndarray, q: np.ndarray,
+                     jacobians: list | None = None) -> np.ndarray:
+    """Point-to-plane rows of every part at once (:func:`part_residual`'s rows, stacked in the
+    blocks' order); fills ``jacobians`` [d/d root (R, 6), d/d each of ``stacked.joints`` (R, 1)]
+    when given, a joint's rows zero where it moves no part."""
+    camera_T_part, camera_T_joint = tree.poses(camera_T_root, q)
+    y, n = np.empty_like(stacked.x), np.empty_like(stacked.normals)
+    for p, rows in stacked.segments:  # each part's rows are one slice
+        rotation = camera_T_part[p][:3, :3]
+        y[rows] = stacked.x[rows] @ rotation.T + camera_T_part[p][:3, 3]
+        n[rows] = stacked.normals[rows] @ rotation.T
+    d = y - stacked.y
+    r = stacked.scale * np.einsum("ni,ni->n", n, d)
+    if jacobians is None:
+        return r
+    rot_root = camera_T_root[:3, :3]
+    jr = np.empty((len(y), 6))
+    jr[:, :3] = _cross(n, d - (y - camera_T_root[:3, 3])) @ rot_root
+    jr[:, 3:] = n @ rot_root
+    jacobians[0] = stacked.scale[:, None] * jr
+    for c, (j, rows) in enumerate(zip(stacked.joints, stacked.rows)):
+        p = tree.joint_part[j]
+        pj = tree.part_joint[p]
+        axis = camera_T_joint[p][:3, :3] @ pj.axis
+        n_j, d_j = n[rows], d[rows]
+        if pj.angular:  # dy = a x (y - o) dq, dn = a x n dq
+            jq = np.einsum("ni,ni->n", n_j, _cross(axis, y[rows] - camera_T_joint[p][:3, 3])) \
+                + np.einsum("ni,ni->n", d_j, _cross(axis, n_j))
+        else:  # dy = a dq
+            jq = n_j @ axis
+        column = np.zeros((len(y), 1))
+        column[rows, 0] = stacked.scale[rows] * jq
+        jacobians[1 + c] = column
+    return r
+
+
+def parts_error(tree, stacked, this, values, jacobians):
+    """GTSAM error function of every part's point-to-plane rows in one factor (keys: ROOT_KEY,
+    then ``joint_key(j)`` for each of ``stacked.joints``): one crossing between GTSAM and Python
+    per evaluation instead of one per part."""
+    camera_T_root = values.atPose3(ROOT_KEY).matrix()
+    q = np.array([values.atDouble(joint_key(j)) for j in range(tree.num_joints)])
+    return stacked_residual(tree, stacked, camera_T_root, q, jacobians)
 
 
 def limit_error(lower, upper, sigma, this, values, jacobians):

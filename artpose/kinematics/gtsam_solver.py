@@ -30,7 +30,8 @@ import numpy as np
 from artpose.geometry import rotation_angle, wrap_angle
 from artpose.kinematics import KinematicSolution
 from artpose.kinematics.association import associate_all
-from artpose.kinematics.gtsam_factors import ROOT_KEY, joint_key, limit_error, part_error
+from artpose.kinematics.gtsam_factors import (ROOT_KEY, StackedParts, joint_key, limit_error, part_error,
+                                              parts_error)
 from artpose.kinematics.root_candidates import root_candidates
 from artpose.kinematics.samples import observed_by_part, part_samples, subsample
 from artpose.kinematics.scan import (FreeSpace, feasible_state, free_space_scan, joint_candidates,
@@ -363,15 +364,19 @@ class GtsamJointSolver:
         values = gtsam.Values()
         values.insert(ROOT_KEY, gtsam.Pose3(camera_T_root))
         plane = self.residual == "point-to-plane"
+        blocks = []
         for p, idx, dist in matches:
             weight = (sigma[p]**2 / (sigma[p]**2 + dist**2)) ** 2  # Geman-McClure IRLS weight
-            scale = np.sqrt(weight) / point_sigma
-            joints = tree.chain_joints(p)
-            keys = [ROOT_KEY] + [joint_key(j) for j in joints]
-            rows = len(idx) if plane else 3 * len(idx)
-            error = partial(part_error, tree, p, samples.points[p][idx], samples.normals[p][idx],
-                            used[p], scale, plane)
-            graph.add(gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(rows), keys, error))
+            blocks.append((p, samples.points[p][idx], samples.normals[p][idx], used[p], np.sqrt(weight) / point_sigma))
+        if plane and blocks:  # every part's rows in one stacked factor
+            stacked = StackedParts.of(tree, blocks)
+            graph.add(gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(len(stacked.part)),
+                                         [ROOT_KEY] + [joint_key(j) for j in stacked.joints],
+                                         partial(parts_error, tree, stacked)))
+        for p, x, n, y, scale in blocks if not plane else ():
+            keys = [ROOT_KEY] + [joint_key(j) for j in tree.chain_joints(p)]
+            graph.add(gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(3 * len(x)), keys,
+                                         partial(part_error, tree, p, x, n, y, scale, plane)))
         # a weak root prior keeps the system well posed when the points are few or flat
         root_sigmas = np.array([1.0, 1.0, 1.0, diagonal, diagonal, diagonal])
         if not self.refine_root:

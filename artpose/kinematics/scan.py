@@ -11,6 +11,7 @@ from functools import cached_property
 import numpy as np
 
 from artpose.geometry import NearestNeighbours, invert_pose, transform_points, wrap_angle
+from artpose.kinematics.tree import kinematic_tree
 from artpose.model import ArticulatedObject, Joint
 
 __all__ = ["joint_candidates", "prior_state", "scan_joint", "refine_scan", "whole_object_cost", "FreeSpace",
@@ -34,13 +35,6 @@ def prior_state(joint: Joint) -> float:
         return 0.0
     lo, hi = joint.range
     return 0.5 * (lo + hi)
-
-
-def _camera_T_parts(model: ArticulatedObject, camera_T_root: np.ndarray, configurations: np.ndarray,
-                    parts: list[int]) -> np.ndarray:
-    """camera_T_part (K, len(parts), 4, 4) for K configurations (K, J)."""
-    base_T = model.forward_kinematics(configurations)
-    return np.stack([camera_T_root @ base_T[model.parts[p].frame_link] for p in parts], axis=1)
 
 
 def _truncated_distances(tree: NearestNeighbours, points: np.ndarray, truncate: float) -> np.ndarray:
@@ -69,11 +63,8 @@ def scan_joint(model: ArticulatedObject, part: int, camera_T_root: np.ndarray, q
     counts only the model points that could be seen at each state (:meth:`FreeSpace.visible`; all of
     them where none could)."""
     joint = model.joints[model.parts[part].joint]
-    j = model.joint_index[joint.name]
     states = joint_candidates(joint, count) if candidates is None else np.asarray(candidates, dtype=float)
-    configurations = np.repeat(np.asarray(q, dtype=float)[None], len(states), axis=0)
-    configurations[:, j] = states
-    camera_T_part = _camera_T_parts(model, camera_T_root, configurations, scored_parts)
+    camera_T_part = kinematic_tree(model).moved_poses(camera_T_root, q, part, states, scored_parts)
     costs = np.zeros(len(states))
     for s, p in enumerate(scored_parts):
         if model_trees[p] is None or len(observed[p]) == 0:
@@ -136,7 +127,7 @@ def whole_object_cost(model: ArticulatedObject, camera_T_root: np.ndarray, q: np
     parts = [p for p in range(len(model.parts)) if model_trees[p] is not None and len(observed[p])]
     if not parts:
         return float("inf")
-    camera_T_part = _camera_T_parts(model, camera_T_root, np.asarray(q, dtype=float)[None], parts)[0]
+    camera_T_part = kinematic_tree(model).poses(camera_T_root, np.asarray(q, dtype=float))[0][parts]
     total, count = 0.0, 0
     for s, p in enumerate(parts):
         in_part = transform_points(invert_pose(camera_T_part[s]), observed[p])
@@ -207,10 +198,7 @@ def free_space_scan(model: ArticulatedObject, part: int, camera_T_root: np.ndarr
                     states: np.ndarray, model_points: list[np.ndarray], model_normals: list[np.ndarray],
                     parts: list[int], free_space: FreeSpace) -> np.ndarray:
     """Free-space violations (K,) of K states of the joint moving ``part``, over ``parts``' models."""
-    joint = model.joints[model.parts[part].joint]
-    configurations = np.repeat(np.asarray(q, dtype=float)[None], len(states), axis=0)
-    configurations[:, model.joint_index[joint.name]] = states
-    camera_T_part = _camera_T_parts(model, camera_T_root, configurations, parts)
+    camera_T_part = kinematic_tree(model).moved_poses(camera_T_root, q, part, states, parts)
     moved = np.concatenate([transform_points(camera_T_part[:, s], model_points[p]) for s, p in enumerate(parts)], axis=1)
     normals = np.concatenate([np.einsum("kij,nj->kni", camera_T_part[:, s, :3, :3], model_normals[p])
                               for s, p in enumerate(parts)], axis=1)

@@ -8,13 +8,15 @@ a joint state is perturbed additively.
 """
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass
 
 import numpy as np
 
+from artpose.geometry import invert_pose
 from artpose.model import ArticulatedObject
 
-__all__ = ["KinematicTree", "skew"]
+__all__ = ["KinematicTree", "kinematic_tree", "skew"]
 
 
 def skew(v: np.ndarray) -> np.ndarray:
@@ -36,6 +38,16 @@ class _PartJoint:
     angular: bool
     axis_skew: np.ndarray       # [axis]x and its square, for Rodrigues' formula
     axis_skew2: np.ndarray
+
+
+_TREES: "weakref.WeakKeyDictionary[ArticulatedObject, KinematicTree]" = weakref.WeakKeyDictionary()
+
+
+def kinematic_tree(model: ArticulatedObject) -> "KinematicTree":
+    """The KinematicTree of ``model``, made once per model object."""
+    if model not in _TREES:
+        _TREES[model] = KinematicTree(model)
+    return _TREES[model]
 
 
 class KinematicTree:
@@ -61,6 +73,8 @@ class KinematicTree:
         self.chain: list[list[int]] = [[]]
         for p in range(1, self.num_parts):
             self.chain.append(self.chain[self.part_joint[p].parent_part] + [p])
+        #: joint_part[j]: the part that joint j (index into q) moves
+        self.joint_part = {self.part_joint[p].joint_index: p for p in range(1, self.num_parts)}
         self.children: list[list[int]] = [[] for _ in range(self.num_parts)]
         for p in range(1, self.num_parts):
             self.children[self.part_joint[p].parent_part].append(p)
@@ -104,6 +118,34 @@ class KinematicTree:
         camera_T_part.flags.writeable = camera_T_joint.flags.writeable = False
         self._last_poses = (key, (camera_T_part, camera_T_joint))
         return camera_T_part, camera_T_joint
+
+    def moved_poses(self, camera_T_root: np.ndarray, q: np.ndarray, part: int, states: np.ndarray,
+                    parts: list[int]) -> np.ndarray:
+        """camera_T_part (K, len(parts), 4, 4) of ``parts`` when the joint moving ``part`` takes each
+        of the K ``states`` and every other joint its state in ``q``: one forward kinematics at
+        ``q``, the K motions of that one joint applied in the joint frame (a part outside
+        ``part``'s subtree keeps its pose)."""
+        camera_T_part, camera_T_joint = self.poses(camera_T_root, q)
+        states = np.asarray(states, dtype=float)
+        pj = self.part_joint[part]
+        motion = np.broadcast_to(np.eye(4), (len(states), 4, 4)).copy()
+        if pj.angular:
+            sin, cos = np.sin(states)[:, None, None], np.cos(states)[:, None, None]
+            motion[:, :3, :3] += sin * pj.axis_skew + (1.0 - cos) * pj.axis_skew2
+        else:
+            motion[:, :3, 3] = states[:, None] * pj.axis
+        moved = camera_T_joint[part] @ motion  # (K, 4, 4): the part's frame at each state
+        inside = set(self.subtree(part))
+        part_T_camera = invert_pose(camera_T_part[part])
+        out = np.empty((len(states), len(parts), 4, 4))
+        for k, s in enumerate(parts):
+            if s == part:
+                out[:, k] = moved
+            elif s in inside:
+                out[:, k] = moved @ (part_T_camera @ camera_T_part[s])
+            else:
+                out[:, k] = camera_T_part[s]
+        return out
 
     def point_jacobians(self, part: int, camera_T_root: np.ndarray, q: np.ndarray, points_part: np.ndarray,
                         normals_part: np.ndarray | None = None):
