@@ -451,7 +451,7 @@ def robustness_cmd(
 
 @app.command("profile")
 def profile_cmd(
-    out: Path = typer.Option(Path("runs/speed.json"), "--out", help="The JSON file to write."),
+    out: Path = typer.Option(Path("runs/profile.json"), "--out", help="The JSON file to write."),
     work_dir: Path = typer.Option(Path("runs/speed-objects"), "--work-dir", help="Where the test objects are made (once)."),
     methods: str = typer.Option("icp+gtsam,reaper-fast", "--methods", help="Comma-separated method names."),
     rounds: int = typer.Option(2, "--rounds", help="Timed passes over the objects per figure."),

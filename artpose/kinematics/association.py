@@ -33,29 +33,30 @@ def associate(tree, normals: np.ndarray, points_part: np.ndarray, camera_in_part
     return dist, idx
 
 
-def _nearest_other(samples, part_T_camera, others: list[int], p: int, points: np.ndarray,
+def _match(samples, part_T_camera, entries: list[tuple[int, np.ndarray]], k: int) -> list[tuple]:
+    """:func:`associate` of each of ``entries`` [(part, camera-frame points)] with its part's own tree."""
+    out = []
+    for p, points in entries:
+        in_part = points @ part_T_camera[p][:3, :3].T + part_T_camera[p][:3, 3]
+        out.append(associate(samples.trees[p], samples.normals[p], in_part, part_T_camera[p][:3, 3], k))
+    return out
+
+
+def _nearest_other(samples, part_T_camera, others: list[int], origin: np.ndarray, points: np.ndarray,
                    bound: np.ndarray) -> np.ndarray:
-    """For each camera-frame point of part ``p``, the part among ``others`` (not ``p``) whose model is
-    nearest, when nearer than its ``bound`` (metres), else ``p``; ties go to the first such part.
-    One box test over all the parts at once: only points nearer to a part's model box than their
-    bound are looked up in its tree."""
-    rivals = [r for r in others if r != p]
-    if not rivals:
-        return np.full(len(points), p)
-    inverse = np.stack([part_T_camera[r] for r in rivals])
-    in_rivals = points[None] @ np.swapaxes(inverse[:, :3, :3], 1, 2) + inverse[:, None, :3, 3]  # (R, M, 3)
-    lower = np.stack([samples.trees[r].bounds[0] for r in rivals])[:, None]
-    upper = np.stack([samples.trees[r].bounds[1] for r in rivals])[:, None]
-    box = np.linalg.norm(in_rivals - np.clip(in_rivals, lower, upper), axis=-1)  # (R, M): lower bounds
-    distances = np.full(box.shape, np.inf)
-    for k, r in enumerate(rivals):
-        near = np.flatnonzero(box[k] < bound)
+    """For each camera-frame point (of part ``origin[i]``), the part among ``others`` other than its
+    own whose model is nearest, when nearer than its ``bound`` (metres), else its own part; ties
+    go to the first such part. Per part of ``others`` one box test of all the points: only those
+    nearer to its model's box than their bound are looked up in its tree."""
+    distances = np.full((len(others), len(points)), np.inf)
+    for k, r in enumerate(others):
+        in_r = points @ part_T_camera[r][:3, :3].T + part_T_camera[r][:3, 3]
+        near = np.flatnonzero((samples.trees[r].box_distances(in_r) < bound) & (origin != r))
         if len(near):
-            distances[k, near] = samples.trees[r].tree.query(in_rivals[k, near],
-                                                             distance_upper_bound=float(bound[near].max()))[0]
+            distances[k, near] = samples.trees[r].tree.query(in_r[near], distance_upper_bound=float(bound[near].max()))[0]
     nearest = np.argmin(distances, axis=0)
     best = distances[nearest, np.arange(len(points))]
-    return np.where(best < bound, np.asarray(rivals)[nearest], p)
+    return np.where(best < bound, np.asarray(others)[nearest], origin)
 
 
 def associate_all(samples, used, camera_T_part, diagonal, relabel_margin: float, association_k: int):
@@ -66,38 +67,36 @@ def associate_all(samples, used, camera_T_part, diagonal, relabel_margin: float,
     blurs part boundaries, and a wrong label pulls a part away. Only those points are tested
     against the other parts, so regrouping costs little."""
     part_T_camera = [invert_pose(T) for T in camera_T_part]
-
-    def match(r, points):
-        in_part = points @ part_T_camera[r][:3, :3].T + part_T_camera[r][:3, 3]
-        return associate(samples.trees[r], samples.normals[r], in_part, part_T_camera[r][:3, 3], association_k)
-
     parts = range(len(used))
-    found = {p: match(p, used[p]) for p in parts if len(used[p])}
+    seen = [p for p in parts if len(used[p])]
+    found = dict(zip(seen, _match(samples, part_T_camera, [(p, used[p]) for p in seen], association_k)))
     groups = {p: used[p] for p in found}
     margin = relabel_margin * diagonal
     others = [r for r in parts if samples.trees[r] is not None]
     if margin > 0 and len(others) > 1:
         moved: dict[int, list[np.ndarray]] = {r: [] for r in others}
-        for p in list(found):
-            dist, idx = found[p]
-            far = dist > margin
-            if not far.any():
-                continue
-            points = groups[p][far]
-            best_r = _nearest_other(samples, part_T_camera, others, p, points, dist[far] - margin)
-            leave = np.flatnonzero(far)[best_r != p]
+        far = {p: np.flatnonzero(found[p][0] > margin) for p in found}
+        far = {p: rows for p, rows in far.items() if len(rows)}
+        if far:  # every part's far points tested against the other parts at once
+            points = np.concatenate([groups[p][rows] for p, rows in far.items()])
+            origin = np.concatenate([np.full(len(rows), p) for p, rows in far.items()])
+            bound = np.concatenate([found[p][0][rows] - margin for p, rows in far.items()])
+            best = np.split(_nearest_other(samples, part_T_camera, others, origin, points, bound),
+                            np.cumsum([len(rows) for rows in far.values()])[:-1])
+        for (p, rows), best_r in zip(far.items(), best if far else ()):
+            points = groups[p][rows]
+            leave = rows[best_r != p]
             if len(leave) == 0:
                 continue
             for r in np.unique(best_r[best_r != p]):
                 moved[int(r)].append(points[best_r == r])
+            dist, idx = found[p]
             keep = np.ones(len(dist), bool)
             keep[leave] = False
             groups[p], found[p] = groups[p][keep], (dist[keep], idx[keep])
-        for r, chunks in moved.items():
-            if not chunks:
-                continue
-            points = np.concatenate(chunks)
-            d_new, i_new = match(r, points)
+        arrived = [(r, np.concatenate(chunks)) for r, chunks in moved.items() if chunks]
+        for (r, points), (d_new, i_new) in zip(arrived, _match(samples, part_T_camera, arrived,
+                                                                        association_k)):
             if r in found:
                 groups[r] = np.concatenate([groups[r], points])
                 found[r] = (np.concatenate([found[r][0], d_new]), np.concatenate([found[r][1], i_new]))
