@@ -151,11 +151,12 @@ class GtsamJointSolver:
 
     # ---------------------------------------------------------------- start selection
     def _scan_all(self, model, tree, samples, observed_scan, camera_T_root, q, truncate, fine=True,
-                  free_space: FreeSpace | None = None):
+                  free_space: FreeSpace | None = None, memo: dict | None = None):
         """Every joint set by a scan, parents before children, each scored on its subtree's points;
         ``fine``: refined around the best minima; with ``free_space``, a part (with its subtree)
         seen by fewer than ``barely_seen`` points is also kept out of where it would have hidden
-        observed points -- the only evidence there is for a part nothing sees."""
+        observed points -- the only evidence there is for a part nothing sees. ``memo`` (a dict
+        shared by the passes of one solve) keeps the coarse scans for the passes after."""
         q = q.copy()
         if free_space is not None:
             models = [subsample(points, 300) for points in samples.points]
@@ -178,8 +179,17 @@ class GtsamJointSolver:
                 continue
             if not scored:
                 continue
-            states, costs = scan_joint(model, p, camera_T_root, q, samples.points, samples.trees,
-                                       observed_scan, scored, self.scan_states, truncate)
+            # the coarse scan depends on the states of the joints moving the scored parts only: a
+            # later pass at the same root and those states (the fine pass after the coarse one) reuses it
+            moving = sorted({i for s in scored for i in tree.chain_joints(s)} - {j})
+            key = (p, np.asarray(camera_T_root, dtype=float).tobytes(), q[moving].tobytes(), truncate)
+            if memo is None or key not in memo:
+                found = scan_joint(model, p, camera_T_root, q, samples.points, samples.trees,
+                                   observed_scan, scored, self.scan_states, truncate)
+                if memo is None:
+                    memo = {}
+                memo[key] = found
+            states, costs = memo[key]
             if fine:
                 def cost_of(candidates, p=p, scored=scored):
                     return scan_joint(model, p, camera_T_root, q, samples.points, samples.trees, observed_scan,
@@ -237,10 +247,10 @@ class GtsamJointSolver:
         candidates = root_candidates(model, samples, observed, camera_T_root_init, observation, truncate, self) \
             if self.refine_root else [np.asarray(camera_T_root_init, dtype=float)]
         scan_truncate = self.scan_truncate * diagonal
-        scored = []
+        scored, memo = [], {}
         for c in candidates:
             qc = q0 if q_init is not None else \
-                self._scan_all(model, tree, samples, observed_scan, c, q0, scan_truncate, fine=False)
+                self._scan_all(model, tree, samples, observed_scan, c, q0, scan_truncate, fine=False, memo=memo)
             scored.append((whole_object_cost(model, c, qc, samples.trees, observed_scan, scan_truncate), c, qc))
         # with an init (refinement) its basin is the prior: a candidate turned away from it must
         # beat those near it by a margin; without one (global search) all compete freely
@@ -253,7 +263,7 @@ class GtsamJointSolver:
             _, camera_T_root, q = scored[i]
             if q_init is None:  # the joints scanned coarse to fine, unseen parts kept out of sight
                 q = self._scan_all(model, tree, samples, observed_scan, camera_T_root, q0, scan_truncate, fine=True,
-                                   free_space=free_space)
+                                   free_space=free_space, memo=memo)
             starts.append((i, camera_T_root, q))
         # 2. ICP-style rounds of association, robust weights and LM: a few for every contender,
         # then the rest for the one that explains the points best
