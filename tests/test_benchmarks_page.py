@@ -134,3 +134,17 @@ def test_an_evaluation_run_with_labels_withheld_gets_its_section_and_its_command
     assert text.count(command) == 2  # in the header's commands and above its tables
     section = text.split("## Evaluation:")[1]
     assert "| all (root part) | test-init |" in section
+
+
+def test_profile_section_and_its_command(run_dir, tmp_path):
+    from test_speed import PROFILE
+
+    profile = tmp_path / "profile.json"
+    profile.write_text(json.dumps(PROFILE))
+    out = tmp_path / "docs" / "benchmarks.md"
+    write_benchmarks_page(run_dir, out, profile_json=profile)
+    text = out.read_text()
+    assert f"artpose profile --out {profile}" in text and f"--profile {profile} --out {out}" in text
+    assert "## Speed on real-sized objects" in text and "| joint solve: association | 12.5 |" in text
+    assert "![speed against points and parts](img/speed_scaling.png)" in text
+    assert (tmp_path / "docs" / "img" / "speed_scaling.png").read_bytes()[:8] == PNG
