@@ -1,7 +1,7 @@
 """The joint solve's GTSAM factors: the variable keys (``camera_T_root`` as Pose3 at ROOT_KEY,
 joint j's state as a scalar at ``joint_key(j)``), one part's stacked point residual through
 forward kinematics with its analytic jacobians (point-to-plane or point-to-point, metres scaled by
-sqrt weight / sigma), and the soft barrier at a joint's limits."""
+sqrt weight / sigma), and the soft barriers at the joints' limits."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -10,7 +10,7 @@ import numpy as np
 
 from artpose.kinematics.tree import KinematicTree
 
-__all__ = ["ROOT_KEY", "joint_key", "limit_error", "part_error", "parts_error", "part_residual", "StackedParts",
+__all__ = ["ROOT_KEY", "joint_key", "limits_error", "part_error", "parts_error", "part_residual", "StackedParts",
            "stacked_residual"]
 
 ROOT_KEY = 0
@@ -154,10 +154,15 @@ def parts_error(tree, stacked, this, values, jacobians):
     return stacked_residual(tree, stacked, camera_T_root, q, jacobians)
 
 
-def limit_error(lower, upper, sigma, this, values, jacobians):
-    """Zero inside [lower, upper], linear outside: a soft barrier at the joint limits."""
-    q = values.atDouble(this.keys()[0])
-    outside = q - min(max(q, lower), upper)
+def limits_error(lower, upper, sigma, this, values, jacobians):
+    """Soft barriers at the limits of the factor's joints, one row each: zero inside [lower, upper],
+    linear outside, divided by sigma (lower, upper, sigma: arrays, one entry per key)."""
+    keys = this.keys()
+    q = np.array([values.atDouble(key) for key in keys])
+    outside = q - np.minimum(np.maximum(q, lower), upper)
     if jacobians is not None:
-        jacobians[0] = np.array([[1.0 / sigma if outside != 0.0 else 0.0]])
-    return np.array([outside / sigma])
+        for b in range(len(keys)):
+            column = np.zeros((len(keys), 1))
+            column[b, 0] = 1.0 / sigma[b] if outside[b] != 0.0 else 0.0
+            jacobians[b] = column
+    return outside / sigma

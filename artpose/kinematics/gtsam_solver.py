@@ -30,7 +30,7 @@ import numpy as np
 from artpose.geometry import rotation_angle, wrap_angle
 from artpose.kinematics import KinematicSolution
 from artpose.kinematics.association import associate_all
-from artpose.kinematics.gtsam_factors import (ROOT_KEY, StackedParts, joint_key, limit_error, part_error,
+from artpose.kinematics.gtsam_factors import (ROOT_KEY, StackedParts, joint_key, limits_error, part_error,
                                               parts_error)
 from artpose.kinematics.root_candidates import root_candidates
 from artpose.kinematics.samples import observed_by_part, part_samples, subsample
@@ -393,6 +393,7 @@ class GtsamJointSolver:
             root_sigmas *= 1e-6
         graph.add(gtsam.PriorFactorPose3(ROOT_KEY, gtsam.Pose3(camera_T_root),
                                          gtsam.noiseModel.Diagonal.Sigmas(root_sigmas)))
+        limits = []  # (key, lower, upper, sigma) of every bounded joint
         for j, joint in enumerate(model.movable_joints):
             key = joint_key(j)
             values.insert(key, float(q[j]))
@@ -407,9 +408,11 @@ class GtsamJointSolver:
                 mean = float(q[j] + wrap_angle(mean - q[j]))
             graph.add(gtsam.PriorFactorDouble(key, mean, gtsam.noiseModel.Isotropic.Sigma(1, prior_sigma)))
             if joint.bounded:
-                limit_sigma = 0.05 if joint.is_angular else 0.01 * diagonal
-                # soft: a stiff barrier is invisible to LM's linear model inside the range and makes
-                # it reject every step that crosses a limit; the states are clamped after each solve
-                graph.add(gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(1), [key],
-                                             partial(limit_error, lo, hi, limit_sigma)))
+                limits.append((key, lo, hi, 0.05 if joint.is_angular else 0.01 * diagonal))
+        if limits:
+            # soft: a stiff barrier is invisible to LM's linear model inside the range and makes
+            # it reject every step that crosses a limit; the states are clamped after each solve
+            keys, lower, upper, sigma = (list(c) for c in zip(*limits))
+            graph.add(gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(len(keys)), keys,
+                                         partial(limits_error, np.array(lower), np.array(upper), np.array(sigma))))
         return graph, values
