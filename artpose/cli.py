@@ -455,12 +455,19 @@ def profile_cmd(
     work_dir: Path = typer.Option(Path("runs/speed-objects"), "--work-dir", help="Where the test objects are made (once)."),
     methods: str = typer.Option("icp+gtsam,reaper-fast", "--methods", help="Comma-separated method names."),
     rounds: int = typer.Option(2, "--rounds", help="Timed passes over the objects per figure."),
+    profile_parts: str = typer.Option("6,10,15", "--profile-parts", help="Part counts of the profiled cabinets (4096 points)."),
+    points: str = typer.Option("1024,2048,4096,8192,16384", "--points", help="Point counts of the scaling in points (10 parts)."),
+    parts: str = typer.Option("2,4,6,8,10,12,15", "--parts", help="Part counts of the scaling in parts (4096 points)."),
 ) -> None:
     """Where estimates on real-sized many-part objects spend their time: per-stage profile, time
     against points and parts, hostile input (evaluation.speed; thread CPU time, one warm process)."""
     from evaluation.speed import run_speed
 
-    doc = run_speed(out, work_dir, _eval_methods(methods), rounds=rounds, progress=lambda what: typer.echo(f"{what} ..."))
+    def numbers(text: str) -> list[int]:
+        return [int(v) for v in _eval_methods(text) or []]
+
+    doc = run_speed(out, work_dir, _eval_methods(methods), numbers(profile_parts), numbers(points), numbers(parts),
+                    rounds=rounds, progress=lambda what: typer.echo(f"{what} ..."))
     for name, row in doc["profile"].items():
         typer.echo(f"{name}: median {row['median_ms']:.1f} ms per estimate; "
                    + ", ".join(f"{k} {v:.1f}" for k, v in row["stages_ms"].items()))

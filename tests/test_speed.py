@@ -157,3 +157,23 @@ def test_profile_section_holds_the_stages_scaling_plot_and_hostile_ratio(tmp_pat
 
     with pytest.raises(Exception, match="expected a speed profile JSON"):
         _profile_section(tmp_path / "bad.json", tmp_path, tmp_path)
+
+
+def test_cli_profile_writes_the_figures_of_a_tiny_run(tmp_path):
+    from typer.testing import CliRunner
+
+    from artpose.cli import app
+
+    out = tmp_path / "profile.json"
+    result = CliRunner().invoke(app, ["profile", "--out", str(out), "--work-dir", str(tmp_path / "objects"),
+                                      "--methods", "icp+gtsam", "--rounds", "1", "--profile-parts", "3",
+                                      "--points", "256,512", "--parts", "2,3"])
+    assert result.exit_code == 0, (result.output, result.exception)
+    doc = json.loads(out.read_text())
+    row = doc["profile"]["icp+gtsam"]
+    assert row["median_ms"] > 0 and row["estimates"] == 4  # one 3-part cabinet, four views, one round
+    assert sum(row["stages_ms"].values()) == pytest.approx(row["mean_ms"])
+    assert row["stages_ms"]["joint solve: association"] > 0 and "root registration" in row["stages_ms"]
+    assert doc["scaling"]["points"]["sizes"] == [256, 512] and len(doc["scaling"]["parts"]["median_ms"]["icp+gtsam"]) == 2
+    assert doc["hostile"]["icp+gtsam"]["ratio"] > 0
+    assert "icp+gtsam: median" in result.output
