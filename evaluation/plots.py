@@ -134,6 +134,10 @@ def plot_speed_scaling(scaling: Mapping[str, Any], path: str | Path) -> Path:
             ax.plot(block["sizes"], times, marker="o", label=f"{name} (slope {slope:.2f})")
         ax.set_xscale("log")
         ax.set_yscale("log")
+        ax.set_xticks(block["sizes"], [str(v) for v in block["sizes"]])
+        ax.xaxis.set_minor_locator(_pyplot().NullLocator())
+        ax.yaxis.set_major_formatter(_pyplot().ScalarFormatter())
+        ax.yaxis.set_minor_formatter(_pyplot().ScalarFormatter())
         ax.set_xlabel(label)
         ax.set_ylabel("median time per estimate (ms)")
         fixed = f"{block['parts']} parts" if key == "points" else f"{block['points']} points"

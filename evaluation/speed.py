@@ -187,14 +187,16 @@ def run_speed(out: str | Path, work_dir: str | Path = "runs/speed-objects", meth
               progress: Callable[[str], None] = lambda what: None) -> dict[str, Any]:
     """Profile, scaling and hostile-input figures of ``methods``, written as JSON to ``out``; the
     objects are made (once) under ``work_dir``. Returns the document."""
-    import platform
+    from evaluation.environment import describe
 
+    environment = describe()
     work_dir = Path(work_dir)
     progress("profile")
     pairs = refine_pairs(speed_split(work_dir / "profile", profile_parts, 4096))
     doc: dict[str, Any] = {
-        "date": dt.datetime.now(dt.timezone.utc).date().isoformat(), "cpu": platform.processor() or platform.machine(),
-        "python": platform.python_version(), "timer": "time.thread_time, one warm process",
+        "date": dt.datetime.now(dt.timezone.utc).date().isoformat(),
+        "cpu": environment["cpu"].get("model") or environment["cpu"].get("machine") or "an unknown CPU",
+        "python": environment["python"], "timer": "time.thread_time, one warm process",
         "objects": {"parts": list(profile_parts), "points": 4096, "cases": len(pairs)},
         "profile": {name: profile_method(name, [(m, o) for _, m, o in pairs], rounds) for name in methods}}
     progress("scaling")

@@ -1,8 +1,9 @@
 """The joint solve: root pose and every joint state in one GTSAM factor graph.
 
-Variables: ``camera_T_root`` (Pose3, key 0) and one scalar per movable joint (key 1 + j). Each part
-with observed points gives one vectorised CustomFactor (its stacked point residuals through forward
-kinematics, analytic jacobians). Around the Levenberg-Marquardt solves runs an ICP-style loop:
+Variables: ``camera_T_root`` (Pose3, key 0) and one scalar per movable joint (key 1 + j). The
+observed points of every part give one vectorised CustomFactor (their stacked point-to-plane
+residuals through forward kinematics, analytic jacobians; point-to-point: one factor per part), the
+joint limits another. Around the Levenberg-Marquardt solves runs an ICP-style loop:
 associate each observed point with its nearest camera-facing model point at the current estimate
 (a point whose own part is clearly farther than another part's joins that part: segmentations blur
 boundaries), weight points with a Geman-McClure kernel whose scale follows each part's residuals (a
