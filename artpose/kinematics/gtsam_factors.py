@@ -100,11 +100,13 @@ class StackedParts:
     def of(tree: KinematicTree, blocks: list[tuple]) -> "StackedParts":
         """From blocks [(part, x_part, normals_part, y_camera, scale)], in order."""
         part = np.concatenate([np.full(len(b[1]), b[0]) for b in blocks])
-        joints = sorted({j for b in blocks for j in tree.chain_joints(b[0])})
-        moves = {j: [p for p in range(tree.num_parts) if j in tree.chain_joints(p)] for j in joints}
-        rows = [np.flatnonzero(np.isin(part, moves[j])) for j in joints]
+        chains = [tree.chain_joints(b[0]) for b in blocks]
+        joints = sorted({j for chain in chains for j in chain})
         ends = np.cumsum([len(b[1]) for b in blocks])
         segments = [(b[0], slice(int(e - len(b[1])), int(e))) for b, e in zip(blocks, ends)]
+        moved = {j: [np.arange(s.start, s.stop) for (_, s), chain in zip(segments, chains) if j in chain]
+                 for j in joints}
+        rows = [np.concatenate(moved[j]) for j in joints]
         return StackedParts(part, *(np.concatenate([b[k] for b in blocks]) for k in range(1, 5)), joints, rows,
                             segments)
 
