@@ -503,7 +503,7 @@ app.add_typer(shapes_app, name="shapes")
 
 @shapes_app.command("make")
 def shapes_make_cmd(
-    category: str = typer.Argument(..., help="eyeglasses, oven, washing_machine, laptop, drawer, dishwasher or scissors."),
+    category: str = typer.Argument(..., help="eyeglasses, oven, washing_machine, laptop, drawer, dishwasher, scissors, or cabinet (10 parts; no built-in benchmark category)."),
     out: Path = typer.Option(..., "--out", help="Folder to write (mobility.urdf, textured_objs/, semantics.txt, meta.json)."),
     seed: int = typer.Option(0, "--seed", help="Instance seed: the same seed writes the same bytes."),
 ) -> None:
