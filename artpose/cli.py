@@ -454,7 +454,7 @@ def profile_cmd(
     out: Path = typer.Option(Path("runs/profile.json"), "--out", help="The JSON file to write."),
     work_dir: Path = typer.Option(Path("runs/speed-objects"), "--work-dir", help="Where the test objects are made (once)."),
     methods: str = typer.Option("icp+gtsam,reaper-fast", "--methods", help="Comma-separated method names."),
-    rounds: int = typer.Option(2, "--rounds", help="Timed passes over the objects per figure."),
+    rounds: int = typer.Option(3, "--rounds", help="Timed passes over the objects per figure."),
     profile_parts: str = typer.Option("6,10,15", "--profile-parts", help="Part counts of the profiled cabinets (4096 points)."),
     points: str = typer.Option("1024,2048,4096,8192,16384", "--points", help="Point counts of the scaling in points (10 parts)."),
     parts: str = typer.Option("2,4,6,8,10,12,15", "--parts", help="Part counts of the scaling in parts (4096 points)."),

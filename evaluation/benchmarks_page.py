@@ -217,8 +217,10 @@ def profile_tables(doc: Mapping[str, Any]) -> list[str]:
     lines = ["| stage (ms per estimate) | " + " | ".join(methods) + " |", "|---|" + "---:|" * len(methods)]
     for stage in stages:
         lines.append(f"| {stage} | " + " | ".join(f"{profile[m]['stages_ms'].get(stage, 0.0):.1f}" for m in methods) + " |")
-    for key in ("mean_ms", "median_ms", "p90_ms"):
-        lines.append(f"| **whole estimate, {key[:-3]}** | " + " | ".join(f"**{profile[m][key]:.1f}**" for m in methods) + " |")
+    for key, what in (("mean_ms", "mean"), ("median_ms", "median"), ("p90_ms", "p90"),
+                      ("best_median_ms", "median of each case's least")):
+        if all(key in profile[m] for m in methods):
+            lines.append(f"| **whole estimate, {what}** | " + " | ".join(f"**{profile[m][key]:.1f}**" for m in methods) + " |")
     lines.append("")
     for key, unit in (("points", "points"), ("parts", "parts")):
         block = doc["scaling"][key]

@@ -12,10 +12,11 @@ little; medians over the estimates.
   milliseconds per estimate, on 4096-point observations of ``profile_parts``-part cabinets;
 - scaling (:func:`scaling`): median time against the points per observation (one part count) and
   against the part count (one point count), with the fitted log-log slope (time ~ size^slope:
-  1 is linear) and the linear fit's milliseconds per unit;
+  1 is linear) and the linear fit's milliseconds per unit; each case's time the least of its
+  repeats (:func:`best_times`);
 - hostile input (:func:`hostile`): the robustness curves' ``combined`` level 1 (20 % outliers and
   10 % random label flips, :mod:`evaluation.perturbations`) against its clean level 0, both made
-  from the same clean re-render, as the ratio of the median times.
+  from the same clean re-render, as the ratio of the median times (least of the repeats per case).
 
 ``artpose profile --out FILE.json`` runs all three (:func:`run_speed`); ``artpose docs benchmarks
 --profile FILE.json`` puts the figures and the scaling plot on the benchmarks page.
@@ -35,7 +36,7 @@ import numpy as np
 
 from artpose.observation import atomic_write_text
 
-__all__ = ["speed_split", "refine_pairs", "time_estimates", "profile_method", "scaling", "hostile", "run_speed",
+__all__ = ["speed_split", "refine_pairs", "time_estimates", "best_times", "profile_method", "scaling", "hostile", "run_speed",
            "fit_slope", "METHODS"]
 
 log = logging.getLogger(__name__)
@@ -94,10 +95,17 @@ def time_estimates(method: Any, pairs: Sequence[tuple[Any, Any]], rounds: int = 
     return times
 
 
+def best_times(method: Any, pairs: Sequence[tuple[Any, Any]], rounds: int = 3) -> list[float]:
+    """Per (model, observation) pair the least thread CPU seconds of ``rounds`` timed estimates
+    (after a warm-up pass): on a shared machine the least of repeats is the steadiest figure."""
+    times = np.asarray(time_estimates(method, pairs, rounds)).reshape(rounds, len(pairs))
+    return times.min(axis=0).tolist()
+
+
 def profile_method(name: str, pairs: Sequence[tuple[Any, Any]], rounds: int = 2) -> dict[str, Any]:
     """Per-stage milliseconds per estimate of method ``name`` (mean over the estimates; "other" is
-    what no stage covers), the median and 90th percentile of the whole estimate, and the calls per
-    estimate of each stage. The estimates are timed under the stage timer, whose wrappers add a
+    what no stage covers), the median and 90th percentile of the whole estimate, the median over
+    the cases of each one's least time (``best_median_ms``), and the calls per estimate of each stage. The estimates are timed under the stage timer, whose wrappers add a
     few microseconds per timed call."""
     from artpose.registry import get_method
     from evaluation.stage_timer import StageTimer
@@ -109,7 +117,9 @@ def profile_method(name: str, pairs: Sequence[tuple[Any, Any]], rounds: int = 2)
     n = len(times)
     stages = {k: 1000 * v / n for k, v in sorted(timer.seconds.items(), key=lambda kv: -kv[1])}
     stages["other"] = 1000 * sum(times) / n - sum(stages.values())
+    best = np.asarray(times).reshape(rounds, len(pairs)).min(axis=0)
     return {"method": name, "estimates": n, "median_ms": 1000 * float(np.median(times)),
+            "best_median_ms": 1000 * float(np.median(best)),
             "mean_ms": 1000 * float(np.mean(times)), "p90_ms": 1000 * float(np.percentile(times, 90)),
             "stages_ms": stages, "calls": {k: v / n for k, v in timer.calls.items()}}
 
@@ -131,15 +141,15 @@ def _medians(methods: Sequence[str], pairs_of: Callable[[int], list], sizes: Seq
     for size in sizes:
         pairs = [(model, obs) for _, model, obs in pairs_of(size)]
         for name in methods:
-            out[name].append(1000 * float(np.median(time_estimates(get_method(name), pairs, rounds))))
+            out[name].append(1000 * float(np.median(best_times(get_method(name), pairs, rounds))))
     return out
 
 
 def scaling(methods: Sequence[str], root: str | Path, point_counts: Sequence[int], part_counts: Sequence[int],
             parts_at: int = 10, points_at: int = 4096, rounds: int = 2, views: int = 4) -> dict[str, Any]:
-    """Median milliseconds per estimate against the points per observation (``parts_at``-part
-    cabinets) and against the parts (``points_at`` points), with their fits (:func:`fit_slope`);
-    the splits are made under ``root``."""
+    """Median milliseconds per estimate (each case the least of ``rounds`` repeats) against the
+    points per observation (``parts_at``-part cabinets) and against the parts (``points_at``
+    points), with their fits (:func:`fit_slope`); the splits are made under ``root``."""
     root = Path(root)
 
     def by_points(n: int) -> list:
@@ -159,7 +169,8 @@ def scaling(methods: Sequence[str], root: str | Path, point_counts: Sequence[int
 def hostile(methods: Sequence[str], cases: Sequence[tuple[Any, Any, Any]], rounds: int = 2,
             seed: int = 0) -> dict[str, Any]:
     """Median milliseconds of the clean and the hostile observation (the robustness curves'
-    ``combined`` axis, levels 0 and 1) of every case, and their ratio, per method."""
+    ``combined`` axis, levels 0 and 1) of every case (the least of ``rounds`` repeats), and their
+    ratio, per method."""
     from artpose.registry import get_method
     from evaluation.perturbations import Perturbation, clean_render, perturb
 
@@ -175,15 +186,15 @@ def hostile(methods: Sequence[str], cases: Sequence[tuple[Any, Any, Any]], round
                            "hostile_points": int(np.median([len(o.points) for _, o in made[1.0]]))}
     for name in methods:
         method = get_method(name)
-        clean_ms = 1000 * float(np.median(time_estimates(method, made[0.0], rounds)))
-        hostile_ms = 1000 * float(np.median(time_estimates(method, made[1.0], rounds)))
+        clean_ms = 1000 * float(np.median(best_times(method, made[0.0], rounds)))
+        hostile_ms = 1000 * float(np.median(best_times(method, made[1.0], rounds)))
         out[name] = {"clean_ms": clean_ms, "hostile_ms": hostile_ms, "ratio": hostile_ms / clean_ms}
     return out
 
 
 def run_speed(out: str | Path, work_dir: str | Path = "runs/speed-objects", methods: Sequence[str] = METHODS,
               profile_parts: Sequence[int] = (6, 10, 15), point_counts: Sequence[int] = (1024, 2048, 4096, 8192, 16384),
-              part_counts: Sequence[int] = (2, 4, 6, 8, 10, 12, 15), rounds: int = 2,
+              part_counts: Sequence[int] = (2, 4, 6, 8, 10, 12, 15), rounds: int = 3,
               progress: Callable[[str], None] = lambda what: None) -> dict[str, Any]:
     """Profile, scaling and hostile-input figures of ``methods``, written as JSON to ``out``; the
     objects are made (once) under ``work_dir``. Returns the document."""

@@ -130,7 +130,7 @@ def test_fit_slope_reads_linear_and_quadratic_growth():
 PROFILE = {
     "date": "2026-12-25", "cpu": "Test CPU", "python": "3.11.7", "timer": "time.thread_time, one warm process",
     "objects": {"parts": [6, 10], "points": 4096, "cases": 8},
-    "profile": {"icp+gtsam": {"median_ms": 30.0, "mean_ms": 31.0, "p90_ms": 40.0,
+    "profile": {"icp+gtsam": {"median_ms": 30.0, "mean_ms": 31.0, "p90_ms": 40.0, "best_median_ms": 28.0,
                               "stages_ms": {"joint solve: association": 12.5, "other": 1.0}}},
     "scaling": {"points": {"sizes": [1024, 2048], "parts": 10, "median_ms": {"icp+gtsam": [20.0, 30.0]},
                            "fit": {"icp+gtsam": {"loglog_slope": 0.58, "ms_per_unit": 0.0098, "intercept_ms": 10.0}}},
@@ -146,6 +146,7 @@ def test_profile_section_holds_the_stages_scaling_plot_and_hostile_ratio(tmp_pat
 
     lines = "\n".join(profile_tables(PROFILE))
     assert "| joint solve: association | 12.5 |" in lines and "| **whole estimate, median** | **30.0** |" in lines
+    assert "| **whole estimate, median of each case's least** | **28.0** |" in lines
     assert "| icp+gtsam | 20.0 | 30.0 | 0.58 | 9.80 |" in lines  # ms per 1k points
     assert "| icp+gtsam | 10.0 | 20.0 | 1.00 | 5.00 |" in lines
     assert "| icp+gtsam | 20.0 | 22.0 | 1.10 |" in lines
@@ -171,7 +172,7 @@ def test_cli_profile_writes_the_figures_of_a_tiny_run(tmp_path):
     assert result.exit_code == 0, (result.output, result.exception)
     doc = json.loads(out.read_text())
     row = doc["profile"]["icp+gtsam"]
-    assert row["median_ms"] > 0 and row["estimates"] == 4  # one 3-part cabinet, four views, one round
+    assert 0 < row["best_median_ms"] and row["median_ms"] > 0 and row["estimates"] == 4  # one 3-part cabinet, four views, one round
     assert sum(row["stages_ms"].values()) == pytest.approx(row["mean_ms"])
     assert row["stages_ms"]["joint solve: association"] > 0 and "root registration" in row["stages_ms"]
     assert doc["scaling"]["points"]["sizes"] == [256, 512] and len(doc["scaling"]["parts"]["median_ms"]["icp+gtsam"]) == 2
