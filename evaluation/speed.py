@@ -186,8 +186,9 @@ def hostile(methods: Sequence[str], cases: Sequence[tuple[Any, Any, Any]], round
                            "hostile_points": int(np.median([len(o.points) for _, o in made[1.0]]))}
     for name in methods:
         method = get_method(name)
-        clean_ms = 1000 * float(np.median(best_times(method, made[0.0], rounds)))
-        hostile_ms = 1000 * float(np.median(best_times(method, made[1.0], rounds)))
+        # clean and hostile interleaved case by case, so the machine's load weighs on both alike
+        both = best_times(method, [pair for pairs in zip(made[0.0], made[1.0]) for pair in pairs], rounds)
+        clean_ms, hostile_ms = (1000 * float(np.median(both[k::2])) for k in (0, 1))
         out[name] = {"clean_ms": clean_ms, "hostile_ms": hostile_ms, "ratio": hostile_ms / clean_ms}
     return out
 
