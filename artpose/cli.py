@@ -528,6 +528,31 @@ def robustness_cmd(
     typer.echo(f"{out}: {len(records)} records; {', '.join(str(p) for p in written.values())}")
 
 
+@app.command("profile")
+def profile_cmd(
+    out: Path = typer.Option(Path("runs/profile.json"), "--out", help="The JSON file to write."),
+    work_dir: Path = typer.Option(Path("runs/speed-objects"), "--work-dir", help="Where the test objects are made (once)."),
+    methods: str = typer.Option("icp+gtsam,reaper-fast", "--methods", help="Comma-separated method names."),
+    rounds: int = typer.Option(3, "--rounds", help="Timed passes over the objects per figure."),
+    profile_parts: str = typer.Option("6,10,15", "--profile-parts", help="Part counts of the profiled cabinets (4096 points)."),
+    points: str = typer.Option("1024,2048,4096,8192,16384", "--points", help="Point counts of the scaling in points (10 parts)."),
+    parts: str = typer.Option("2,4,6,8,10,12,15", "--parts", help="Part counts of the scaling in parts (4096 points)."),
+) -> None:
+    """Where estimates on real-sized many-part objects spend their time: per-stage profile, time
+    against points and parts, hostile input (evaluation.speed; thread CPU time, one warm process)."""
+    from evaluation.speed import run_speed
+
+    def numbers(text: str) -> list[int]:
+        return [int(v) for v in _eval_methods(text) or []]
+
+    doc = run_speed(out, work_dir, _eval_methods(methods), numbers(profile_parts), numbers(points), numbers(parts),
+                    rounds=rounds, progress=lambda what: typer.echo(f"{what} ..."))
+    for name, row in doc["profile"].items():
+        typer.echo(f"{name}: median {row['median_ms']:.1f} ms per estimate; "
+                   + ", ".join(f"{k} {v:.1f}" for k, v in row["stages_ms"].items()))
+    typer.echo(str(out))
+
+
 # ---- docs (evaluation.benchmarks_page)
 docs_app = typer.Typer(no_args_is_help=True, help="Pages of docs/ generated from run folders.")
 app.add_typer(docs_app, name="docs")
@@ -540,6 +565,7 @@ def docs_benchmarks_cmd(
     robustness: Optional[Path] = typer.Option(None, "--robustness", help="Robustness run folder (`artpose robustness`)."),
     tracks: Optional[list[Path]] = typer.Option(None, "--track", help="Tracking run folder (`artpose evaluate-track`; repeatable)."),
     speed: Optional[Path] = typer.Option(None, "--speed", help="pytest-benchmark JSON (`pytest benchmarks/ --benchmark-only --benchmark-json FILE`)."),
+    profile: Optional[Path] = typer.Option(None, "--profile", help="Speed profile JSON (`artpose profile --out FILE`)."),
     out: Path = typer.Option(Path("docs/benchmarks.md"), "--out", help="The page to write (replaced whole)."),
     img_dir: Optional[Path] = typer.Option(None, "--img-dir", help="Where the page's PNGs go (default: img/ beside the page)."),
 ) -> None:
@@ -547,7 +573,7 @@ def docs_benchmarks_cmd(
     from evaluation.benchmarks_page import write_benchmarks_page
 
     typer.echo(str(write_benchmarks_page(run, out, robustness, speed, img_dir, evaluation_runs=evaluations or (),
-                                         track_runs=tracks or ())))
+                                         track_runs=tracks or (), profile_json=profile)))
 
 
 # ---- shapes (artpose.shapes)
@@ -557,7 +583,7 @@ app.add_typer(shapes_app, name="shapes")
 
 @shapes_app.command("make")
 def shapes_make_cmd(
-    category: str = typer.Argument(..., help="eyeglasses, oven, washing_machine, laptop, drawer, dishwasher or scissors."),
+    category: str = typer.Argument(..., help="eyeglasses, oven, washing_machine, laptop, drawer, dishwasher, scissors, or cabinet (10 parts; no built-in benchmark category)."),
     out: Path = typer.Option(..., "--out", help="Folder to write (mobility.urdf, textured_objs/, semantics.txt, meta.json)."),
     seed: int = typer.Option(0, "--seed", help="Instance seed: the same seed writes the same bytes."),
 ) -> None:

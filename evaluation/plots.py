@@ -16,7 +16,8 @@ from artpose.observation import atomic_write_bytes
 from evaluation.protocols import GLOBAL_PROTOCOLS, protocol_order
 
 __all__ = ["plot_error_cdfs", "plot_accuracy_vs_time", "part_success_and_time", "plot_global_success_vs_time",
-           "GLOBAL_SUCCESS_PLOT"]
+           "GLOBAL_SUCCESS_PLOT",
+           "plot_speed_scaling"]
 
 #: the file name of :func:`plot_global_success_vs_time`'s plot in a run folder
 GLOBAL_SUCCESS_PLOT = "success_vs_time_global.png"
@@ -168,5 +169,30 @@ def plot_global_success_vs_time(summary: Mapping[str, Any], path: str | Path,
     ax.grid(alpha=0.3)
     if ax.get_legend_handles_labels()[0]:
         ax.legend(fontsize=8, loc="lower right")
+
+
+def plot_speed_scaling(scaling: Mapping[str, Any], path: str | Path) -> Path:
+    """Median milliseconds per estimate against the points per observation (left) and the parts
+    per object (right), one line per method, log-log; ``scaling`` as
+    :func:`evaluation.speed.scaling` returns it."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for ax, key, label in ((axes[0], "points", "points per observation"), (axes[1], "parts", "parts per object")):
+        block = scaling[key]
+        for name, times in block["median_ms"].items():
+            slope = block["fit"][name]["loglog_slope"]
+            ax.plot(block["sizes"], times, marker="o", label=f"{name} (slope {slope:.2f})")
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xticks(block["sizes"], [str(v) for v in block["sizes"]])
+        ax.xaxis.set_minor_locator(_pyplot().NullLocator())
+        ax.yaxis.set_major_formatter(_pyplot().ScalarFormatter())
+        ax.yaxis.set_minor_formatter(_pyplot().ScalarFormatter())
+        ax.set_xlabel(label)
+        ax.set_ylabel("median time per estimate (ms)")
+        fixed = f"{block['parts']} parts" if key == "points" else f"{block['points']} points"
+        ax.set_title(f"time against {key} ({fixed})")
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend()
     fig.tight_layout()
     return _save(fig, Path(path))

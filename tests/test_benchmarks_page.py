@@ -147,4 +147,18 @@ def test_page_shows_part_success_against_time_of_the_global_protocols(run_dir, t
     assert list(points) == ["test-centroid"]  # test-init has no global mode
     rate, median = points["test-centroid"]
     assert 0.0 <= rate <= 1.0 and median > 0.0
-    assert f"artpose benchmark --out {run_dir}" in text  # refine and global: the default protocols
+    assert f"artpose benchmark --protocol both --out {run_dir}" in text  # refine and global, not the default all
+
+
+def test_profile_section_and_its_command(run_dir, tmp_path):
+    from test_speed import PROFILE
+
+    profile = tmp_path / "profile.json"
+    profile.write_text(json.dumps(PROFILE))
+    out = tmp_path / "docs" / "benchmarks.md"
+    write_benchmarks_page(run_dir, out, profile_json=profile)
+    text = out.read_text()
+    assert f"artpose profile --out {profile}" in text and f"--profile {profile} --out {out}" in text
+    assert "## Speed on real-sized objects" in text and "| joint solve: association | 12.5 |" in text
+    assert "![speed against points and parts](img/speed_scaling.png)" in text
+    assert (tmp_path / "docs" / "img" / "speed_scaling.png").read_bytes()[:8] == PNG

@@ -1,8 +1,9 @@
 """The joint solve: root pose and every joint state in one GTSAM factor graph.
 
-Variables: ``camera_T_root`` (Pose3, key 0) and one scalar per movable joint (key 1 + j). Each part
-with observed points gives one vectorised CustomFactor (its stacked point residuals through forward
-kinematics, analytic jacobians). Around the Levenberg-Marquardt solves runs an ICP-style loop:
+Variables: ``camera_T_root`` (Pose3, key 0) and one scalar per movable joint (key 1 + j). The
+observed points of every part give one vectorised CustomFactor (their stacked point-to-plane
+residuals through forward kinematics, analytic jacobians; point-to-point: one factor per part), the
+joint limits another. Around the Levenberg-Marquardt solves runs an ICP-style loop:
 associate each observed point with its nearest camera-facing model point at the current estimate
 (a point whose own part is clearly farther than another part's joins that part: segmentations blur
 boundaries), weight points with a Geman-McClure kernel whose scale follows each part's residuals (a
@@ -30,7 +31,8 @@ import numpy as np
 from artpose.geometry import rotation_angle, wrap_angle
 from artpose.kinematics import KinematicSolution
 from artpose.kinematics.association import associate_all
-from artpose.kinematics.gtsam_factors import ROOT_KEY, joint_key, limit_error, part_error
+from artpose.kinematics.gtsam_factors import (ROOT_KEY, StackedParts, joint_key, limits_error, part_error,
+                                              parts_error)
 from artpose.kinematics.root_candidates import root_candidates
 from artpose.kinematics.samples import observed_by_part, part_samples, subsample
 from artpose.kinematics.scan import (FreeSpace, feasible_state, free_space_scan, joint_candidates,
@@ -150,11 +152,12 @@ class GtsamJointSolver:
 
     # ---------------------------------------------------------------- start selection
     def _scan_all(self, model, tree, samples, observed_scan, camera_T_root, q, truncate, fine=True,
-                  free_space: FreeSpace | None = None):
+                  free_space: FreeSpace | None = None, memo: dict | None = None):
         """Every joint set by a scan, parents before children, each scored on its subtree's points;
         ``fine``: refined around the best minima; with ``free_space``, a part (with its subtree)
         seen by fewer than ``barely_seen`` points is also kept out of where it would have hidden
-        observed points -- the only evidence there is for a part nothing sees."""
+        observed points -- the only evidence there is for a part nothing sees. ``memo`` (a dict
+        shared by the passes of one solve) keeps the coarse scans for the passes after."""
         q = q.copy()
         if free_space is not None:
             models = [subsample(points, 300) for points in samples.points]
@@ -177,8 +180,17 @@ class GtsamJointSolver:
                 continue
             if not scored:
                 continue
-            states, costs = scan_joint(model, p, camera_T_root, q, samples.points, samples.trees,
-                                       observed_scan, scored, self.scan_states, truncate)
+            # the coarse scan depends on the states of the joints moving the scored parts only: a
+            # later pass at the same root and those states (the fine pass after the coarse one) reuses it
+            moving = sorted({i for s in scored for i in tree.chain_joints(s)} - {j})
+            key = (p, np.asarray(camera_T_root, dtype=float).tobytes(), q[moving].tobytes(), truncate)
+            if memo is None or key not in memo:
+                found = scan_joint(model, p, camera_T_root, q, samples.points, samples.trees,
+                                   observed_scan, scored, self.scan_states, truncate)
+                if memo is None:
+                    memo = {}
+                memo[key] = found
+            states, costs = memo[key]
             if fine:
                 def cost_of(candidates, p=p, scored=scored):
                     return scan_joint(model, p, camera_T_root, q, samples.points, samples.trees, observed_scan,
@@ -236,10 +248,10 @@ class GtsamJointSolver:
         candidates = root_candidates(model, samples, observed, camera_T_root_init, observation, truncate, self) \
             if self.refine_root else [np.asarray(camera_T_root_init, dtype=float)]
         scan_truncate = self.scan_truncate * diagonal
-        scored = []
+        scored, memo = [], {}
         for c in candidates:
             qc = q0 if q_init is not None else \
-                self._scan_all(model, tree, samples, observed_scan, c, q0, scan_truncate, fine=False)
+                self._scan_all(model, tree, samples, observed_scan, c, q0, scan_truncate, fine=False, memo=memo)
             scored.append((whole_object_cost(model, c, qc, samples.trees, observed_scan, scan_truncate), c, qc))
         # with an init (refinement) its basin is the prior: a candidate turned away from it must
         # beat those near it by a margin; without one (global search) all compete freely
@@ -252,7 +264,7 @@ class GtsamJointSolver:
             _, camera_T_root, q = scored[i]
             if q_init is None:  # the joints scanned coarse to fine, unseen parts kept out of sight
                 q = self._scan_all(model, tree, samples, observed_scan, camera_T_root, q0, scan_truncate, fine=True,
-                                   free_space=free_space)
+                                   free_space=free_space, memo=memo)
             starts.append((i, camera_T_root, q))
         # 2. ICP-style rounds of association, robust weights and LM: a few for every contender,
         # then the rest for the one that explains the points best
@@ -363,21 +375,26 @@ class GtsamJointSolver:
         values = gtsam.Values()
         values.insert(ROOT_KEY, gtsam.Pose3(camera_T_root))
         plane = self.residual == "point-to-plane"
+        blocks = []
         for p, idx, dist in matches:
             weight = (sigma[p]**2 / (sigma[p]**2 + dist**2)) ** 2  # Geman-McClure IRLS weight
-            scale = np.sqrt(weight) / point_sigma
-            joints = tree.chain_joints(p)
-            keys = [ROOT_KEY] + [joint_key(j) for j in joints]
-            rows = len(idx) if plane else 3 * len(idx)
-            error = partial(part_error, tree, p, samples.points[p][idx], samples.normals[p][idx],
-                            used[p], scale, plane)
-            graph.add(gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(rows), keys, error))
+            blocks.append((p, samples.points[p][idx], samples.normals[p][idx], used[p], np.sqrt(weight) / point_sigma))
+        if plane and blocks:  # every part's rows in one stacked factor
+            stacked = StackedParts.of(tree, blocks)
+            graph.add(gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(len(stacked.part)),
+                                         [ROOT_KEY] + [joint_key(j) for j in stacked.joints],
+                                         partial(parts_error, tree, stacked)))
+        for p, x, n, y, scale in blocks if not plane else ():
+            keys = [ROOT_KEY] + [joint_key(j) for j in tree.chain_joints(p)]
+            graph.add(gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(3 * len(x)), keys,
+                                         partial(part_error, tree, p, x, n, y, scale, plane)))
         # a weak root prior keeps the system well posed when the points are few or flat
         root_sigmas = np.array([1.0, 1.0, 1.0, diagonal, diagonal, diagonal])
         if not self.refine_root:
             root_sigmas *= 1e-6
         graph.add(gtsam.PriorFactorPose3(ROOT_KEY, gtsam.Pose3(camera_T_root),
                                          gtsam.noiseModel.Diagonal.Sigmas(root_sigmas)))
+        limits = []  # (key, lower, upper, sigma) of every bounded joint
         for j, joint in enumerate(model.movable_joints):
             key = joint_key(j)
             values.insert(key, float(q[j]))
@@ -392,9 +409,11 @@ class GtsamJointSolver:
                 mean = float(q[j] + wrap_angle(mean - q[j]))
             graph.add(gtsam.PriorFactorDouble(key, mean, gtsam.noiseModel.Isotropic.Sigma(1, prior_sigma)))
             if joint.bounded:
-                limit_sigma = 0.05 if joint.is_angular else 0.01 * diagonal
-                # soft: a stiff barrier is invisible to LM's linear model inside the range and makes
-                # it reject every step that crosses a limit; the states are clamped after each solve
-                graph.add(gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(1), [key],
-                                             partial(limit_error, lo, hi, limit_sigma)))
+                limits.append((key, lo, hi, 0.05 if joint.is_angular else 0.01 * diagonal))
+        if limits:
+            # soft: a stiff barrier is invisible to LM's linear model inside the range and makes
+            # it reject every step that crosses a limit; the states are clamped after each solve
+            keys, lower, upper, sigma = (list(c) for c in zip(*limits))
+            graph.add(gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(len(keys)), keys,
+                                         partial(limits_error, np.array(lower), np.array(upper), np.array(sigma))))
         return graph, values
