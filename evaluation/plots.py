@@ -16,8 +16,7 @@ from artpose.observation import atomic_write_bytes
 from evaluation.protocols import GLOBAL_PROTOCOLS, protocol_order
 
 __all__ = ["plot_error_cdfs", "plot_accuracy_vs_time", "part_success_and_time", "plot_global_success_vs_time",
-           "GLOBAL_SUCCESS_PLOT",
-           "plot_speed_scaling"]
+           "GLOBAL_SUCCESS_PLOT", "plot_speed_scaling"]
 
 #: the file name of :func:`plot_global_success_vs_time`'s plot in a run folder
 GLOBAL_SUCCESS_PLOT = "success_vs_time_global.png"
@@ -169,6 +168,8 @@ def plot_global_success_vs_time(summary: Mapping[str, Any], path: str | Path,
     ax.grid(alpha=0.3)
     if ax.get_legend_handles_labels()[0]:
         ax.legend(fontsize=8, loc="lower right")
+    fig.tight_layout()
+    return _save(fig, Path(path))
 
 
 def plot_speed_scaling(scaling: Mapping[str, Any], path: str | Path) -> Path:
