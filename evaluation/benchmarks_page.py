@@ -95,9 +95,37 @@ def _protocols(summary: Mapping[str, Any]) -> list[str]:
 
 
 def overview_tables(summary: Mapping[str, Any]) -> dict[str, str]:
-    """Per protocol, the Table-1 analog restricted to the root part over all categories."""
-    return {p: format_table({p: {ALL_CATEGORIES: summary[p][ALL_CATEGORIES]}}, p)
+    """Per protocol, the Table-1 analog restricted to the root part over all categories, followed by
+    every method's share of cases with every part within 5° and 5 % (:func:`every_part_success`)."""
+    return {p: format_table({p: {ALL_CATEGORIES: summary[p][ALL_CATEGORIES]}}, p) + every_part_line(summary, p)
             for p in _protocols(summary) if ALL_CATEGORIES in summary[p]}
+
+
+def every_part_success(summary: Mapping[str, Any], protocol: str,
+                       key: str = "success_5deg_5pct") -> dict[str, tuple[float, int]]:
+    """Per method of ``protocol``: (share of cases whose every part is within the ``key`` threshold,
+    cases), pooled over the categories (the per-category cells score every part; the pooled
+    ``all`` cell only the root)."""
+    out: dict[str, list[float]] = {}
+    for category, methods in summary[protocol].items():
+        if category == ALL_CATEGORIES:
+            continue
+        for method, cell in methods.items():
+            rate = cell["success_rate"].get(key)
+            if rate is not None:
+                done = out.setdefault(method, [0.0, 0])
+                done[0] += rate * cell["n_cases"]
+                done[1] += cell["n_cases"]
+    return {m: (hits / n, int(n)) for m, (hits, n) in out.items() if n}
+
+
+def every_part_line(summary: Mapping[str, Any], protocol: str) -> str:
+    """One Markdown line: every method's :func:`every_part_success` under ``protocol``."""
+    rates = every_part_success(summary, protocol)
+    if not rates:
+        return ""
+    items = ", ".join(f"{m} {rate:.0%} ({round(rate * n)}/{n})" for m, (rate, n) in sorted(rates.items()))
+    return f"\nEvery part within 5° and 5 % of the diagonal, all categories: {items}.\n"
 
 
 def _protocol_notes(run_dir: Path) -> dict[str, list[str]]:

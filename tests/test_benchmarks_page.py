@@ -162,3 +162,16 @@ def test_profile_section_and_its_command(run_dir, tmp_path):
     assert "## Speed on real-sized objects" in text and "| joint solve: association | 12.5 |" in text
     assert "![speed against points and parts](img/speed_scaling.png)" in text
     assert (tmp_path / "docs" / "img" / "speed_scaling.png").read_bytes()[:8] == PNG
+
+
+def test_every_part_success_pools_the_categories_cells(run_dir):
+    from evaluation.benchmarks_page import every_part_line, every_part_success
+
+    summary = load_summary(run_dir)
+    rates = every_part_success(summary, "refine")
+    cells = [methods["test-init"] for category, methods in summary["refine"].items() if category != "all"]
+    hits = sum(c["success_rate"]["success_5deg_5pct"] * c["n_cases"] for c in cells)
+    assert rates["test-init"] == (hits / sum(c["n_cases"] for c in cells), sum(c["n_cases"] for c in cells))
+    assert rates["test-init"][1] == summary["refine"]["all"]["test-init"]["n_cases"]
+    assert "test-init" not in every_part_success(summary, "global")  # no global mode, no rate
+    assert f"test-init {rates['test-init'][0]:.0%}" in every_part_line(summary, "refine")
