@@ -42,7 +42,7 @@ from evaluation.plots import GLOBAL_SUCCESS_PLOT
 from evaluation.protocols import PROTOCOL_GROUPS, protocol_order
 from evaluation.regression import load_summary
 from evaluation.report import format_table
-from evaluation.stats import ALL_CATEGORIES
+from evaluation.stats import ALL_CATEGORIES, every_part_success
 
 __all__ = ["write_benchmarks_page", "evaluate_command", "overview_tables", "speed_table", "profile_tables",
            "environment_text", "run_date"]
@@ -96,31 +96,14 @@ def _protocols(summary: Mapping[str, Any]) -> list[str]:
 
 def overview_tables(summary: Mapping[str, Any]) -> dict[str, str]:
     """Per protocol, the Table-1 analog restricted to the root part over all categories, followed by
-    every method's share of cases with every part within 5° and 5 % (:func:`every_part_success`)."""
+    every method's share of cases with every part within 5° and 5 % (:func:`every_part_line`)."""
     return {p: format_table({p: {ALL_CATEGORIES: summary[p][ALL_CATEGORIES]}}, p) + every_part_line(summary, p)
             for p in _protocols(summary) if ALL_CATEGORIES in summary[p]}
 
 
-def every_part_success(summary: Mapping[str, Any], protocol: str,
-                       key: str = "success_5deg_5pct") -> dict[str, tuple[float, int]]:
-    """Per method of ``protocol``: (share of cases whose every part is within the ``key`` threshold,
-    cases), pooled over the categories (the per-category cells score every part; the pooled
-    ``all`` cell only the root)."""
-    out: dict[str, list[float]] = {}
-    for category, methods in summary[protocol].items():
-        if category == ALL_CATEGORIES:
-            continue
-        for method, cell in methods.items():
-            rate = cell["success_rate"].get(key)
-            if rate is not None:
-                done = out.setdefault(method, [0.0, 0])
-                done[0] += rate * cell["n_cases"]
-                done[1] += cell["n_cases"]
-    return {m: (hits / n, int(n)) for m, (hits, n) in out.items() if n}
-
-
 def every_part_line(summary: Mapping[str, Any], protocol: str) -> str:
-    """One Markdown line: every method's :func:`every_part_success` under ``protocol``."""
+    """One Markdown line: every method's :func:`~evaluation.stats.every_part_success` under ``protocol``."""
+
     rates = every_part_success(summary, protocol)
     if not rates:
         return ""

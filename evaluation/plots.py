@@ -14,6 +14,7 @@ import numpy as np
 from artpose.observation import atomic_write_bytes
 
 from evaluation.protocols import GLOBAL_PROTOCOLS, protocol_order
+from evaluation.stats import ALL_CATEGORIES, every_part_success
 
 __all__ = ["plot_error_cdfs", "plot_accuracy_vs_time", "part_success_and_time", "plot_global_success_vs_time",
            "GLOBAL_SUCCESS_PLOT", "plot_speed_scaling"]
@@ -132,17 +133,12 @@ def part_success_and_time(summary: Mapping[str, Any], protocol: str,
                           success_key: str = "success_5deg_5pct") -> dict[str, tuple[float, float]]:
     """Per method of ``protocol``: (part success, median time per object in seconds). Part success
     is the share of cases, over every category, whose every part meets ``success_key`` (failures
-    count as misses); methods without a finished case are left out."""
-    cells = summary.get(protocol, {})
-    out = {}
-    for method, pooled in cells.get("all", {}).items():
-        per_category = [c[method] for category, c in cells.items() if category != "all" and method in c]
-        n = sum(cell["n_cases"] for cell in per_category)
-        if pooled["time_s"]["median"] is None or n == 0:
-            continue
-        hits = sum(cell["success_rate"].get(success_key, 0.0) * cell["n_cases"] for cell in per_category)
-        out[method] = (hits / n, pooled["time_s"]["median"])
-    return out
+    count as misses; :func:`evaluation.stats.every_part_success`); methods without a finished case
+    are left out."""
+    pooled = summary.get(protocol, {}).get(ALL_CATEGORIES, {})
+    return {method: (rate, pooled[method]["time_s"]["median"])
+            for method, (rate, _) in every_part_success(summary, protocol, success_key).items()
+            if pooled[method]["time_s"]["median"] is not None}
 
 
 def plot_global_success_vs_time(summary: Mapping[str, Any], path: str | Path,

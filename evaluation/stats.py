@@ -16,7 +16,7 @@ import numpy as np
 
 from evaluation.metrics import RELATIVE_SUCCESS_THRESHOLDS, SUCCESS_THRESHOLDS, relative_success_key, success_key
 
-__all__ = ["PERCENTILES", "PART_ERRORS", "Statistics", "summarize_records", "ALL_CATEGORIES"]
+__all__ = ["PERCENTILES", "PART_ERRORS", "Statistics", "summarize_records", "every_part_success", "ALL_CATEGORIES"]
 
 PERCENTILES = (25, 75, 90, 95)
 #: the per-part error series of a cell, by record key
@@ -130,4 +130,20 @@ def summarize_records(records: Iterable[Mapping[str, Any]]) -> dict[str, Any]:
     for (protocol, category, method) in sorted(groups):
         recs = sorted(groups[(protocol, category, method)], key=lambda r: r["case"])
         out.setdefault(protocol, {}).setdefault(category, {})[method] = _cell(recs)
+    return out
+
+
+def every_part_success(summary: Mapping[str, Any], protocol: str,
+                       success_key: str = "success_5deg_5pct") -> dict[str, tuple[float, int]]:
+    """Per method of ``protocol``'s pooled cell: (share of cases, over every category, whose every
+    part meets ``success_key``, cases). The per-category cells score every part (the pooled
+    ``all`` cell only the root); failures count as misses; methods without cases are left out."""
+    cells = summary.get(protocol, {})
+    out = {}
+    for method in cells.get(ALL_CATEGORIES, {}):
+        per_category = [c[method] for category, c in cells.items() if category != ALL_CATEGORIES and method in c]
+        n = sum(cell["n_cases"] for cell in per_category)
+        if n:
+            hits = sum(cell["success_rate"].get(success_key, 0.0) * cell["n_cases"] for cell in per_category)
+            out[method] = (hits / n, n)
     return out

@@ -165,7 +165,8 @@ def test_profile_section_and_its_command(run_dir, tmp_path):
 
 
 def test_every_part_success_pools_the_categories_cells(run_dir):
-    from evaluation.benchmarks_page import every_part_line, every_part_success
+    from evaluation.benchmarks_page import every_part_line
+    from evaluation.stats import every_part_success
 
     summary = load_summary(run_dir)
     rates = every_part_success(summary, "refine")
